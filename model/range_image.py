@@ -1,0 +1,207 @@
+"""Range Image Encoder: spherical projection of a point cloud, Eq. (1)-(2) of the CCTNet paper.
+
+Conventions (shared by the model, the simulator, the service and the tests):
+
+* A pixel ``(v, u)`` is row ``v`` (0 = highest beam) and column ``u``.
+* ``u = floor(w/2 * (1 - atan2(y, x)/pi)) mod w``: the column grows as the azimuth turns clockwise, seen
+  from above. Rotating a cloud by ``+k * 360/w`` degrees about z (counter-clockwise) therefore rolls its
+  range image by ``-k`` columns: ``project(rotate(P, k)) == roll(project(P), -k, axis=1)``.
+* ``v = floor(h * (1 - (asin(z/r) + fov_down)/fov))``, with ``fov_down`` the magnitude of the lowest
+  elevation. The paper prints ``+ f_up`` in Eq. (1); that maps the top beam below row 0, so we use the
+  form of OverlapNet / OverlapTransformer, which puts the highest beam on row 0 and the lowest on row h-1.
+* Several points in one pixel: the closest one wins (ties: the lower point index).
+* Invalid (empty) pixels hold ``INVALID_RANGE`` (-1) in the range image and ``-1`` in the index image,
+  so that ``valid = range > 0`` as in Eq. (10).
+* NaN/inf coordinates, points closer than ``min_range`` and beyond ``max_range`` are dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+INVALID_RANGE: float = -1.0
+INVALID_INDEX: int = -1
+
+
+@dataclass(frozen=True)
+class LidarSpec:
+    """Geometry of a spinning LiDAR and of its range image.
+
+    Args:
+        name: preset name or a free label.
+        beams: image height h (number of laser rings).
+        width: image width w (columns per revolution).
+        fov_up_deg: highest elevation angle, degrees (positive up).
+        fov_down_deg: magnitude of the lowest elevation angle, degrees (positive number).
+        max_range: points farther than this (metres) are dropped.
+        min_range: points closer than this (metres) are dropped (the sensor's own body, r = 0).
+    """
+
+    name: str
+    beams: int
+    width: int
+    fov_up_deg: float
+    fov_down_deg: float
+    max_range: float
+    min_range: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.beams < 1 or self.width < 1:
+            raise ValueError(f"beams and width must be positive, got {self.beams}x{self.width}")
+        if self.fov_up_deg + self.fov_down_deg <= 0:
+            raise ValueError("the vertical field of view fov_up + fov_down must be positive")
+        if not 0 <= self.min_range < self.max_range:
+            raise ValueError(f"need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
+
+    @property
+    def fov_deg(self) -> float:
+        return self.fov_up_deg + self.fov_down_deg
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.beams, self.width)
+
+    @property
+    def column_deg(self) -> float:
+        """Azimuth covered by one column, degrees."""
+        return 360.0 / self.width
+
+    def beam_elevations_deg(self) -> np.ndarray:
+        """Elevation of the centre of each row, top row first (uniform beam spacing)."""
+        step = self.fov_deg / self.beams
+        return self.fov_up_deg - step * (np.arange(self.beams) + 0.5)
+
+    def column_azimuths_rad(self) -> np.ndarray:
+        """Azimuth atan2(y, x) of the centre of each column, radians in (-pi, pi]."""
+        u = np.arange(self.width) + 0.5
+        return math.pi * (1.0 - 2.0 * u / self.width)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LidarSpec:
+        return cls(**data)
+
+
+PRESETS: dict[str, LidarSpec] = {
+    # KITTI's Velodyne HDL-64E as used by OverlapNet / OverlapTransformer / CCTNet: 64x900, +3/-25 deg.
+    "HDL-64E": LidarSpec("HDL-64E", beams=64, width=900, fov_up_deg=3.0, fov_down_deg=25.0, max_range=80.0),
+    "HDL-32E": LidarSpec("HDL-32E", beams=32, width=900, fov_up_deg=10.67, fov_down_deg=30.67, max_range=80.0),
+    "VLP-16": LidarSpec("VLP-16", beams=16, width=900, fov_up_deg=15.0, fov_down_deg=15.0, max_range=80.0),
+    "OS1-64": LidarSpec("OS1-64", beams=64, width=1024, fov_up_deg=22.5, fov_down_deg=22.5, max_range=120.0),
+    "OS1-128": LidarSpec("OS1-128", beams=128, width=1024, fov_up_deg=22.5, fov_down_deg=22.5, max_range=120.0),
+}
+
+
+def get_preset(name: str) -> LidarSpec:
+    """Return a preset by name (case-insensitive); raises KeyError listing the known names."""
+    for key, spec in PRESETS.items():
+        if key.lower() == name.lower():
+            return spec
+    raise KeyError(f"unknown LiDAR preset {name!r}; known: {', '.join(PRESETS)}")
+
+
+@dataclass(frozen=True)
+class RangeImage:
+    """A projected scan.
+
+    Attributes:
+        range: (h, w) float32 metres, ``INVALID_RANGE`` where no point landed.
+        index: (h, w) int64 index of the winning point in the input array, ``INVALID_INDEX`` where empty.
+    """
+
+    range: np.ndarray
+    index: np.ndarray
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.range > 0
+
+
+def pixel_coordinates(xyz: np.ndarray, spec: LidarSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, columns and ranges of points (no filtering; rows may fall outside [0, h)).
+
+    Args:
+        xyz: (N, 3) float array.
+    Returns:
+        (v, u, r): int64 rows, int64 columns in [0, w), float64 ranges.
+    """
+    xyz = np.asarray(xyz, dtype=np.float64)
+    r = np.linalg.norm(xyz, axis=1)
+    yaw = np.arctan2(xyz[:, 1], xyz[:, 0])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pitch = np.arcsin(np.clip(xyz[:, 2] / r, -1.0, 1.0))
+    u = np.floor(0.5 * spec.width * (1.0 - yaw / math.pi)).astype(np.int64) % spec.width
+    fov = math.radians(spec.fov_deg)
+    v = np.floor(spec.beams * (1.0 - (pitch + math.radians(spec.fov_down_deg)) / fov))
+    v = np.nan_to_num(v, nan=-1.0, posinf=-1.0, neginf=-1.0).astype(np.int64)
+    return v, u, r
+
+
+def project(points: np.ndarray, spec: LidarSpec) -> RangeImage:
+    """Project a point cloud to a range image, Eq. (1)-(2).
+
+    Args:
+        points: (N, 3+) array; only x, y, z are used.
+        spec: the sensor geometry.
+    Returns:
+        RangeImage with ``range`` (h, w) float32 and ``index`` (h, w) int64.
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be (N, >=3), got shape {points.shape}")
+    h, w = spec.shape
+    rng = np.full((h, w), INVALID_RANGE, dtype=np.float32)
+    idx = np.full((h, w), INVALID_INDEX, dtype=np.int64)
+    if len(points) == 0:
+        return RangeImage(rng, idx)
+    xyz = points[:, :3]
+    finite = np.isfinite(xyz).all(axis=1)
+    v, u, r = pixel_coordinates(np.where(finite[:, None], xyz, 0.0), spec)
+    keep = finite & (r >= spec.min_range) & (r <= spec.max_range) & (r > 0) & (v >= 0) & (v < h)
+    point_ids = np.nonzero(keep)[0]
+    if len(point_ids) == 0:
+        return RangeImage(rng, idx)
+    pixel = v[point_ids] * w + u[point_ids]
+    # Sort by pixel, then by range, then by point index: the first entry of each pixel is the closest.
+    order = np.lexsort((point_ids, r[point_ids], pixel))
+    pixel_sorted = pixel[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = pixel_sorted[1:] != pixel_sorted[:-1]
+    winners = order[first]
+    flat_r = rng.reshape(-1)
+    flat_i = idx.reshape(-1)
+    flat_r[pixel[winners]] = r[point_ids[winners]]
+    flat_i[pixel[winners]] = point_ids[winners]
+    return RangeImage(rng, idx)
+
+
+def range_image(points: np.ndarray, spec: LidarSpec) -> np.ndarray:
+    """Shorthand for ``project(points, spec).range``."""
+    return project(points, spec).range
+
+
+def unproject(rng: np.ndarray, spec: LidarSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Back-project the valid pixels of a range image to points at the pixel centres.
+
+    Used by Over() (Eq. 10) to reproject a reference image into the query frame.
+
+    Returns:
+        (xyz, flat_pixel_ids): (M, 3) float64 points in the sensor frame and the pixel each came from.
+    """
+    rng = np.asarray(rng)
+    if rng.shape != spec.shape:
+        raise ValueError(f"range image shape {rng.shape} does not match the spec {spec.shape}")
+    flat = rng.reshape(-1)
+    pix = np.nonzero(flat > 0)[0]
+    v, u = np.divmod(pix, spec.width)
+    pitch = np.radians(spec.beam_elevations_deg())[v]
+    yaw = spec.column_azimuths_rad()[u]
+    r = flat[pix].astype(np.float64)
+    xyz = np.stack([r * np.cos(pitch) * np.cos(yaw), r * np.cos(pitch) * np.sin(yaw), r * np.sin(pitch)], 1)
+    return xyz, pix
