@@ -1,0 +1,89 @@
+"""Training losses: the overlap regression loss of Eq. (9) and the triplet-style baselines.
+
+All functions take descriptor matrices ``dq [Nq, D]`` (queries) and ``dr [Nr, D]`` (references) and, where
+needed, the ground-truth overlap matrix ``overlap [Nq, Nr]`` in [0, 1] (Eq. 10, model/overlap.py), so one
+batch gives ``Nq x Nr`` supervised pairs.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+NORM_EPS: float = 1e-12
+POSITIVE_OVERLAP: float = 0.3  # OverlapTransformer: a pair with overlap > 0.3 is a positive
+MARGIN_TRIPLET: float = 0.5
+MARGIN_QUADRUPLET: float = 0.3
+REDUCTIONS = ("sum", "mean")
+
+
+def similarity(dq: torch.Tensor, dr: torch.Tensor) -> torch.Tensor:
+    """Eq. (11): ``Sim = (cos(dq_i, dr_j) + 1) / 2`` for every pair; returns ``[Nq, Nr]`` in [0, 1]."""
+    if dq.ndim != 2 or dr.ndim != 2 or dq.shape[1] != dr.shape[1]:
+        raise ValueError(f"expected [Nq, D] and [Nr, D], got {tuple(dq.shape)} and {tuple(dr.shape)}")
+    cos = F.normalize(dq, dim=1, eps=NORM_EPS) @ F.normalize(dr, dim=1, eps=NORM_EPS).T
+    return 0.5 * (cos + 1.0)
+
+
+def _check_overlap(dq: torch.Tensor, dr: torch.Tensor, overlap: torch.Tensor) -> None:
+    if overlap.shape != (dq.shape[0], dr.shape[0]):
+        raise ValueError(f"overlap must be [{dq.shape[0]}, {dr.shape[0]}], got {tuple(overlap.shape)}")
+
+
+def overlap_regression_loss(
+    dq: torch.Tensor, dr: torch.Tensor, overlap: torch.Tensor, reduction: str = "sum"
+) -> torch.Tensor:
+    """Eq. (9): ``sum_i sum_j |Sim(dq_i, dr_j) - Over(i, j)|`` over all query x reference pairs.
+
+    Args:
+        reduction: "sum" (the paper's form) or "mean" (same minimiser, batch-size independent scale).
+    """
+    _check_overlap(dq, dr, overlap)
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+    err = (similarity(dq, dr) - overlap.to(dq.dtype)).abs()
+    return err.sum() if reduction == "sum" else err.mean()
+
+
+def lazy_quadruplet_loss(
+    dq: torch.Tensor,
+    dr: torch.Tensor,
+    overlap: torch.Tensor,
+    d_other: torch.Tensor | None = None,
+    pos_threshold: float = POSITIVE_OVERLAP,
+    margin1: float = MARGIN_TRIPLET,
+    margin2: float = MARGIN_QUADRUPLET,
+) -> torch.Tensor:
+    """Lazy triplet / lazy quadruplet loss (PointNetVLAD, as used by OverlapTransformer), batch-wise.
+
+    For each query, references with ``overlap > pos_threshold`` are positives, the others negatives.
+    With squared descriptor distances ``d``, the closest positive ``p*`` and the negatives ``n_k``::
+
+        L_q = max_k [m1 + d(q, p*) - d(q, n_k)]_+                     (lazy triplet)
+            + max_k [m2 + d(q, p*) - d(o_q, n_k)]_+    if d_other     (lazy quadruplet)
+
+    where ``o_q`` (``d_other[q]``) is an extra scan known to be a negative of the query and of all its
+    references. Queries without a positive or without a negative are skipped; returns the mean over the
+    others (0 with a gradient path if there are none).
+
+    Args:
+        d_other: optional ``[Nq, D]`` descriptors of the extra negatives (quadruplet term); None = triplet.
+    """
+    _check_overlap(dq, dr, overlap)
+    positive = overlap > pos_threshold
+    negative = ~positive
+    usable = positive.any(dim=1) & negative.any(dim=1)
+    dist = torch.cdist(dq, dr).pow(2)  # [Nq, Nr]
+    inf = torch.tensor(float("inf"), dtype=dist.dtype, device=dist.device)
+    d_pos = torch.where(positive, dist, inf).amin(dim=1)  # closest positive
+    ninf = -inf
+    loss = torch.where(negative, (margin1 + d_pos[:, None] - dist).clamp(min=0), ninf).amax(dim=1)
+    if d_other is not None:
+        if d_other.shape != dq.shape:
+            raise ValueError(f"d_other must be {tuple(dq.shape)}, got {tuple(d_other.shape)}")
+        dist_other = (d_other[:, None, :] - dr[None, :, :]).pow(2).sum(-1)  # [Nq, Nr]
+        second = torch.where(negative, (margin2 + d_pos[:, None] - dist_other).clamp(min=0), ninf).amax(dim=1)
+        loss = loss + second
+    if not usable.any():
+        return dq.sum() * 0.0
+    return loss[usable].mean()
