@@ -130,19 +130,21 @@ class OverlapComputer:
         spec = self.spec
         h, w = spec.shape
         batch = transforms.shape[0]
-        moved = torch.einsum("bij,mj->bmi", transforms[:, :3, :3], points) + transforms[:, None, :3, 3]
-        r = torch.linalg.vector_norm(moved, dim=2)
-        yaw = torch.atan2(moved[..., 1], moved[..., 0])
-        pitch = torch.asin(torch.clamp(moved[..., 2] / torch.clamp(r, min=1e-12), -1.0, 1.0))
-        u = torch.remainder(torch.floor(0.5 * w * (1.0 - yaw / math.pi)).long(), w)
+        moved = torch.einsum("bij,mj->bim", transforms[:, :3, :3], points) + transforms[:, :3, 3:]
+        x, y, z = moved.unbind(1)
+        r = torch.sqrt(x * x + y * y + z * z)
+        u = torch.atan2(y, x).mul_(-0.5 * w / math.pi).add_(0.5 * w).floor_()
+        u = torch.remainder(u, w)  # float rounding near azimuth +-pi can land on column -1 or w
+        pitch = torch.asin(torch.clamp(z / torch.clamp(r, min=1e-12), -1.0, 1.0))
         fov = math.radians(spec.fov_deg)
-        v = torch.floor(h * (1.0 - (pitch + math.radians(spec.fov_down_deg)) / fov)).long()
+        v = pitch.add_(math.radians(spec.fov_down_deg)).mul_(-h / fov).add_(h).floor_()
         keep = (r >= spec.min_range) & (r <= spec.max_range) & (r > 0) & (v >= 0) & (v < h)
-        offsets = torch.arange(batch, device=points.device)[:, None] * (h * w)
-        flat = (offsets + v * w + u)[keep]
-        out = torch.full((batch * h * w,), math.inf, dtype=points.dtype, device=points.device)
-        out.scatter_reduce_(0, flat, r[keep], reduce="amin", include_self=True)
-        return out.view(batch, h * w)
+        offsets = torch.arange(batch, device=points.device, dtype=points.dtype)[:, None] * (h * w)
+        # Dropped points go to one extra slot past the end instead of a costly boolean compaction.
+        flat = torch.where(keep, offsets + v * w + u, float(batch * h * w)).long()
+        out = torch.full((batch * h * w + 1,), math.inf, dtype=points.dtype, device=points.device)
+        out.scatter_reduce_(0, flat.view(-1), r.view(-1), reduce="amin", include_self=True)
+        return out[:-1].view(batch, h * w)
 
     def pairs(self, ranges: np.ndarray, poses: np.ndarray, pairs: np.ndarray,
               progress: bool = False) -> np.ndarray:
