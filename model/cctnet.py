@@ -71,7 +71,7 @@ class CCTNetConfig:
     d_model: int = 256
     heads: int = 4
     ffn_dim: int = 512
-    dropout: float = 0.1
+    dropout: float = 0.0  # dropout on the W x W attention map costs ~45 % of a CPU training step
     netvlad_clusters: int = 64
     descriptor_dim: int = 256
     spatial_kernel: int = 7
