@@ -1,0 +1,101 @@
+"""Smoke tests of the bench scripts on tiny sizes, plus exact checks of their helpers. No timed assertions."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bench import common, search
+
+# ------------------------------------------------------------------------------------------- common
+
+
+def test_latency_stats_known_values() -> None:
+    st = common.latency_stats([4.0, 1.0, 3.0, 2.0])
+    assert st.n == 4
+    assert st.mean_ms == pytest.approx(2.5)
+    assert st.p50_ms == pytest.approx(2.5)  # linear interpolation between 2 and 3
+    assert st.min_ms == 1.0
+    assert st.p99_ms == pytest.approx(3.97)  # position 0.99 * 3 = 2.97: 3 + 0.97 * (4 - 3)
+
+
+def test_latency_stats_rejects_empty() -> None:
+    with pytest.raises(ValueError, match="no latency"):
+        common.latency_stats([])
+
+
+def test_time_calls_counts_calls() -> None:
+    calls = []
+    out = common.time_calls(lambda: calls.append(1), repeats=3, warmup=2)
+    assert len(out) == 3 and len(calls) == 5
+    assert all(v >= 0 for v in out)
+    with pytest.raises(ValueError):
+        common.time_calls(lambda: None, repeats=0)
+
+
+def test_format_table_aligns_and_formats() -> None:
+    text = common.format_table([{"a": 1.23456, "b": "x"}, {"a": 10.0, "b": None}])
+    lines = text.splitlines()
+    assert lines[0].split() == ["a", "b"]
+    assert lines[2].split() == ["1.235", "x"]
+    assert lines[3].split() == ["10"]
+    assert len({len(line) for line in lines}) == 1  # every line padded to the same width
+
+
+def test_write_result_includes_machine_and_load(tmp_path) -> None:
+    path = common.write_result("unit", {"rows": [1]}, tmp_path / "r.json")
+    doc = json.loads(path.read_text())
+    assert doc["bench"] == "unit" and doc["rows"] == [1]
+    assert len(doc["machine"]["loadavg_1_5_15"]) == 3
+
+
+# ------------------------------------------------------------------------------------------- search
+
+
+def test_synthetic_map_is_normalised_deterministic_and_clustered() -> None:
+    model = search.DescriptorModel(keyframes_per_place=5, places_per_sequence=20)
+    a = search.make_map(1000, model)
+    b = search.make_map(1000, model)
+    assert a.descriptors.shape == (1000, search.DIM) and a.descriptors.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(a.descriptors, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+    st = search.describe(a, seed=0)
+    # keyframes of one place are much closer than random pairs, and random pairs share a positive mean
+    assert st["same_place_cos_mean"] > st["random_pair_cos_mean"] + 0.2
+    assert st["random_pair_cos_mean"] > 0.1
+
+
+def test_queries_have_the_requested_novel_fraction() -> None:
+    smap = search.make_map(500, search.DescriptorModel(novel_query_fraction=0.5))
+    xq, novel = search.make_queries(smap, 2000, seed=3)
+    assert xq.shape == (2000, search.DIM)
+    assert 0.45 < novel.mean() < 0.55
+    with pytest.raises(ValueError):
+        search.make_map(10, search.DescriptorModel(walk_rho=1.0))
+
+
+def test_top1_hits_counts_ties_as_hits() -> None:
+    gt_ids = np.array([0, 1, 2])
+    gt_scores = np.array([0.9, 0.8, 0.7], dtype=np.float32)
+    ids = np.array([0, 5, 6])
+    scores = np.array([0.9, 0.8, 0.5], dtype=np.float32)  # query 1: other id, same score = tie
+    np.testing.assert_array_equal(search.top1_hits(ids, scores, gt_ids, gt_scores), [True, True, False])
+
+
+def test_search_bench_tiny_run(tmp_path) -> None:
+    out = tmp_path / "search.json"
+    doc = search.run(sizes=(2000,), queries=40, k=5, ef_search=(8, 2048), nprobe=(1, 4096),
+                     model=search.DescriptorModel(keyframes_per_place=5), out=out)
+    assert json.loads(out.read_text())["rows"] == doc["rows"]
+    rows = {(r["index"].split("(")[0], r["search"]): r for r in doc["rows"]}
+    # exact search against exact ground truth must be perfect; so must HNSW with ef >= n (it visits
+    # every reachable node) and IVF probing every list
+    assert rows[("flat", "-")]["recall@1"] == 1.0
+    assert rows[("hnsw", "efSearch=2048")]["recall@1"] == 1.0
+    ivf_full = [r for (kind, s), r in rows.items() if kind == "ivf" and s != "nprobe=1"]
+    assert ivf_full and all(r["recall@1"] == 1.0 for r in ivf_full)
+    # a flat inner-product index stores exactly dim float32 per keyframe, plus a small header
+    assert 4 * search.DIM <= rows[("flat", "-")]["bytes_per_kf"] < 4 * search.DIM + 1
+    assert rows[("hnsw", "efSearch=8")]["bytes_per_kf"] > rows[("flat", "-")]["bytes_per_kf"]
