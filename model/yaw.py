@@ -1,0 +1,75 @@
+"""Relative yaw between two scans from their yaw-equivariant column features (beyond the paper).
+
+A rotation of the scan by ``+theta`` about z rolls the range image, and hence the column features of
+CCTNet, by ``-theta / (360 / W)`` columns (model/range_image.py). The shift is recovered as the peak of the
+circular cross-correlation of the two feature maps, computed with the FFT in O(C W log W), refined to a
+fraction of a column by fitting a parabola through the peak and its two neighbours.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FULL_TURN_DEG: float = 360.0
+HALF_TURN_DEG: float = 180.0
+_TINY: float = 1e-12
+
+
+def _wrap_deg(angle: np.ndarray) -> np.ndarray:
+    """Wrap degrees to (-180, 180]."""
+    wrapped = np.mod(angle + HALF_TURN_DEG, FULL_TURN_DEG) - HALF_TURN_DEG
+    return np.where(wrapped == -HALF_TURN_DEG, HALF_TURN_DEG, wrapped)
+
+
+def circular_correlation(feat_query: np.ndarray, feat_ref: np.ndarray) -> np.ndarray:
+    """Normalised circular cross-correlation over column shifts.
+
+    Args:
+        feat_query: ``[C, W]``.
+        feat_ref: ``[C, W]`` or a batch ``[N, C, W]``.
+    Returns:
+        ``[W]`` (or ``[N, W]``): ``c[s] = sum_u <q[:, u], r[:, u + s]> / (|q| |r|)`` after removing each
+        channel's mean over W; values in [-1, 1], 0 where a map is constant.
+    """
+    q = np.asarray(feat_query, dtype=np.float64)
+    r = np.asarray(feat_ref, dtype=np.float64)
+    if q.ndim != 2 or r.ndim not in (2, 3) or r.shape[-2:] != q.shape:
+        raise ValueError(f"expected query [C, W] and reference [C, W] or [N, C, W], got {q.shape}, {r.shape}")
+    q = q - q.mean(axis=-1, keepdims=True)
+    r = r - r.mean(axis=-1, keepdims=True)
+    width = q.shape[-1]
+    spectrum = np.conj(np.fft.rfft(q, axis=-1)) * np.fft.rfft(r, axis=-1)
+    corr = np.fft.irfft(spectrum.sum(axis=-2), n=width, axis=-1)
+    norm = np.linalg.norm(q) * np.linalg.norm(r, axis=(-2, -1))
+    return corr / np.maximum(norm, _TINY)[..., None]
+
+
+def estimate_yaw_batch(feat_query: np.ndarray, feat_refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``estimate_yaw`` against N references ``[N, C, W]``; returns (yaw_deg ``[N]``, score ``[N]``)."""
+    corr = np.atleast_2d(circular_correlation(feat_query, feat_refs))
+    width = corr.shape[-1]
+    rows = np.arange(corr.shape[0])
+    peak = corr.argmax(axis=-1)
+    left = corr[rows, (peak - 1) % width]
+    centre = corr[rows, peak]
+    right = corr[rows, (peak + 1) % width]
+    curvature = left - 2.0 * centre + right
+    safe = np.abs(curvature) > _TINY
+    offset = np.where(safe, 0.5 * (left - right) / np.where(safe, curvature, 1.0), 0.0)
+    offset = np.clip(offset, -0.5, 0.5)
+    yaw = _wrap_deg((peak + offset) * (FULL_TURN_DEG / width))
+    return yaw, centre
+
+
+def estimate_yaw(feat_query: np.ndarray, feat_ref: np.ndarray) -> tuple[float, float]:
+    """Relative yaw from column features ``[C, W]`` of a query and a reference scan.
+
+    If the query cloud is the reference cloud rotated by ``+theta`` about z, returns ``theta`` in degrees,
+    wrapped to (-180, 180], with sub-column resolution; ``score`` is the normalised correlation at the peak
+    (1 = identical up to the shift).
+    """
+    feat_ref = np.asarray(feat_ref)
+    if feat_ref.ndim != 2:
+        raise ValueError(f"expected reference [C, W], got {feat_ref.shape}")
+    yaw, score = estimate_yaw_batch(feat_query, feat_ref[None])
+    return float(yaw[0]), float(score[0])
