@@ -1,0 +1,61 @@
+"""Dependencies shared by the routers: the service state and role checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import APIKeyHeader
+
+from service.app import ServiceState
+from service.auth import hash_key, role_allows
+from service.errors import ApiError
+from service.schemas import ErrorOut
+
+API_KEY_HEADER = "X-API-Key"
+_api_key = APIKeyHeader(name=API_KEY_HEADER, auto_error=False,
+                        description="an API key; roles: read < write < admin")
+
+
+@dataclass(frozen=True)
+class Principal:
+    name: str
+    role: str
+
+
+def get_state(request: Request) -> ServiceState:
+    state: ServiceState = request.app.state.service
+    if not state.ready:
+        raise ApiError(503, "not_ready", "the service is starting or stopping")
+    return state
+
+
+State = Annotated[ServiceState, Depends(get_state)]
+
+
+def _require(role: str):  # noqa: ANN202 - returns a FastAPI dependency
+    def check(state: State, key: Annotated[str | None, Depends(_api_key)]) -> Principal:
+        if not state.settings.auth_enabled:
+            return Principal("anonymous", "admin")
+        if not key:
+            raise ApiError(401, "missing_api_key", f"send an API key in the {API_KEY_HEADER} header")
+        record = state.store.find_api_key(hash_key(key))
+        if record is None:
+            raise ApiError(401, "invalid_api_key", "the API key is not known")
+        if not role_allows(record.role, role):
+            raise ApiError(403, "forbidden", f"this needs the {role} role; the key has {record.role}")
+        return Principal(record.name, record.role)
+
+    return check
+
+
+ReadAccess = Annotated[Principal, Depends(_require("read"))]
+WriteAccess = Annotated[Principal, Depends(_require("write"))]
+AdminAccess = Annotated[Principal, Depends(_require("admin"))]
+
+
+
+def errors(*statuses: int) -> dict[int | str, dict[str, object]]:
+    """OpenAPI ``responses`` entries: every listed status answers with ErrorOut (plus 401/403 always)."""
+    return {s: {"model": ErrorOut} for s in sorted({401, 403, *statuses})}

@@ -1,0 +1,65 @@
+"""Place queries, loop-closure localisation, and bare descriptors."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+
+from service import operations as ops
+from service.api.bodies import scan_endpoint
+from service.api.deps import ReadAccess, State, WriteAccess, errors
+from service.api.maps import spec_from
+from service.decode import parse_request
+from service.schemas import DescriptorIn, DescriptorOut, LocalizeIn, LocalizeOut, QueryIn, QueryOut
+
+router = APIRouter(tags=["query"])
+SCAN_ERRORS = errors(400, 404, 409, 413, 415, 422)
+
+
+@router.post("/v1/maps/{map_name}/query", operation_id="query_map", response_model=QueryOut,
+             responses=SCAN_ERRORS, openapi_extra=scan_endpoint(QueryIn))
+async def query_map(map_name: str, request: Request, state: State, _: ReadAccess) -> QueryOut:
+    """Top-k places for a scan, best first, after the filters. Read-only."""
+    record = ops.get_map(state, map_name)
+    ops.require_current(state, record)
+    meta, scans = await parse_request(request, QueryIn, state.settings)
+    ops.check_k(state, meta.k)
+    clock = ops.Clock()
+    (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
+    hits = ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
+    clock.lap("search")
+    return QueryOut(map=record.name, hits=hits, timings=clock.timings())
+
+
+@router.post("/v1/maps/{map_name}/localize", operation_id="localize", response_model=LocalizeOut,
+             responses=SCAN_ERRORS, openapi_extra=scan_endpoint(LocalizeIn))
+async def localize(map_name: str, request: Request, state: State, _: WriteAccess,
+                   add: bool = True) -> LocalizeOut:
+    """SLAM loop-closure mode: query with the scan (its session and time drive the session filters), then,
+    with ``add=true``, add it as a keyframe, in one call. The query never sees the new keyframe."""
+    record = ops.get_map(state, map_name)
+    ops.require_current(state, record)
+    meta, scans = await parse_request(request, LocalizeIn, state.settings)
+    ops.check_k(state, meta.k)
+    clock = ops.Clock()
+    (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
+    hits = ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
+    clock.lap("search")
+    keyframe = None
+    if add:
+        (added,) = await ops.add_keyframes(state, record, [meta], [query])
+        keyframe = ops.keyframe_public(record, added)
+    return LocalizeOut(map=record.name, hits=hits, keyframe=keyframe, timings=clock.timings())
+
+
+@router.post("/v1/descriptors", operation_id="describe_scan", response_model=DescriptorOut,
+             responses=errors(400, 413, 415, 422), openapi_extra=scan_endpoint(DescriptorIn))
+async def describe(request: Request, state: State, _: ReadAccess) -> DescriptorOut:
+    """A scan's global descriptor, for clients with their own index. Projected with ``sensor``/``geometry``
+    or the model's own sensor."""
+    meta, scans = await parse_request(request, DescriptorIn, state.settings)
+    spec = spec_from(meta.sensor, meta.geometry, state.model.spec)
+    ops.check_geometry(state, spec)
+    clock = ops.Clock()
+    (emb,) = await ops.embed(state, spec, scans, clock)
+    return DescriptorOut(descriptor=[float(v) for v in emb.descriptor], dim=len(emb.descriptor),
+                         model_checksum=state.model.checksum, timings=clock.timings())

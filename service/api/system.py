@@ -1,0 +1,46 @@
+"""Health, readiness, Prometheus metrics and model information."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from service.api.deps import ReadAccess, State, errors
+from service.app import ServiceState
+from service.schemas import HealthOut, LidarGeometry, ModelInfo, ReadyOut
+
+router = APIRouter(tags=["system"])
+
+
+@router.get("/healthz", operation_id="health", response_model=HealthOut)
+async def health() -> HealthOut:
+    """Liveness: the process answers. Open (no API key)."""
+    return HealthOut()
+
+
+@router.get("/readyz", operation_id="ready", response_model=ReadyOut, responses={503: {"model": ReadyOut}})
+async def ready(request: Request, response: Response) -> ReadyOut:
+    """Readiness: model loaded and indexes rebuilt. Open (no API key); 503 until ready."""
+    state: ServiceState = request.app.state.service
+    if not state.ready:
+        response.status_code = 503
+        return ReadyOut(ready=False, model_loaded=state.model is not None, maps=0)
+    return ReadyOut(ready=True, model_loaded=True, maps=len(state.indexes.total()))
+
+
+@router.get("/metrics", operation_id="metrics", response_class=Response, responses=errors(),
+            openapi_extra={"responses": {"200": {"content": {"text/plain": {"schema": {"type": "string"}}}}}})
+async def metrics(state: State, _: ReadAccess) -> Response:
+    """Prometheus text format: requests and latency per route, inference batch sizes, queue depth,
+    keyframes per map. Needs the read role."""
+    state.metrics.queue_depth.set(state.encoder.queue_depth)
+    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/v1/model", operation_id="get_model", response_model=ModelInfo, responses=errors())
+async def model_info(state: State, _: ReadAccess) -> ModelInfo:
+    """The loaded checkpoint: name, version, sha256, input geometry, descriptor size."""
+    m = state.model
+    return ModelInfo(name=m.name, version=m.version, checksum=m.checksum, input_height=m.config.height,
+                     input_width=m.config.width, descriptor_dim=m.config.descriptor_dim,
+                     geometry=LidarGeometry(**m.spec.to_dict()))

@@ -1,0 +1,117 @@
+"""``create_app(settings)``: the FastAPI application. The lifespan loads the model, opens the store and
+rebuilds every map's FAISS index from it; the routers in service/api/ do the rest."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import FastAPI, Request, Response
+
+from service.config import Settings
+from service.errors import install_error_handlers
+from service.metrics import Metrics
+
+log = logging.getLogger("cctnet.service")
+
+API_TITLE = "CCTNet place recognition"
+API_VERSION = "1.0.0"
+MAP_PAGE = 256
+
+
+class ModelFileMissing(FileNotFoundError):
+    """The configured checkpoint does not exist."""
+
+
+@dataclass
+class ServiceState:
+    """What the routers reach through ``request.app.state.service``."""
+
+    settings: Settings
+    metrics: Metrics
+    store: Any = None  # service.store.MapStore
+    model: Any = None  # model.checkpoint.LoadedModel
+    encoder: Any = None  # service.encoder.BatchEncoder
+    indexes: Any = None  # service.index.IndexRegistry
+    ready: bool = False
+
+
+def load_state(state: ServiceState) -> None:
+    """Open the store, load the model, start the encoder, rebuild the indexes (blocking)."""
+    from model.checkpoint import load_model
+    from service.encoder import BatchEncoder
+    from service.index import IndexRegistry
+    from service.operations import index_map
+    from service.store.sqlite import SqliteMapStore
+
+    settings = state.settings
+    if not settings.model_path.is_file():
+        raise ModelFileMissing(f"model checkpoint not found: {settings.model_path} "
+                               "(set CCTNET_MODEL_PATH or pass --model)")
+    state.model = load_model(settings.model_path)
+    state.store = SqliteMapStore(settings.db_path)
+    state.encoder = BatchEncoder(state.model, settings.batch_max_size, settings.batch_max_wait_ms / 1000.0,
+                                 on_batch=state.metrics.batch_size.observe, threads=settings.torch_threads)
+    state.encoder.start()
+    state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,
+                                  settings.hnsw_ef_search)
+    after = None
+    while True:
+        page = state.store.list_maps(after, MAP_PAGE)
+        for record in page:
+            index_map(state, record)
+        if len(page) < MAP_PAGE:
+            break
+        after = page[-1].name
+    state.ready = True
+
+
+def close_state(state: ServiceState) -> None:
+    state.ready = False
+    if state.encoder is not None:
+        state.encoder.stop()
+    if state.store is not None:
+        state.store.close()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app. Nothing heavy happens until the lifespan starts (so ``cctnet openapi`` is cheap)."""
+    from service.api import keyframes, keys, maps, query, snapshots, system
+    from service.openapi import build_openapi
+
+    settings = settings or Settings()
+    settings.check()
+    state = ServiceState(settings=settings, metrics=Metrics())
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        load_state(state)
+        try:
+            yield
+        finally:
+            close_state(state)
+
+    app = FastAPI(title=API_TITLE, version=API_VERSION, lifespan=lifespan,
+                  description="LiDAR place recognition: CCTNet descriptors in per-map FAISS indexes on a "
+                              "durable store. Errors are JSON {code, detail}. See docs/api.md.")
+    app.state.service = state
+    install_error_handlers(app)
+    app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
+    for router in (system.router, keys.router, maps.router, keyframes.router, query.router, snapshots.router):
+        app.include_router(router)
+
+    @app.middleware("http")
+    async def _metrics(request: Request, call_next: Any) -> Response:
+        start = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        state.metrics.requests.labels(path, request.method, str(response.status_code)).inc()
+        state.metrics.latency.labels(path, request.method).observe(time.perf_counter() - start)
+        return response
+
+    return app

@@ -1,0 +1,59 @@
+"""Service settings: one pydantic-settings tree, read from ``CCTNET_*`` environment variables."""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / "model" / "weights" / "cctnet.pt"
+LOOPBACK_NAMES = ("localhost",)
+
+
+class Settings(BaseSettings):
+    """Everything the service reads at start-up. ``CCTNET_PORT=9000`` sets ``port``, and so on."""
+
+    model_config = SettingsConfigDict(env_prefix="CCTNET_", extra="ignore")
+
+    host: str = Field("127.0.0.1", description="interface uvicorn binds to")
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Field(Path("data"), description="directory of the embedded SQLite store")
+    model_path: Path = Field(DEFAULT_MODEL_PATH, description="CCTNet checkpoint (model.checkpoint format)")
+
+    auth_enabled: bool = Field(True, description="require API keys; may be false only on a loopback host")
+    api_key_header: str = "X-API-Key"
+
+    max_body_bytes: int = Field(32 * 1024 * 1024, gt=0, description="largest accepted request body")
+    max_points: int = Field(500_000, gt=0, description="most points in one scan")
+    max_json_points: int = Field(10_000, gt=0, description="most points sent as a JSON list")
+    max_batch_scans: int = Field(64, gt=0, description="most scans in one batch insert")
+    max_k: int = Field(100, gt=0, description="largest k of a query")
+    max_page: int = Field(500, gt=0, description="largest page of a list")
+    max_snapshot_bytes: int = Field(2 * 1024**3, gt=0, description="most uncompressed bytes in an import")
+    max_snapshot_ratio: float = Field(200.0, gt=1, description="largest compression ratio of an import")
+
+    batch_max_size: int = Field(16, gt=0, description="micro-batching: most scans in one forward pass")
+    batch_max_wait_ms: float = Field(5.0, ge=0, description="micro-batching: wait for more scans this long")
+    torch_threads: int = Field(0, ge=0, description="torch intra-op threads; 0 keeps torch's default")
+    hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
+    hnsw_ef_search: int = Field(64, gt=0)
+
+    @property
+    def db_path(self) -> Path:
+        return self.data_dir / "cctnet.sqlite3"
+
+    def host_is_loopback(self) -> bool:
+        if self.host in LOOPBACK_NAMES:
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+    def check(self) -> None:
+        """Refuse unsafe combinations (raises ValueError with the reason)."""
+        if not self.auth_enabled and not self.host_is_loopback():
+            raise ValueError(f"auth may be disabled only on a loopback host, not on {self.host!r}; "
+                             "set CCTNET_AUTH_ENABLED=true or bind to 127.0.0.1")

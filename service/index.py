@@ -1,0 +1,188 @@
+"""Per-map FAISS index (exact flat or HNSW) over L2-normalised descriptors, with id mapping and filters.
+
+The index is derived data: it is rebuilt from the store at start-up and kept in step with every write.
+Inner product on unit vectors is the cosine, so Eq. 11 similarity is ``(ip + 1) / 2``. Next to the vectors
+the index keeps what the query filters need (position, time, session, insertion order), so filtering
+never touches the store. A delete rebuilds the FAISS structure from the kept vectors (deletes are rare;
+HNSW has no true delete).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+# First search asks for this many times k candidates, then doubles until k pass the filters or all were seen.
+OVERSAMPLE = 4
+
+
+@dataclass(frozen=True)
+class Entry:
+    keyframe_id: int
+    descriptor: np.ndarray
+    position: np.ndarray  # (3,)
+    timestamp: float
+    session_id: str
+
+
+def cosine_to_similarity(cos: np.ndarray | float) -> np.ndarray | float:
+    """Eq. 11: Sim = (cos + 1) / 2."""
+    return (np.asarray(cos) + 1.0) / 2.0
+
+
+class MapIndex:
+    """One map's vectors. Thread-safe: searches and writes take a lock."""
+
+    def __init__(self, dim: int, kind: str = "flat", hnsw_m: int = 32, hnsw_ef_search: int = 64) -> None:
+        if kind not in ("flat", "hnsw"):
+            raise ValueError(f"unknown index kind {kind!r}")
+        self.dim = dim
+        self.kind = kind
+        self._hnsw_m = hnsw_m
+        self._ef = hnsw_ef_search
+        self._lock = threading.Lock()
+        self._ids: list[int] = []
+        self._vectors = np.zeros((0, dim), dtype=np.float32)
+        self._positions = np.zeros((0, 3), dtype=np.float64)
+        self._times = np.zeros(0, dtype=np.float64)
+        self._sessions: list[str] = []
+        self._faiss = self._new_faiss()
+
+    def _new_faiss(self):  # noqa: ANN202 - faiss has no type stubs
+        import faiss
+
+        if self.kind == "hnsw":
+            index = faiss.IndexHNSWFlat(self.dim, self._hnsw_m, faiss.METRIC_INNER_PRODUCT)
+            index.hnsw.efSearch = self._ef
+            return index
+        return faiss.IndexFlatIP(self.dim)
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def add(self, entries: Iterable[Entry]) -> None:
+        entries = list(entries)
+        if not entries:
+            return
+        vecs = np.stack([np.asarray(e.descriptor, dtype=np.float32) for e in entries])
+        if vecs.shape[1] != self.dim:
+            raise ValueError(f"descriptor dim {vecs.shape[1]} != index dim {self.dim}")
+        with self._lock:
+            self._faiss.add(np.ascontiguousarray(vecs))
+            self._ids.extend(e.keyframe_id for e in entries)
+            self._vectors = np.concatenate([self._vectors, vecs])
+            self._positions = np.concatenate([self._positions, np.stack([e.position for e in entries])])
+            self._times = np.concatenate([self._times, [e.timestamp for e in entries]])
+            self._sessions.extend(e.session_id for e in entries)
+
+    def remove(self, keyframe_ids: Iterable[int]) -> int:
+        drop = set(keyframe_ids)
+        with self._lock:
+            keep = np.array([i not in drop for i in self._ids], dtype=bool)
+            removed = int((~keep).sum())
+            if removed == 0:
+                return 0
+            self._ids = [i for i, k in zip(self._ids, keep, strict=True) if k]
+            self._sessions = [s for s, k in zip(self._sessions, keep, strict=True) if k]
+            self._vectors = self._vectors[keep]
+            self._positions = self._positions[keep]
+            self._times = self._times[keep]
+            self._faiss = self._new_faiss()
+            if len(self._ids):
+                self._faiss.add(np.ascontiguousarray(self._vectors))
+            return removed
+
+    def replace_all(self, entries: Iterable[Entry]) -> None:
+        """Drop everything and add ``entries`` (re-embedding)."""
+        with self._lock:
+            self._ids, self._sessions = [], []
+            self._vectors = np.zeros((0, self.dim), dtype=np.float32)
+            self._positions = np.zeros((0, 3), dtype=np.float64)
+            self._times = np.zeros(0, dtype=np.float64)
+            self._faiss = self._new_faiss()
+        self.add(entries)
+
+    def excluded_positions(self, session_id: str | None, timestamp: float | None, within_s: float | None,
+                           last_n: int | None, exclude_ids: Iterable[int], prior_xyz: np.ndarray | None,
+                           radius_m: float | None) -> np.ndarray:
+        """Boolean mask over the internal rows that the query filters exclude."""
+        n = len(self._ids)
+        mask = np.zeros(n, dtype=bool)
+        ids = set(exclude_ids)
+        if ids:
+            mask |= np.array([i in ids for i in self._ids], dtype=bool)
+        if session_id is not None and (within_s is not None or last_n):
+            same = np.array([s == session_id for s in self._sessions], dtype=bool)
+            if within_s is not None and timestamp is not None:
+                mask |= same & (np.abs(self._times - timestamp) < within_s)
+            if last_n:
+                rows = np.nonzero(same)[0]  # insertion order == row order
+                mask[rows[-last_n:]] = True
+        if prior_xyz is not None and radius_m is not None:
+            mask |= np.linalg.norm(self._positions - prior_xyz[None, :], axis=1) > radius_m
+        return mask
+
+    def search(self, query: np.ndarray, k: int, excluded: Callable[[], np.ndarray] | None = None,
+               min_similarity: float = 0.0) -> list[tuple[int, float]]:
+        """Top-k (keyframe id, Eq. 11 similarity), best first, skipping excluded rows.
+
+        Args:
+            query: (D,) descriptor.
+            excluded: computes the exclusion mask under the index lock (see ``excluded_positions``).
+        """
+        q = np.ascontiguousarray(np.asarray(query, dtype=np.float32).reshape(1, -1))
+        with self._lock:
+            n = len(self._ids)
+            if n == 0:
+                return []
+            mask = excluded() if excluded is not None else np.zeros(n, dtype=bool)
+            want = min(n, k * OVERSAMPLE + int(mask.sum()))
+            while True:
+                if self.kind == "hnsw":
+                    self._faiss.hnsw.efSearch = max(self._ef, want)
+                scores, rows = self._faiss.search(q, want)
+                hits = []
+                below_min = False  # results come best first: past min_similarity, more candidates won't help
+                for score, row in zip(scores[0], rows[0], strict=True):
+                    if row < 0 or mask[row]:
+                        continue
+                    sim = float(cosine_to_similarity(float(score)))
+                    if sim < min_similarity:
+                        below_min = True
+                        break
+                    hits.append((self._ids[row], min(1.0, max(0.0, sim))))
+                if len(hits) >= k or want >= n or below_min:
+                    return hits[:k]
+                want = min(n, want * 2)
+
+
+class IndexRegistry:
+    """Map id -> MapIndex."""
+
+    def __init__(self, dim: int, hnsw_m: int, hnsw_ef_search: int) -> None:
+        self.dim = dim
+        self._hnsw_m = hnsw_m
+        self._ef = hnsw_ef_search
+        self._indexes: dict[int, MapIndex] = {}
+        self._lock = threading.Lock()
+
+    def create(self, map_id: int, kind: str) -> MapIndex:
+        index = MapIndex(self.dim, kind, self._hnsw_m, self._ef)
+        with self._lock:
+            self._indexes[map_id] = index
+        return index
+
+    def get(self, map_id: int) -> MapIndex | None:
+        with self._lock:
+            return self._indexes.get(map_id)
+
+    def drop(self, map_id: int) -> None:
+        with self._lock:
+            self._indexes.pop(map_id, None)
+
+    def total(self) -> dict[int, int]:
+        with self._lock:
+            return {m: len(i) for m, i in self._indexes.items()}

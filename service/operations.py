@@ -1,0 +1,222 @@
+"""The service's verbs, between the routers (HTTP) and the store / index / encoder.
+
+Keyframes keep their column features (float16, zlib) so that the yaw of every hit comes from one
+cross-correlation, with no extra forward pass; when the map keeps range images (the default) a map can
+also be re-embedded with a new model.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from starlette.concurrency import run_in_threadpool
+
+from model.range_image import LidarSpec
+from service import codec
+from service.app import ServiceState
+from service.decode import RawScan, decode_scan, to_range_image
+from service.errors import ApiError
+from service.index import Entry, MapIndex
+from service.schemas import (
+    Hit,
+    KeyframeCreate,
+    KeyframePublic,
+    LidarGeometry,
+    MapPublic,
+    MapStats,
+    PoseOut,
+    QueryFilters,
+    Timings,
+)
+from service.store.base import Embedding, KeyframeRecord, MapRecord, NewKeyframe
+
+MS = 1000.0
+REEMBED_CHUNK = 64
+
+
+@dataclass
+class Embedded:
+    image: np.ndarray
+    descriptor: np.ndarray
+    features: np.ndarray
+
+
+class Clock:
+    """Per-request stage timings in milliseconds."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.stages = {"decode": 0.0, "encode": 0.0, "search": 0.0}
+        self._last = self.start
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.stages[stage] += (now - self._last) * MS
+        self._last = now
+
+    def timings(self) -> Timings:
+        return Timings(decode_ms=self.stages["decode"], encode_ms=self.stages["encode"],
+                       search_ms=self.stages["search"], total_ms=(time.perf_counter() - self.start) * MS)
+
+
+# ------------------------------------------------------------------------------------------------- maps
+def spec_of(record: MapRecord) -> LidarSpec:
+    return LidarSpec.from_dict(record.geometry)
+
+
+def needs_reembed(state: ServiceState, record: MapRecord) -> bool:
+    return record.model_checksum != state.model.checksum
+
+
+def get_map(state: ServiceState, name: str) -> MapRecord:
+    record = state.store.get_map(name)
+    if record is None:
+        raise ApiError(404, "map_not_found", f"no map named {name!r}")
+    return record
+
+
+def get_index(state: ServiceState, record: MapRecord) -> MapIndex:
+    index = state.indexes.get(record.id)
+    if index is None:  # pragma: no cover - every map is indexed at start-up and creation
+        raise ApiError(500, "index_missing", f"map {record.name!r} has no index")
+    return index
+
+
+def require_current(state: ServiceState, record: MapRecord) -> None:
+    if needs_reembed(state, record):
+        raise ApiError(409, "map_needs_reembed",
+                       f"map {record.name!r} was embedded by model {record.model_checksum[:12]}, the service "
+                       f"runs {state.model.checksum[:12]}; POST /v1/maps/{record.name}/reembed first")
+
+
+def entry_of(kf: KeyframeRecord) -> Entry:
+    return Entry(kf.id, kf.descriptor, kf.pose[:3, 3].copy(), kf.timestamp, kf.session_id)
+
+
+def index_map(state: ServiceState, record: MapRecord) -> None:
+    """(Re)build one map's index from the store. Maps of another model stay empty until re-embedded."""
+    index = state.indexes.create(record.id, record.index_kind)
+    if not needs_reembed(state, record):
+        index.add(entry_of(kf) for kf in state.store.iter_keyframes(record.id))
+    state.metrics.keyframes.labels(record.name).set(state.store.map_stats(record.id)[0])
+
+
+def map_public(state: ServiceState, record: MapRecord) -> MapPublic:
+    count, size = state.store.map_stats(record.id)
+    return MapPublic(name=record.name, geometry=LidarGeometry(**record.geometry),
+                     index_kind=record.index_kind,
+                     description=record.description, keep_range_images=record.keep_range_images,
+                     created_at=record.created_at, model_checksum=record.model_checksum,
+                     needs_reembed=needs_reembed(state, record), stats=MapStats(keyframes=count, bytes=size))
+
+
+def check_geometry(state: ServiceState, spec: LidarSpec) -> None:
+    want = (int(state.model.config.height), int(state.model.config.width))
+    if spec.shape != want:
+        raise ApiError(422, "geometry_mismatch",
+                       f"the sensor makes {spec.beams}x{spec.width} range images, the model takes "
+                       f"{want[0]}x{want[1]}; pick a matching geometry")
+
+
+# ------------------------------------------------------------------------------------------------- embedding
+async def embed(state: ServiceState, spec: LidarSpec, scans: list[RawScan], clock: Clock) -> list[Embedded]:
+    images = [to_range_image(decode_scan(s, state.settings), spec) for s in scans]
+    clock.lap("decode")
+    state.metrics.queue_depth.set(state.encoder.queue_depth + len(images))
+    results = await state.encoder.encode_many(images)
+    state.metrics.queue_depth.set(state.encoder.queue_depth)
+    clock.lap("encode")
+    return [Embedded(img, d, f) for img, (d, f) in zip(images, results, strict=True)]
+
+
+def keyframe_public(record: MapRecord, kf: KeyframeRecord) -> KeyframePublic:
+    return KeyframePublic(id=kf.id, map=record.name, pose=PoseOut.from_matrix(kf.pose),
+                          timestamp=kf.timestamp,
+                          robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags, metadata=kf.metadata,
+                          created_at=kf.created_at, has_range_image=kf.has_range_image,
+                          model_checksum=kf.model_checksum)
+
+
+async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[KeyframeCreate],
+                        embedded: list[Embedded]) -> list[KeyframeRecord]:
+    """Durable insert, then the index. Both happen or, on a store failure, neither."""
+    frames = [NewKeyframe(pose=m.pose.to_matrix(), timestamp=m.timestamp, robot_id=m.robot_id,
+                          session_id=m.session_id, tags=m.tags, metadata=m.metadata, descriptor=e.descriptor,
+                          column_features=codec.encode_features(e.features),
+                          range_image=codec.encode_range_image(e.image) if record.keep_range_images else None,
+                          model_checksum=state.model.checksum)
+              for m, e in zip(metas, embedded, strict=True)]
+    added = await run_in_threadpool(state.store.add_keyframes, record.id, frames)
+    get_index(state, record).add(entry_of(kf) for kf in added)
+    state.metrics.keyframes.labels(record.name).inc(len(added))
+    return added
+
+
+# ------------------------------------------------------------------------------------------------- search
+def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
+           session_id: str | None, timestamp: float | None) -> list[Hit]:
+    from model.yaw import estimate_yaw
+
+    index = get_index(state, record)
+    prior = filters.pose_prior.to_matrix()[:3, 3] if filters.pose_prior is not None else None
+
+    def excluded() -> np.ndarray:
+        return index.excluded_positions(session_id, timestamp, filters.exclude_session_within_s,
+                                        filters.exclude_session_last_n, filters.exclude_ids, prior,
+                                        filters.radius_m)
+
+    ranked = index.search(query.descriptor, k, excluded, filters.min_similarity)
+    ids = [kid for kid, _ in ranked]
+    frames = state.store.get_keyframes(record.id, ids)
+    features = state.store.get_column_features(ids)
+    hits = []
+    for kid, sim in ranked:
+        kf = frames.get(kid)
+        if kf is None:  # deleted between the search and the lookup
+            continue
+        yaw, score = estimate_yaw(query.features, codec.decode_features(features[kid]))
+        hits.append(Hit(keyframe_id=kid, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
+                        yaw_deg=float(yaw), yaw_score=float(score), pose=PoseOut.from_matrix(kf.pose),
+                        timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
+                        metadata=kf.metadata))
+    return hits
+
+
+def check_k(state: ServiceState, k: int) -> None:
+    if k > state.settings.max_k:
+        raise ApiError(422, "k_too_large", f"k={k} exceeds the limit {state.settings.max_k}")
+
+
+# ------------------------------------------------------------------------------------------------- re-embed
+async def reembed(state: ServiceState, record: MapRecord) -> int:
+    """New descriptors and features from the stored range images, written in one transaction.
+
+    Refused (409, nothing written) when a keyframe has no stored range image: a map must never mix
+    descriptors of two models.
+    """
+    spec = spec_of(record)
+    check_geometry(state, spec)
+    rows: list[Embedding] = []
+    pending: list[tuple[int, np.ndarray]] = []
+
+    async def flush() -> None:
+        results = await state.encoder.encode_many([img for _, img in pending])
+        rows.extend(Embedding(kid, d, codec.encode_features(f))
+                    for (kid, _), (d, f) in zip(pending, results, strict=True))
+        pending.clear()
+
+    for kid, blob in state.store.iter_range_images(record.id):
+        if blob is None:
+            raise ApiError(409, "range_images_missing",
+                           f"keyframe {kid} of map {record.name!r} has no stored range image, so the map "
+                           "cannot be re-embedded")
+        pending.append((kid, codec.decode_range_image(blob)))
+        if len(pending) >= REEMBED_CHUNK:
+            await flush()
+    if pending:
+        await flush()
+    await run_in_threadpool(state.store.update_embeddings, record.id, rows, state.model.checksum)
+    get_index(state, record).replace_all(entry_of(kf) for kf in state.store.iter_keyframes(record.id))
+    return len(rows)

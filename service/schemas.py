@@ -1,0 +1,341 @@
+"""Request (``*Create`` / ``*In``) and response (``*Public`` / ``*Out``) shapes of the v1 API.
+
+Scans never travel inside these models except as a tiny ``points`` list; binary scans come as a multipart
+``scan`` file (metadata in a ``meta`` part holding this JSON) or as a raw body (metadata in the ``meta``
+query parameter). See docs/api.md.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+MAP_NAME_PATTERN = r"^[a-z0-9][a-z0-9_.-]{0,62}$"
+ROTATION_TOLERANCE = 1e-3
+MAX_TAGS = 32
+MAX_ID_LEN = 128
+
+Role = Literal["read", "write", "admin"]
+IndexKind = Literal["flat", "hnsw"]
+
+_POSE_EXAMPLE = {"position": [12.5, -3.0, 0.0], "quaternion": [0.0, 0.0, 0.3826834, 0.9238795]}
+
+
+class ErrorOut(BaseModel):
+    code: str = Field(description="stable machine-readable name of the error", examples=["map_not_found"])
+    detail: str = Field(description="human-readable explanation", examples=["no map named 'town'"])
+
+
+# ------------------------------------------------------------------------------------------------- sensors
+class LidarGeometry(BaseModel):
+    """Explicit range-image geometry (model.range_image.LidarSpec)."""
+
+    name: str = Field("custom", max_length=64)
+    beams: int = Field(gt=0, le=1024, description="image height (laser rings)")
+    width: int = Field(gt=0, le=8192, description="image width (columns per revolution)")
+    fov_up_deg: float = Field(ge=-90, le=90)
+    fov_down_deg: float = Field(ge=-90, le=90, description="magnitude of the lowest elevation")
+    max_range: float = Field(gt=0)
+    min_range: float = Field(0.5, ge=0)
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"name": "HDL-64E", "beams": 64, "width": 900, "fov_up_deg": 3.0, "fov_down_deg": 25.0,
+         "max_range": 80.0, "min_range": 0.5}]})
+
+
+# ------------------------------------------------------------------------------------------------- poses
+class PoseIn(BaseModel):
+    """A LiDAR-to-world pose: either a 4x4 ``matrix`` or ``position`` + ``quaternion`` (qx, qy, qz, qw)."""
+
+    matrix: list[list[float]] | None = Field(None, description="4x4 row-major homogeneous transform")
+    position: list[float] | None = Field(None, min_length=3, max_length=3, description="x, y, z metres")
+    quaternion: list[float] | None = Field(None, min_length=4, max_length=4, description="qx, qy, qz, qw")
+
+    model_config = ConfigDict(json_schema_extra={"examples": [_POSE_EXAMPLE]})
+
+    @model_validator(mode="after")
+    def _one_form(self) -> PoseIn:
+        if self.matrix is not None:
+            if self.position is not None or self.quaternion is not None:
+                raise ValueError("give either matrix or position+quaternion, not both")
+            m = np.asarray(self.matrix, dtype=np.float64)
+            if m.shape != (4, 4) or not np.isfinite(m).all():
+                raise ValueError("matrix must be 4x4 finite numbers")
+            if not np.allclose(m[3], [0, 0, 0, 1]):
+                raise ValueError("the last row of the matrix must be [0, 0, 0, 1]")
+            r = m[:3, :3]
+            if not np.allclose(r @ r.T, np.eye(3), atol=ROTATION_TOLERANCE) or np.linalg.det(r) < 0:
+                raise ValueError("the upper-left 3x3 block must be a rotation matrix")
+        else:
+            if self.position is None:
+                raise ValueError("give a matrix, or position (and optionally quaternion)")
+            vals = list(self.position) + list(self.quaternion or [])
+            if not all(math.isfinite(v) for v in vals):
+                raise ValueError("position and quaternion must be finite")
+            if self.quaternion is not None and np.linalg.norm(self.quaternion) < ROTATION_TOLERANCE:
+                raise ValueError("the quaternion must be non-zero")
+        return self
+
+    def to_matrix(self) -> np.ndarray:
+        if self.matrix is not None:
+            return np.asarray(self.matrix, dtype=np.float64)
+        m = np.eye(4)
+        m[:3, 3] = self.position
+        if self.quaternion is not None:
+            x, y, z, w = np.asarray(self.quaternion, dtype=np.float64) / np.linalg.norm(self.quaternion)
+            m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+        return m
+
+
+class PoseOut(BaseModel):
+    matrix: list[list[float]] = Field(description="4x4 row-major LiDAR-to-world transform")
+    position: list[float] = Field(description="x, y, z metres")
+    yaw_deg: float = Field(description="heading about z, degrees in (-180, 180]")
+
+    @classmethod
+    def from_matrix(cls, m: np.ndarray) -> PoseOut:
+        m = np.asarray(m, dtype=np.float64).reshape(4, 4)
+        return cls(matrix=m.tolist(), position=m[:3, 3].tolist(),
+                   yaw_deg=math.degrees(math.atan2(m[1, 0], m[0, 0])))
+
+
+# ------------------------------------------------------------------------------------------------- maps
+class MapCreate(BaseModel):
+    name: str = Field(pattern=MAP_NAME_PATTERN, description="lower-case letters, digits, '_', '.', '-'")
+    sensor: str | None = Field(None, description="a LiDAR preset name (GET /v1/model lists the model's own)")
+    geometry: LidarGeometry | None = Field(None, description="explicit geometry instead of a preset")
+    index_kind: IndexKind = "flat"
+    description: str = Field("", max_length=1000)
+    keep_range_images: bool = Field(True, description="store each scan's compressed range image so the map "
+                                                      "can be re-embedded when the model changes")
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"name": "town", "sensor": "HDL-64E", "index_kind": "flat", "description": "depot loop"}]})
+
+    @model_validator(mode="after")
+    def _sensor_or_geometry(self) -> MapCreate:
+        if self.sensor is not None and self.geometry is not None:
+            raise ValueError("give either sensor (a preset) or geometry, not both")
+        return self
+
+
+class MapStats(BaseModel):
+    keyframes: int
+    bytes: int = Field(description="stored bytes of the map's keyframes (descriptors, features, images)")
+
+
+class MapPublic(BaseModel):
+    name: str
+    geometry: LidarGeometry
+    index_kind: IndexKind
+    description: str
+    keep_range_images: bool
+    created_at: float = Field(description="Unix time, seconds")
+    model_checksum: str = Field(description="sha256 of the checkpoint that made the map's descriptors")
+    needs_reembed: bool = Field(description="true when the loaded model differs from model_checksum")
+    stats: MapStats
+
+
+class MapList(BaseModel):
+    items: list[MapPublic]
+    next_cursor: str | None = Field(None, description="pass as ?cursor= for the next page; null at the end")
+
+
+# ------------------------------------------------------------------------------------------------- keyframes
+class ScanFields(BaseModel):
+    """How the scan travels when it is not a multipart file or a raw body."""
+
+    points: list[list[float]] | None = Field(
+        None, description="tiny scans only: [[x, y, z], ...] or [[x, y, z, intensity], ...]")
+    format: str | None = Field(None, description="kitti_bin, npy, pcd or ply; detected when omitted")
+
+
+class KeyframeCreate(ScanFields):
+    pose: PoseIn
+    timestamp: float = Field(0.0, description="sensor time, seconds")
+    robot_id: str = Field("", max_length=MAX_ID_LEN)
+    session_id: str = Field("", max_length=MAX_ID_LEN)
+    tags: list[str] = Field(default_factory=list, max_length=MAX_TAGS)
+    metadata: dict[str, Any] = Field(default_factory=dict)
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"pose": _POSE_EXAMPLE, "timestamp": 12.3, "robot_id": "r1", "session_id": "2026-12-12a",
+         "tags": ["depot"], "metadata": {"frame": 120}}]})
+
+
+class KeyframeBatchCreate(BaseModel):
+    keyframes: list[KeyframeCreate] = Field(min_length=1, description="one entry per scan, in part order")
+
+
+class KeyframePublic(BaseModel):
+    id: int
+    map: str
+    pose: PoseOut
+    timestamp: float
+    robot_id: str
+    session_id: str
+    tags: list[str]
+    metadata: dict[str, Any]
+    created_at: float
+    has_range_image: bool
+    model_checksum: str
+
+
+class KeyframeList(BaseModel):
+    items: list[KeyframePublic]
+    next_cursor: str | None = None
+
+
+class KeyframeBatchOut(BaseModel):
+    items: list[KeyframePublic]
+
+
+# ------------------------------------------------------------------------------------------------- queries
+class QueryFilters(BaseModel):
+    exclude_session_within_s: float | None = Field(
+        None, ge=0, description="skip keyframes of the query's session_id closer than this in time")
+    exclude_session_last_n: int | None = Field(
+        None, ge=0, description="skip the last N keyframes added by the query's session_id")
+    exclude_ids: list[int] = Field(default_factory=list, max_length=10_000)
+    pose_prior: PoseIn | None = Field(None, description="keep only keyframes within radius_m of this pose")
+    radius_m: float | None = Field(None, gt=0)
+    min_similarity: float = Field(0.0, ge=0, le=1)
+
+    @model_validator(mode="after")
+    def _prior_needs_radius(self) -> QueryFilters:
+        if (self.pose_prior is None) != (self.radius_m is None):
+            raise ValueError("pose_prior and radius_m go together")
+        return self
+
+
+class QueryIn(ScanFields):
+    k: int = Field(5, gt=0)
+    session_id: str | None = Field(None, max_length=MAX_ID_LEN, description="the querying session")
+    timestamp: float | None = Field(None, description="the query's time (for exclude_session_within_s)")
+    filters: QueryFilters = Field(default_factory=QueryFilters)
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"k": 5, "session_id": "2026-12-12a", "timestamp": 300.0,
+         "filters": {"exclude_session_within_s": 30.0, "min_similarity": 0.5}}]})
+
+    @model_validator(mode="after")
+    def _session_filters(self) -> QueryIn:
+        f = self.filters
+        if (f.exclude_session_within_s is not None or f.exclude_session_last_n is not None) \
+                and self.session_id is None:
+            raise ValueError("session filters need the query's session_id")
+        if f.exclude_session_within_s is not None and self.timestamp is None:
+            raise ValueError("exclude_session_within_s needs the query's timestamp")
+        return self
+
+
+class LocalizeIn(KeyframeCreate):
+    """Loop-closure mode: query with the keyframe's own session and time, then add it (``?add=true``)."""
+
+    k: int = Field(5, gt=0)
+    filters: QueryFilters = Field(default_factory=QueryFilters)
+
+
+class Hit(BaseModel):
+    keyframe_id: int
+    similarity: float = Field(description="Eq. 11: (cos(dq, dr) + 1) / 2, in [0, 1]")
+    overlap_estimate: float = Field(
+        description="estimated scan overlap (Eq. 10) in [0, 1]. The model is trained so that the "
+                    "similarity regresses the overlap (Eq. 9), so this is the similarity clipped to [0, 1]; "
+                    "it is only as good as the model's training")
+    yaw_deg: float = Field(description="relative yaw of the query against the keyframe, degrees in "
+                                       "(-180, 180]: the query is the keyframe rotated by yaw_deg about z")
+    yaw_score: float = Field(description="peak of the column-feature cross-correlation (confidence)")
+    pose: PoseOut
+    timestamp: float
+    robot_id: str
+    session_id: str
+    tags: list[str]
+    metadata: dict[str, Any]
+
+
+class Timings(BaseModel):
+    decode_ms: float
+    encode_ms: float
+    search_ms: float
+    total_ms: float
+
+
+class QueryOut(BaseModel):
+    map: str
+    hits: list[Hit]
+    timings: Timings
+
+
+class LocalizeOut(QueryOut):
+    keyframe: KeyframePublic | None = Field(None, description="the added keyframe (null with add=false)")
+
+
+class DescriptorIn(ScanFields):
+    sensor: str | None = Field(None, description="preset for the projection; the model's own by default")
+    geometry: LidarGeometry | None = None
+
+
+class DescriptorOut(BaseModel):
+    descriptor: list[float] = Field(description="L2-normalised global descriptor")
+    dim: int
+    model_checksum: str
+    timings: Timings
+
+
+class ReembedOut(BaseModel):
+    map: str
+    reembedded: int
+    model_checksum: str
+
+
+# ------------------------------------------------------------------------------------------------- system
+class HealthOut(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class ReadyOut(BaseModel):
+    ready: bool
+    model_loaded: bool
+    maps: int
+
+
+class ModelInfo(BaseModel):
+    name: str
+    version: str
+    checksum: str
+    input_height: int
+    input_width: int
+    descriptor_dim: int
+    geometry: LidarGeometry = Field(description="the sensor geometry the model was trained with")
+
+
+# ------------------------------------------------------------------------------------------------- api keys
+class ApiKeyCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=MAX_ID_LEN)
+    role: Role
+
+    @field_validator("name")
+    @classmethod
+    def _strip(cls, v: str) -> str:
+        return v.strip()
+
+
+class ApiKeyPublic(BaseModel):
+    id: int
+    name: str
+    role: Role
+    created_at: float
+
+
+class ApiKeyCreated(ApiKeyPublic):
+    key: str = Field(description="the secret, shown once; only its hash is stored")
+
+
+class ApiKeyList(BaseModel):
+    items: list[ApiKeyPublic]

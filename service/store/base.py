@@ -1,0 +1,165 @@
+"""The ``MapStore`` interface: the seam where another database (e.g. PostgreSQL) can back the service.
+
+The store is the source of truth. Every method that writes returns only after the write is durable.
+Blobs (column features, range images) are opaque compressed bytes here; service/codec.py packs them.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+class StoreError(Exception):
+    """Base of store failures that the API turns into 4xx answers."""
+
+
+class MapExists(StoreError):
+    pass
+
+
+@dataclass(frozen=True)
+class MapRecord:
+    id: int
+    name: str
+    geometry: dict[str, Any]
+    index_kind: str
+    description: str
+    keep_range_images: bool
+    created_at: float
+    model_checksum: str
+
+
+@dataclass(frozen=True)
+class NewKeyframe:
+    pose: np.ndarray  # (4, 4) float64
+    timestamp: float
+    robot_id: str
+    session_id: str
+    tags: list[str]
+    metadata: dict[str, Any]
+    descriptor: np.ndarray  # (D,) float32
+    column_features: bytes  # compressed, see service/codec.py
+    range_image: bytes | None  # compressed, or None when the map does not keep them
+    model_checksum: str
+
+
+@dataclass(frozen=True)
+class KeyframeRecord:
+    id: int
+    map_id: int
+    pose: np.ndarray
+    timestamp: float
+    robot_id: str
+    session_id: str
+    tags: list[str]
+    metadata: dict[str, Any]
+    descriptor: np.ndarray
+    created_at: float
+    has_range_image: bool
+    model_checksum: str
+
+
+@dataclass(frozen=True)
+class ApiKeyRecord:
+    id: int
+    name: str
+    role: str
+    key_hash: str
+    created_at: float
+
+
+@dataclass(frozen=True)
+class Embedding:
+    """A re-embedded keyframe: new descriptor and column features from the stored range image."""
+
+    keyframe_id: int
+    descriptor: np.ndarray
+    column_features: bytes
+
+
+@dataclass(frozen=True)
+class MapSnapshotRows:
+    """Everything of one map, for snapshots: the map row and its keyframes with their blobs."""
+
+    map: MapRecord
+    keyframes: list[tuple[KeyframeRecord, bytes, bytes | None]] = field(default_factory=list)
+
+
+class MapStore(ABC):
+    # ------------------------------------------------------------------ maps
+    @abstractmethod
+    def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
+                   keep_range_images: bool, model_checksum: str) -> MapRecord:
+        """Raises MapExists when the name is taken."""
+
+    @abstractmethod
+    def get_map(self, name: str) -> MapRecord | None: ...
+
+    @abstractmethod
+    def list_maps(self, after: str | None, limit: int) -> list[MapRecord]:
+        """Maps ordered by name, strictly after ``after``."""
+
+    @abstractmethod
+    def delete_map(self, map_id: int) -> None:
+        """Deletes the map and all its keyframes."""
+
+    @abstractmethod
+    def map_stats(self, map_id: int) -> tuple[int, int]:
+        """(keyframe count, stored bytes)."""
+
+    # ------------------------------------------------------------------ keyframes
+    @abstractmethod
+    def add_keyframes(self, map_id: int, frames: list[NewKeyframe]) -> list[KeyframeRecord]:
+        """All or nothing, in one transaction; ids increase in list order."""
+
+    @abstractmethod
+    def get_keyframe(self, map_id: int, keyframe_id: int) -> KeyframeRecord | None: ...
+
+    @abstractmethod
+    def get_keyframes(self, map_id: int, ids: list[int]) -> dict[int, KeyframeRecord]: ...
+
+    @abstractmethod
+    def list_keyframes(self, map_id: int, after_id: int, limit: int) -> list[KeyframeRecord]:
+        """Keyframes ordered by id, strictly after ``after_id``."""
+
+    @abstractmethod
+    def iter_keyframes(self, map_id: int) -> Iterator[KeyframeRecord]:
+        """All keyframes of a map in id order (index rebuild)."""
+
+    @abstractmethod
+    def delete_keyframe(self, map_id: int, keyframe_id: int) -> bool: ...
+
+    @abstractmethod
+    def get_column_features(self, ids: list[int]) -> dict[int, bytes]: ...
+
+    @abstractmethod
+    def iter_range_images(self, map_id: int) -> Iterator[tuple[int, bytes | None]]:
+        """(keyframe id, compressed range image or None), id order."""
+
+    @abstractmethod
+    def update_embeddings(self, map_id: int, rows: list[Embedding], model_checksum: str) -> None:
+        """Replace descriptors and features and stamp the map with ``model_checksum``, in one transaction."""
+
+    @abstractmethod
+    def snapshot_rows(self, map_id: int) -> MapSnapshotRows: ...
+
+    # ------------------------------------------------------------------ api keys
+    @abstractmethod
+    def add_api_key(self, name: str, role: str, key_hash: str) -> ApiKeyRecord: ...
+
+    @abstractmethod
+    def find_api_key(self, key_hash: str) -> ApiKeyRecord | None: ...
+
+    @abstractmethod
+    def list_api_keys(self) -> list[ApiKeyRecord]: ...
+
+    @abstractmethod
+    def delete_api_key(self, key_id: int) -> bool: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
