@@ -109,6 +109,10 @@ class ConvBlock(nn.Module):
         )
         self.norm = nn.BatchNorm2d(out_channels)
         self.act = nn.ReLU(inplace=True)
+        # He initialisation keeps the activation scale through the 9-layer stack; PyTorch's default
+        # (kaiming_uniform with a=sqrt(5)) shrinks it ~3x per layer, so an untrained net in eval mode
+        # would output nearly the same descriptor for every scan.
+        nn.init.kaiming_normal_(self.conv.conv.weight, mode="fan_in", nonlinearity="relu")
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.act(self.norm(self.conv(x)))

@@ -6,13 +6,16 @@ Pooling sums over tokens, so the result does not depend on their order: a column
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 NORM_EPS: float = 1e-12
+# Soft-assignment sharpness at initialisation (Arandjelovic et al., Sec. 3.2): logits 2a<x, c_k> - a|c_k|^2.
+# With the default (tiny, random) assignment weights every token is spread evenly over all clusters, the
+# residual sum collapses to -N/K * c_k and the descriptor barely depends on the input, so training starts
+# from a flat loss surface.
+INIT_ALPHA: float = 10.0
 
 
 class NetVLAD(nn.Module):
@@ -29,7 +32,10 @@ class NetVLAD(nn.Module):
         self.dim = dim
         self.clusters = clusters
         self.assign = nn.Conv1d(dim, clusters, kernel_size=1, bias=True)
-        self.centroids = nn.Parameter(torch.randn(clusters, dim) / math.sqrt(dim))
+        self.centroids = nn.Parameter(F.normalize(torch.randn(clusters, dim), dim=1))
+        with torch.no_grad():
+            self.assign.weight.copy_(2.0 * INIT_ALPHA * self.centroids.unsqueeze(-1))
+            self.assign.bias.fill_(-INIT_ALPHA)  # -alpha * |c_k|^2 with unit-norm centroids
 
     @property
     def output_dim(self) -> int:
@@ -56,6 +62,11 @@ class DescriptorHead(nn.Module):
             nn.GELU(),
             nn.Linear(descriptor_dim, descriptor_dim),
         )
+        # Zero biases at init: PyTorch's default bias is larger than the projection of a unit-norm
+        # 16k-dim VLAD vector, which would make every initial descriptor the same bias direction.
+        for layer in self.mlp:
+            if isinstance(layer, nn.Linear):
+                nn.init.zeros_(layer.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.mlp(self.netvlad(x)), dim=1, eps=NORM_EPS)
