@@ -18,5 +18,24 @@ def presets() -> None:
                    f"  max range {spec.max_range:g} m")
 
 
+@app.command()
+def sim(preset: str = typer.Option("demo", help="tiny, demo, train, val or test"),
+        seed: int = typer.Option(0, help="changes every random draw of the preset"),
+        out: str = typer.Option(..., help="output root; writes OUT/sequences/NN/ in KITTI layout"),
+        plots: bool = typer.Option(False, help="also write world_NN.png / frame_NN.png into OUT")) -> None:
+    """Generate synthetic LiDAR sequences (KITTI layout plus sim_meta.json) from a simulator preset."""
+    from sim.generate import generate_preset
+    from sim.presets import PRESET_NAMES
+
+    if preset not in PRESET_NAMES:
+        raise typer.BadParameter(f"unknown preset {preset!r}; known: {', '.join(PRESET_NAMES)}",
+                                 param_hint="--preset")
+    metas = generate_preset(preset, seed, out, show_progress=True, plots=plots)
+    for meta in metas:
+        s = meta["summary"]
+        typer.echo(f"sequence {meta['sequence']}: {s['frames']} frames, {s['path_length_m']:.0f} m, "
+                   f"revisits {s['revisit_share']:.0%} (reverse {s['reverse_revisit_share']:.0%})")
+
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,73 @@
+"""Named simulator presets: ``tiny`` (unit tests), ``demo`` (under a minute), benchmark splits
+``train`` / ``val`` / ``test``. A preset is a list of sequences; each names its town, route, movables and
+sensor configuration and a seed offset, so ``--seed`` changes every random draw of a preset at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from sim.movables import MovablesConfig
+from sim.sensor import SensorConfig
+from sim.trajectory import RouteConfig
+from sim.world import TownConfig
+
+# A "true revisit" in the sidecar: an earlier frame within this radius (metres), driven at least
+# REVISIT_EXCLUDE_M metres before (so the frames just behind the car do not count).
+REVISIT_RADIUS: float = 5.0
+REVISIT_EXCLUDE_M: float = 50.0
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    name: str
+    town: TownConfig
+    route: RouteConfig
+    movables: MovablesConfig = field(default_factory=MovablesConfig)
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    town_seed: int = 0
+    seed_offset: int = 0
+
+
+SMALL_TOWN = TownConfig(blocks_x=3, blocks_y=3, block_size=70.0, boundary_dead_ends=1, cul_de_sacs=1,
+                        building_width=(6.0, 18.0), building_depth=(6.0, 14.0), dead_end_length=(25.0, 40.0))
+CITY = TownConfig()
+VAL_TOWN = TownConfig(block_size=80.0)
+
+
+def _preset_table() -> dict[str, list[SequenceConfig]]:
+    tiny_route = RouteConfig(legs=("loop", "loop_rev"), loop_blocks=(1, 1), speed=(9.0, 11.0),
+                             speed_period=40.0)
+    demo_route = RouteConfig(legs=("loop", "loop_rev", "loop"), loop_blocks=(1, 1), speed=(1.8, 2.2))
+    bench = SensorConfig()
+    return {
+        "tiny": [SequenceConfig("00", SMALL_TOWN, tiny_route, sensor=SensorConfig(columns=900), town_seed=1)],
+        "demo": [SequenceConfig("00", TownConfig(blocks_x=4, blocks_y=4, block_size=70.0), demo_route,
+                                sensor=SensorConfig(columns=1200), town_seed=2)],
+        # Benchmark splits: each sequence in its own town (train towns 100-102, val 200, test 300).
+        "train": [
+            SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev")), sensor=bench, town_seed=100,
+                           seed_offset=0),
+            SequenceConfig("01", CITY, RouteConfig(legs=("loop", "loop")),
+                           movables=MovablesConfig(density=1.5), sensor=bench, town_seed=101, seed_offset=1),
+            SequenceConfig("02", CITY, RouteConfig(legs=("excursion", "loop_rev"), excursion_length=300.0),
+                           movables=MovablesConfig(density=0.6), sensor=bench, town_seed=102, seed_offset=2),
+        ],
+        "val": [SequenceConfig("00", VAL_TOWN, RouteConfig(legs=("loop", "loop_rev")), sensor=bench,
+                               town_seed=200, seed_offset=10)],
+        "test": [SequenceConfig("00", CITY, RouteConfig(legs=("loop", "excursion", "loop_rev"),
+                                                        excursion_length=150.0),
+                                movables=MovablesConfig(density=1.2), sensor=bench, town_seed=300,
+                                seed_offset=20)],
+    }
+
+
+PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "val", "test")
+
+
+def get_sim_preset(name: str) -> list[SequenceConfig]:
+    """The sequences of a preset; raises KeyError listing the known names."""
+    table = _preset_table()
+    if name not in table:
+        raise KeyError(f"unknown sim preset {name!r}; known: {', '.join(PRESET_NAMES)}")
+    return table[name]

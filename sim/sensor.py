@@ -1,0 +1,140 @@
+"""A spinning LiDAR: the ray fan of a ``LidarSpec`` preset, and what turns exact hits into a scan.
+
+The beams sit at the preset's row centres (so the projection fills every row) with a small fixed
+per-beam calibration jitter in elevation and azimuth, as real units have. A scan applies, in order:
+the ego vehicle's own body (rays hitting it return nothing, as the bottom rows of a KITTI scan show),
+Gaussian range noise, random dropouts, extra dropouts on dark surfaces at grazing incidence and at long
+range, and an intensity from the surface albedo and the incidence angle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from model.range_image import LidarSpec, get_preset
+from sim.materials import ALBEDO, DARK
+from sim.raycast import NO_HIT, Hits, RayPattern, cast
+from sim.scene import Ground, PrimitiveBuilder, Scene
+
+EGO_OBJECT: int = -2
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Sensor model parameters (defaults: a KITTI-like HDL-64E at 10 Hz).
+
+    Args:
+        preset: name of a ``model.range_image`` LiDAR preset (beams, vertical field of view).
+        columns: firings per revolution (rays per beam); 1800 gives 115,200 rays for 64 beams.
+        max_range: farthest return, metres (the projection may clip closer).
+        mount_height: sensor height above the ground, metres.
+        range_noise_std: Gaussian range noise, metres.
+        dropout: probability that any return is lost.
+        far_dropout: extra loss probability reached at ``max_range`` (grows with (r/max_range)^2).
+        dark_grazing_cos: dark surfaces (glass, dark paint) lose returns below this incidence cosine.
+        intensity_noise_std: additive intensity noise.
+        elevation_jitter_rows / azimuth_jitter_cols: fixed per-beam calibration offsets, in fractions of
+            a row / a column (uniform in +-value).
+        ego_length / ego_width / ego_height / ego_rear: the ego car's body around the sensor, metres
+            (a box up to the bonnet line: it hides the lowest rows ahead and behind, as in KITTI).
+    """
+
+    preset: str = "HDL-64E"
+    columns: int = 1800
+    max_range: float = 100.0
+    mount_height: float = 1.73
+    range_noise_std: float = 0.02
+    dropout: float = 0.03
+    far_dropout: float = 0.35
+    dark_grazing_cos: float = 0.35
+    intensity_noise_std: float = 0.04
+    elevation_jitter_rows: float = 0.15
+    azimuth_jitter_cols: float = 0.25
+    ego_length: float = 4.6
+    ego_width: float = 1.8
+    ego_height: float = 0.8
+    ego_rear: float = 2.4
+    calibration_seed: int = 64
+
+    def spec(self) -> LidarSpec:
+        return get_preset(self.preset)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class Lidar:
+    """Fires the ray fan from a pose and returns an (N, 4) float32 scan x, y, z, intensity (sensor frame)."""
+
+    def __init__(self, config: SensorConfig) -> None:
+        self.config = config
+        self.spec = config.spec()
+        calib = np.random.default_rng(config.calibration_seed)
+        row_deg = self.spec.fov_deg / self.spec.beams
+        elev = self.spec.beam_elevations_deg() + calib.uniform(-1, 1, self.spec.beams) * (
+            config.elevation_jitter_rows * row_deg)
+        column_rad = 2 * math.pi / config.columns
+        az_off = calib.uniform(-1, 1, self.spec.beams) * config.azimuth_jitter_cols * column_rad
+        self.pattern = RayPattern(np.radians(elev), az_off, config.columns)
+        self.directions = self.pattern.directions()
+        # The ego body does not move relative to the sensor: its hits are the same in every frame.
+        self._ego_t = cast_local(self._ego_scene(), self.pattern, self.directions).t
+
+    def _ego_scene(self) -> Scene:
+        c = self.config
+        b = PrimitiveBuilder()
+        # Sensor frame, z = 0 at the optical centre: the body spans from the ground up to ego_height.
+        centre_x = 0.5 * c.ego_length - c.ego_rear
+        b.box(centre_x, 0.0, -c.mount_height, c.ego_height - c.mount_height, 0.5 * c.ego_length,
+              0.5 * c.ego_width, 0.0, 0, obj=EGO_OBJECT)
+        return b.scene(Ground(0.0, 0.0, 0.0, 0))
+
+    def cast(self, world: Scene, x: float, y: float, z: float, yaw: float,
+             movables: Scene | None = None) -> Hits:
+        """Exact nearest hits; the ego body is placed around the sensor and hides what is behind it."""
+        hits = cast(world, self.pattern, x, y, z, yaw, self.config.max_range, self.directions, extra=movables)
+        hidden = self._ego_t < hits.t
+        hits.t[hidden] = self._ego_t[hidden]
+        hits.obj[hidden] = EGO_OBJECT
+        return hits
+
+    def measure(self, hits: Hits, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Turn exact hits into a noisy scan.
+
+        Returns:
+            (points (N, 4) float32, obj (N,) int32 object id of each point, -1 for the static world).
+        """
+        c = self.config
+        keep = np.isfinite(hits.t) & (hits.obj != EGO_OBJECT)
+        n = len(hits.t)
+        u = rng.random(n)
+        far = c.far_dropout * np.square(np.minimum(np.where(keep, hits.t, 0.0) / c.max_range, 1.0))
+        keep &= u >= c.dropout + far
+        dark = DARK[hits.material] & (hits.cos_incidence < c.dark_grazing_cos)
+        keep &= ~dark
+        ids = np.nonzero(keep)[0]
+        r = hits.t[ids] + rng.normal(0.0, c.range_noise_std, len(ids))
+        albedo = ALBEDO[hits.material[ids]]
+        intensity = albedo * (0.35 + 0.65 * hits.cos_incidence[ids]) + rng.normal(0.0, c.intensity_noise_std,
+                                                                                   len(ids))
+        xyz = self.directions[ids] * r[:, None]
+        points = np.concatenate([xyz, np.clip(intensity, 0.0, 1.0)[:, None]], axis=1).astype(np.float32)
+        return points, hits.obj[ids]
+
+
+def cast_local(scene: Scene, pattern: RayPattern, directions: np.ndarray) -> Hits:
+    """Cast against primitives already in the sensor frame, ignoring the ground (the ego body)."""
+    from sim.raycast import _HITTERS, _candidate_pairs
+
+    t_best = np.full(len(directions), NO_HIT)
+    for prims in scene.kinds():
+        pid, rid = _candidate_pairs(prims, pattern)
+        if len(pid) == 0:
+            continue
+        t, _ = _HITTERS[prims.fields](prims.params[pid], directions[rid])
+        np.minimum.at(t_best, rid, t)
+    n = len(directions)
+    return Hits(t_best, np.zeros(n), np.zeros(n, np.int16), np.full(n, EGO_OBJECT, np.int32))
