@@ -37,5 +37,76 @@ def sim(preset: str = typer.Option("demo", help="tiny, demo, train, val or test"
                    f"revisits {s['revisit_share']:.0%} (reverse {s['reverse_revisit_share']:.0%})")
 
 
+def _service_settings(**overrides: object):  # noqa: ANN202 - service.config.Settings, imported lazily
+    from service.config import Settings
+
+    return Settings(**{k: v for k, v in overrides.items() if v is not None})
+
+
+@app.command()
+def serve(host: str = typer.Option(None, help="bind address [CCTNET_HOST, 127.0.0.1]"),
+          port: int = typer.Option(None, help="port [CCTNET_PORT, 8000]"),
+          data_dir: str = typer.Option(None, help="store directory [CCTNET_DATA_DIR, ./data]"),
+          model: str = typer.Option(None, help="checkpoint [CCTNET_MODEL_PATH, model/weights/cctnet.pt]"),
+          no_auth: bool = typer.Option(False, "--no-auth", help="disable API keys (loopback hosts only)")) -> None:
+    """Run the web service (uvicorn) on the embedded SQLite store."""
+    settings = _service_settings(host=host, port=port, data_dir=data_dir, model_path=model,
+                                 auth_enabled=False if no_auth else None)
+    if not settings.model_path.is_file():
+        typer.echo(f"error: model checkpoint not found: {settings.model_path}\n"
+                   "  train one (cctnet train) or pass --model / CCTNET_MODEL_PATH", err=True)
+        raise typer.Exit(2)
+    try:
+        settings.check()
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    import uvicorn
+
+    from service.app import create_app
+
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+
+
+@app.command("create-key")
+def create_key(role: str = typer.Option(..., help="read, write or admin"),
+               name: str = typer.Option("cli", help="a label for the key"),
+               data_dir: str = typer.Option(None, help="store directory [CCTNET_DATA_DIR, ./data]")) -> None:
+    """Create an API key in the store and print it once (only its hash is kept)."""
+    from service.auth import ROLE_RANK, generate_key, hash_key
+    from service.store.sqlite import SqliteMapStore
+
+    if role not in ROLE_RANK:
+        raise typer.BadParameter(f"role must be one of {', '.join(ROLE_RANK)}", param_hint="--role")
+    settings = _service_settings(data_dir=data_dir)
+    store = SqliteMapStore(settings.db_path)
+    key = generate_key()
+    store.add_api_key(name, role, hash_key(key))
+    store.close()
+    typer.echo(key)
+
+
+@app.command()
+def openapi(out: str = typer.Option("openapi/openapi.json", help="where to write the contract")) -> None:
+    """Write the service's OpenAPI document (no model is loaded)."""
+    from pathlib import Path
+
+    from service.app import create_app
+    from service.openapi import openapi_json
+
+    Path(out).write_text(openapi_json(create_app(_service_settings(auth_enabled=True))))
+    typer.echo(f"wrote {out}")
+
+
+@app.command()
+def demo(out: str = typer.Option("demo_out", help="directory for the plot and the simulated data"),
+         model: str = typer.Option(None, help="checkpoint [model/weights/cctnet.pt]"),
+         seed: int = typer.Option(0, help="simulator seed")) -> None:
+    """Start the service on a temporary store, drive a simulated robot with revisits, report and plot."""
+    from service.demo import run_demo
+
+    run_demo(out_dir=out, model_path=model, seed=seed)
+
+
 if __name__ == "__main__":
     app()
