@@ -1,0 +1,86 @@
+import math
+
+import pytest
+import torch
+
+from model.losses import lazy_quadruplet_loss, overlap_regression_loss, similarity
+
+DQ = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+DR = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [3.0, 3.0]])
+HALF_PLUS = (1 + 1 / math.sqrt(2)) / 2  # Sim at 45 degrees
+
+
+def test_similarity_known_values():
+    # cos = [[1, -1, 1/sqrt2], [0, 0, 1/sqrt2]] -> (cos + 1) / 2; scale of a descriptor does not matter
+    expected = torch.tensor([[1.0, 0.0, HALF_PLUS], [0.5, 0.5, HALF_PLUS]])
+    torch.testing.assert_close(similarity(DQ, DR), expected)
+    torch.testing.assert_close(similarity(3 * DQ, DR), expected)
+
+
+def test_similarity_shape_errors():
+    with pytest.raises(ValueError):
+        similarity(DQ, torch.zeros(3, 5))
+    with pytest.raises(ValueError):
+        similarity(DQ[0], DR)
+
+
+def test_overlap_regression_loss_known_value():
+    overlap = torch.tensor([[0.8, 0.1, 0.5], [0.5, 0.0, 1.0]])
+    # |1-.8| + |0-.1| + |.85355-.5| + |.5-.5| + |.5-0| + |.85355-1| = 0.2 + 0.1 + 0.35355 + 0 + 0.5 + 0.14645
+    assert overlap_regression_loss(DQ, DR, overlap).item() == pytest.approx(1.3, abs=1e-6)
+    mean = overlap_regression_loss(DQ, DR, overlap, reduction="mean")
+    assert mean.item() == pytest.approx(1.3 / 6, abs=1e-6)
+
+
+def test_overlap_loss_is_zero_when_similarity_equals_overlap_and_pulls_towards_it():
+    overlap = similarity(DQ, DR).detach()
+    assert overlap_regression_loss(DQ, DR, overlap).item() == pytest.approx(0.0, abs=1e-7)
+    dq = DQ.clone().requires_grad_(True)
+    target = torch.ones(2, 3)  # everything overlaps: descriptors must move closer
+    loss = overlap_regression_loss(dq, DR, target)
+    loss.backward()
+    with torch.no_grad():
+        after = overlap_regression_loss(dq - 0.01 * dq.grad, DR, target)
+    assert after < loss
+
+
+def test_overlap_loss_errors():
+    with pytest.raises(ValueError, match=r"overlap must be \[2, 3\]"):
+        overlap_regression_loss(DQ, DR, torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="reduction"):
+        overlap_regression_loss(DQ, DR, torch.zeros(2, 3), reduction="max")
+
+
+Q = torch.tensor([[1.0, 0.0]])
+R = torch.tensor([[1.0, 0.0], [0.0, 1.0], [0.6, 0.8], [0.0, -1.0]])
+# positives: r0 (d=0) and r3 (d=2); negatives: r1 (d=2) and r2 (d=0.8), d = squared distance
+OVERLAP = torch.tensor([[0.9, 0.1, 0.2, 0.4]])
+
+
+def test_lazy_triplet_known_value():
+    # closest positive d=0; max over negatives of [m1 + 0 - d_neg]_+ = max(1-2, 1-0.8, 0) = 0.2
+    assert lazy_quadruplet_loss(Q, R, OVERLAP, margin1=1.0).item() == pytest.approx(0.2, abs=1e-6)
+    assert lazy_quadruplet_loss(Q, R, OVERLAP, margin1=0.5).item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_lazy_quadruplet_known_value():
+    other = torch.tensor([[-1.0, 0.0]])  # d(other, r1) = 2, d(other, r2) = 1.6^2 + 0.8^2 = 3.2
+    loss = lazy_quadruplet_loss(Q, R, OVERLAP, other, margin1=1.0, margin2=2.5)
+    assert loss.item() == pytest.approx(0.2 + 0.5, abs=1e-5)
+
+
+def test_queries_without_positives_or_negatives_are_skipped():
+    q = torch.cat([Q, torch.tensor([[0.0, 1.0]])])
+    overlap = torch.cat([OVERLAP, torch.zeros(1, 4)])  # second query: no positive
+    assert lazy_quadruplet_loss(q, R, overlap, margin1=1.0).item() == pytest.approx(0.2, abs=1e-6)
+    dq = q.clone().requires_grad_(True)
+    none = lazy_quadruplet_loss(dq, R, torch.zeros(2, 4))
+    none.backward()
+    assert none.item() == 0.0 and dq.grad is not None
+
+
+def test_triplet_shape_errors():
+    with pytest.raises(ValueError):
+        lazy_quadruplet_loss(Q, R, torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="d_other"):
+        lazy_quadruplet_loss(Q, R, OVERLAP, torch.zeros(2, 2))
