@@ -1,0 +1,373 @@
+"""Place-recognition evaluation in the protocol of OverlapTransformer's KITTI 00 test.
+
+For every frame ``i`` of a sequence, the database is the earlier frames outside an exclusion window,
+``j < i - exclusion`` (100 frames by default). A database frame is a true match when its ground-truth
+overlap with the query (Eq. 10) exceeds 0.3, or, with ``criterion="distance"``, when it lies within 4 m.
+A query *counts* for Recall@N when its database holds at least one true match; every query with a
+non-empty database takes part in the precision-recall curve (a confident wrong top-1 on a query with no
+revisit is a false positive). Methods are compared on exactly the same queries and databases.
+
+A method is a :class:`Scorer`: ``scores(i, db) -> similarity of query i to each database frame`` (higher =
+more similar) and, optionally, ``yaw(i, j)`` for the relative-yaw error of correct top-1 matches.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from model import metrics
+from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
+from model.scan_cache import CachedSequence
+
+CRITERIA = ("overlap", "distance")
+ENCODE_BATCH: int = 32
+SCAN_CONTEXT_CANDIDATES: int = 25
+"""Scan Context re-ranks this many ring-key nearest neighbours with its full distance (its paper uses 10)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The protocol's knobs.
+
+    Args:
+        exclusion: database frames must be more than this many frames before the query.
+        criterion: "overlap" (Over() > overlap_threshold) or "distance" (within distance_threshold m).
+        max_pair_distance: distance cut for computing ground-truth overlaps; None = the exact bound
+            2 * max_range + delta beyond which Over() is 0.
+        top_n: AR@1..top_n are reported.
+        rotate_queries: roll every query range image by a random number of columns (random yaw).
+        seed: seed of the random query rotations.
+    """
+
+    exclusion: int = 100
+    criterion: str = "overlap"
+    overlap_threshold: float = 0.3
+    distance_threshold: float = 4.0
+    delta: float = DEFAULT_DELTA
+    max_pair_distance: float | None = None
+    top_n: int = 10
+    rotate_queries: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {CRITERIA}, got {self.criterion!r}")
+        if self.exclusion < 0 or self.top_n < 1:
+            raise ValueError("exclusion must be >= 0 and top_n >= 1")
+
+
+class Scorer(Protocol):
+    name: str
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        """Similarity of query frame ``query`` to each frame index in ``database`` (higher = closer)."""
+        ...
+
+
+def query_shifts(seq: CachedSequence, config: EvalConfig) -> np.ndarray | None:
+    """Random column shifts for the query images (random yaw), or None when queries are not rotated."""
+    if not config.rotate_queries:
+        return None
+    return np.random.default_rng(config.seed).integers(0, seq.spec.width, len(seq))
+
+
+def _rolled(images: np.ndarray, shifts: np.ndarray | None, ids: np.ndarray) -> np.ndarray:
+    batch = np.asarray(images[ids], dtype=np.float32)
+    if shifts is None:
+        return batch
+    return np.stack([np.roll(img, int(s), axis=1) for img, s in zip(batch, shifts[ids], strict=True)])
+
+
+class NetworkScorer:
+    """A trained network (``model.checkpoint.LoadedModel``): cosine similarity mapped by Eq. (11)."""
+
+    def __init__(self, model: Any, seq: CachedSequence, config: EvalConfig, name: str | None = None,
+                 progress: bool = True) -> None:
+        from tqdm import tqdm
+
+        self.model = model
+        self.name = name or model.name
+        self.seq = seq
+        self.shifts = query_shifts(seq, config)
+        n = len(seq)
+        start = time.perf_counter()
+        self.db = np.zeros((n, model.config.descriptor_dim), dtype=np.float32)
+        self.query = self.db if self.shifts is None else np.zeros_like(self.db)
+        for lo in tqdm(range(0, n, ENCODE_BATCH), desc=f"encode {self.name}", unit="batch",
+                       disable=not progress):
+            ids = np.arange(lo, min(n, lo + ENCODE_BATCH))
+            self.db[ids] = model.encode(np.asarray(seq.ranges[ids], dtype=np.float32))[0]
+            if self.shifts is not None:
+                self.query[ids] = model.encode(_rolled(seq.ranges, self.shifts, ids))[0]
+        self.encode_ms = (time.perf_counter() - start) / n * 1000 / (1 if self.shifts is None else 2)
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        return 0.5 * (self.db[database] @ self.query[query] + 1.0)
+
+    def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
+        """Relative yaw (degrees) of (query, reference) pairs from the column features."""
+        from model.yaw import estimate_yaw
+
+        out = np.zeros(len(pairs))
+        for lo in range(0, len(pairs), ENCODE_BATCH // 2):
+            chunk = pairs[lo:lo + ENCODE_BATCH // 2]
+            fq = self.model.encode(_rolled(self.seq.ranges, self.shifts, chunk[:, 0]))[1]
+            fr = self.model.encode(np.asarray(self.seq.ranges[chunk[:, 1]], dtype=np.float32))[1]
+            out[lo:lo + len(chunk)] = [estimate_yaw(a, b)[0] for a, b in zip(fq, fr, strict=True)]
+        return out
+
+
+class FastHistogramScorer:
+    """Fast Histogram: similarity = -Wasserstein-1 distance, vectorised over the database."""
+
+    def __init__(self, seq: CachedSequence, config: EvalConfig) -> None:
+        from model.baselines.fast_histogram import FastHistogram
+
+        self.name = "Fast Histogram"
+        self.method = FastHistogram(seq.spec)
+        # A histogram of ranges ignores yaw: rotated queries describe exactly the same, so no shifts here.
+        start = time.perf_counter()
+        hist = np.stack([self.method.describe(np.asarray(r, dtype=np.float32)) for r in seq.ranges])
+        self.cdf = np.cumsum(hist, axis=1)
+        self.encode_ms = (time.perf_counter() - start) / len(seq) * 1000
+        self.bin_width = seq.spec.max_range / self.method.bins
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        return -np.abs(self.cdf[database] - self.cdf[query]).sum(axis=1) * self.bin_width
+
+
+class ScanContextScorer:
+    """Scan Context: ring-key nearest neighbours re-ranked by the column-shift distance (its paper's way)."""
+
+    def __init__(self, seq: CachedSequence, config: EvalConfig, candidates: int = SCAN_CONTEXT_CANDIDATES,
+                 progress: bool = True) -> None:
+        from tqdm import tqdm
+
+        from model.baselines.scan_context import ScanContext
+
+        self.name = "Scan Context"
+        self.method = ScanContext(seq.spec)
+        self.candidates = candidates
+        shifts = query_shifts(seq, config)
+        n = len(seq)
+        start = time.perf_counter()
+        self.db = [self.method.describe(np.asarray(seq.ranges[i], dtype=np.float32))
+                   for i in tqdm(range(n), desc="scan context", unit="scan", disable=not progress)]
+        self.query = self.db if shifts is None else [
+            self.method.describe(_rolled(seq.ranges, shifts, np.array([i]))[0]) for i in range(n)]
+        self.keys = np.stack([self.method.ring_key(g) for g in self.db])
+        self.query_keys = np.stack([self.method.ring_key(g) for g in self.query])
+        self.encode_ms = (time.perf_counter() - start) / n * 1000
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        key_dist = np.linalg.norm(self.keys[database] - self.query_keys[query], axis=1)
+        # Frames outside the candidate set rank after every candidate, in ring-key order.
+        out = -(2.0 + key_dist)
+        top = np.argsort(key_dist, kind="stable")[: self.candidates]
+        out[top] = [-self.method.distance(self.query[query], self.db[database[k]]) for k in top]
+        return out
+
+    def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
+        return np.array([self.method.relative_yaw(self.query[q], self.db[r]) for q, r in pairs])
+
+
+@dataclass
+class GroundTruth:
+    """Per-sequence ground truth: a dense [query, reference] matrix of overlaps or distances."""
+
+    criterion: str
+    matrix: np.ndarray
+    threshold: float
+    seconds: float = 0.0
+    pairs_computed: int = 0
+
+    def is_match(self, query: int, refs: np.ndarray) -> np.ndarray:
+        row = self.matrix[query, refs]
+        return row > self.threshold if self.criterion == "overlap" else row <= self.threshold
+
+
+def ground_truth(seq: CachedSequence, config: EvalConfig, cache_dir: Path | None, device: str = "cpu",
+                 progress: bool = True) -> GroundTruth:
+    """Overlaps (cached) or distances of every (query, database frame) pair the protocol needs."""
+    start = time.perf_counter()
+    if config.criterion == "distance":
+        centres = seq.poses[:, :3, 3]
+        dist = np.linalg.norm(centres[:, None] - centres[None], axis=2).astype(np.float32)
+        return GroundTruth("distance", dist, config.distance_threshold, time.perf_counter() - start, 0)
+    pairs = window_pairs(seq.poses, seq.spec, config.delta, config.exclusion, config.max_pair_distance)
+    table = cached_overlap_table(seq.ranges, seq.poses, pairs, seq.spec, cache_dir, config.delta,
+                                 device=device, progress=progress)
+    return GroundTruth("overlap", table.dense(), config.overlap_threshold, time.perf_counter() - start,
+                       len(pairs))
+
+
+@dataclass
+class MethodResult:
+    """Everything one method scored on one evaluation (JSON-friendly via ``summary``)."""
+
+    name: str
+    recall_at_1: float
+    recall_at_1pct: float
+    ar: list[float]
+    f1_max: float
+    queries_with_match: int
+    queries_evaluated: int
+    yaw_error_mean_deg: float | None = None
+    yaw_error_median_deg: float | None = None
+    encode_ms_per_scan: float | None = None
+    search_ms_per_query: float | None = None
+    pr_precision: list[float] = field(default_factory=list)
+    pr_recall: list[float] = field(default_factory=list)
+    top1: list[dict[str, Any]] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        data = asdict(self)
+        for key in ("pr_precision", "pr_recall", "top1"):
+            data.pop(key)
+        return data
+
+
+def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config: EvalConfig,
+                    with_yaw: bool = True) -> MethodResult:
+    """Run the protocol for one method on one sequence."""
+    n = len(seq)
+    rows_correct: list[np.ndarray] = []
+    db_sizes: list[int] = []
+    top1_score, top1_ok, has_match, top1_rows = [], [], [], []
+    start = time.perf_counter()
+    for i in range(n):
+        db = np.arange(0, max(0, i - config.exclusion))
+        if len(db) == 0:
+            continue
+        scores = np.asarray(scorer.scores(i, db), dtype=np.float64)
+        depth = int(min(len(db), max(config.top_n, metrics.top_percent_count(len(db)))))
+        top = np.argpartition(-scores, depth - 1)[:depth] if depth < len(db) else np.arange(len(db))
+        top = top[np.argsort(-scores[top], kind="stable")]
+        ranked = db[top]
+        correct = gt.is_match(i, ranked)
+        matched = bool(gt.is_match(i, db).any())
+        top1_score.append(scores[top[0]])
+        top1_ok.append(bool(correct[0]))
+        has_match.append(matched)
+        top1_rows.append({"query": i, "match": int(ranked[0]), "correct": bool(correct[0]),
+                          "has_match": matched, "score": float(scores[top[0]])})
+        if matched:
+            padded = np.zeros(max(config.top_n, depth), dtype=bool)
+            padded[: len(correct)] = correct
+            rows_correct.append(padded)
+            db_sizes.append(len(db))
+    search_ms = (time.perf_counter() - start) / max(1, len(top1_rows)) * 1000
+    width = max((len(r) for r in rows_correct), default=config.top_n)
+    correct_mat = np.zeros((len(rows_correct), width), dtype=bool)
+    for k, row in enumerate(rows_correct):
+        correct_mat[k, : len(row)] = row
+    pr = metrics.precision_recall(np.array(top1_score), np.array(top1_ok), np.array(has_match))
+    result = MethodResult(
+        name=scorer.name,
+        recall_at_1=metrics.recall_at_n(correct_mat, 1) if len(correct_mat) else float("nan"),
+        recall_at_1pct=metrics.recall_at_percent(correct_mat, np.array(db_sizes)) if len(correct_mat)
+        else float("nan"),
+        ar=metrics.recall_curve(correct_mat, config.top_n).tolist() if len(correct_mat) else [],
+        f1_max=pr.f1_max,
+        queries_with_match=len(rows_correct),
+        queries_evaluated=len(top1_rows),
+        encode_ms_per_scan=getattr(scorer, "encode_ms", None),
+        search_ms_per_query=search_ms,
+        pr_precision=pr.precision.tolist(),
+        pr_recall=pr.recall.tolist(),
+        top1=top1_rows,
+    )
+    yaw_fn = getattr(scorer, "yaw_many", None)
+    good = np.array([(r["query"], r["match"]) for r in top1_rows if r["correct"]], dtype=np.int64)
+    if with_yaw and yaw_fn is not None and len(good):
+        try:
+            estimated = yaw_fn(good)
+        except ImportError:
+            estimated = None
+        if estimated is not None:
+            shifts = query_shifts(seq, config)
+            true = metrics.relative_yaw_deg(seq.poses[good[:, 0]], seq.poses[good[:, 1]])
+            if shifts is not None:
+                # Rolling the query image by +s columns turns its cloud by -s columns' worth of yaw.
+                true = metrics.wrap_degrees(true - shifts[good[:, 0]] * seq.spec.column_deg)
+            err = metrics.yaw_errors(estimated, true)
+            result.yaw_error_mean_deg = float(err.mean())
+            result.yaw_error_median_deg = float(np.median(err))
+    return result
+
+
+def format_table(results: list[MethodResult], title: str = "") -> str:
+    """A plain-text table of the headline numbers."""
+    head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'AR@5':>6s} {'AR@10':>6s} {'F1max':>6s} " \
+           f"{'yaw err':>8s} {'queries':>8s}"
+    lines = [title, head, "-" * len(head)] if title else [head, "-" * len(head)]
+    for r in results:
+        yaw = f"{r.yaw_error_mean_deg:7.2f}d" if r.yaw_error_mean_deg is not None else f"{'-':>8s}"
+        ar5 = r.ar[4] if len(r.ar) >= 5 else math.nan
+        ar10 = r.ar[9] if len(r.ar) >= 10 else math.nan
+        lines.append(f"{r.name:32s} {r.recall_at_1:6.3f} {r.recall_at_1pct:6.3f} {ar5:6.3f} {ar10:6.3f} "
+                     f"{r.f1_max:6.3f} {yaw} {r.queries_with_match:8d}")
+    return "\n".join(lines)
+
+
+def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig, extra: dict[str, Any],
+                  seq: CachedSequence, title: str) -> dict[str, Path]:
+    """Table (txt + json), per-method curves (json) and the PNG plots."""
+    from model import plots
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = format_table(results, title)
+    paths = {"table_txt": out_dir / "results.txt", "table_json": out_dir / "results.json",
+             "curves_json": out_dir / "curves.json"}
+    paths["table_txt"].write_text(table + "\n")
+    paths["table_json"].write_text(json.dumps({"config": asdict(config), **extra,
+                                               "methods": [r.summary() for r in results]}, indent=2))
+    paths["curves_json"].write_text(json.dumps({r.name: {"precision": r.pr_precision, "recall": r.pr_recall,
+                                                         "ar": r.ar} for r in results}))
+    paths["pr_png"] = plots.pr_curves(results, out_dir / "pr_curves.png", title)
+    paths["recall_png"] = plots.recall_curves(results, out_dir / "recall_at_n.png", title)
+    paths["trajectory_png"] = plots.trajectory(seq.poses, results[0], out_dir / "trajectory.png",
+                                               f"{title} - {results[0].name} top-1")
+    return paths
+
+
+def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
+                  baselines: list[str], device: str = "cpu", progress: bool = True) -> list[Any]:
+    """Scorers for the named checkpoints (label, path) and baselines ("scan_context", "fast_histogram")."""
+    from model.checkpoint import load_model
+
+    scorers: list[Any] = []
+    for label, path in checkpoints:
+        model = load_model(path, device=device)
+        if model.spec.shape != seq.spec.shape:
+            raise ValueError(f"{path}: model geometry {model.spec.shape} != data {seq.spec.shape}")
+        scorers.append(NetworkScorer(model, seq, config, name=label, progress=progress))
+    for name in baselines:
+        if name == "scan_context":
+            scorers.append(ScanContextScorer(seq, config, progress=progress))
+        elif name == "fast_histogram":
+            scorers.append(FastHistogramScorer(seq, config))
+        else:
+            raise ValueError(f"unknown baseline {name!r}; known: scan_context, fast_histogram")
+    return scorers
+
+
+def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
+                   baselines: list[str], out_dir: Path, cache_dir: Path | None, device: str = "cpu",
+                   progress: bool = True, title: str | None = None) -> tuple[list[MethodResult], dict]:
+    """Ground truth, every method, the table and the plots for one sequence."""
+    gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
+    scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress)
+    results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
+    extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
+             "ground_truth_pairs": gt.pairs_computed,
+             "seconds_per_1000_pairs": gt.seconds / gt.pairs_computed * 1000 if gt.pairs_computed else None}
+    paths = write_results(results, out_dir, config, extra, seq, title or seq.name)
+    return results, {k: str(v) for k, v in paths.items()} | extra

@@ -1,0 +1,113 @@
+"""Range images of every frame of a sequence, projected once and cached on disk (float16 .npy).
+
+Training and evaluation read these arrays (memory-mapped) instead of point clouds, so a training step never
+touches projection or ray casting. float16 keeps 11 significant bits: at 80 m the step is 0.06 m, far
+below the 1 m tolerance of Over().
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.range_image import LidarSpec, project
+
+CACHE_FORMAT_VERSION: int = 1
+RANGES_FILE = "ranges.npy"
+POSES_FILE = "poses.npy"
+INFO_FILE = "info.json"
+
+
+@dataclass
+class CachedSequence:
+    """One sequence as arrays: ``ranges`` (N, h, w) float16 metres (-1 empty), ``poses`` (N, 4, 4)."""
+
+    name: str
+    ranges: np.ndarray
+    poses: np.ndarray
+    spec: LidarSpec
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.ranges)
+
+
+def _sequence_files(seq_dir: Path) -> list[Path]:
+    return sorted((seq_dir / "velodyne").glob("*.bin"))
+
+
+def _fingerprint(seq_dir: Path, spec: LidarSpec) -> str:
+    files = _sequence_files(seq_dir)
+    digest = hashlib.sha256()
+    digest.update(json.dumps({"spec": spec.to_dict(), "v": CACHE_FORMAT_VERSION}, sort_keys=True).encode())
+    digest.update(str(seq_dir.resolve()).encode())
+    digest.update(str(len(files)).encode())
+    for extra in [seq_dir / "poses.txt", *files[:1], *files[-1:]]:
+        if extra.exists():
+            stat = extra.stat()
+            digest.update(f"{extra.name}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+    return digest.hexdigest()[:16]
+
+
+def load_sim_meta(seq_dir: Path) -> dict[str, Any]:
+    """The simulator's sidecar ``sim_meta.json`` of a sequence, or {} for real data."""
+    path = Path(seq_dir) / "sim_meta.json"
+    if not path.exists():
+        return {}
+    return json.loads(path.read_text())
+
+
+def cache_sequence(seq_dir: str | Path, spec: LidarSpec, cache_root: str | Path,
+                   progress: bool = True) -> CachedSequence:
+    """Project every frame of a KITTI-layout sequence once; later calls load the cached arrays.
+
+    Args:
+        seq_dir: ``.../sequences/NN`` with ``velodyne/``, ``poses.txt``, ``calib.txt``.
+        spec: range-image geometry.
+        cache_root: directory for the cache (one sub-directory per sequence and spec).
+    """
+    from tqdm import tqdm
+
+    from model.datasets import KittiSequence
+
+    seq_dir = Path(seq_dir)
+    target = Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{_fingerprint(seq_dir, spec)}"
+    info_path = target / INFO_FILE
+    if info_path.exists():
+        info = json.loads(info_path.read_text())
+        return CachedSequence(info["name"], np.load(target / RANGES_FILE, mmap_mode="r"),
+                              np.load(target / POSES_FILE), LidarSpec.from_dict(info["spec"]),
+                              load_sim_meta(seq_dir))
+    sequence = KittiSequence(seq_dir)
+    n = len(sequence)
+    target.mkdir(parents=True, exist_ok=True)
+    ranges = np.lib.format.open_memmap(target / (RANGES_FILE + ".tmp"), mode="w+", dtype=np.float16,
+                                       shape=(n, *spec.shape))
+    for i in tqdm(range(n), desc=f"project {seq_dir.name}", unit="scan", disable=not progress):
+        ranges[i] = project(sequence[i].points, spec).range
+    ranges.flush()
+    del ranges
+    (target / (RANGES_FILE + ".tmp")).replace(target / RANGES_FILE)
+    poses = np.asarray(sequence.poses, dtype=np.float64)
+    np.save(target / POSES_FILE, poses)
+    name = f"{seq_dir.parent.parent.name}/{seq_dir.name}"
+    info_path.write_text(json.dumps({"name": name, "spec": spec.to_dict(), "frames": n,
+                                     "source": str(seq_dir.resolve())}, indent=2))
+    return CachedSequence(name, np.load(target / RANGES_FILE, mmap_mode="r"), poses, spec,
+                          load_sim_meta(seq_dir))
+
+
+def find_sequences(root: str | Path) -> list[Path]:
+    """Sequence directories under ``root`` (``root/sequences/NN`` or ``root`` itself being one)."""
+    root = Path(root)
+    if (root / "velodyne").is_dir():
+        return [root]
+    found = sorted(p for p in (root / "sequences").glob("*") if (p / "velodyne").is_dir())
+    if not found:
+        raise FileNotFoundError(f"no KITTI-layout sequence under {root} (expected sequences/NN/velodyne)")
+    return found

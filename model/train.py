@@ -1,0 +1,450 @@
+"""Training of CCTNet (and of its ablations / the OverlapTransformer-style baseline) on KITTI-layout data.
+
+One step: 6 query and 6 reference range images from one sequence, the 6 x 6 ground-truth overlap matrix
+(Eq. 10, from the cached tables), the overlap regression loss of Eq. (9) (or the lazy-triplet baseline
+loss), Adam at 1e-3. Each query's own reference is drawn from its high-overlap, mid-overlap or zero-overlap
+partners in a configured mix, with a share of the positives taken from revisits (frames far apart in time
+but close in space) so that the net must recognise places, not consecutive scans.
+
+Everything slow happens once, before the loop: range images are projected and cached per sequence
+(model/scan_cache.py) and the overlap tables computed and cached (model/overlap.py).
+
+A run directory ``runs/<name>/`` holds: ``config.json`` (the resolved config), ``log.csv``, ``loss.png``,
+``last.pt`` (training state: weights, optimiser, step, RNG; resumable), ``best.pt`` (the model selected by
+validation Recall@1, in the shipped checkpoint format) and ``val.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import platform
+import random
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
+from model.range_image import LidarSpec, get_preset
+from model.scan_cache import CachedSequence, cache_sequence, find_sequences
+
+LOSSES = ("overlap", "triplet")
+HIGH_OVERLAP: float = 0.5
+MID_OVERLAP: float = 0.1
+STATE_FORMAT = "cctnet-train-state"
+
+
+@dataclass
+class TrainConfig:
+    """A training run; every field can be set in the JSON config file (``model`` takes CCTNetConfig keys).
+
+    Args:
+        name: run name; the run directory is ``runs_dir/name``.
+        train: dataset roots (each ``.../sequences/NN`` or a directory holding ``sequences/``).
+        val: validation dataset root (model selection); empty = no validation.
+        lidar: LidarSpec preset name of the range images, or a dict of LidarSpec fields.
+        model: CCTNetConfig overrides (arch, circular, rtm, ccm_channels, d_model, ...).
+        loss: "overlap" (Eq. 9) or "triplet" (lazy triplet, OverlapTransformer's baseline loss).
+        steps, batch, lr: optimisation (batch = queries = references per step, 6 in the paper).
+        mix: shares of high (>= 0.5), mid (0.1-0.5) and zero-overlap references for the batch's queries.
+        revisit_share: share of high/mid references taken from revisits when the query has any.
+        revisit_gap: frames a partner must be apart to count as a revisit.
+        pair_max_distance: overlap tables cover pairs closer than this (m); farther pairs count as 0.
+        frame_stride: use every k-th frame of the training sequences (tables shrink by k^2).
+        augment_roll: roll each image by a random number of columns (a random yaw; labels unchanged).
+        val_every, val_max_frames, val_exclusion: validation cadence, subsample and exclusion window.
+        checkpoint_every: steps between ``last.pt`` saves.
+        max_minutes: stop (and save) after this wall time, 0 = no limit; the run resumes later.
+        threads: torch CPU threads (0 = leave torch's default).
+        device: "auto" (CUDA when present, else CPU), "cpu" or "cuda".
+    """
+
+    name: str = "cctnet"
+    train: list[str] = field(default_factory=lambda: ["datasets/train"])
+    val: str = "datasets/val"
+    lidar: str | dict[str, Any] = "HDL-64E"
+    model: dict[str, Any] = field(default_factory=dict)
+    loss: str = "overlap"
+    loss_reduction: str = "mean"
+    steps: int = 1000
+    batch: int = 6
+    lr: float = 1e-3
+    seed: int = 0
+    mix: tuple[float, float, float] = (0.5, 0.25, 0.25)
+    revisit_share: float = 0.5
+    revisit_gap: int = 100
+    pair_max_distance: float = 40.0
+    frame_stride: int = 1
+    augment_roll: bool = True
+    val_every: int = 200
+    val_max_frames: int = 0
+    val_exclusion: int = 100
+    checkpoint_every: int = 100
+    max_minutes: float = 0.0
+    threads: int = 0
+    device: str = "auto"
+    delta: float = DEFAULT_DELTA
+    runs_dir: str = "runs"
+    cache_dir: str = "runs/cache"
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.mix = tuple(float(m) for m in self.mix)  # type: ignore[assignment]
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if len(self.mix) != 3 or min(self.mix) < 0 or sum(self.mix) <= 0:
+            raise ValueError(f"mix needs three non-negative shares, got {self.mix}")
+        if self.steps < 1 or self.batch < 2 or self.lr <= 0 or self.frame_stride < 1:
+            raise ValueError("steps >= 1, batch >= 2, lr > 0 and frame_stride >= 1 are required")
+        if isinstance(self.train, str):
+            self.train = [self.train]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown training config keys: {sorted(unknown)}")
+        return cls(**data)
+
+    @classmethod
+    def from_file(cls, path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
+        data = json.loads(Path(path).read_text())
+        data.update(overrides or {})
+        return cls.from_dict(data)
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["mix"] = list(self.mix)
+        return data
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.runs_dir) / self.name
+
+
+@dataclass
+class TrainingSequence:
+    """A cached sequence with its (symmetric, dense) overlap matrix and partner lists for sampling."""
+
+    seq: CachedSequence
+    frames: np.ndarray
+    overlap: np.ndarray
+    high: list[np.ndarray]
+    mid: list[np.ndarray]
+    revisit_high: list[np.ndarray]
+    revisit_mid: list[np.ndarray]
+
+
+def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -> TrainingSequence:
+    """Overlap table (cached) over the strided frames, and partner lists by overlap band."""
+    frames = np.arange(0, len(seq), config.frame_stride)
+    poses = seq.poses[frames]
+    pairs = window_pairs(poses, seq.spec, config.delta, exclusion=0, max_distance=config.pair_max_distance)
+    sub_ranges = seq.ranges if config.frame_stride == 1 else seq.ranges[frames]
+    table = cached_overlap_table(sub_ranges, poses, pairs, seq.spec, Path(config.cache_dir), config.delta,
+                                 progress=progress)
+    # Over() is nearly symmetric (the denominator is; the reprojection differs by pixel rounding), so the
+    # later-frame-as-query value stands for both orders and halves the table.
+    dense = table.dense(symmetric=True)
+    idx = np.arange(len(frames))
+    high, mid, rhigh, rmid = [], [], [], []
+    for i in idx:
+        row = dense[i]
+        far = np.abs(idx - i) * config.frame_stride > config.revisit_gap
+        h = (row >= HIGH_OVERLAP) & (idx != i)
+        m = (row >= MID_OVERLAP) & (row < HIGH_OVERLAP)
+        high.append(np.nonzero(h)[0])
+        mid.append(np.nonzero(m)[0])
+        rhigh.append(np.nonzero(h & far)[0])
+        rmid.append(np.nonzero(m & far)[0])
+    return TrainingSequence(seq, frames, dense, high, mid, rhigh, rmid)
+
+
+class BatchSampler:
+    """Draws (queries, references, 6x6 overlap) batches from the training sequences."""
+
+    def __init__(self, sequences: list[TrainingSequence], config: TrainConfig,
+                 rng: np.random.Generator) -> None:
+        self.sequences = sequences
+        self.config = config
+        self.rng = rng
+        sizes = np.array([len(s.frames) for s in sequences], dtype=np.float64)
+        self.weights = sizes / sizes.sum()
+        mix = np.asarray(config.mix, dtype=np.float64)
+        self.mix = mix / mix.sum()
+
+    def _partner(self, ts: TrainingSequence, q: int) -> int:
+        band = self.rng.choice(3, p=self.mix)
+        n = len(ts.frames)
+        if band < 2:
+            pool = ts.high[q] if band == 0 else ts.mid[q]
+            revisit = ts.revisit_high[q] if band == 0 else ts.revisit_mid[q]
+            if len(revisit) and self.rng.random() < self.config.revisit_share:
+                pool = revisit
+            if len(pool):
+                return int(self.rng.choice(pool))
+        for _ in range(32):  # zero-overlap partner (or fallback when the band is empty)
+            r = int(self.rng.integers(n))
+            if ts.overlap[q, r] == 0.0:
+                return r
+        return int(self.rng.integers(n))
+
+    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(queries [B,h,w] float32, references [B,h,w] float32, overlap [B,B] float32)."""
+        ts = self.sequences[int(self.rng.choice(len(self.sequences), p=self.weights))]
+        n = len(ts.frames)
+        queries = self.rng.choice(n, size=self.config.batch, replace=n < self.config.batch)
+        refs = np.array([self._partner(ts, int(q)) for q in queries])
+        overlap = ts.overlap[np.ix_(queries, refs)].astype(np.float32)
+        q_img = np.asarray(ts.seq.ranges[ts.frames[queries]], dtype=np.float32)
+        r_img = np.asarray(ts.seq.ranges[ts.frames[refs]], dtype=np.float32)
+        if self.config.augment_roll:
+            q_img, r_img = self._roll(q_img), self._roll(r_img)
+        return q_img, r_img, overlap
+
+    def _roll(self, images: np.ndarray) -> np.ndarray:
+        shifts = self.rng.integers(0, images.shape[2], len(images))
+        return np.stack([np.roll(x, int(s), axis=1) for x, s in zip(images, shifts, strict=True)])
+
+
+class NetEncoder:
+    """The ``LoadedModel.encode`` interface around a network being trained (eval mode while encoding)."""
+
+    def __init__(self, net: Any, spec: LidarSpec, device: Any, name: str) -> None:
+        self.net = net
+        self.config = net.config
+        self.spec = spec
+        self.device = device
+        self.name = name
+
+    def encode(self, range_images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import torch
+
+        from model.cctnet import prepare_input
+
+        was_training = self.net.training
+        self.net.eval()
+        with torch.inference_mode():
+            x = prepare_input(range_images, self.config.range_scale).to(self.device)
+            features = self.net.forward_features(x)
+            desc = self.net.forward_head(features)
+        self.net.train(was_training)
+        return desc.float().cpu().numpy(), features.float().cpu().numpy()
+
+
+def resolve_spec(lidar: str | dict[str, Any]) -> LidarSpec:
+    """A LidarSpec from a preset name or a dict of its fields."""
+    return LidarSpec.from_dict(lidar) if isinstance(lidar, dict) else get_preset(lidar)
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def load_split(root: str, spec: LidarSpec, cache_dir: Path, progress: bool) -> list[CachedSequence]:
+    return [cache_sequence(p, spec, cache_dir, progress=progress) for p in find_sequences(root)]
+
+
+def subsample(seq: CachedSequence, max_frames: int) -> CachedSequence:
+    """The first ``max_frames`` frames of a sequence (0 = all); keeps the protocol's frame order."""
+    if max_frames <= 0 or len(seq) <= max_frames:
+        return seq
+    return CachedSequence(seq.name, seq.ranges[:max_frames], seq.poses[:max_frames], seq.spec, seq.meta)
+
+
+def validate(encoder: NetEncoder, val: list[CachedSequence], config: TrainConfig) -> dict[str, float]:
+    """Recall@1 / Recall@1% on the validation split (overlap criterion, cached ground truth)."""
+    from model.evaluate import EvalConfig, NetworkScorer, evaluate_scorer, ground_truth
+
+    eval_cfg = EvalConfig(exclusion=config.val_exclusion, delta=config.delta)
+    r1, r1p, count = 0.0, 0.0, 0
+    for seq in val:
+        gt = ground_truth(seq, eval_cfg, Path(config.cache_dir), progress=config.progress)
+        scorer = NetworkScorer(encoder, seq, eval_cfg, name=config.name, progress=False)
+        res = evaluate_scorer(scorer, seq, gt, eval_cfg, with_yaw=False)
+        if res.queries_with_match:
+            r1 += res.recall_at_1 * res.queries_with_match
+            r1p += res.recall_at_1pct * res.queries_with_match
+            count += res.queries_with_match
+    if count == 0:
+        return {"val_recall_at_1": math.nan, "val_recall_at_1pct": math.nan, "val_queries": 0}
+    return {"val_recall_at_1": r1 / count, "val_recall_at_1pct": r1p / count, "val_queries": count}
+
+
+def _seed_everything(seed: int) -> np.random.Generator:
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def hardware_string(device: str) -> str:
+    import torch
+
+    if device.startswith("cuda"):
+        return f"{torch.cuda.get_device_name(0)} (CUDA)"
+    return f"CPU {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    steps: int
+    first_losses: list[float]
+    last_losses: list[float]
+    best: dict[str, Any]
+    wall_seconds: float
+
+
+def train(config: TrainConfig) -> TrainResult:
+    """Run (or resume) a training run; see the module docstring for what it writes."""
+    import torch
+    from tqdm import tqdm
+
+    from model.cctnet import CCTNetConfig, build_model, count_parameters, prepare_input
+    from model.checkpoint import save_checkpoint
+    from model.losses import lazy_quadruplet_loss, overlap_regression_loss
+
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    device = resolve_device(config.device)
+    rng = _seed_everything(config.seed)
+    spec = resolve_spec(config.lidar)
+    run_dir = config.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+    cache_dir = Path(config.cache_dir)
+
+    train_seqs = [s for root in config.train for s in load_split(root, spec, cache_dir, config.progress)]
+    prepared = [prepare_sequence(s, config, config.progress) for s in train_seqs]
+    val_seqs = []
+    if config.val:
+        val_seqs = [subsample(s, config.val_max_frames)
+                    for s in load_split(config.val, spec, cache_dir, config.progress)]
+
+    model_cfg = CCTNetConfig.from_dict({"height": spec.beams, "width": spec.width, **config.model})
+    net = build_model(model_cfg).to(device)
+    optimiser = torch.optim.Adam(net.parameters(), lr=config.lr)
+    sampler = BatchSampler(prepared, config, rng)
+    encoder = NetEncoder(net, spec, device, config.name)
+
+    state_path, best_path, log_path = run_dir / "last.pt", run_dir / "best.pt", run_dir / "log.csv"
+    start_step, wall_before, best = 0, 0.0, {"val_recall_at_1": -1.0}
+    if state_path.exists():
+        state = torch.load(state_path, map_location=device, weights_only=False)
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError(f"{state_path} is not a training state file")
+        net.load_state_dict(state["net"])
+        optimiser.load_state_dict(state["optimiser"])
+        start_step, wall_before, best = state["step"], state["wall_seconds"], state["best"]
+        sampler.rng = np.random.default_rng()
+        sampler.rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+    new_log = not log_path.exists() or start_step == 0
+    log_file = log_path.open("w" if new_log else "a", newline="")
+    log = csv.writer(log_file)
+    if new_log:
+        log.writerow(["step", "loss", "seconds", "val_recall_at_1", "val_recall_at_1pct"])
+
+    def meta(step: int, wall: float, metrics: dict[str, Any]) -> dict[str, Any]:
+        return {"name": "cctnet" if model_cfg.arch == "cctnet" else model_cfg.arch, "run": config.name,
+                "steps": step, "wall_seconds": round(wall, 1), "hardware": hardware_string(device),
+                "seed": config.seed, "loss": config.loss, "train_data": config.train, "val_data": config.val,
+                "train_frames": int(sum(len(s.frames) for s in prepared)), "batch": config.batch,
+                "lr": config.lr, "parameters": count_parameters(net), "val_metrics": metrics,
+                "train_config": config.to_dict()}
+
+    def save_state(step: int, wall: float) -> None:
+        tmp = state_path.with_suffix(".tmp")
+        torch.save({"format": STATE_FORMAT, "net": net.state_dict(), "optimiser": optimiser.state_dict(),
+                    "step": step, "wall_seconds": wall, "best": best, "rng": sampler.rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state()}, tmp)
+        tmp.replace(state_path)
+
+    def run_validation(step: int, wall: float) -> dict[str, Any]:
+        nonlocal best
+        if not val_seqs:
+            save_checkpoint(best_path, net, spec, meta(step, wall, {}))
+            return {}
+        scores = validate(encoder, val_seqs, config)
+        key = (scores["val_recall_at_1"], scores["val_recall_at_1pct"])
+        if not math.isnan(key[0]) and key > (best["val_recall_at_1"], best.get("val_recall_at_1pct", -1.0)):
+            best = {**scores, "step": step}
+            save_checkpoint(best_path, net, spec, meta(step, wall, scores))
+            (run_dir / "val.json").write_text(json.dumps(best, indent=2))
+        return scores
+
+    losses: list[float] = []
+    t0 = time.perf_counter()
+    step = start_step
+    net.train()
+    bar = tqdm(total=config.steps, initial=start_step, desc=f"train {config.name}", unit="step",
+               disable=not config.progress)
+    try:
+        while step < config.steps:
+            q_img, r_img, overlap = sampler.sample()
+            x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
+            desc = net(x)
+            dq, dr = desc[: config.batch], desc[config.batch:]
+            target = torch.from_numpy(overlap).to(device)
+            if config.loss == "overlap":
+                loss = overlap_regression_loss(dq, dr, target, reduction=config.loss_reduction)
+            else:
+                loss = lazy_quadruplet_loss(dq, dr, target)
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            step += 1
+            value = float(loss.detach())
+            losses.append(value)
+            wall = wall_before + time.perf_counter() - t0
+            row: list[Any] = [step, f"{value:.6f}", f"{wall:.1f}", "", ""]
+            if config.val_every and (step % config.val_every == 0 or step == config.steps):
+                scores = run_validation(step, wall)
+                if scores:
+                    row[3:] = [f"{scores['val_recall_at_1']:.4f}", f"{scores['val_recall_at_1pct']:.4f}"]
+            log.writerow(row)
+            bar.update(1)
+            bar.set_postfix(loss=f"{value:.4f}", best_val_r1=f"{best['val_recall_at_1']:.3f}")
+            if step % config.checkpoint_every == 0:
+                log_file.flush()
+                save_state(step, wall)
+            if config.max_minutes and wall - wall_before > config.max_minutes * 60:
+                break
+    finally:
+        bar.close()
+        wall = wall_before + time.perf_counter() - t0
+        save_state(step, wall)
+        log_file.close()
+    if not best_path.exists():
+        run_validation(step, wall)
+    plot_log(log_path, run_dir / "loss.png", config.name)
+    head = losses[: min(len(losses), 10)]
+    tail = losses[-min(len(losses), 10):]
+    return TrainResult(run_dir, step, head, tail, best, wall)
+
+
+def plot_log(log_path: Path, png: Path, title: str) -> Path:
+    """Loss curve (and validation Recall@1) from a run's CSV log."""
+    from model import plots
+
+    steps, losses, vs, vr = [], [], [], []
+    with log_path.open() as fh:
+        for row in csv.DictReader(fh):
+            steps.append(int(row["step"]))
+            losses.append(float(row["loss"]))
+            if row["val_recall_at_1"]:
+                vs.append(int(row["step"]))
+                vr.append(float(row["val_recall_at_1"]))
+    return plots.loss_curve(steps, losses, png, f"training loss - {title}", vs, vr)
