@@ -29,16 +29,57 @@ class SequencePlan:
     town: Town
     traj: Trajectory
     z: np.ndarray
+    pitch: np.ndarray
+    roll: np.ndarray
     movables: Movables
 
+    def tilt(self, i: int) -> np.ndarray:
+        """(3, 3) roll-pitch rotation of frame ``i``: sensor frame -> level frame with the same yaw."""
+        return rot_y(float(self.pitch[i])) @ rot_x(float(self.roll[i]))
+
     def poses(self) -> np.ndarray:
-        """(N, 4, 4) LiDAR-to-world poses (the sensor stays level: yaw only)."""
+        """(N, 4, 4) LiDAR-to-world poses ``T(x, y, z) Rz(yaw) Ry(pitch) Rx(roll)``."""
         n = len(self.traj)
-        c, s = np.cos(self.traj.yaw), np.sin(self.traj.yaw)
         poses = np.tile(np.eye(4), (n, 1, 1))
-        poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = c, -s, s, c
+        for i in range(n):
+            poses[i, :3, :3] = rot_z(float(self.traj.yaw[i])) @ self.tilt(i)
         poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3] = self.traj.xy[:, 0], self.traj.xy[:, 1], self.z
         return poses
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def attitude(town: Town, traj: Trajectory, noise_deg: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pitch and roll (radians) of the car: it follows the sloped ground, plus slow body motion.
+
+    Driving uphill raises the nose (negative pitch about y in the right-handed convention), a ground
+    rising to the left rolls the car to the right (positive roll about x).
+    """
+    from sim.trajectory import _smooth_noise
+
+    g = town.scene.ground
+    c, s = np.cos(traj.yaw), np.sin(traj.yaw)
+    along = g.gx * c + g.gy * s
+    left = -g.gx * s + g.gy * c
+    rng = np.random.default_rng([seed, 5])
+    n = len(traj)
+    noise = np.radians(noise_deg)
+    pitch = -np.arctan(along) + noise * _smooth_noise(rng, n, 5.0)
+    roll = np.arctan(left) + noise * _smooth_noise(rng, n, 5.0)
+    return pitch, roll
 
 
 def plan_sequence(cfg: SequenceConfig, seed: int) -> SequencePlan:
@@ -48,7 +89,8 @@ def plan_sequence(cfg: SequenceConfig, seed: int) -> SequencePlan:
     traj = drive(town, cfg.route, run_seed)
     ground_z = np.asarray(town.scene.ground.height(traj.xy[:, 0], traj.xy[:, 1]), dtype=np.float64)
     z = ground_z + cfg.sensor.mount_height
-    return SequencePlan(cfg, seed, town, traj, z, Movables(town, traj, cfg.movables, run_seed))
+    pitch, roll = attitude(town, traj, cfg.route.attitude_noise_deg, run_seed)
+    return SequencePlan(cfg, seed, town, traj, z, pitch, roll, Movables(town, traj, cfg.movables, run_seed))
 
 
 def scan_frame(plan: SequencePlan, lidar: Lidar, i: int,
@@ -57,7 +99,7 @@ def scan_frame(plan: SequencePlan, lidar: Lidar, i: int,
     movables, count = plan.movables.frame(i, lidar.config.max_range) if with_movables else (None, 0)
     x, y = plan.traj.xy[i]
     hits = lidar.cast(plan.town.scene, float(x), float(y), float(plan.z[i]), float(plan.traj.yaw[i]),
-                      movables)
+                      movables, tilt=plan.tilt(i))
     rng = np.random.default_rng([plan.seed, plan.config.seed_offset, i, 3])
     points, obj = lidar.measure(hits, rng)
     return points, {"movables": count, "movable_points": int((obj != STATIC_OBJECT).sum())}

@@ -39,7 +39,7 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
     tiny_route = RouteConfig(legs=("loop", "loop_rev"), loop_blocks=(1, 1), speed=(9.0, 11.0),
                              speed_period=40.0)
     demo_route = RouteConfig(legs=("loop", "loop_rev", "loop"), loop_blocks=(1, 1), speed=(1.8, 2.2))
-    bench = SensorConfig()
+    bench = SensorConfig(beam_layout="hdl64e")
     return {
         "tiny": [SequenceConfig("00", SMALL_TOWN, tiny_route, sensor=SensorConfig(columns=900), town_seed=1)],
         "demo": [SequenceConfig("00", TownConfig(blocks_x=4, blocks_y=4, block_size=70.0), demo_route,

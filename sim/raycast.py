@@ -25,6 +25,8 @@ NO_HIT: float = math.inf
 PAIR_CHUNK: int = 400_000
 # Safety margin (in columns) around each azimuth interval, on top of the beams' azimuth offsets.
 COLUMN_MARGIN: int = 1
+# Azimuth padding per radian of sensor tilt (see _candidate_pairs).
+TILT_AZIMUTH_PAD: float = 2.0
 # Directions with a component smaller than this are treated as parallel to a slab or plane.
 PARALLEL_EPS: float = 1e-12
 
@@ -145,11 +147,19 @@ def _angular_footprint(prims: Primitives) -> tuple[np.ndarray, ...]:
     return az_mid, half, el_lo, el_hi
 
 
-def _candidate_pairs(prims: Primitives, pattern: RayPattern) -> tuple[np.ndarray, np.ndarray]:
-    """(primitive id, ray id) for every ray inside each primitive's angular footprint."""
+def _candidate_pairs(prims: Primitives, pattern: RayPattern,
+                     tilt_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(primitive id, ray id) for every ray inside each primitive's angular footprint.
+
+    ``tilt_rad`` (the rotation angle of the sensor's roll and pitch) bounds how far a ray moves from its
+    nominal elevation; in azimuth a ray at elevation e moves by at most ~tilt / cos(e), which the 2 x
+    padding covers for |e| < 60 deg (the fan of every preset stays within +-31 deg).
+    """
     if len(prims) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     az_mid, half, el_lo, el_hi = _angular_footprint(prims)
+    half = np.where(half >= math.pi, math.pi, np.minimum(half + TILT_AZIMUTH_PAD * tilt_rad, math.pi))
+    el_lo, el_hi = el_lo - tilt_rad, el_hi + tilt_rad
     w = pattern.columns
     pad = COLUMN_MARGIN + float(np.abs(pattern.azimuth_offsets).max()) * w / (2 * math.pi)
     # Column position (continuous) of an azimuth a: 0.5 w (1 - a/pi) - 0.5, decreasing in a.
@@ -272,16 +282,24 @@ def _hit_ground(ground: Ground, dirs: np.ndarray, sensor_xyz: tuple[float, float
 
 
 def cast(scene: Scene, pattern: RayPattern, x: float, y: float, z: float, yaw: float,
-         max_range: float, dirs: np.ndarray | None = None, extra: Scene | None = None) -> Hits:
+         max_range: float, dirs: np.ndarray | None = None, extra: Scene | None = None,
+         tilt: np.ndarray | None = None) -> Hits:
     """Nearest hit of every ray of ``pattern`` fired by a sensor at ``(x, y, z)`` with heading ``yaw``.
 
     Args:
         scene: the world (its grid prunes everything farther than ``max_range``).
         dirs: ``pattern.directions()``, passed in to reuse it across frames.
         extra: a few more primitives (this frame's movables), tested without grid pruning.
+        tilt: (3, 3) rotation of the sensor's roll and pitch (sensor frame -> level frame with the same
+            yaw); the rays keep their ids, only their directions in the world change.
     """
     if dirs is None:
         dirs = pattern.directions()
+    tilt_rad = 0.0
+    if tilt is not None:
+        dirs = dirs @ np.asarray(tilt, dtype=np.float64).T
+        # Rotation angle of the tilt: no ray direction moves by more than this.
+        tilt_rad = math.acos(min(max(0.5 * (float(np.trace(tilt)) - 1.0), -1.0), 1.0))
     near = scene.near(x, y, max_range)
     if extra is not None:
         near = near.with_extra(extra)
@@ -289,7 +307,7 @@ def cast(scene: Scene, pattern: RayPattern, x: float, y: float, z: float, yaw: f
     t_best, cos_best, mat_best = _hit_ground(scene.ground, dirs, (x, y, z), rot)
     obj_best = np.full(len(dirs), -1, dtype=np.int32)
     for prims in local.kinds():
-        prim_ids, ray_ids = _candidate_pairs(prims, pattern)
+        prim_ids, ray_ids = _candidate_pairs(prims, pattern, tilt_rad)
         hitter = _HITTERS[prims.fields]
         for lo in range(0, len(prim_ids), PAIR_CHUNK):
             pid, rid = prim_ids[lo:lo + PAIR_CHUNK], ray_ids[lo:lo + PAIR_CHUNK]

@@ -15,11 +15,26 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from model.range_image import LidarSpec, get_preset
-from sim.materials import ALBEDO, DARK
+from sim.materials import ALBEDO, DARK, POROUS
 from sim.raycast import NO_HIT, Hits, RayPattern, cast
 from sim.scene import Ground, PrimitiveBuilder, Scene
 
 EGO_OBJECT: int = -2
+BEAM_LAYOUTS: tuple[str, ...] = ("preset", "hdl64e")
+# Velodyne HDL-64E laser blocks: (top, bottom, count) elevations in degrees.
+HDL64E_BLOCKS: tuple[tuple[float, float, int], ...] = ((2.0, -8.33, 32), (-8.83, -24.33, 32))
+
+
+def beam_elevations_deg(spec: LidarSpec, layout: str) -> np.ndarray:
+    """Nominal beam elevations (degrees, top first) of a beam layout for a preset."""
+    if layout == "preset":
+        return spec.beam_elevations_deg()
+    if layout == "hdl64e":
+        if spec.beams != sum(b[2] for b in HDL64E_BLOCKS):
+            raise ValueError(f"the hdl64e layout has 64 beams, the preset {spec.name} has {spec.beams}")
+        return np.concatenate([np.linspace(top, bottom, n) for top, bottom, n in HDL64E_BLOCKS])
+    raise ValueError(f"unknown beam layout {layout!r}; known: {', '.join(BEAM_LAYOUTS)}")
+
 
 
 @dataclass(frozen=True)
@@ -28,7 +43,10 @@ class SensorConfig:
 
     Args:
         preset: name of a ``model.range_image`` LiDAR preset (beams, vertical field of view).
-        columns: firings per revolution (rays per beam); 1800 gives 115,200 rays for 64 beams.
+        beam_layout: "preset" puts one beam on each row centre of the preset (plus jitter);
+            "hdl64e" uses the real HDL-64E's two blocks of 32 lasers (+2 to -8.33 deg every 1/3 deg,
+            -8.83 to -24.33 deg every 1/2 deg), which leaves some rows empty as in KITTI.
+        columns: firings per revolution (rays per beam); 2000 gives 128,000 rays for 64 beams.
         max_range: farthest return, metres (the projection may clip closer).
         mount_height: sensor height above the ground, metres.
         range_noise_std: Gaussian range noise, metres.
@@ -36,6 +54,10 @@ class SensorConfig:
         far_dropout: extra loss probability reached at ``max_range`` (grows with (r/max_range)^2).
         dark_grazing_cos: dark surfaces (glass, dark paint) lose returns below this incidence cosine.
         intensity_noise_std: additive intensity noise.
+        intensity_floor: weaker returns read as intensity 0 (KITTI has ~10% zeros); values are
+            quantised to ``intensity_step``.
+        foliage_depth: mean depth (metres) a ray enters a crown before returning; foliage_pass: share
+            of rays passing through a crown without a return.
         elevation_jitter_rows / azimuth_jitter_cols: fixed per-beam calibration offsets, in fractions of
             a row / a column (uniform in +-value).
         ego_length / ego_width / ego_height / ego_rear: the ego car's body around the sensor, metres
@@ -43,14 +65,19 @@ class SensorConfig:
     """
 
     preset: str = "HDL-64E"
-    columns: int = 1800
+    beam_layout: str = "preset"
+    columns: int = 2000
     max_range: float = 100.0
     mount_height: float = 1.73
     range_noise_std: float = 0.02
     dropout: float = 0.03
     far_dropout: float = 0.35
     dark_grazing_cos: float = 0.35
-    intensity_noise_std: float = 0.04
+    intensity_noise_std: float = 0.07
+    intensity_floor: float = 0.1
+    intensity_step: float = 0.01
+    foliage_depth: float = 0.5
+    foliage_pass: float = 0.25
     elevation_jitter_rows: float = 0.15
     azimuth_jitter_cols: float = 0.25
     ego_length: float = 4.6
@@ -74,7 +101,7 @@ class Lidar:
         self.spec = config.spec()
         calib = np.random.default_rng(config.calibration_seed)
         row_deg = self.spec.fov_deg / self.spec.beams
-        elev = self.spec.beam_elevations_deg() + calib.uniform(-1, 1, self.spec.beams) * (
+        elev = beam_elevations_deg(self.spec, config.beam_layout) + calib.uniform(-1, 1, self.spec.beams) * (
             config.elevation_jitter_rows * row_deg)
         column_rad = 2 * math.pi / config.columns
         az_off = calib.uniform(-1, 1, self.spec.beams) * config.azimuth_jitter_cols * column_rad
@@ -93,9 +120,10 @@ class Lidar:
         return b.scene(Ground(0.0, 0.0, 0.0, 0))
 
     def cast(self, world: Scene, x: float, y: float, z: float, yaw: float,
-             movables: Scene | None = None) -> Hits:
+             movables: Scene | None = None, tilt: np.ndarray | None = None) -> Hits:
         """Exact nearest hits; the ego body is placed around the sensor and hides what is behind it."""
-        hits = cast(world, self.pattern, x, y, z, yaw, self.config.max_range, self.directions, extra=movables)
+        hits = cast(world, self.pattern, x, y, z, yaw, self.config.max_range, self.directions, extra=movables,
+                    tilt=tilt)
         hidden = self._ego_t < hits.t
         hits.t[hidden] = self._ego_t[hidden]
         hits.obj[hidden] = EGO_OBJECT
@@ -115,13 +143,18 @@ class Lidar:
         keep &= u >= c.dropout + far
         dark = DARK[hits.material] & (hits.cos_incidence < c.dark_grazing_cos)
         keep &= ~dark
+        porous = POROUS[hits.material]
+        keep &= ~(porous & (rng.random(n) < c.foliage_pass))
         ids = np.nonzero(keep)[0]
         r = hits.t[ids] + rng.normal(0.0, c.range_noise_std, len(ids))
+        r += np.where(porous[ids], rng.exponential(c.foliage_depth, len(ids)), 0.0)
         albedo = ALBEDO[hits.material[ids]]
-        intensity = albedo * (0.35 + 0.65 * hits.cos_incidence[ids]) + rng.normal(0.0, c.intensity_noise_std,
-                                                                                   len(ids))
+        intensity = albedo * (0.5 + 0.5 * hits.cos_incidence[ids])
+        intensity += rng.normal(0.0, c.intensity_noise_std, len(ids))
+        intensity = np.where(intensity < c.intensity_floor, 0.0, np.minimum(intensity, 1.0))
+        intensity = np.round(intensity / c.intensity_step) * c.intensity_step
         xyz = self.directions[ids] * r[:, None]
-        points = np.concatenate([xyz, np.clip(intensity, 0.0, 1.0)[:, None]], axis=1).astype(np.float32)
+        points = np.concatenate([xyz, intensity[:, None]], axis=1).astype(np.float32)
         return points, hits.obj[ids]
 
 

@@ -35,6 +35,7 @@ class RouteConfig:
         yaw_noise_deg: std of the heading noise, degrees.
         smoothing: Gaussian smoothing of the path (corner radius scale), metres.
         frame_dt: seconds between frames.
+        attitude_noise_deg: std of the car body's slow pitch and roll on top of the ground slope.
     """
 
     legs: tuple[str, ...] = ("loop", "excursion", "loop_rev")
@@ -48,6 +49,7 @@ class RouteConfig:
     yaw_noise_deg: float = 1.0
     smoothing: float = 3.0
     frame_dt: float = 0.1
+    attitude_noise_deg: float = 0.4
 
     def to_dict(self) -> dict:
         return asdict(self)
