@@ -108,5 +108,64 @@ def demo(out: str = typer.Option("demo_out", help="directory for the plot and th
     run_demo(out_dir=out, model_path=model, seed=seed)
 
 
+@app.command()
+def train(config: str = typer.Option(..., "--config", help="training config JSON (see configs/)"),
+          steps: int = typer.Option(None, help="override the config's step count"),
+          max_minutes: float = typer.Option(None, help="stop (resumably) after this many minutes"),
+          device: str = typer.Option(None, help="auto, cpu or cuda [config]")) -> None:
+    """Train CCTNet (or an ablation / baseline net); resumes from runs/<name>/last.pt when it exists."""
+    from model.train import TrainConfig
+    from model.train import train as run_training
+
+    overrides = {k: v for k, v in {"steps": steps, "max_minutes": max_minutes, "device": device}.items()
+                 if v is not None}
+    result = run_training(TrainConfig.from_file(config, overrides))
+    typer.echo(f"run {result.run_dir}: {result.steps} steps in {result.wall_seconds:.0f} s; "
+               f"best validation {result.best}")
+
+
+@app.command("eval")
+def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequences/NN) to evaluate on"),
+             checkpoint: list[str] = typer.Option(None, help="LABEL=PATH or PATH; repeatable "  # noqa: B008
+                                                  "[model/weights/cctnet.pt]"),
+             baselines: str = typer.Option("scan_context,fast_histogram", help="comma list, or 'none'"),
+             out: str = typer.Option("results/eval", help="directory for the tables and plots"),
+             exclusion: int = typer.Option(100, help="frames excluded before each query"),
+             criterion: str = typer.Option("overlap", help="overlap (> threshold) or distance (<= 4 m)"),
+             overlap_threshold: float = typer.Option(0.3),
+             distance_threshold: float = typer.Option(4.0),
+             rotate_queries: bool = typer.Option(False, help="roll each query by a random yaw"),
+             lidar: str = typer.Option(None, help="LiDAR preset of the data [the checkpoint's, or HDL-64E]"),
+             cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
+             device: str = typer.Option("cpu", help="cpu or cuda")) -> None:
+    """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
+    from pathlib import Path
+
+    from model.evaluate import EvalConfig, run_evaluation
+    from model.range_image import get_preset
+    from model.scan_cache import cache_sequence, find_sequences
+
+    pairs = []
+    for item in checkpoint or ["CCTNet=model/weights/cctnet.pt"]:
+        label, _, path = item.rpartition("=")
+        pairs.append((label or Path(path).stem, Path(path)))
+    if lidar is None and pairs:
+        from model.checkpoint import load_model
+
+        spec = load_model(pairs[0][1]).spec
+    else:
+        spec = get_preset(lidar or "HDL-64E")
+    names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
+    config = EvalConfig(exclusion=exclusion, criterion=criterion, overlap_threshold=overlap_threshold,
+                        distance_threshold=distance_threshold, rotate_queries=rotate_queries)
+    for seq_dir in find_sequences(split):
+        seq = cache_sequence(seq_dir, spec, Path(cache))
+        target = Path(out) / seq_dir.name
+        _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device)
+        typer.echo((target / "results.txt").read_text())
+        typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
+                   f"{info['ground_truth_seconds']:.1f} s)")
+
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,94 @@
+"""Training on the tiny simulator preset: the loss goes down, runs resume exactly, configs are checked."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.train import TrainConfig, train
+
+# A small image geometry (HDL-64E field of view, 16 x 120 pixels) and a tiny net keep each step ~10 ms.
+SMALL_LIDAR = {"name": "small", "beams": 16, "width": 120, "fov_up_deg": 3.0, "fov_down_deg": 25.0,
+               "max_range": 80.0}
+TINY_MODEL = {"ccm_channels": [4, 4, 8, 8, 8, 8, 8, 8, 8], "d_model": 16, "heads": 2, "ffn_dim": 32,
+              "netvlad_clusters": 8, "descriptor_dim": 16}
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sim.generate import generate_preset
+
+    out = tmp_path_factory.mktemp("tiny")
+    generate_preset("tiny", 0, out, show_progress=False)
+    return out
+
+
+def config(tiny_data: Path, tmp_path: Path, **kw: object) -> TrainConfig:
+    base = {"name": "t", "train": [str(tiny_data)], "val": "", "lidar": SMALL_LIDAR, "model": TINY_MODEL,
+            "steps": 60, "val_every": 0, "revisit_gap": 10, "runs_dir": str(tmp_path / "runs"),
+            "cache_dir": str(tmp_path / "cache"), "checkpoint_every": 10, "progress": False, "threads": 1,
+            "pair_max_distance": 60.0}
+    base.update(kw)
+    return TrainConfig.from_dict(base)
+
+
+def read_losses(run_dir: Path) -> list[float]:
+    with (run_dir / "log.csv").open() as fh:
+        return [float(r["loss"]) for r in csv.DictReader(fh)]
+
+
+def test_tiny_run_lowers_the_loss_and_writes_its_outputs(tiny_data: Path, tmp_path: Path) -> None:
+    result = train(config(tiny_data, tmp_path))
+    losses = read_losses(result.run_dir)
+    assert len(losses) == 60
+    assert np.mean(losses[-15:]) < 0.8 * np.mean(losses[:15])
+    for name in ("config.json", "log.csv", "loss.png", "last.pt", "best.pt"):
+        assert (result.run_dir / name).exists(), name
+    resolved = json.loads((result.run_dir / "config.json").read_text())
+    assert resolved["lidar"] == SMALL_LIDAR and resolved["batch"] == 6 and resolved["lr"] == 1e-3
+
+    from model.checkpoint import load_model
+
+    model = load_model(result.run_dir / "best.pt")
+    assert model.spec.shape == (16, 120)
+    assert model.meta["steps"] == 60 and model.meta["seed"] == 0
+
+
+def test_resumed_run_matches_an_uninterrupted_one(tiny_data: Path, tmp_path: Path) -> None:
+    straight = train(config(tiny_data, tmp_path / "a", steps=20))
+    train(config(tiny_data, tmp_path / "b", steps=12))
+    resumed = train(config(tiny_data, tmp_path / "b", steps=20))
+    assert resumed.steps == 20
+    assert read_losses(resumed.run_dir) == pytest.approx(read_losses(straight.run_dir), rel=1e-4)
+    a = torch.load(straight.run_dir / "last.pt", weights_only=False)["net"]
+    b = torch.load(resumed.run_dir / "last.pt", weights_only=False)["net"]
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-5)
+
+
+def test_triplet_loss_runs(tiny_data: Path, tmp_path: Path) -> None:
+    zero_padding = {**TINY_MODEL, "circular": False}
+    result = train(config(tiny_data, tmp_path, steps=5, loss="triplet", model=zero_padding))
+    assert all(np.isfinite(read_losses(result.run_dir)))
+
+
+def test_config_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown training config keys"):
+        TrainConfig.from_dict({"stepz": 3})
+    with pytest.raises(ValueError, match="loss must be"):
+        TrainConfig(loss="l2")
+    with pytest.raises(ValueError, match="mix"):
+        TrainConfig(mix=(0.0, 0.0, 0.0))
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"name": "x", "steps": 7}))
+    assert TrainConfig.from_file(path, {"steps": 9}).steps == 9
+
+
+def test_shipped_configs_parse() -> None:
+    for path in sorted(Path("configs").glob("*.json")):
+        TrainConfig.from_file(path)
