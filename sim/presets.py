@@ -36,7 +36,7 @@ VAL_TOWN = TownConfig(block_size=80.0)
 
 
 def _preset_table() -> dict[str, list[SequenceConfig]]:
-    tiny_route = RouteConfig(legs=("loop", "loop_rev"), loop_blocks=(1, 1), speed=(9.0, 11.0),
+    tiny_route = RouteConfig(legs=("loop", "loop_rev"), loop_blocks=(1, 1), speed=(12.0, 14.0),
                              speed_period=40.0)
     demo_route = RouteConfig(legs=("loop", "loop_rev", "loop"), loop_blocks=(1, 1), speed=(1.8, 2.2))
     bench = SensorConfig(beam_layout="hdl64e")

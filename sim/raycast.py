@@ -247,10 +247,10 @@ def _hit_spheroids(p: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray
         t = (-b - np.sqrt(disc)) / a
     ok = (disc >= 0) & (t > 0) & (c > 0)
     t = np.where(ok, t, NO_HIT)
-    # Gradient of the implicit surface at the hit, in the original (unscaled) frame.
-    nx, ny = -cx + t * d[:, 0], -cy + t * d[:, 1]
-    nz = (-cz + t * d[:, 2]) * k * k
+    # Gradient of the implicit surface at the hit, in the original (unscaled) frame (NaN where no hit).
     with np.errstate(invalid="ignore"):
+        nx, ny = -cx + t * d[:, 0], -cy + t * d[:, 1]
+        nz = (-cz + t * d[:, 2]) * k * k
         cos_inc = np.abs(nx * d[:, 0] + ny * d[:, 1] + nz * d[:, 2]) / np.sqrt(nx * nx + ny * ny + nz * nz)
     return t, np.nan_to_num(cos_inc)
 

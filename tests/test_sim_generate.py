@@ -1,0 +1,161 @@
+"""The simulator end to end: determinism, revisits, movables between visits, KITTI round trip, CLI."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from model.datasets import KittiSequence
+from model.range_image import project
+from sim.generate import plan_sequence, scan_frame
+from sim.movables import MovablesConfig
+from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS, SequenceConfig, get_sim_preset
+from sim.sensor import Lidar
+from sim.trajectory import RouteConfig, drive, revisits
+from sim.world import generate_town
+
+REAL_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-real" / "000015.bin"
+
+
+@pytest.fixture(scope="module")
+def tiny_cfg() -> SequenceConfig:
+    return get_sim_preset("tiny")[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_out(tmp_path_factory) -> Path:
+    """The tiny preset written once through the real command line."""
+    from service.cli import app
+
+    out = tmp_path_factory.mktemp("sim_tiny")
+    result = CliRunner().invoke(app, ["sim", "--preset", "tiny", "--seed", "3", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "sequence 00:" in result.output
+    return out
+
+
+def test_same_seed_same_world_and_scans(tiny_cfg):
+    a, b = plan_sequence(tiny_cfg, 5), plan_sequence(tiny_cfg, 5)
+    for pa, pb in zip(a.town.scene.kinds(), b.town.scene.kinds(), strict=True):
+        np.testing.assert_array_equal(pa.params, pb.params)
+    np.testing.assert_array_equal(a.poses(), b.poses())
+    lidar = Lidar(tiny_cfg.sensor)
+    scan_a, _ = scan_frame(a, lidar, 4)
+    scan_b, _ = scan_frame(b, lidar, 4)
+    assert scan_a.tobytes() == scan_b.tobytes()
+    other = plan_sequence(tiny_cfg, 6)
+    assert other.town.scene.boxes.params.shape != a.town.scene.boxes.params.shape or not np.array_equal(
+        other.town.scene.boxes.params, a.town.scene.boxes.params)
+    assert not np.allclose(other.poses()[:5], a.poses()[:5])
+
+
+def test_scan_is_a_plausible_hdl64e_scan(tiny_cfg):
+    plan = plan_sequence(tiny_cfg, 0)
+    lidar = Lidar(tiny_cfg.sensor)
+    points, stats = scan_frame(plan, lidar, 0)
+    assert points.dtype == np.float32 and points.shape[1] == 4
+    r = np.linalg.norm(points[:, :3], axis=1)
+    assert r.max() <= tiny_cfg.sensor.max_range + 0.2
+    assert points[:, 3].min() >= 0.0 and points[:, 3].max() <= 1.0
+    img = project(points, lidar.spec).range
+    # Every row of the preset receives points (uniform layout on the row centres).
+    assert ((img > 0).mean(axis=1) > 0.2).all()
+    assert stats["movable_points"] <= len(points)
+
+
+def test_demo_has_revisits_in_both_directions():
+    plan = plan_sequence(get_sim_preset("demo")[0], 0)
+    traj = plan.traj
+    assert 200 <= len(traj) <= 450
+    of, rev = revisits(traj.xy, traj.yaw, traj.s, REVISIT_RADIUS, REVISIT_EXCLUDE_M)
+    same = (of >= 0) & ~rev
+    assert same.mean() > 0.2 and rev.mean() > 0.2
+    # Frames are about 2 m apart in the demo and their headings follow the road.
+    steps = np.linalg.norm(np.diff(traj.xy, axis=0), axis=1)
+    assert 1.2 < np.median(steps) < 2.6
+
+
+def test_excursion_route_and_unknown_leg(tiny_cfg):
+    town = generate_town(tiny_cfg.town, 1)
+    traj = drive(town, RouteConfig(legs=("excursion",), excursion_length=150.0), 0)
+    assert traj.s[-1] >= 150.0
+    # An excursion ends back where it started (the loop's first corner).
+    assert np.linalg.norm(traj.xy[-1] - traj.xy[0]) < 15.0
+    with pytest.raises(ValueError, match="unknown leg kind"):
+        drive(town, RouteConfig(legs=("teleport",)), 0)
+    with pytest.raises(ValueError, match="does not fit"):
+        drive(town, RouteConfig(loop_blocks=(9, 1)), 0)
+
+
+def test_movables_differ_between_visits_and_agree_within_one():
+    cfg = get_sim_preset("demo")[0]
+    plan = plan_sequence(cfg, 0)
+    traj, mov = plan.traj, plan.movables
+    of, _ = revisits(traj.xy, traj.yaw, traj.s, REVISIT_RADIUS, REVISIT_EXCLUDE_M)
+    later = int(np.nonzero((of >= 0) & (traj.leg != traj.leg[np.maximum(of, 0)]))[0][0])
+    earlier = int(of[later])
+    assert traj.leg[later] != traj.leg[earlier]
+
+    def parked_near(i: int) -> set[int]:
+        scene, _ = mov.frame(i, 40.0)
+        ids = set(scene.boxes.obj.tolist())
+        return {k for k in ids if k < 1_000_000}
+
+    assert parked_near(earlier) != parked_near(later)
+    # Within one visit the same car stays in the same place: consecutive frames share parked cars.
+    a, b = mov.frame(earlier, 40.0)[0], mov.frame(earlier + 1, 40.0)[0]
+    common = set(a.boxes.obj.tolist()) & set(b.boxes.obj.tolist())
+    common = {k for k in common if k < 1_000_000}
+    assert common
+    for k in common:
+        np.testing.assert_array_equal(a.boxes.params[a.boxes.obj == k], b.boxes.params[b.boxes.obj == k])
+    # Density 0 removes every movable.
+    empty = plan_sequence(SequenceConfig("00", cfg.town, cfg.route, MovablesConfig(density=0.0), cfg.sensor,
+                                         cfg.town_seed), 0)
+    assert empty.movables.frame(earlier, 80.0)[1] == 0
+
+
+def test_round_trip_through_kitti_reader(tiny_out, tiny_cfg):
+    seq = KittiSequence(tiny_out / "sequences" / "00")
+    plan = plan_sequence(tiny_cfg, 3)
+    assert len(seq) == len(plan.traj) >= 30
+    # poses.txt holds camera poses; the reader's Tr^-1 P Tr gives back the true LiDAR poses.
+    np.testing.assert_allclose(seq.poses, plan.poses(), atol=1e-6)
+    assert not np.allclose(seq.tr, np.eye(4))
+    frame = seq[7]
+    expected, stats = scan_frame(plan, Lidar(tiny_cfg.sensor), 7)
+    np.testing.assert_array_equal(frame.points, expected)
+    assert frame.timestamp == pytest.approx(0.7)
+    meta = json.loads((tiny_out / "sequences" / "00" / "sim_meta.json").read_text())
+    assert meta["frames"]["movables"][7] == stats["movables"]
+    assert len(seq.frame_meta("visit")) == len(seq)
+    assert set(seq.frame_meta("visit").tolist()) == {0, 1}
+    assert meta["summary"]["frames"] == len(seq)
+
+
+def test_cli_rejects_unknown_preset(tmp_path):
+    from service.cli import app
+
+    result = CliRunner().invoke(app, ["sim", "--preset", "huge", "--out", str(tmp_path)])
+    assert result.exit_code != 0
+    assert "unknown preset" in result.output
+    with pytest.raises(KeyError, match="known: tiny"):
+        get_sim_preset("huge")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not REAL_SCAN.is_file(), reason="the real KITTI scan lives in ../shared, absent here")
+def test_benchmark_sensor_resembles_the_real_kitti_scan():
+    """Loose realism bounds against KITTI 000015 (numbers in docs/sim.md)."""
+    from model.formats import read_kitti_bin
+
+    real = read_kitti_bin(REAL_SCAN)
+    cfg = get_sim_preset("test")[0]
+    plan = plan_sequence(cfg, 0)
+    sim, _ = scan_frame(plan, Lidar(cfg.sensor), 300)
+    assert 0.7 < len(sim) / len(real) < 1.3
+    med_real, med_sim = (np.median(np.linalg.norm(p[:, :3], axis=1)) for p in (real, sim))
+    assert 0.6 < med_sim / med_real < 1.5
+    assert abs(sim[:, 3].mean() - real[:, 3].mean()) < 0.1
