@@ -1,0 +1,121 @@
+"""The evaluation protocol on hand-made sequences, and `cctnet eval` end to end on the tiny preset."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.evaluate import EvalConfig, GroundTruth, evaluate_scorer, ground_truth
+from model.range_image import LidarSpec
+from model.scan_cache import CachedSequence
+
+SPEC = LidarSpec("small", beams=16, width=120, fov_up_deg=3.0, fov_down_deg=25.0, max_range=80.0)
+
+
+@pytest.fixture(autouse=True)
+def single_torch_thread():
+    """One torch thread: on a shared 2-core machine, intra-op threads spin against other jobs (20x slower)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def line_sequence(n: int) -> CachedSequence:
+    """Frames on a line, 1 m apart; then the same line driven back (frame i revisits frame 2n-1-i)."""
+    xs = np.r_[np.arange(n), np.arange(n)[::-1]].astype(np.float64)
+    poses = np.stack([np.eye(4)] * len(xs))
+    poses[:, 0, 3] = xs
+    ranges = np.full((len(xs), *SPEC.shape), -1.0, dtype=np.float16)
+    return CachedSequence("line", ranges, poses, SPEC)
+
+
+class OracleScorer:
+    """Scores by negative distance, except that queries in ``wrong`` prefer the farthest frame."""
+
+    name = "oracle"
+
+    def __init__(self, seq: CachedSequence, wrong: set[int]) -> None:
+        self.xy = seq.poses[:, :2, 3]
+        self.wrong = wrong
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        d = np.linalg.norm(self.xy[database] - self.xy[query], axis=1)
+        return d if query in self.wrong else -d
+
+
+def test_protocol_counts_queries_and_recall_with_distance_criterion() -> None:
+    seq = line_sequence(20)  # 40 frames
+    cfg = EvalConfig(exclusion=5, criterion="distance", distance_threshold=0.5)
+    gt = ground_truth(seq, cfg, cache_dir=None, progress=False)
+    # Frame i >= 20 sits at x = 39 - i, where frame 39 - i was; that frame is in the database when
+    # 39 - i < i - 5, i.e. i >= 23. Frames 20..22 have databases but no match within 0.5 m.
+    perfect = evaluate_scorer(OracleScorer(seq, set()), seq, gt, cfg)
+    assert perfect.queries_with_match == 17
+    assert perfect.queries_evaluated == 40 - 6
+    assert perfect.recall_at_1 == 1.0 and perfect.recall_at_1pct == 1.0
+    wrong = {25, 30, 35, 38}
+    flawed = evaluate_scorer(OracleScorer(seq, wrong), seq, gt, cfg)
+    assert flawed.recall_at_1 == pytest.approx(13 / 17)
+    assert flawed.ar[-1] < 1.0 or flawed.recall_at_1 < 1.0
+    assert {r["query"] for r in flawed.top1 if not r["correct"] and r["has_match"]} == wrong
+
+
+def test_overlap_ground_truth_matches_by_threshold() -> None:
+    gt = GroundTruth("overlap", np.array([[1.0, 0.31], [0.3, 1.0]], dtype=np.float32), 0.3)
+    np.testing.assert_array_equal(gt.is_match(0, np.array([0, 1])), [True, True])
+    np.testing.assert_array_equal(gt.is_match(1, np.array([0])), [False])
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="criterion"):
+        EvalConfig(criterion="iou")
+    with pytest.raises(ValueError, match="exclusion"):
+        EvalConfig(exclusion=-1)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from sim.generate import generate_preset
+
+    out = tmp_path_factory.mktemp("tiny")
+    generate_preset("tiny", 0, out, show_progress=False)
+    return out
+
+
+def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
+    import torch
+    from typer.testing import CliRunner
+
+    from model.cctnet import CCTNetConfig, build_model
+    from model.checkpoint import save_checkpoint
+    from service.cli import app
+
+    torch.manual_seed(0)
+    net = build_model(CCTNetConfig(height=16, width=120, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
+                                   heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
+    out = tmp_path / "eval"
+    args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
+            "--exclusion", "10", "--cache", str(tmp_path / "cache")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    table = json.loads((out / "00" / "results.json").read_text())
+    names = [m["name"] for m in table["methods"]]
+    assert names == ["Tiny", "Scan Context", "Fast Histogram"]
+    for m in table["methods"]:
+        assert m["queries_with_match"] > 0
+        assert 0.0 <= m["recall_at_1"] <= m["recall_at_1pct"] <= 1.0 or math.isclose(
+            m["recall_at_1"], m["recall_at_1pct"])
+        assert m["ar"] == sorted(m["ar"])
+    assert table["methods"][0]["yaw_error_mean_deg"] is not None
+    for png in ("pr_curves.png", "recall_at_n.png", "trajectory.png"):
+        assert (out / "00" / png).stat().st_size > 1000
+    assert "Recall" not in result.output or "R@1" in result.output
