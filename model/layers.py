@@ -43,6 +43,8 @@ def wrap_columns(x: torch.Tensor, pad_left: int, pad_right: int) -> torch.Tensor
     width = x.shape[-1]
     if pad_left == 0 and pad_right == 0:
         return x
+    if pad_left <= width and pad_right <= width:  # the common case: one concatenation of slices
+        return torch.cat([x[..., width - pad_left :], x, x[..., :pad_right]], dim=-1)
     index = torch.arange(-pad_left, width + pad_right, device=x.device) % width
     return x.index_select(-1, index)
 
@@ -75,7 +77,10 @@ class CircularConv2d(nn.Module):
         self.stride = tuple(stride)
         self.pad_h = self.kernel_size[0] // 2 if pad_h is None else pad_h
         self.circular = circular
-        self.conv = nn.Conv2d(in_channels, out_channels, self.kernel_size, self.stride, padding=0, bias=bias)
+        # vertical zero padding is left to the convolution itself; the horizontal one is done in forward
+        self.conv = nn.Conv2d(
+            in_channels, out_channels, self.kernel_size, self.stride, padding=(self.pad_h, 0), bias=bias
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 4 or x.shape[1] != self.conv.in_channels:
@@ -83,9 +88,8 @@ class CircularConv2d(nn.Module):
         pad_left, pad_right = circular_padding(self.kernel_size[1], self.stride[1], x.shape[-1])
         if self.circular:
             x = wrap_columns(x, pad_left, pad_right)
-            x = F.pad(x, (0, 0, self.pad_h, self.pad_h))
-        else:
-            x = F.pad(x, (pad_left, pad_right, self.pad_h, self.pad_h))
+        elif pad_left or pad_right:
+            x = F.pad(x, (pad_left, pad_right))
         return self.conv(x)
 
     def extra_repr(self) -> str:
