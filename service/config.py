@@ -36,7 +36,10 @@ class Settings(BaseSettings):
 
     batch_max_size: int = Field(16, gt=0, description="micro-batching: most scans in one forward pass")
     batch_max_wait_ms: float = Field(5.0, ge=0, description="micro-batching: wait for more scans this long")
-    torch_threads: int = Field(0, ge=0, description="torch intra-op threads; 0 keeps torch's default")
+    # One intra-op thread by default: on a shared or busy host torch's OpenMP pool spins against other
+    # processes (measured: a 16x64 forward pass went from 20 ms to 1 s with 2 threads at load 9 on 2 cores).
+    # Micro-batching, not intra-op threads, gives the throughput; raise this on a dedicated many-core box.
+    torch_threads: int = Field(1, ge=0, description="torch intra-op threads of the encoder; 0 = torch default")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     hnsw_ef_search: int = Field(64, gt=0)
 

@@ -58,3 +58,13 @@ def rotate_z(points: np.ndarray, deg: float) -> np.ndarray:
 def pose_at(x: float, y: float, yaw_deg: float = 0.0) -> dict:
     half = math.radians(yaw_deg) / 2
     return {"position": [x, y, 0.0], "quaternion": [0.0, 0.0, math.sin(half), math.cos(half)]}
+
+
+def scan_files(points: np.ndarray, name: str = "scan.bin") -> dict:
+    return {"scan": (name, np.ascontiguousarray(points, dtype="<f4").tobytes())}
+
+
+def meta_form(**meta: object) -> dict:
+    import json
+
+    return {"meta": json.dumps(meta)}
