@@ -1,0 +1,229 @@
+"""Unit tests of the service's parts: FAISS index, SQLite store, codec, micro-batching encoder, settings."""
+
+import asyncio
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from service import codec
+from service.config import Settings
+from service.encoder import BatchEncoder
+from service.index import Entry, MapIndex
+from service.store.base import Embedding, MapExists, NewKeyframe
+from service.store.sqlite import SqliteMapStore
+
+
+def _unit(rng, n, d=8):
+    v = rng.normal(size=(n, d)).astype(np.float32)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def _entries(vecs, sessions=None, times=None, xs=None):
+    n = len(vecs)
+    sessions = sessions or ["s"] * n
+    times = times if times is not None else list(range(n))
+    xs = xs if xs is not None else list(range(n))
+    return [Entry(100 + i, vecs[i], np.array([xs[i], 0.0, 0.0]), float(times[i]), sessions[i]) for i in range(n)]
+
+
+# ----------------------------------------------------------------------------------------------- index
+@pytest.mark.parametrize("kind", ["flat", "hnsw"])
+def test_index_ranks_by_eq11_similarity(kind):
+    rng = np.random.default_rng(0)
+    vecs = _unit(rng, 50)
+    index = MapIndex(8, kind)
+    index.add(_entries(vecs))
+    q = vecs[7]
+    hits = index.search(q, 5)
+    expected = np.argsort(-(vecs @ q))[:5]
+    assert [h[0] for h in hits] == [100 + int(i) for i in expected]
+    for (_, sim), i in zip(hits, expected, strict=True):
+        assert sim == pytest.approx((float(vecs[i] @ q) + 1) / 2, abs=1e-5)
+    assert hits[0][1] == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["flat", "hnsw"])
+def test_index_remove_and_filters(kind):
+    rng = np.random.default_rng(1)
+    vecs = _unit(rng, 20)
+    index = MapIndex(8, kind)
+    index.add(_entries(vecs, sessions=["a"] * 10 + ["b"] * 10))
+    assert index.remove([107, 999]) == 1 and len(index) == 19
+    assert 107 not in [h[0] for h in index.search(vecs[7], 19)]
+    # Filters that exclude everything but a few: the search widens until it finds them.
+    mask = lambda: index.excluded_positions("a", None, None, 9, [], None, None)  # noqa: E731
+    got = index.search(vecs[0], 19, mask)
+    assert sorted(h[0] for h in got) == list(range(110, 120))  # session a's last 9 (of 9 left) gone
+    near = lambda: index.excluded_positions(None, None, None, None, [], np.array([3.0, 0, 0]), 1.0)  # noqa: E731
+    assert sorted(h[0] for h in index.search(vecs[0], 10, near)) == [102, 103, 104]
+    within = lambda: index.excluded_positions("b", 15.0, 2.0, None, [116], None, None)  # noqa: E731
+    ids = {h[0] for h in index.search(vecs[0], 19, within)}
+    assert not {114, 115, 116} & ids and 113 in ids and 117 in ids and 114 not in ids
+    sims = [s for _, s in index.search(vecs[0], 19)]
+    cut = sims[4]
+    assert len(index.search(vecs[0], 19, None, min_similarity=cut)) == 5
+
+
+def test_index_rejects_wrong_dimension():
+    index = MapIndex(8)
+    with pytest.raises(ValueError):
+        index.add([Entry(1, np.ones(4, np.float32), np.zeros(3), 0.0, "")])
+    assert index.search(np.ones(8, np.float32), 3) == []
+
+
+# ----------------------------------------------------------------------------------------------- store
+def _frame(i, dim=8, image=True):
+    return NewKeyframe(pose=np.eye(4) + np.diag([0, 0, 0, 0]), timestamp=float(i), robot_id="r", session_id="s",
+                       tags=["x"], metadata={"i": i}, descriptor=np.full(dim, i, np.float32),
+                       column_features=codec.encode_features(np.full((2, 4), i)),
+                       range_image=codec.encode_range_image(np.full((2, 4), 3.0)) if image else None,
+                       model_checksum="m1")
+
+
+def test_store_roundtrip_survives_reopen(tmp_path):
+    store = SqliteMapStore(tmp_path / "db.sqlite3")
+    assert store._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert store._db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    m = store.create_map("town", {"beams": 2}, "flat", "d", True, "m1")
+    with pytest.raises(MapExists):
+        store.create_map("town", {}, "flat", "", True, "m1")
+    added = store.add_keyframes(m.id, [_frame(i) for i in range(3)])
+    assert [k.timestamp for k in added] == [0, 1, 2]
+    store.update_embeddings(m.id, [Embedding(added[0].id, np.zeros(8, np.float32), b"f")], "m2")
+    store.close()
+    store = SqliteMapStore(tmp_path / "db.sqlite3")
+    m2 = store.get_map("town")
+    assert m2.model_checksum == "m2"
+    kfs = list(store.iter_keyframes(m2.id))
+    assert [k.metadata for k in kfs] == [{"i": 0}, {"i": 1}, {"i": 2}]
+    np.testing.assert_array_equal(kfs[1].descriptor, np.full(8, 1, np.float32))
+    assert store.get_column_features([kfs[0].id]) == {kfs[0].id: b"f"}
+    assert store.map_stats(m2.id)[0] == 3
+    store.delete_map(m2.id)
+    assert store.get_map("town") is None and store.map_stats(m2.id) == (0, 0)
+    store.close()
+
+
+def test_store_batch_insert_rolls_back_on_failure(tmp_path):
+    store = SqliteMapStore(tmp_path / "db.sqlite3")
+    m = store.create_map("town", {}, "flat", "", True, "m1")
+    bad = NewKeyframe(**{**_frame(1).__dict__, "metadata": {"x": object()}})  # not JSON-serialisable
+    with pytest.raises(TypeError):
+        store.add_keyframes(m.id, [_frame(0), bad])
+    assert store.map_stats(m.id) == (0, 0)
+    store.close()
+
+
+def test_acknowledged_write_survives_a_killed_process(tmp_path):
+    """A child process commits and is SIGKILLed without closing; the rows are there afterwards."""
+    import multiprocessing as mp
+    import os
+    import signal
+
+    path = tmp_path / "db.sqlite3"
+    ready = mp.get_context("fork").Event()
+
+    def child():
+        s = SqliteMapStore(path)
+        m = s.create_map("town", {}, "flat", "", True, "m1")
+        s.add_keyframes(m.id, [_frame(i) for i in range(5)])
+        ready.set()
+        time.sleep(60)
+
+    proc = mp.get_context("fork").Process(target=child)
+    proc.start()
+    assert ready.wait(30)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.join()
+    store = SqliteMapStore(path)
+    assert store.map_stats(store.get_map("town").id)[0] == 5
+    store.close()
+
+
+# ----------------------------------------------------------------------------------------------- codec
+def test_codec_roundtrips():
+    img = np.array([[-1.0, 0.004, 12.346], [80.0, -1.0, 654.0]], np.float32)
+    back = codec.decode_range_image(codec.encode_range_image(img))
+    np.testing.assert_array_equal(back <= 0, [[True, False, False], [False, True, False]])
+    np.testing.assert_allclose(back[back > 0], [0.01, 12.35, 80.0, 654.0], atol=0.005 + 1e-6)
+    feat = np.random.default_rng(0).normal(size=(4, 9)).astype(np.float32)
+    np.testing.assert_allclose(codec.decode_features(codec.encode_features(feat)), feat, rtol=1e-3, atol=1e-3)
+    with pytest.raises(codec.CodecError):
+        codec.decode_features(b"\x01\x00\x00\x00\x02\x00\x00\x00garbage")
+    with pytest.raises(codec.CodecError):
+        codec.decode_features(codec.encode_features(feat)[:8] + codec.encode_features(feat[:2])[8:])
+
+
+# ----------------------------------------------------------------------------------------------- encoder
+class _FakeModel:
+    """Descriptor = mean range; features = the image's first row. Records batch sizes; slow on purpose."""
+
+    def __init__(self, fail=False):
+        self.batches = []
+        self.fail = fail
+        self.thread = None
+
+    def encode(self, imgs):
+        self.thread = threading.current_thread().name
+        self.batches.append(len(imgs))
+        if self.fail:
+            raise RuntimeError("boom")
+        time.sleep(0.02)
+        return imgs.mean(axis=(1, 2))[:, None], imgs[:, :1, :]
+
+
+def test_encoder_micro_batches_concurrent_requests():
+    model = _FakeModel()
+    sizes = []
+    enc = BatchEncoder(model, max_batch=8, max_wait_s=0.05, on_batch=sizes.append)
+    enc.start()
+
+    async def go():
+        imgs = [np.full((2, 3), float(i), np.float32) for i in range(20)]
+        return await asyncio.gather(*(enc.encode(im) for im in imgs))
+
+    try:
+        results = asyncio.run(go())
+    finally:
+        enc.stop()
+    assert [float(r[0][0]) for r in results] == [float(i) for i in range(20)]  # each gets its own answer
+    assert sum(model.batches) == 20 and max(model.batches) == 8 and len(model.batches) <= 4
+    assert sizes == model.batches
+    assert model.thread == "cctnet-encoder"
+
+
+def test_encoder_passes_errors_to_every_waiter():
+    enc = BatchEncoder(_FakeModel(fail=True), max_batch=4, max_wait_s=0.01)
+    enc.start()
+
+    async def go():
+        return await asyncio.gather(*(enc.encode(np.zeros((2, 3))) for _ in range(3)), return_exceptions=True)
+
+    try:
+        out = asyncio.run(go())
+    finally:
+        enc.stop()
+    assert all(isinstance(e, RuntimeError) for e in out)
+
+
+def test_encoder_not_started_refuses():
+    enc = BatchEncoder(_FakeModel(), 2, 0.0)
+    with pytest.raises(RuntimeError):
+        asyncio.run(enc.encode(np.zeros((2, 2))))
+
+
+# ----------------------------------------------------------------------------------------------- settings
+def test_settings_from_env_and_auth_only_off_on_loopback(monkeypatch):
+    monkeypatch.setenv("CCTNET_PORT", "9123")
+    monkeypatch.setenv("CCTNET_MAX_POINTS", "77")
+    s = Settings()
+    assert (s.port, s.max_points) == (9123, 77)
+    Settings(host="127.0.0.1", auth_enabled=False).check()
+    Settings(host="::1", auth_enabled=False).check()
+    Settings(host="localhost", auth_enabled=False).check()
+    Settings(host="0.0.0.0", auth_enabled=True).check()
+    for host in ("0.0.0.0", "10.1.2.3", "myhost"):
+        with pytest.raises(ValueError, match="loopback"):
+            Settings(host=host, auth_enabled=False).check()
