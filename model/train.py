@@ -448,3 +448,34 @@ def plot_log(log_path: Path, png: Path, title: str) -> Path:
                 vs.append(int(row["step"]))
                 vr.append(float(row["val_recall_at_1"]))
     return plots.loss_curve(steps, losses, png, f"training loss - {title}", vs, vr)
+
+
+FP16_MIN_COSINE: float = 0.999
+
+
+def ship_checkpoint(source: Path, target: Path, extra_meta: dict[str, Any], check_images: np.ndarray,
+                    half: bool = True) -> dict[str, Any]:
+    """Copy a selected checkpoint to the shipped location with its metadata, optionally as fp16.
+
+    fp16 storage is kept only if every descriptor of ``check_images`` stays within cosine
+    ``FP16_MIN_COSINE`` of the fp32 model's; otherwise the file is written in fp32.
+
+    Returns:
+        {"sha256", "half", "min_cosine", "bytes"}.
+    """
+    from model.checkpoint import load_model, save_checkpoint
+
+    model = load_model(source)
+    meta = {**model.meta, **extra_meta}
+    reference = model.encode(check_images)[0]
+    min_cos = 1.0
+    if half:
+        sha = save_checkpoint(target, model.net, model.spec, meta, half=True)
+        shipped = load_model(target).encode(check_images)[0]
+        norms = np.linalg.norm(reference, axis=1) * np.linalg.norm(shipped, axis=1)
+        cos = (reference * shipped).sum(1) / norms
+        min_cos = float(cos.min())
+        half = min_cos >= FP16_MIN_COSINE
+    if not half:
+        sha = save_checkpoint(target, model.net, model.spec, meta, half=False)
+    return {"sha256": sha, "half": half, "min_cosine": min_cos, "bytes": Path(target).stat().st_size}

@@ -103,3 +103,22 @@ def test_config_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
 def test_shipped_configs_parse() -> None:
     for path in sorted(Path("configs").glob("*.json")):
         TrainConfig.from_file(path)
+
+
+def test_ship_checkpoint_keeps_fp16_only_within_cosine(tmp_path: Path) -> None:
+    from model.cctnet import CCTNetConfig, build_model
+    from model.checkpoint import load_model, save_checkpoint
+    from model.range_image import LidarSpec
+    from model.train import ship_checkpoint
+
+    spec = LidarSpec.from_dict(SMALL_LIDAR)
+    torch.manual_seed(0)
+    net = build_model(CCTNetConfig(height=16, width=120, **TINY_MODEL))
+    source = tmp_path / "best.pt"
+    save_checkpoint(source, net, spec, {"name": "cctnet", "steps": 3})
+    images = np.random.default_rng(0).uniform(1, 60, (4, 16, 120)).astype(np.float32)
+    info = ship_checkpoint(source, tmp_path / "shipped.pt", {"test_metrics": {"recall_at_1": 0.5}}, images)
+    assert info["half"] and info["min_cosine"] >= 0.999
+    assert info["bytes"] < source.stat().st_size
+    shipped = load_model(tmp_path / "shipped.pt")
+    assert shipped.meta["steps"] == 3 and shipped.meta["test_metrics"] == {"recall_at_1": 0.5}
