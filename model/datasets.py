@@ -71,6 +71,13 @@ def lidar_poses(cam_poses: np.ndarray, tr: np.ndarray) -> np.ndarray:
     return np.linalg.inv(tr) @ cam_poses @ tr
 
 
+def read_kitti_poses(poses_file: Path | str, calib_file: Path | str | None = None) -> np.ndarray:
+    """(N, 4, 4) LiDAR-to-world poses from a KITTI ``poses.txt`` (and ``calib.txt``, else Tr = I)."""
+    cam = _read_matrix_rows(Path(poses_file))
+    tr = read_calib_tr(Path(calib_file)) if calib_file is not None else np.eye(4)
+    return lidar_poses(cam, tr)
+
+
 class KittiSequence:
     """A KITTI-layout sequence. ``seq[i]`` reads scan ``i`` lazily; poses and times are loaded up front."""
 

@@ -22,7 +22,10 @@ def presets() -> None:
 def sim(preset: str = typer.Option("demo", help="tiny, demo, train, val or test"),
         seed: int = typer.Option(0, help="changes every random draw of the preset"),
         out: str = typer.Option(..., help="output root; writes OUT/sequences/NN/ in KITTI layout"),
-        plots: bool = typer.Option(False, help="also write world_NN.png / frame_NN.png into OUT")) -> None:
+        plots: bool = typer.Option(False, help="also write world_NN.png / frame_NN.png into OUT"),
+        trajectory: str = typer.Option(None, help="KITTI sequence dir (poses.txt, calib.txt): build "
+                                                  "the world along its poses, not the preset's route"),
+        ) -> None:
     """Generate synthetic LiDAR sequences (KITTI layout plus sim_meta.json) from a simulator preset."""
     from sim.generate import generate_preset
     from sim.presets import PRESET_NAMES
@@ -30,7 +33,7 @@ def sim(preset: str = typer.Option("demo", help="tiny, demo, train, val or test"
     if preset not in PRESET_NAMES:
         raise typer.BadParameter(f"unknown preset {preset!r}; known: {', '.join(PRESET_NAMES)}",
                                  param_hint="--preset")
-    metas = generate_preset(preset, seed, out, show_progress=True, plots=plots)
+    metas = generate_preset(preset, seed, out, show_progress=True, plots=plots, trajectory=trajectory)
     for meta in metas:
         s = meta["summary"]
         typer.echo(f"sequence {meta['sequence']}: {s['frames']} frames, {s['path_length_m']:.0f} m, "

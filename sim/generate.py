@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -149,18 +149,28 @@ def generate_sequence(cfg: SequenceConfig, seed: int, out: Path | str,
         if progress is not None:
             progress(1)
     meta = sequence_meta(plan, stats)
-    times = np.arange(len(plan.traj)) * cfg.route.frame_dt
+    times = np.arange(len(plan.traj)) * plan.traj.frame_dt
     writer.finish(plan.poses(), times, meta)
     return meta
 
 
 def generate_preset(name: str, seed: int, out: Path | str, show_progress: bool = True,
-                    plots: bool = False) -> list[dict[str, Any]]:
-    """Write every sequence of a preset, with one tqdm bar over all frames (and optional PNG plots)."""
+                    plots: bool = False, trajectory: Path | str | None = None) -> list[dict[str, Any]]:
+    """Write every sequence of a preset, with one tqdm bar over all frames (and optional PNG plots).
+
+    With ``trajectory`` (a KITTI sequence directory with ``poses.txt``, optionally ``calib.txt`` and
+    ``times.txt``), one sequence ``00`` is built along those poses with the preset's first configuration.
+    """
     from tqdm import tqdm
 
     configs = get_sim_preset(name)
-    plans = [plan_sequence(c, seed) for c in configs]
+    if trajectory is not None:
+        from sim.external import plan_from_kitti
+
+        configs = [replace(configs[0], name="00")]
+        plans = [plan_from_kitti(trajectory, configs[0], seed)]
+    else:
+        plans = [plan_sequence(c, seed) for c in configs]
     metas = []
     with tqdm(total=sum(len(p.traj) for p in plans), desc=f"sim {name}", unit="frame",
               disable=not show_progress) as bar:

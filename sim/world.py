@@ -414,9 +414,20 @@ def generate_town(cfg: TownConfig, seed: int) -> Town:
     rng = np.random.default_rng(seed)
     graph = build_road_graph(cfg, rng)
     slope = rng.uniform(-1, 1, 2) * cfg.max_slope
+    return populate(cfg, seed, rng, graph, (0.0, float(slope[0]), float(slope[1])))
+
+
+def populate(cfg: TownConfig, seed: int, rng: np.random.Generator, graph: RoadGraph,
+             plane: tuple[float, float, float], road_points: np.ndarray | None = None) -> Town:
+    """Ground, frontage and parking along the links of ``graph``.
+
+    Args:
+        plane: ground ``(g0, gx, gy)``: ``z = g0 + gx x + gy y``.
+        road_points: (n, 2) points that count as road when rejecting objects (default: the links).
+    """
     mat, origin = _ground_materials(graph, cfg)
-    ground = Ground(0.0, float(slope[0]), float(slope[1]), mid("terrain"), mat, origin, GROUND_CELL)
-    placer = _Placer(cfg, np.concatenate(graph.polylines), ground)
+    ground = Ground(plane[0], plane[1], plane[2], mid("terrain"), mat, origin, GROUND_CELL)
+    placer = _Placer(cfg, np.concatenate(graph.polylines) if road_points is None else road_points, ground)
     templates = [_random_frontage(cfg, rng) for _ in range(cfg.templates)]
     slots: list[tuple[float, float, float]] = []
     for poly in graph.polylines:

@@ -159,3 +159,28 @@ def test_benchmark_sensor_resembles_the_real_kitti_scan():
     med_real, med_sim = (np.median(np.linalg.norm(p[:, :3], axis=1)) for p in (real, sim))
     assert 0.6 < med_sim / med_real < 1.5
     assert abs(sim[:, 3].mean() - real[:, 3].mean()) < 0.1
+
+
+def test_world_along_an_external_kitti_trajectory(tiny_out, tiny_cfg, tmp_path):
+    """`--trajectory`: the tiny run's own poses.txt/calib.txt drive a new world; poses come back exact."""
+    from service.cli import app
+
+    src = tiny_out / "sequences" / "00"
+    result = CliRunner().invoke(app, ["sim", "--preset", "tiny", "--seed", "1", "--out", str(tmp_path),
+                                      "--trajectory", str(src)])
+    assert result.exit_code == 0, result.output
+    original, rebuilt = KittiSequence(src), KittiSequence(tmp_path / "sequences" / "00")
+    assert len(rebuilt) == len(original)
+    np.testing.assert_allclose(rebuilt.poses, original.poses, atol=1e-6)
+    # The world along the path has solids: scans hit more than the ground.
+    points = rebuilt[5].points
+    assert (points[:, 2] > 0.5).sum() > 500
+    # The reverse loop is a revisit, so it gets its own visit id (and its own parked cars).
+    assert len(set(rebuilt.frame_meta("visit").tolist())) >= 2
+
+
+def test_external_trajectory_validates():
+    from sim.external import plan_external
+
+    with pytest.raises(ValueError, match="need"):
+        plan_external(np.eye(4)[None], get_sim_preset("tiny")[0], 0)

@@ -1,0 +1,114 @@
+"""Build a world along an external trajectory (KITTI ``poses.txt`` + ``calib.txt``) and scan it there.
+
+The driven path, shifted from the right-hand lane to the road's centreline, becomes the road network:
+it is cut into pieces, and the pieces that drive over a road already laid (a revisit) are dropped, so a
+street driven twice gets one frontage. The ground is the plane fitted to the sensor heights minus the mount
+height. Poses are used as given (6-DoF); visits (for the parked cars) change each time the trajectory
+comes back to a place it has seen.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sim.generate import SequencePlan
+from sim.movables import Movables
+from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS, SequenceConfig
+from sim.trajectory import Trajectory, revisits
+from sim.world import ROAD_SAMPLE_STEP, RoadGraph, Town, _resample, polyline_frames, populate
+
+# Pieces of the path (metres) tested one at a time for overlap with the roads laid before.
+PIECE_LENGTH: float = 20.0
+# Shortest stretch of new road worth a frontage, metres.
+MIN_ROAD_LENGTH: float = 15.0
+
+
+def _euler_zyx(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(yaw, pitch, roll) with R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    r = poses[:, :3, :3]
+    yaw = np.arctan2(r[:, 1, 0], r[:, 0, 0])
+    pitch = -np.arcsin(np.clip(r[:, 2, 0], -1.0, 1.0))
+    roll = np.arctan2(r[:, 2, 1], r[:, 2, 2])
+    return yaw, pitch, roll
+
+
+def road_graph_along(xy: np.ndarray, lane_offset: float,
+                     road_half_width: float) -> tuple[RoadGraph, np.ndarray]:
+    """Road links following a driven path; returns the graph and every centreline sample (for clearance)."""
+    from scipy.spatial import cKDTree
+
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-3])
+    path = _resample(xy[keep], ROAD_SAMPLE_STEP)
+    _, _, normal = polyline_frames(path)
+    centre = path + normal * lane_offset
+    piece = max(int(PIECE_LENGTH / ROAD_SAMPLE_STEP), 2)
+    laid: list[np.ndarray] = []
+    runs: list[list[np.ndarray]] = [[]]
+    for lo in range(0, len(centre), piece):
+        chunk = centre[lo:lo + piece + 1]
+        if laid:
+            dist, _ = cKDTree(np.concatenate(laid)).query(chunk)
+            repeated = np.mean(dist < road_half_width) > 0.5
+        else:
+            repeated = False
+        if repeated:
+            runs.append([])
+        else:
+            runs[-1].append(chunk)
+            laid.append(chunk)
+    polylines, nodes, edges = [], [], []
+    for run in runs:
+        if not run:
+            continue
+        poly = _resample(np.concatenate(run), ROAD_SAMPLE_STEP)
+        if len(poly) * ROAD_SAMPLE_STEP < MIN_ROAD_LENGTH:
+            continue
+        nodes += [poly[0], poly[-1]]
+        edges.append((len(nodes) - 2, len(nodes) - 1))
+        polylines.append(poly)
+    if not polylines:
+        raise ValueError("the trajectory is too short to lay a road along it")
+    return RoadGraph(np.array(nodes), edges, polylines), centre
+
+
+def plan_external(lidar_poses: np.ndarray, cfg: SequenceConfig, seed: int,
+                  frame_dt: float = 0.1) -> SequencePlan:
+    """A ``SequencePlan`` whose town is built along ``lidar_poses`` (N, 4, 4), one frame per pose."""
+    poses = np.asarray(lidar_poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < 2:
+        raise ValueError(f"need (N >= 2, 4, 4) poses, got {poses.shape}")
+    xy, z = poses[:, :2, 3], poses[:, 2, 3]
+    yaw, pitch, roll = _euler_zyx(poses)
+    tc = cfg.town
+    graph, centre = road_graph_along(xy, cfg.route.lane_offset, tc.road_half_width)
+    design = np.c_[np.ones(len(xy)), xy]
+    g0, gx, gy = np.linalg.lstsq(design, z - cfg.sensor.mount_height, rcond=None)[0]
+    rng = np.random.default_rng([seed, cfg.town_seed, 17])
+    town: Town = populate(tc, seed, rng, graph, (float(g0), float(gx), float(gy)), road_points=centre)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    of, _ = revisits(xy, yaw, s, REVISIT_RADIUS, REVISIT_EXCLUDE_M)
+    is_revisit = of >= 0
+    visit = np.concatenate([[0], np.cumsum(is_revisit[1:] != is_revisit[:-1])])
+    kinds = tuple("revisit" if is_revisit[np.argmax(visit == v)] else "new"
+                  for v in range(int(visit.max()) + 1))
+    traj = Trajectory(xy, yaw, visit, s, xy, s, kinds, frame_dt)
+    run_seed = 7919 * seed + cfg.seed_offset
+    return SequencePlan(cfg, seed, town, traj, z, pitch, roll, Movables(town, traj, cfg.movables, run_seed))
+
+
+def plan_from_kitti(sequence_dir: Path | str, cfg: SequenceConfig, seed: int) -> SequencePlan:
+    """``plan_external`` on the ``poses.txt`` (+ ``calib.txt``, ``times.txt``) of a KITTI sequence dir."""
+    from model.datasets import read_kitti_poses
+
+    root = Path(sequence_dir)
+    calib = root / "calib.txt"
+    poses = read_kitti_poses(root / "poses.txt", calib if calib.is_file() else None)
+    times = root / "times.txt"
+    dt = cfg.route.frame_dt
+    if times.is_file():
+        t = np.array([float(v) for v in times.read_text().split()])
+        if len(t) > 1:
+            dt = float(np.median(np.diff(t)))
+    return plan_external(poses, cfg, seed, dt)
