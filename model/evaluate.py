@@ -303,6 +303,37 @@ def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config
     return result
 
 
+MOVABLE_BINS: int = 3
+
+
+def movable_breakdown(results: list[MethodResult], seq: CachedSequence,
+                      bins: int = MOVABLE_BINS) -> dict[str, Any] | None:
+    """Recall@1 of each method over query groups of rising movable-object load (simulator sidecar).
+
+    The load of a query is the share of its points that hit movable objects (``movable_points / points``
+    of ``sim_meta.json``); the counted queries are split into ``bins`` equal-count groups. None without
+    the sidecar.
+    """
+    frames = seq.meta.get("frames", {}) if seq.meta else {}
+    if "movable_points" not in frames or "points" not in frames or not results:
+        return None
+    load = np.asarray(frames["movable_points"], dtype=np.float64) / np.maximum(
+        1.0, np.asarray(frames["points"], dtype=np.float64))
+    counted = [r for r in results[0].top1 if r["has_match"]]
+    if len(counted) < bins:
+        return None
+    queries = np.array([r["query"] for r in counted])
+    edges = np.quantile(load[queries], np.linspace(0, 1, bins + 1))
+    group = np.clip(np.searchsorted(edges, load[queries], side="right") - 1, 0, bins - 1)
+    out: dict[str, Any] = {"edges_movable_share": edges.tolist(),
+                           "queries": [int((group == g).sum()) for g in range(bins)], "recall_at_1": {}}
+    for res in results:
+        ok = {r["query"]: r["correct"] for r in res.top1 if r["has_match"]}
+        out["recall_at_1"][res.name] = [float(np.mean([ok[q] for q in queries[group == g]]))
+                                        if (group == g).any() else float("nan") for g in range(bins)]
+    return out
+
+
 def format_table(results: list[MethodResult], title: str = "") -> str:
     """A plain-text table of the headline numbers."""
     head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'AR@5':>6s} {'AR@10':>6s} {'F1max':>6s} " \
@@ -335,6 +366,14 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
     paths["recall_png"] = plots.recall_curves(results, out_dir / "recall_at_n.png", title)
     paths["trajectory_png"] = plots.trajectory(seq.poses, results[0], out_dir / "trajectory.png",
                                                f"{title} - {results[0].name} top-1")
+    sweep = extra.get("movables")
+    if sweep:
+        centres = [0.5 * (a + b) for a, b in zip(sweep["edges_movable_share"][:-1],
+                                                  sweep["edges_movable_share"][1:], strict=True)]
+        paths["movables_png"] = plots.bar_sweep(centres, sweep["recall_at_1"],
+                                                out_dir / "recall_vs_movables.png",
+                                                "share of the query's points on movable objects",
+                                                title=f"Recall@1 vs movable objects {title}".strip())
     return paths
 
 
@@ -368,6 +407,7 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,
-             "seconds_per_1000_pairs": gt.seconds / gt.pairs_computed * 1000 if gt.pairs_computed else None}
+             "seconds_per_1000_pairs": gt.seconds / gt.pairs_computed * 1000 if gt.pairs_computed else None,
+             "movables": movable_breakdown(results, seq)}
     paths = write_results(results, out_dir, config, extra, seq, title or seq.name)
     return results, {k: str(v) for k, v in paths.items()} | extra

@@ -116,6 +116,9 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
             m["recall_at_1"], m["recall_at_1pct"])
         assert m["ar"] == sorted(m["ar"])
     assert table["methods"][0]["yaw_error_mean_deg"] is not None
-    for png in ("pr_curves.png", "recall_at_n.png", "trajectory.png"):
+    sweep = table["movables"]
+    assert sum(sweep["queries"]) == table["methods"][0]["queries_with_match"]
+    assert sweep["edges_movable_share"] == sorted(sweep["edges_movable_share"])
+    for png in ("pr_curves.png", "recall_at_n.png", "trajectory.png", "recall_vs_movables.png"):
         assert (out / "00" / png).stat().st_size > 1000
-    assert "Recall" not in result.output or "R@1" in result.output
+    assert "R@1%" in result.output
