@@ -69,6 +69,7 @@ def test_map_200_keyframes_query_restart_kill(service):
         assert (err.value.status, err.value.code) == (400, "bad_kitti_bin")
 
         extra = c.add_keyframe("town", pose_at(-5.0, 0.0), synthetic_scan(9999), timestamp=-1.0).id
+        before = _answers(c)
 
     # SIGKILL, no graceful shutdown: everything acknowledged, the last write included, must be back.
     service.kill()
