@@ -134,3 +134,29 @@ def rss_mib() -> float:
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) * 1024 / BYTES_PER_MIB
     return 0.0
+
+
+def sim_scans(n: int, seed: int = 0, preset: str = "tiny") -> list[np.ndarray]:
+    """``n`` simulated 64-beam scans ((N, 4) float32 each), spread along the preset's first sequence.
+
+    Real-looking input for timing and for numerical comparisons (empty pixels, range spread), without
+    needing a dataset on disk. Returns the sensor's LidarSpec alongside via ``sim_spec``.
+    """
+    from sim.generate import plan_sequence, scan_frame
+    from sim.presets import get_sim_preset
+    from sim.sensor import Lidar
+
+    if n < 1:
+        raise ValueError(f"need at least one scan, got {n}")
+    cfg = get_sim_preset(preset)[0]
+    plan = plan_sequence(cfg, seed)
+    lidar = Lidar(cfg.sensor)
+    frames = np.linspace(0, len(plan.traj) - 1, n).round().astype(int)
+    return [scan_frame(plan, lidar, int(i))[0] for i in frames]
+
+
+def sim_spec(preset: str = "tiny") -> Any:
+    """The LidarSpec of the simulator preset's sensor (what ``sim_scans`` produces)."""
+    from sim.presets import get_sim_preset
+
+    return get_sim_preset(preset)[0].sensor.spec()

@@ -99,3 +99,89 @@ def test_search_bench_tiny_run(tmp_path) -> None:
     # a flat inner-product index stores exactly dim float32 per keyframe, plus a small header
     assert 4 * search.DIM <= rows[("flat", "-")]["bytes_per_kf"] < 4 * search.DIM + 1
     assert rows[("hnsw", "efSearch=8")]["bytes_per_kf"] > rows[("flat", "-")]["bytes_per_kf"]
+
+
+# ---------------------------------------------------------------------------------------- inference
+
+
+def _tiny_net():
+    import torch
+
+    from model.cctnet import CCTNetConfig, build_model
+
+    torch.manual_seed(0)
+    cfg = CCTNetConfig(height=16, width=64, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
+                       heads=2, ffn_dim=32, netvlad_clusters=4, descriptor_dim=8)
+    net = build_model(cfg)
+    # non-trivial BatchNorm statistics, so that folding them is actually exercised
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    return net.eval()
+
+
+def test_fold_batchnorm_preserves_outputs() -> None:
+    import torch
+
+    from bench import inference
+
+    net = _tiny_net()
+    folded = inference.fold_batchnorm(net)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # the original is untouched
+    x = torch.rand(3, 1, 16, 64)
+    with torch.no_grad():
+        torch.testing.assert_close(folded.forward_features(x), net.forward_features(x), atol=1e-5, rtol=1e-4)
+
+
+def test_cosine_rows_known_values() -> None:
+    from bench.inference import cosine_rows
+
+    a = np.array([[1.0, 0.0], [1.0, 1.0], [2.0, 0.0]])
+    b = np.array([[0.0, 1.0], [1.0, 1.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(cosine_rows(a, b), [0.0, 1.0, -1.0], atol=1e-12)
+
+
+def test_inference_bench_tiny_run(tmp_path) -> None:
+    from bench import inference
+
+    variants = ["eager_no_grad", "inference_mode", "fold_bn", "torch_int8_linear"]
+    try:
+        import onnxruntime  # noqa: F401
+
+        variants.append("onnxruntime")
+    except ImportError:
+        pass
+    import torch
+
+    from model.cctnet import prepare_input
+
+    rng = np.random.default_rng(0)
+    ranges = rng.uniform(1.0, 60.0, (3, 16, 64)).astype(np.float32)
+    ranges[rng.random(ranges.shape) < 0.3] = -1.0  # empty pixels, as in real range images
+    torch.manual_seed(0)
+    doc = inference.run(batches=(1, 2), threads=(1,), variants=tuple(variants), rounds=1,
+                        net=_tiny_net(), inputs=prepare_input(ranges), out=tmp_path / "inf.json")
+    assert doc["failures"] == {}
+    rows = {(r["batch"], r["variant"]): r for r in doc["rows"]}
+    assert set(rows) == {(b, v) for b in (1, 2) for v in variants}
+    for b in (1, 2):
+        base = rows[(b, "eager_no_grad")]
+        assert base["min_cos"] == pytest.approx(1.0, abs=1e-6) and base["speedup"] == pytest.approx(1.0)
+        # exact reformulations of the same fp32 network must agree to float rounding
+        for v in ("inference_mode", "fold_bn", "onnxruntime"):
+            if (b, v) in rows:
+                assert rows[(b, v)]["min_cos"] > 0.99999, v
+                assert rows[(b, v)]["feat_rel_err"] < 1e-4, v
+    assert json.loads((tmp_path / "inf.json").read_text())["best_passing"]
+
+
+def test_inference_unknown_variant_is_reported() -> None:
+    from bench import inference
+
+    with pytest.raises(ValueError, match="unknown variant"):
+        inference.build_variant("nope", _tiny_net(), 1, None, None)
