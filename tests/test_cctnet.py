@@ -199,3 +199,22 @@ def test_config_round_trip_and_validation():
         CCTNetConfig(d_model=30, heads=4)
     with pytest.raises(ValueError, match="ccm_channels"):
         CCTNetConfig(ccm_channels=(4, 4))
+
+
+@pytest.mark.parametrize("variant", ["cctnet", "overlap_transformer"])
+def test_a_few_adam_steps_fit_fixed_overlap_targets(variant):
+    """End-to-end learning signal: the Eq. (9) loss on a fixed batch must drop clearly within 25 steps."""
+    torch.manual_seed(0)
+    net = build_model(VARIANTS[variant]).train()
+    x = _image(16, batch=8, seed=3)
+    target = torch.rand(4, 4, generator=torch.Generator().manual_seed(0))
+    optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(25):
+        d = net(x)
+        loss = overlap_regression_loss(d[:4], d[4:], target)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
