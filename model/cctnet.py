@@ -174,7 +174,8 @@ class RangeTransformer(nn.Module):
         return self.encoder(tokens).transpose(1, 2)
 
 
-def _check_input(x: torch.Tensor, height: int) -> None:
+def check_input(x: torch.Tensor, height: int) -> None:
+    """Raise ValueError unless ``x`` is a network input ``[B, 1, height, W]``."""
     if x.ndim != 4 or x.shape[1] != 1 or x.shape[2] != height:
         raise ValueError(f"expected input [B, 1, {height}, W], got {tuple(x.shape)}")
 
@@ -191,7 +192,7 @@ class CCTNet(nn.Module):
 
     def forward_features(self, x: torch.Tensor) -> torch.Tensor:
         """Yaw-equivariant column features: ``[B, 1, H, W] -> [B, d_model, W]``."""
-        _check_input(x, self.config.height)
+        check_input(x, self.config.height)
         return self.rtm(self.ccm(x))
 
     def forward_head(self, features: torch.Tensor) -> torch.Tensor:

@@ -130,6 +130,8 @@ def load_model(path: str | os.PathLike[str], device: str | torch.device = "cpu")
     """Load a checkpoint written by ``save_checkpoint`` onto ``device`` (weights mapped there directly)."""
     path = Path(path)
     device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device} requested but CUDA is not available")
     if not path.is_file():
         raise _fail(path, "file not found")
     checksum = file_sha256(path)

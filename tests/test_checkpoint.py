@@ -135,6 +135,13 @@ def test_atomic_write_leaves_no_temp_file(tmp_path):
     assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["m.pt"]
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the error raised on a machine without CUDA")
+def test_cuda_requested_without_cuda_is_a_clear_error(tmp_path):
+    save_checkpoint(tmp_path / "m.pt", _trained_looking_net(), SPEC)
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        load_model(tmp_path / "m.pt", device="cuda")
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (run on the GPU machine)")
 def test_loads_on_gpu(tmp_path):
     net = _trained_looking_net()

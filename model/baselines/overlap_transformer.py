@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from model.cctnet import CCTNetConfig, _check_input, build_ccm, transformer_layer
+from model.cctnet import CCTNetConfig, build_ccm, check_input, transformer_layer
 from model.netvlad import DescriptorHead
 
 
@@ -29,7 +29,7 @@ class OverlapTransformerNet(nn.Module):
         self.head = DescriptorHead(config.d_model, config.netvlad_clusters, config.descriptor_dim)
 
     def forward_features(self, x: torch.Tensor) -> torch.Tensor:
-        _check_input(x, self.config.height)
+        check_input(x, self.config.height)
         tokens = self.proj(self.ccm(x).squeeze(2))  # [B, d_model, W]
         attended = self.encoder(tokens.transpose(1, 2)).transpose(1, 2)
         return self.fuse(torch.cat([tokens, attended], dim=1))
