@@ -36,7 +36,8 @@ class MovablesConfig:
         parked_shift: max shift of a parked car along the curb, metres.
         agents_per_100_frames: expected (lead car, oncoming car, pedestrian) agents per 100 frames.
         agent_seconds: how long an agent stays around, seconds.
-        lead_gap: (low, high) distance of a lead car ahead of the ego car, metres.
+        lead_gap: (low, high) distance of a lead car ahead of the ego car (sensor to car centre), metres;
+            a lead car drifts closer or farther but never nearer than the low end.
         oncoming_speed: metres per second of oncoming cars.
         pedestrian_speed: metres per second.
     """
@@ -46,7 +47,7 @@ class MovablesConfig:
     parked_shift: float = 1.5
     agents_per_100_frames: tuple[float, float, float] = (2.0, 4.0, 4.0)
     agent_seconds: float = 6.0
-    lead_gap: tuple[float, float] = (6.0, 14.0)
+    lead_gap: tuple[float, float] = (8.0, 16.0)
     oncoming_speed: float = 10.0
     pedestrian_speed: float = 1.3
 
@@ -119,7 +120,7 @@ class Movables:
             return None
         dt = (i - a.frame0) * self.traj.frame_dt
         if a.kind == "lead_car":
-            s = self.traj.s[i] + a.offset + a.speed * dt
+            s = self.traj.s[i] + max(a.offset + a.speed * dt, self.cfg.lead_gap[0])
         else:
             s = self.traj.s[a.frame0] + a.offset + a.speed * dt
         if not 0.0 <= s <= self.traj.path_s[-1]:

@@ -184,3 +184,22 @@ def test_external_trajectory_validates():
 
     with pytest.raises(ValueError, match="need"):
         plan_external(np.eye(4)[None], get_sim_preset("tiny")[0], 0)
+
+
+def test_agents_never_overlap_the_ego_car():
+    """Lead cars keep their minimum gap, oncoming cars and pedestrians stay out of the ego lane's car."""
+    plan = plan_sequence(get_sim_preset("demo")[0], 0)
+    mov, traj = plan.movables, plan.traj
+    assert {a.kind for a in mov.agents} == {"lead_car", "oncoming_car", "pedestrian"}
+    closest = {}
+    for a in mov.agents:
+        for i in range(a.frame0, min(a.frame0 + a.frames, len(traj))):
+            pose = mov._agent_pose(a, i)
+            if pose is not None:
+                d = float(np.linalg.norm(pose[0] - traj.xy[i]))
+                closest[a.kind] = min(closest.get(a.kind, np.inf), d)
+    # 8 m ahead along the path; the chord is shorter only where the path turns back on itself (the U-turn
+    # between a loop and the reverse loop), where it is still clear of the ego car (4.6 m long).
+    assert closest["lead_car"] >= 4.0
+    assert closest["oncoming_car"] > 2.5
+    assert closest["pedestrian"] > 2.5
