@@ -1,0 +1,33 @@
+# CCTNet place-recognition service, CPU only. Build: docker build -t cctnet-service .
+# Same install as CI (`make test`): pip upgrade, then the project itself; torch comes from the CPU wheel index.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_EXTRA_INDEX_URL=https://download.pytorch.org/whl/cpu
+
+WORKDIR /app
+COPY pyproject.toml README.md ./
+COPY model ./model
+COPY service ./service
+COPY sim ./sim
+COPY bench ./bench
+RUN python -m pip install --no-cache-dir --upgrade "pip==26.3" \
+    && python -m pip install --no-cache-dir .
+
+RUN useradd --create-home --uid 10001 cctnet \
+    && mkdir -p /data \
+    && chown cctnet:cctnet /data
+USER 10001
+
+# The checkpoint shipped in model/weights/ is installed as package data and loaded by default.
+ENV CCTNET_HOST=0.0.0.0 \
+    CCTNET_PORT=8000 \
+    CCTNET_DATA_DIR=/data
+VOLUME ["/data"]
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
+    CMD ["python", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status != 200)"]
+CMD ["cctnet", "serve"]
