@@ -26,6 +26,10 @@ from sim.world import Town, add_car
 AGENT_KINDS: tuple[str, ...] = ("lead_car", "oncoming_car", "pedestrian")
 # Object ids of agents start here; parked cars use their slot index.
 AGENT_ID_BASE: int = 1_000_000
+# Heading change (cosine) along the path beyond which an agent is taken to have passed a U-turn (120 deg).
+U_TURN_COS: float = -0.5
+# No agent centre comes closer than this to the sensor (metres): the ego car is 4.6 m x 1.8 m.
+EGO_CLEARANCE: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -44,7 +48,7 @@ class MovablesConfig:
 
     density: float = 1.0
     parked_prob: float = 0.5
-    parked_shift: float = 1.5
+    parked_shift: float = 0.8
     agents_per_100_frames: tuple[float, float, float] = (2.0, 4.0, 4.0)
     agent_seconds: float = 6.0
     lead_gap: tuple[float, float] = (8.0, 16.0)
@@ -126,9 +130,20 @@ class Movables:
         if not 0.0 <= s <= self.traj.path_s[-1]:
             return None
         p, heading = self.traj.path_at(np.array([s]))
+        # An agent follows the ego's path; past a U-turn of that path (dead end, loop -> reverse loop) it
+        # would land in the other lane, so it leaves the scene there.
+        s0 = self.traj.s[a.frame0] + a.offset
+        _, heading0 = self.traj.path_at(np.array([s0]))
+        if math.cos(float(heading[0] - heading0[0])) < U_TURN_COS:
+            return None
         left = np.array([-math.sin(heading[0]), math.cos(heading[0])])
         yaw = float(heading[0]) + (math.pi if a.speed < 0 and a.kind == "oncoming_car" else 0.0)
-        return p[0] + left * a.lateral, yaw
+        xy = p[0] + left * a.lateral
+        # After the ego's own U-turn an agent can end up in the ego's lane: it is not drawn where it would
+        # stand on the ego car.
+        if math.hypot(xy[0] - self.traj.xy[i, 0], xy[1] - self.traj.xy[i, 1]) < EGO_CLEARANCE:
+            return None
+        return xy, yaw
 
     def frame(self, i: int, max_range: float) -> tuple[Scene, int]:
         """Movable primitives around frame ``i`` (within ``max_range`` of the sensor) and their count."""
