@@ -23,7 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from model import metrics
-from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
+from model.overlap import DEFAULT_DELTA
 from model.scan_cache import CachedSequence
 
 CRITERIA = ("overlap", "distance")
@@ -39,8 +39,10 @@ class EvalConfig:
     Args:
         exclusion: database frames must be more than this many frames before the query.
         criterion: "overlap" (Over() > overlap_threshold) or "distance" (within distance_threshold m).
-        max_pair_distance: distance cut for computing ground-truth overlaps; None = the exact bound
-            2 * max_range + delta beyond which Over() is 0.
+        max_pair_distance: frames farther apart than this (m) count as overlap 0 without computing it.
+            None = the exact bound 2 * max_range + delta. The default, 80 m, was measured on the val split
+            (HDL-64E, 64x900): of 200 random pairs at 80-120 m none exceeded 0.3 (max 0.17), of 200 at
+            60-80 m one did (0.301), while at 30-40 m 79 % did (flat ground overlaps from afar).
         top_n: AR@1..top_n are reported.
         rotate_queries: roll every query range image by a random number of columns (random yaw).
         seed: seed of the random query rotations.
@@ -51,7 +53,7 @@ class EvalConfig:
     overlap_threshold: float = 0.3
     distance_threshold: float = 4.0
     delta: float = DEFAULT_DELTA
-    max_pair_distance: float | None = None
+    max_pair_distance: float | None = 80.0
     top_n: int = 10
     rotate_queries: bool = False
     seed: int = 0
@@ -178,34 +180,166 @@ class ScanContextScorer:
         return np.array([self.method.relative_yaw(self.query[q], self.db[r]) for q, r in pairs])
 
 
-@dataclass
-class GroundTruth:
-    """Per-sequence ground truth: a dense [query, reference] matrix of overlaps or distances."""
+MATCH_SEARCH_CHUNK: int = 16
+"""Database frames examined per round, nearest first, when looking for a query's first true match."""
+RANK_CHUNK: int = 4
+"""Ranked candidates whose overlap is computed per round when looking for the first correct rank."""
 
-    criterion: str
-    matrix: np.ndarray
+
+@dataclass
+class DistanceGroundTruth:
+    """True match = within ``threshold`` metres (the JLU-style criterion)."""
+
+    centres: np.ndarray
     threshold: float
+    criterion: str = "distance"
     seconds: float = 0.0
     pairs_computed: int = 0
 
     def is_match(self, query: int, refs: np.ndarray) -> np.ndarray:
-        row = self.matrix[query, refs]
-        return row > self.threshold if self.criterion == "overlap" else row <= self.threshold
+        return np.linalg.norm(self.centres[refs] - self.centres[query], axis=1) <= self.threshold
+
+    def has_match(self, query: int, database: np.ndarray) -> bool:
+        return bool(self.is_match(query, database).any())
+
+    def prepare(self, queries: list[tuple[int, np.ndarray]]) -> None:
+        """Nothing to precompute for distances."""
+
+    def save(self) -> None:
+        """Nothing to keep."""
+
+
+class OverlapGroundTruth:
+    """True match = Over() > threshold, computed lazily and kept in a disk cache.
+
+    Only the overlaps the protocol needs are computed: for "does the query count", its database frames
+    nearest first until one exceeds the threshold; for "is rank k correct", the ranked frames in order until
+    the first correct one (Recall@N needs nothing beyond it). Frames farther than ``limit`` metres count as 0.
+    """
+
+    criterion = "overlap"
+
+    def __init__(self, seq: CachedSequence, config: EvalConfig, cache_dir: Path | None, device: str = "cpu",
+                 progress: bool = True) -> None:
+        from model.overlap import OverlapComputer, max_overlap_distance
+
+        self.seq = seq
+        self.threshold = config.overlap_threshold
+        self.limit = (max_overlap_distance(seq.spec, config.delta) if config.max_pair_distance is None
+                      else config.max_pair_distance)
+        self.centres = seq.poses[:, :3, 3]
+        self.computer = OverlapComputer(seq.spec, config.delta, device=device)
+        self.progress = progress
+        self.memo: dict[tuple[int, int], float] = {}
+        self.matched: dict[int, bool] = {}
+        self.seconds = 0.0
+        self.pairs_computed = 0
+        self.path = None
+        if cache_dir is not None:
+            import hashlib
+
+            digest = hashlib.sha256(json.dumps({"spec": seq.spec.to_dict(), "delta": config.delta,
+                                                "name": seq.name}, sort_keys=True).encode())
+            digest.update(np.ascontiguousarray(seq.poses).tobytes())
+            digest.update(np.asarray(seq.ranges[:: max(1, len(seq) // 16)], dtype=np.float32).tobytes())
+            self.path = Path(cache_dir) / f"gt_overlap_{digest.hexdigest()[:20]}.npz"
+            if self.path.exists():
+                with np.load(self.path) as data:
+                    keys = [tuple(p) for p in data["pairs"].tolist()]
+                    self.memo = dict(zip(keys, data["values"].tolist(), strict=True))
+
+    def _compute(self, pairs: list[tuple[int, int]]) -> None:
+        todo = sorted({p for p in pairs if p not in self.memo})
+        if not todo:
+            return
+        start = time.perf_counter()
+        values = self.computer.pairs(self.seq.ranges, self.seq.poses, np.array(todo, dtype=np.int64))
+        self.memo.update(zip(todo, values.tolist(), strict=True))
+        self.seconds += time.perf_counter() - start
+        self.pairs_computed += len(todo)
+
+    def _near(self, query: int, refs: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(self.centres[refs] - self.centres[query], axis=1) <= self.limit
+
+    def overlaps(self, query: int, refs: np.ndarray) -> np.ndarray:
+        refs = np.asarray(refs, dtype=np.int64)
+        near = self._near(query, refs)
+        self._compute([(query, int(r)) for r in refs[near]])
+        out = np.zeros(len(refs))
+        out[near] = [self.memo[(query, int(r))] for r in refs[near]]
+        return out
+
+    def is_match(self, query: int, refs: np.ndarray) -> np.ndarray:
+        return self.overlaps(query, refs) > self.threshold
+
+    def prepare(self, queries: list[tuple[int, np.ndarray]]) -> None:
+        """Decide for every (query, database) whether it counts, in rounds batched over all queries."""
+        from tqdm import tqdm
+
+        order: dict[int, np.ndarray] = {}
+        for q, db in queries:
+            if q in self.matched:
+                continue
+            near = db[self._near(q, db)]
+            dist = np.linalg.norm(self.centres[near] - self.centres[q], axis=1)
+            order[q] = near[np.argsort(dist, kind="stable")]
+        pos = dict.fromkeys(order, 0)
+        bar = tqdm(desc="ground truth", unit="query", total=len(order), disable=not self.progress)
+        while order:
+            batch = [(q, int(r)) for q, cand in order.items()
+                     for r in cand[pos[q]:pos[q] + MATCH_SEARCH_CHUNK]]
+            self._compute(batch)
+            for q in list(order):
+                chunk = order[q][pos[q]:pos[q] + MATCH_SEARCH_CHUNK]
+                pos[q] += MATCH_SEARCH_CHUNK
+                if any(self.memo[(q, int(r))] > self.threshold for r in chunk):
+                    self.matched[q] = True
+                elif pos[q] >= len(order[q]):
+                    self.matched[q] = False
+                else:
+                    continue
+                del order[q]
+                bar.update(1)
+        bar.close()
+
+    def has_match(self, query: int, database: np.ndarray) -> bool:
+        if query not in self.matched:
+            self.prepare([(query, database)])
+        return self.matched[query]
+
+    def save(self) -> None:
+        if self.path is None or not self.memo:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        keys = np.array(list(self.memo), dtype=np.int64).reshape(-1, 2)
+        values = np.array(list(self.memo.values()), dtype=np.float32)
+        tmp = self.path.with_suffix(".tmp.npz")
+        np.savez(tmp, pairs=keys, values=values)
+        tmp.replace(self.path)
+
+
+GroundTruth = DistanceGroundTruth | OverlapGroundTruth
 
 
 def ground_truth(seq: CachedSequence, config: EvalConfig, cache_dir: Path | None, device: str = "cpu",
                  progress: bool = True) -> GroundTruth:
-    """Overlaps (cached) or distances of every (query, database frame) pair the protocol needs."""
-    start = time.perf_counter()
+    """The criterion's ground truth, with every query's "does it count" decided up front."""
     if config.criterion == "distance":
-        centres = seq.poses[:, :3, 3]
-        dist = np.linalg.norm(centres[:, None] - centres[None], axis=2).astype(np.float32)
-        return GroundTruth("distance", dist, config.distance_threshold, time.perf_counter() - start, 0)
-    pairs = window_pairs(seq.poses, seq.spec, config.delta, config.exclusion, config.max_pair_distance)
-    table = cached_overlap_table(seq.ranges, seq.poses, pairs, seq.spec, cache_dir, config.delta,
-                                 device=device, progress=progress)
-    return GroundTruth("overlap", table.dense(), config.overlap_threshold, time.perf_counter() - start,
-                       len(pairs))
+        gt: GroundTruth = DistanceGroundTruth(seq.poses[:, :3, 3], config.distance_threshold)
+    else:
+        gt = OverlapGroundTruth(seq, config, cache_dir, device=device, progress=progress)
+    gt.prepare([(i, np.arange(0, i - config.exclusion)) for i in range(config.exclusion + 1, len(seq))])
+    gt.save()
+    return gt
+
+
+def first_correct(gt: GroundTruth, query: int, ranked: np.ndarray) -> int:
+    """Index of the first true match in ``ranked`` (-1 if none), examining candidates in order."""
+    for lo in range(0, len(ranked), RANK_CHUNK):
+        hits = np.nonzero(gt.is_match(query, ranked[lo:lo + RANK_CHUNK]))[0]
+        if len(hits):
+            return lo + int(hits[0])
+    return -1
 
 
 @dataclass
@@ -241,18 +375,23 @@ def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config
     rows_correct: list[np.ndarray] = []
     db_sizes: list[int] = []
     top1_score, top1_ok, has_match, top1_rows = [], [], [], []
-    start = time.perf_counter()
+    search_seconds = 0.0
     for i in range(n):
         db = np.arange(0, max(0, i - config.exclusion))
         if len(db) == 0:
             continue
+        start = time.perf_counter()
         scores = np.asarray(scorer.scores(i, db), dtype=np.float64)
         depth = int(min(len(db), max(config.top_n, metrics.top_percent_count(len(db)))))
         top = np.argpartition(-scores, depth - 1)[:depth] if depth < len(db) else np.arange(len(db))
         top = top[np.argsort(-scores[top], kind="stable")]
+        search_seconds += time.perf_counter() - start
         ranked = db[top]
-        correct = gt.is_match(i, ranked)
-        matched = bool(gt.is_match(i, db).any())
+        matched = gt.has_match(i, db)
+        hit = first_correct(gt, i, ranked) if matched else -1
+        correct = np.zeros(len(ranked), dtype=bool)
+        if hit >= 0:
+            correct[hit] = True
         top1_score.append(scores[top[0]])
         top1_ok.append(bool(correct[0]))
         has_match.append(matched)
@@ -263,7 +402,8 @@ def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config
             padded[: len(correct)] = correct
             rows_correct.append(padded)
             db_sizes.append(len(db))
-    search_ms = (time.perf_counter() - start) / max(1, len(top1_rows)) * 1000
+    search_ms = search_seconds / max(1, len(top1_rows)) * 1000
+    gt.save()
     width = max((len(r) for r in rows_correct), default=config.top_n)
     correct_mat = np.zeros((len(rows_correct), width), dtype=bool)
     for k, row in enumerate(rows_correct):
@@ -407,6 +547,7 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,
+             "ground_truth_pairs_cached": len(getattr(gt, "memo", {})),
              "seconds_per_1000_pairs": gt.seconds / gt.pairs_computed * 1000 if gt.pairs_computed else None,
              "movables": movable_breakdown(results, seq)}
     paths = write_results(results, out_dir, config, extra, seq, title or seq.name)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.evaluate import EvalConfig, GroundTruth, evaluate_scorer, ground_truth
+from model.evaluate import EvalConfig, evaluate_scorer, ground_truth
 from model.range_image import LidarSpec
 from model.scan_cache import CachedSequence
 
@@ -67,10 +67,37 @@ def test_protocol_counts_queries_and_recall_with_distance_criterion() -> None:
     assert {r["query"] for r in flawed.top1 if not r["correct"] and r["has_match"]} == wrong
 
 
-def test_overlap_ground_truth_matches_by_threshold() -> None:
-    gt = GroundTruth("overlap", np.array([[1.0, 0.31], [0.3, 1.0]], dtype=np.float32), 0.3)
-    np.testing.assert_array_equal(gt.is_match(0, np.array([0, 1])), [True, True])
-    np.testing.assert_array_equal(gt.is_match(1, np.array([0])), [False])
+def room_sequence() -> CachedSequence:
+    """Scans of one walled room: frames 0-9 drive out along x, frames 10-19 come back, then a far jump."""
+    from model.range_image import project
+    from tests.test_overlap import box_room
+
+    world = box_room(np.random.default_rng(0), 20000)
+    xs = np.r_[np.arange(0.0, 20.0, 2.0), np.arange(18.0, -2.0, -2.0), [500.0, 502.0]]
+    poses = np.stack([np.eye(4)] * len(xs))
+    poses[:, 0, 3] = xs - 10.0
+    ranges = np.stack([project(world - p[:3, 3], SPEC).range for p in poses]).astype(np.float16)
+    return CachedSequence("room", ranges, poses, SPEC)
+
+
+def test_overlap_ground_truth_is_lazy_exact_and_cached(tmp_path: Path) -> None:
+    from model.overlap import overlap
+
+    seq = room_sequence()
+    cfg = EvalConfig(exclusion=3)
+    gt = ground_truth(seq, cfg, tmp_path, progress=False)
+    n = len(seq)
+    for q in range(cfg.exclusion + 1, n):
+        db = np.arange(0, q - cfg.exclusion)
+        brute = [overlap(np.asarray(seq.ranges[q], np.float32), np.asarray(seq.ranges[r], np.float32),
+                         seq.poses[q], seq.poses[r], SPEC) for r in db]
+        assert gt.has_match(q, db) == (max(brute) > cfg.overlap_threshold), q
+        np.testing.assert_allclose(gt.overlaps(q, db), brute, atol=2e-3)
+    # The far frames (500 m away) have no match and their overlaps were never computed.
+    assert not gt.has_match(n - 1, np.arange(n - 4))
+    assert not any(q >= n - 2 for q, _ in gt.memo)
+    again = ground_truth(seq, cfg, tmp_path, progress=False)
+    assert again.pairs_computed == 0 and len(again.memo) >= 1
 
 
 def test_config_validation() -> None:
