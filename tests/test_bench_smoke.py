@@ -185,3 +185,25 @@ def test_inference_unknown_variant_is_reported() -> None:
 
     with pytest.raises(ValueError, match="unknown variant"):
         inference.build_variant("nope", _tiny_net(), 1, None, None)
+
+
+# ------------------------------------------------------------------------------------- service load
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_service_load_tiny_run(tmp_path) -> None:
+    from bench import service_load
+    from tests.service_util import make_checkpoint, synthetic_scan
+
+    ckpt = make_checkpoint(tmp_path / "tiny.pt")
+    doc = service_load.run(clients=(1, 2), duration_s=0.5, keyframes=4, checkpoint=ckpt,
+                           scans=[synthetic_scan(i) for i in range(3)], out=tmp_path / "sl.json")
+    rows = {(r["mode"], r["clients"]): r for r in doc["rows"]}
+    assert set(rows) == {(m, c) for m in ("micro_batching", "no_batching") for c in (1, 2)}
+    for r in rows.values():
+        assert r["errors"] == 0 and r["requests"] >= 1
+        assert r["rps"] == pytest.approx(r["requests"] / r["detail"]["elapsed_s"])
+    assert rows[("no_batching", 1)]["raw_batch"] == 1 and rows[("micro_batching", 1)]["raw_batch"] == 16
+    assert set(doc["batching_throughput_ratio"]) == {"1", "2"}
+    assert json.loads((tmp_path / "sl.json").read_text())["raw_model"]["no_batching"]["batch"] == 1
