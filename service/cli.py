@@ -14,8 +14,8 @@ def presets() -> None:
     from model.range_image import PRESETS
 
     for spec in PRESETS.values():
-        typer.echo(f"{spec.name:8s} {spec.beams:4d}x{spec.width:<5d} fov +{spec.fov_up_deg}/-{spec.fov_down_deg} deg"
-                   f"  max range {spec.max_range:g} m")
+        typer.echo(f"{spec.name:8s} {spec.beams:4d}x{spec.width:<5d} "
+                   f"fov +{spec.fov_up_deg}/-{spec.fov_down_deg} deg  max range {spec.max_range:g} m")
 
 
 @app.command()
@@ -51,7 +51,8 @@ def serve(host: str = typer.Option(None, help="bind address [CCTNET_HOST, 127.0.
           port: int = typer.Option(None, help="port [CCTNET_PORT, 8000]"),
           data_dir: str = typer.Option(None, help="store directory [CCTNET_DATA_DIR, ./data]"),
           model: str = typer.Option(None, help="checkpoint [CCTNET_MODEL_PATH, model/weights/cctnet.pt]"),
-          no_auth: bool = typer.Option(False, "--no-auth", help="disable API keys (loopback hosts only)")) -> None:
+          no_auth: bool = typer.Option(False, "--no-auth",
+                                       help="disable API keys (loopback hosts only)")) -> None:
     """Run the web service (uvicorn) on the embedded SQLite store."""
     settings = _service_settings(host=host, port=port, data_dir=data_dir, model_path=model,
                                  auth_enabled=False if no_auth else None)

@@ -32,8 +32,22 @@ DEFAULT_TIMEOUT_S = 60.0
 API_KEY_HEADER = "X-API-Key"
 
 __all__ = [
-    "ApiError", "AsyncClient", "BadRequest", "CCTNetError", "Client", "Conflict", "Descriptor", "Forbidden",
-    "Hit", "Keyframe", "MapInfo", "NotFound", "QueryResult", "ServerError", "TransportError", "Unauthorized",
+    "ApiError",
+    "AsyncClient",
+    "BadRequest",
+    "CCTNetError",
+    "Client",
+    "Conflict",
+    "Descriptor",
+    "Forbidden",
+    "Hit",
+    "Keyframe",
+    "MapInfo",
+    "NotFound",
+    "QueryResult",
+    "ServerError",
+    "TransportError",
+    "Unauthorized",
 ]
 
 
@@ -120,8 +134,17 @@ class Keyframe:
 
     @classmethod
     def parse(cls, d: dict[str, Any]) -> Keyframe:
-        return cls(d["id"], d["map"], Pose.parse(d["pose"]), d["timestamp"], d["robot_id"], d["session_id"],
-                   list(d["tags"]), dict(d["metadata"]), bool(d["has_range_image"]))
+        return cls(
+            d["id"],
+            d["map"],
+            Pose.parse(d["pose"]),
+            d["timestamp"],
+            d["robot_id"],
+            d["session_id"],
+            list(d["tags"]),
+            dict(d["metadata"]),
+            bool(d["has_range_image"]),
+        )
 
 
 @dataclass(frozen=True)
@@ -138,8 +161,17 @@ class Hit:
 
     @classmethod
     def parse(cls, d: dict[str, Any]) -> Hit:
-        return cls(d["keyframe_id"], d["similarity"], d["overlap_estimate"], d["yaw_deg"], d["yaw_score"],
-                   Pose.parse(d["pose"]), d["timestamp"], d["session_id"], dict(d["metadata"]))
+        return cls(
+            d["keyframe_id"],
+            d["similarity"],
+            d["overlap_estimate"],
+            d["yaw_deg"],
+            d["yaw_score"],
+            Pose.parse(d["pose"]),
+            d["timestamp"],
+            d["session_id"],
+            dict(d["metadata"]),
+        )
 
 
 @dataclass(frozen=True)
@@ -167,8 +199,16 @@ class MapInfo:
 
     @classmethod
     def parse(cls, d: dict[str, Any]) -> MapInfo:
-        return cls(d["name"], d["geometry"], d["index_kind"], d["stats"]["keyframes"], d["stats"]["bytes"],
-                   d["model_checksum"], d["needs_reembed"], d)
+        return cls(
+            d["name"],
+            d["geometry"],
+            d["index_kind"],
+            d["stats"]["keyframes"],
+            d["stats"]["bytes"],
+            d["model_checksum"],
+            d["needs_reembed"],
+            d,
+        )
 
 
 @dataclass(frozen=True)
@@ -186,7 +226,9 @@ def pose_dict(pose: np.ndarray | dict[str, Any]) -> dict[str, Any]:
     return {"matrix": np.asarray(pose, dtype=np.float64).reshape(4, 4).tolist()}
 
 
-def _scan_file(points: np.ndarray | None, scan_bytes: bytes | None, filename: str | None) -> tuple[str, bytes]:
+def _scan_file(
+    points: np.ndarray | None, scan_bytes: bytes | None, filename: str | None
+) -> tuple[str, bytes]:
     if (points is None) == (scan_bytes is None):
         raise ValueError("pass exactly one of points or scan_bytes")
     if points is not None:
@@ -207,16 +249,44 @@ class _Requests:
     """Builds every request; the sync and async clients only send them."""
 
     @staticmethod
-    def keyframe_meta(pose: Any, timestamp: float, robot_id: str, session_id: str, tags: list[str] | None,
-                      metadata: dict[str, Any] | None, fmt: str | None) -> dict[str, Any]:
-        return _clean({"pose": pose_dict(pose), "timestamp": timestamp, "robot_id": robot_id,
-                       "session_id": session_id, "tags": tags or [], "metadata": metadata or {}, "format": fmt})
+    def keyframe_meta(
+        pose: Any,
+        timestamp: float,
+        robot_id: str,
+        session_id: str,
+        tags: list[str] | None,
+        metadata: dict[str, Any] | None,
+        fmt: str | None,
+    ) -> dict[str, Any]:
+        return _clean(
+            {
+                "pose": pose_dict(pose),
+                "timestamp": timestamp,
+                "robot_id": robot_id,
+                "session_id": session_id,
+                "tags": tags or [],
+                "metadata": metadata or {},
+                "format": fmt,
+            }
+        )
 
     @staticmethod
-    def query_meta(k: int, session_id: str | None, timestamp: float | None, filters: dict[str, Any] | None,
-                   fmt: str | None) -> dict[str, Any]:
-        return _clean({"k": k, "session_id": session_id, "timestamp": timestamp, "filters": filters or {},
-                       "format": fmt})
+    def query_meta(
+        k: int,
+        session_id: str | None,
+        timestamp: float | None,
+        filters: dict[str, Any] | None,
+        fmt: str | None,
+    ) -> dict[str, Any]:
+        return _clean(
+            {
+                "k": k,
+                "session_id": session_id,
+                "timestamp": timestamp,
+                "filters": filters or {},
+                "format": fmt,
+            }
+        )
 
     @staticmethod
     def multipart(meta: dict[str, Any], files: list[tuple[str, bytes]]) -> dict[str, Any]:
@@ -233,8 +303,13 @@ class Client:
         transport: an httpx transport (tests pass ``httpx.MockTransport`` or an ASGI transport).
     """
 
-    def __init__(self, base_url: str, api_key: str | None = None, timeout: float = DEFAULT_TIMEOUT_S,
-                 transport: httpx.BaseTransport | None = None) -> None:
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
         headers = {API_KEY_HEADER: api_key} if api_key else {}
         self._http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout, transport=transport)
 
@@ -273,10 +348,25 @@ class Client:
         return self._call("POST", "/v1/keys", json={"name": name, "role": role}).json()["key"]
 
     # maps
-    def create_map(self, name: str, sensor: str | None = None, geometry: dict[str, Any] | None = None,
-                   index_kind: str = "flat", description: str = "", keep_range_images: bool = True) -> MapInfo:
-        body = _clean({"name": name, "sensor": sensor, "geometry": geometry, "index_kind": index_kind,
-                       "description": description, "keep_range_images": keep_range_images})
+    def create_map(
+        self,
+        name: str,
+        sensor: str | None = None,
+        geometry: dict[str, Any] | None = None,
+        index_kind: str = "flat",
+        description: str = "",
+        keep_range_images: bool = True,
+    ) -> MapInfo:
+        body = _clean(
+            {
+                "name": name,
+                "sensor": sensor,
+                "geometry": geometry,
+                "index_kind": index_kind,
+                "description": description,
+                "keep_range_images": keep_range_images,
+            }
+        )
         return MapInfo.parse(self._call("POST", "/v1/maps", json=body).json())
 
     def get_map(self, name: str) -> MapInfo:
@@ -298,24 +388,46 @@ class Client:
         return self._call("POST", f"/v1/maps/{name}/reembed").json()["reembedded"]
 
     # keyframes
-    def add_keyframe(self, map_name: str, pose: Any, points: np.ndarray | None = None, *,
-                     scan_bytes: bytes | None = None, filename: str | None = None, fmt: str | None = None,
-                     timestamp: float = 0.0, robot_id: str = "", session_id: str = "",
-                     tags: list[str] | None = None, metadata: dict[str, Any] | None = None) -> Keyframe:
+    def add_keyframe(
+        self,
+        map_name: str,
+        pose: Any,
+        points: np.ndarray | None = None,
+        *,
+        scan_bytes: bytes | None = None,
+        filename: str | None = None,
+        fmt: str | None = None,
+        timestamp: float = 0.0,
+        robot_id: str = "",
+        session_id: str = "",
+        tags: list[str] | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> Keyframe:
         meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, tags, metadata, fmt)
         files = [_scan_file(points, scan_bytes, filename)]
-        return Keyframe.parse(self._call("POST", f"/v1/maps/{map_name}/keyframes",
-                                         **_Requests.multipart(meta, files)).json())
+        return Keyframe.parse(
+            self._call("POST", f"/v1/maps/{map_name}/keyframes", **_Requests.multipart(meta, files)).json()
+        )
 
     def add_keyframes(self, map_name: str, items: list[dict[str, Any]]) -> list[Keyframe]:
         """``items``: dicts with ``points`` (N, 4) and ``pose`` plus optional timestamp, robot_id, session_id,
         tags, metadata. One all-or-nothing request."""
-        metas = [_Requests.keyframe_meta(it["pose"], it.get("timestamp", 0.0), it.get("robot_id", ""),
-                                         it.get("session_id", ""), it.get("tags"), it.get("metadata"), None)
-                 for it in items]
+        metas = [
+            _Requests.keyframe_meta(
+                it["pose"],
+                it.get("timestamp", 0.0),
+                it.get("robot_id", ""),
+                it.get("session_id", ""),
+                it.get("tags"),
+                it.get("metadata"),
+                None,
+            )
+            for it in items
+        ]
         files = [_scan_file(it["points"], None, None) for it in items]
-        body = self._call("POST", f"/v1/maps/{map_name}/keyframes/batch",
-                          **_Requests.multipart({"keyframes": metas}, files)).json()
+        body = self._call(
+            "POST", f"/v1/maps/{map_name}/keyframes/batch", **_Requests.multipart({"keyframes": metas}, files)
+        ).json()
         return [Keyframe.parse(k) for k in body["items"]]
 
     def get_keyframe(self, map_name: str, keyframe_id: int) -> Keyframe:
@@ -324,8 +436,9 @@ class Client:
     def list_keyframes(self, map_name: str, page_size: int = 100) -> Iterator[Keyframe]:
         cursor = None
         while True:
-            page = self._call("GET", f"/v1/maps/{map_name}/keyframes",
-                              params=_clean({"cursor": cursor, "limit": page_size})).json()
+            page = self._call(
+                "GET", f"/v1/maps/{map_name}/keyframes", params=_clean({"cursor": cursor, "limit": page_size})
+            ).json()
             yield from (Keyframe.parse(k) for k in page["items"])
             cursor = page["next_cursor"]
             if cursor is None:
@@ -335,47 +448,91 @@ class Client:
         self._call("DELETE", f"/v1/maps/{map_name}/keyframes/{keyframe_id}")
 
     # queries
-    def query(self, map_name: str, points: np.ndarray | None = None, *, k: int = 5,
-              scan_bytes: bytes | None = None, filename: str | None = None, fmt: str | None = None,
-              session_id: str | None = None, timestamp: float | None = None,
-              filters: dict[str, Any] | None = None) -> QueryResult:
+    def query(
+        self,
+        map_name: str,
+        points: np.ndarray | None = None,
+        *,
+        k: int = 5,
+        scan_bytes: bytes | None = None,
+        filename: str | None = None,
+        fmt: str | None = None,
+        session_id: str | None = None,
+        timestamp: float | None = None,
+        filters: dict[str, Any] | None = None,
+    ) -> QueryResult:
         meta = _Requests.query_meta(k, session_id, timestamp, filters, fmt)
         files = [_scan_file(points, scan_bytes, filename)]
-        return QueryResult.parse(self._call("POST", f"/v1/maps/{map_name}/query",
-                                            **_Requests.multipart(meta, files)).json())
+        return QueryResult.parse(
+            self._call("POST", f"/v1/maps/{map_name}/query", **_Requests.multipart(meta, files)).json()
+        )
 
-    def localize(self, map_name: str, pose: Any, points: np.ndarray, *, k: int = 5, add: bool = True,
-                 timestamp: float = 0.0, robot_id: str = "", session_id: str = "",
-                 filters: dict[str, Any] | None = None, metadata: dict[str, Any] | None = None) -> QueryResult:
+    def localize(
+        self,
+        map_name: str,
+        pose: Any,
+        points: np.ndarray,
+        *,
+        k: int = 5,
+        add: bool = True,
+        timestamp: float = 0.0,
+        robot_id: str = "",
+        session_id: str = "",
+        filters: dict[str, Any] | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> QueryResult:
         meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, metadata, None)
         meta.update(k=k, filters=filters or {})
-        return QueryResult.parse(self._call("POST", f"/v1/maps/{map_name}/localize",
-                                            params={"add": str(add).lower()},
-                                            **_Requests.multipart(meta, [_scan_file(points, None, None)])).json())
+        return QueryResult.parse(
+            self._call(
+                "POST",
+                f"/v1/maps/{map_name}/localize",
+                params={"add": str(add).lower()},
+                **_Requests.multipart(meta, [_scan_file(points, None, None)]),
+            ).json()
+        )
 
     def describe(self, points: np.ndarray, sensor: str | None = None) -> Descriptor:
-        body = self._call("POST", "/v1/descriptors", **_Requests.multipart(
-            _clean({"sensor": sensor}), [_scan_file(points, None, None)])).json()
-        return Descriptor(np.asarray(body["descriptor"], dtype=np.float32), body["model_checksum"],
-                          body["timings"])
+        body = self._call(
+            "POST",
+            "/v1/descriptors",
+            **_Requests.multipart(_clean({"sensor": sensor}), [_scan_file(points, None, None)]),
+        ).json()
+        return Descriptor(
+            np.asarray(body["descriptor"], dtype=np.float32), body["model_checksum"], body["timings"]
+        )
 
     # snapshots
     def snapshot(self, map_name: str) -> bytes:
         return self._call("GET", f"/v1/maps/{map_name}/snapshot").content
 
     def import_map(self, archive: bytes, name: str | None = None) -> MapInfo:
-        return MapInfo.parse(self._call("POST", "/v1/maps/import", params=_clean({"name": name}),
-                                        content=archive, headers={"content-type": "application/gzip"}).json())
+        return MapInfo.parse(
+            self._call(
+                "POST",
+                "/v1/maps/import",
+                params=_clean({"name": name}),
+                content=archive,
+                headers={"content-type": "application/gzip"},
+            ).json()
+        )
 
 
 # ------------------------------------------------------------------------------------------------- async
 class AsyncClient:
     """The asynchronous twin of :class:`Client` (the calls a robot makes in a loop)."""
 
-    def __init__(self, base_url: str, api_key: str | None = None, timeout: float = DEFAULT_TIMEOUT_S,
-                 transport: httpx.AsyncBaseTransport | None = None) -> None:
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout: float = DEFAULT_TIMEOUT_S,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ) -> None:
         headers = {API_KEY_HEADER: api_key} if api_key else {}
-        self._http = httpx.AsyncClient(base_url=base_url, headers=headers, timeout=timeout, transport=transport)
+        self._http = httpx.AsyncClient(
+            base_url=base_url, headers=headers, timeout=timeout, transport=transport
+        )
 
     async def __aenter__(self) -> AsyncClient:
         return self
@@ -403,34 +560,72 @@ class AsyncClient:
     async def list_maps(self, page_size: int = 50) -> AsyncIterator[MapInfo]:
         cursor = None
         while True:
-            page = (await self._call("GET", "/v1/maps", params=_clean({"cursor": cursor, "limit": page_size}))
-                    ).json()
+            page = (
+                await self._call("GET", "/v1/maps", params=_clean({"cursor": cursor, "limit": page_size}))
+            ).json()
             for m in page["items"]:
                 yield MapInfo.parse(m)
             cursor = page["next_cursor"]
             if cursor is None:
                 return
 
-    async def add_keyframe(self, map_name: str, pose: Any, points: np.ndarray, *, timestamp: float = 0.0,
-                           robot_id: str = "", session_id: str = "", tags: list[str] | None = None,
-                           metadata: dict[str, Any] | None = None) -> Keyframe:
+    async def add_keyframe(
+        self,
+        map_name: str,
+        pose: Any,
+        points: np.ndarray,
+        *,
+        timestamp: float = 0.0,
+        robot_id: str = "",
+        session_id: str = "",
+        tags: list[str] | None = None,
+        metadata: dict[str, Any] | None = None,
+    ) -> Keyframe:
         meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, tags, metadata, None)
-        response = await self._call("POST", f"/v1/maps/{map_name}/keyframes",
-                                    **_Requests.multipart(meta, [_scan_file(points, None, None)]))
+        response = await self._call(
+            "POST",
+            f"/v1/maps/{map_name}/keyframes",
+            **_Requests.multipart(meta, [_scan_file(points, None, None)]),
+        )
         return Keyframe.parse(response.json())
 
-    async def query(self, map_name: str, points: np.ndarray, *, k: int = 5, session_id: str | None = None,
-                    timestamp: float | None = None, filters: dict[str, Any] | None = None) -> QueryResult:
+    async def query(
+        self,
+        map_name: str,
+        points: np.ndarray,
+        *,
+        k: int = 5,
+        session_id: str | None = None,
+        timestamp: float | None = None,
+        filters: dict[str, Any] | None = None,
+    ) -> QueryResult:
         meta = _Requests.query_meta(k, session_id, timestamp, filters, None)
-        response = await self._call("POST", f"/v1/maps/{map_name}/query",
-                                    **_Requests.multipart(meta, [_scan_file(points, None, None)]))
+        response = await self._call(
+            "POST",
+            f"/v1/maps/{map_name}/query",
+            **_Requests.multipart(meta, [_scan_file(points, None, None)]),
+        )
         return QueryResult.parse(response.json())
 
-    async def localize(self, map_name: str, pose: Any, points: np.ndarray, *, k: int = 5, add: bool = True,
-                       timestamp: float = 0.0, robot_id: str = "", session_id: str = "",
-                       filters: dict[str, Any] | None = None) -> QueryResult:
+    async def localize(
+        self,
+        map_name: str,
+        pose: Any,
+        points: np.ndarray,
+        *,
+        k: int = 5,
+        add: bool = True,
+        timestamp: float = 0.0,
+        robot_id: str = "",
+        session_id: str = "",
+        filters: dict[str, Any] | None = None,
+    ) -> QueryResult:
         meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, None, None)
         meta.update(k=k, filters=filters or {})
-        response = await self._call("POST", f"/v1/maps/{map_name}/localize", params={"add": str(add).lower()},
-                                    **_Requests.multipart(meta, [_scan_file(points, None, None)]))
+        response = await self._call(
+            "POST",
+            f"/v1/maps/{map_name}/localize",
+            params={"add": str(add).lower()},
+            **_Requests.multipart(meta, [_scan_file(points, None, None)]),
+        )
         return QueryResult.parse(response.json())

@@ -39,7 +39,9 @@ class Settings(BaseSettings):
     # One intra-op thread by default: on a shared or busy host torch's OpenMP pool spins against other
     # processes (measured: a 16x64 forward pass went from 20 ms to 1 s with 2 threads at load 9 on 2 cores).
     # Micro-batching, not intra-op threads, gives the throughput; raise this on a dedicated many-core box.
-    torch_threads: int = Field(1, ge=0, description="torch intra-op threads of the encoder; 0 = torch default")
+    torch_threads: int = Field(
+        1, ge=0, description="torch intra-op threads of the encoder; 0 = torch default"
+    )
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     hnsw_ef_search: int = Field(64, gt=0)
 
@@ -58,5 +60,7 @@ class Settings(BaseSettings):
     def check(self) -> None:
         """Refuse unsafe combinations (raises ValueError with the reason)."""
         if not self.auth_enabled and not self.host_is_loopback():
-            raise ValueError(f"auth may be disabled only on a loopback host, not on {self.host!r}; "
-                             "set CCTNET_AUTH_ENABLED=true or bind to 127.0.0.1")
+            raise ValueError(
+                f"auth may be disabled only on a loopback host, not on {self.host!r}; "
+                "set CCTNET_AUTH_ENABLED=true or bind to 127.0.0.1"
+            )

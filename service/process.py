@@ -78,6 +78,11 @@ class ServiceProcess:
             self._proc = None
             self._log.close()
 
+    @property
+    def pid(self) -> int | None:
+        """The server process's id while it runs (uvicorn serves in this process: its RSS is the server's)."""
+        return self._proc.pid if self._proc is not None else None
+
     def kill(self) -> None:
         """SIGKILL, no graceful shutdown (crash tests)."""
         if self._proc is not None:

@@ -12,39 +12,66 @@ from service import client as cc
 
 
 def test_client_imports_no_torch_and_no_server_code():
-    code = ("import sys, service.client; "
-            "bad = [m for m in ('torch', 'fastapi', 'faiss', 'service.app') if m in sys.modules]; print(bad)")
+    code = (
+        "import sys, service.client; "
+        "bad = [m for m in ('torch', 'fastapi', 'faiss', 'service.app') if m in sys.modules]; print(bad)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
 
 def test_public_surface_is_pinned():
     assert set(cc.__all__) == {
-        "ApiError", "AsyncClient", "BadRequest", "CCTNetError", "Client", "Conflict", "Descriptor", "Forbidden",
-        "Hit", "Keyframe", "MapInfo", "NotFound", "QueryResult", "ServerError", "TransportError",
-        "Unauthorized"}
+        "ApiError",
+        "AsyncClient",
+        "BadRequest",
+        "CCTNetError",
+        "Client",
+        "Conflict",
+        "Descriptor",
+        "Forbidden",
+        "Hit",
+        "Keyframe",
+        "MapInfo",
+        "NotFound",
+        "QueryResult",
+        "ServerError",
+        "TransportError",
+        "Unauthorized",
+    }
     for sub in (cc.BadRequest, cc.Unauthorized, cc.Forbidden, cc.NotFound, cc.Conflict, cc.ServerError):
         assert issubclass(sub, cc.ApiError) and issubclass(sub, cc.CCTNetError)
     assert issubclass(cc.TransportError, cc.CCTNetError)
 
 
-@pytest.mark.parametrize(("status", "cls"), [(400, cc.BadRequest), (413, cc.BadRequest), (422, cc.BadRequest),
-                                             (401, cc.Unauthorized), (403, cc.Forbidden), (404, cc.NotFound),
-                                             (409, cc.Conflict), (500, cc.ServerError), (503, cc.ServerError)])
+@pytest.mark.parametrize(
+    ("status", "cls"),
+    [
+        (400, cc.BadRequest),
+        (413, cc.BadRequest),
+        (422, cc.BadRequest),
+        (401, cc.Unauthorized),
+        (403, cc.Forbidden),
+        (404, cc.NotFound),
+        (409, cc.Conflict),
+        (500, cc.ServerError),
+        (503, cc.ServerError),
+    ],
+)
 def test_error_statuses_map_to_exceptions(status, cls):
     def handler(request):
         return httpx.Response(status, json={"code": "some_code", "detail": "why"})
 
-    with cc.Client("http://x", transport=httpx.MockTransport(handler)) as c:
-        with pytest.raises(cls) as info:
-            c.get_map("town")
+    with cc.Client("http://x", transport=httpx.MockTransport(handler)) as c, pytest.raises(cls) as info:
+        c.get_map("town")
     assert (info.value.status, info.value.code, info.value.detail) == (status, "some_code", "why")
 
 
 def test_non_json_error_and_transport_error():
-    with cc.Client("http://x", transport=httpx.MockTransport(lambda r: httpx.Response(502, text="<html>"))) as c:
-        with pytest.raises(cc.ServerError) as info:
-            c.get_map("town")
+    with cc.Client(
+        "http://x", transport=httpx.MockTransport(lambda r: httpx.Response(502, text="<html>"))
+    ) as c, pytest.raises(cc.ServerError) as info:
+        c.get_map("town")
     assert info.value.code == "http_error"
 
     def boom(request):
@@ -54,9 +81,19 @@ def test_non_json_error_and_transport_error():
         c.health()
 
 
-HIT = {"keyframe_id": 7, "similarity": 0.9, "overlap_estimate": 0.9, "yaw_deg": 12.0, "yaw_score": 0.8,
-       "pose": {"matrix": np.eye(4).tolist(), "position": [0, 0, 0], "yaw_deg": 0.0}, "timestamp": 1.0,
-       "robot_id": "r", "session_id": "s", "tags": [], "metadata": {"a": 1}}
+HIT = {
+    "keyframe_id": 7,
+    "similarity": 0.9,
+    "overlap_estimate": 0.9,
+    "yaw_deg": 12.0,
+    "yaw_score": 0.8,
+    "pose": {"matrix": np.eye(4).tolist(), "position": [0, 0, 0], "yaw_deg": 0.0},
+    "timestamp": 1.0,
+    "robot_id": "r",
+    "session_id": "s",
+    "tags": [],
+    "metadata": {"a": 1},
+}
 
 
 def test_query_sends_kitti_bytes_and_meta_and_parses_hits():

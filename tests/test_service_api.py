@@ -1,4 +1,4 @@
-"""In-process API tests (FastAPI TestClient, lifespan run): every endpoint, every error path's status and code."""
+"""In-process API tests (TestClient with the lifespan): every endpoint, every error path's status and code."""
 
 import io
 import json
@@ -35,8 +35,19 @@ def _settings(tmp_path, checkpoint, **kw):
 
 @pytest.fixture
 def client(tmp_path, checkpoint):
-    with TestClient(create_app(_settings(tmp_path, checkpoint, max_points=20_000, max_body_bytes=400_000,
-                                         max_json_points=50, max_k=20, max_batch_scans=4))) as c:
+    with TestClient(
+        create_app(
+            _settings(
+                tmp_path,
+                checkpoint,
+                max_points=20_000,
+                max_body_bytes=400_000,
+                max_json_points=50,
+                max_k=20,
+                max_batch_scans=4,
+            )
+        )
+    ) as c:
         yield c
 
 
@@ -47,8 +58,11 @@ def _map(client, name="town", **kw):
 
 
 def _add(client, seed, x=0.0, y=0.0, session="s1", t=0.0, name="town", **meta):
-    r = client.post(f"/v1/maps/{name}/keyframes", files=scan_files(synthetic_scan(seed)),
-                    data=meta_form(pose=pose_at(x, y), session_id=session, timestamp=t, **meta))
+    r = client.post(
+        f"/v1/maps/{name}/keyframes",
+        files=scan_files(synthetic_scan(seed)),
+        data=meta_form(pose=pose_at(x, y), session_id=session, timestamp=t, **meta),
+    )
     assert r.status_code == 201, r.text
     return r.json()
 
@@ -96,15 +110,18 @@ def test_map_lifecycle_and_pagination(client):
     _err(client.get("/v1/maps", params={"cursor": "!!!"}), 400, "bad_cursor")
 
 
-@pytest.mark.parametrize(("body", "status", "code"), [
-    ({"name": "Bad Name", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
-    ({"name": "../x", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
-    ({"name": "hdl", "sensor": "HDL-64E"}, 422, "geometry_mismatch"),  # 64x900 vs the 16x64 model
-    ({"name": "nope", "sensor": "NOPE-1"}, 422, "unknown_sensor"),
-    ({"name": "x", "geometry": {**TINY_GEOMETRY, "fov_up_deg": -30.0}}, 422, "bad_geometry"),
-    ({"name": "x", "geometry": TINY_GEOMETRY, "index_kind": "ivf"}, 422, "validation_error"),
-    ({"name": "x", "sensor": "VLP-16", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
-])
+@pytest.mark.parametrize(
+    ("body", "status", "code"),
+    [
+        ({"name": "Bad Name", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
+        ({"name": "../x", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
+        ({"name": "hdl", "sensor": "HDL-64E"}, 422, "geometry_mismatch"),  # 64x900 vs the 16x64 model
+        ({"name": "nope", "sensor": "NOPE-1"}, 422, "unknown_sensor"),
+        ({"name": "x", "geometry": {**TINY_GEOMETRY, "fov_up_deg": -30.0}}, 422, "bad_geometry"),
+        ({"name": "x", "geometry": TINY_GEOMETRY, "index_kind": "ivf"}, 422, "validation_error"),
+        ({"name": "x", "sensor": "VLP-16", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
+    ],
+)
 def test_map_create_errors(client, body, status, code):
     _err(client.post("/v1/maps", json=body), status, code)
     assert client.get("/v1/maps").json()["items"] == []  # nothing written
@@ -116,8 +133,9 @@ def test_map_defaults_to_the_models_sensor(client):
 
 
 # ----------------------------------------------------------------------------------------------- keyframes
-@pytest.mark.parametrize("fmt", ["kitti", "pcd", "pcd_ascii", "ply", "ply_ascii", "npy", "range_npy", "json",
-                                 "raw"])
+@pytest.mark.parametrize(
+    "fmt", ["kitti", "pcd", "pcd_ascii", "ply", "ply_ascii", "npy", "range_npy", "json", "raw"]
+)
 def test_every_input_format_gives_the_same_descriptor(client, fmt):
     pts = synthetic_scan(5)
     ref = client.post("/v1/descriptors", files=scan_files(pts)).json()["descriptor"]
@@ -126,12 +144,19 @@ def test_every_input_format_gives_the_same_descriptor(client, fmt):
         ref = client.post("/v1/descriptors", files=scan_files(small)).json()["descriptor"]
         r = client.post("/v1/descriptors", json={"points": small.tolist()})
     elif fmt == "raw":
-        r = client.post("/v1/descriptors", content=pts.tobytes(),
-                        headers={"content-type": "application/octet-stream"})
+        r = client.post(
+            "/v1/descriptors", content=pts.tobytes(), headers={"content-type": "application/octet-stream"}
+        )
     else:
-        data = {"kitti": pts.tobytes(), "pcd": write_pcd(pts), "pcd_ascii": write_pcd(pts, binary=False),
-                "ply": write_ply(pts), "ply_ascii": write_ply(pts, binary=False), "npy": write_npy(pts),
-                "range_npy": write_npy(range_image(pts, TINY_SPEC))}[fmt]
+        data = {
+            "kitti": pts.tobytes(),
+            "pcd": write_pcd(pts),
+            "pcd_ascii": write_pcd(pts, binary=False),
+            "ply": write_ply(pts),
+            "ply_ascii": write_ply(pts, binary=False),
+            "npy": write_npy(pts),
+            "range_npy": write_npy(range_image(pts, TINY_SPEC)),
+        }[fmt]
         r = client.post("/v1/descriptors", files={"scan": ("upload", data)})
     assert r.status_code == 200, r.text
     np.testing.assert_allclose(r.json()["descriptor"], ref, atol=1e-5)
@@ -141,11 +166,15 @@ def test_add_get_list_delete_keyframes(client):
     _map(client)
     ids = [_add(client, s, x=s, tags=["t"], metadata={"frame": s})["id"] for s in range(5)]
     kf = client.get(f"/v1/maps/town/keyframes/{ids[2]}").json()
-    assert kf["pose"]["position"] == [2.0, 0.0, 0.0] and kf["metadata"] == {"frame": 2} and kf["tags"] == ["t"]
+    assert (
+        kf["pose"]["position"] == [2.0, 0.0, 0.0] and kf["metadata"] == {"frame": 2} and kf["tags"] == ["t"]
+    )
     assert kf["has_range_image"] is True
     seen, cursor = [], None
     while True:
-        page = client.get("/v1/maps/town/keyframes", params={"limit": 2, **({"cursor": cursor} if cursor else {})})
+        page = client.get(
+            "/v1/maps/town/keyframes", params={"limit": 2, **({"cursor": cursor} if cursor else {})}
+        )
         seen += [k["id"] for k in page.json()["items"]]
         cursor = page.json()["next_cursor"]
         if cursor is None:
@@ -168,8 +197,11 @@ def test_pose_forms_agree(client):
     m[:2, :2] = [[c, -s], [s, c]]
     m[:3, 3] = [3.0, 4.0, 0.0]
     r1 = client.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(1)), data=meta_form(pose=q))
-    r2 = client.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(1)),
-                     data=meta_form(pose={"matrix": m.tolist()}))
+    r2 = client.post(
+        "/v1/maps/town/keyframes",
+        files=scan_files(synthetic_scan(1)),
+        data=meta_form(pose={"matrix": m.tolist()}),
+    )
     np.testing.assert_allclose(r1.json()["pose"]["matrix"], r2.json()["pose"]["matrix"], atol=1e-9)
     assert r1.json()["pose"]["yaw_deg"] == pytest.approx(30.0)
     assert a["pose"]["yaw_deg"] == 0.0
@@ -183,21 +215,43 @@ def test_batch_insert_is_all_or_nothing(client):
     assert r.status_code == 201, r.text
     assert [k["timestamp"] for k in r.json()["items"]] == [0, 1, 2]
     bad = [*files[:2], ("scan", ("b.bin", b"\x00" * 17))]
-    _err(client.post("/v1/maps/town/keyframes/batch", files=bad, data=meta_form(keyframes=metas)),
-         400, "bad_kitti_bin")
-    _err(client.post("/v1/maps/town/keyframes/batch", files=files[:2], data=meta_form(keyframes=metas)),
-         400, "scan_count_mismatch")
+    _err(
+        client.post("/v1/maps/town/keyframes/batch", files=bad, data=meta_form(keyframes=metas)),
+        400,
+        "bad_kitti_bin",
+    )
+    _err(
+        client.post("/v1/maps/town/keyframes/batch", files=files[:2], data=meta_form(keyframes=metas)),
+        400,
+        "scan_count_mismatch",
+    )
     five = [("scan", ("a.bin", synthetic_scan(i).tobytes())) for i in range(5)]
-    _err(client.post("/v1/maps/town/keyframes/batch", files=five,
-                     data=meta_form(keyframes=[metas[0]] * 5)), 413, "batch_too_large")
-    _err(client.post("/v1/maps/town/keyframes/batch", content=b"x",
-                     headers={"content-type": "application/octet-stream"}), 415, "unsupported_media_type")
+    _err(
+        client.post("/v1/maps/town/keyframes/batch", files=five, data=meta_form(keyframes=[metas[0]] * 5)),
+        413,
+        "batch_too_large",
+    )
+    _err(
+        client.post(
+            "/v1/maps/town/keyframes/batch",
+            content=b"x",
+            headers={"content-type": "application/octet-stream"},
+        ),
+        415,
+        "unsupported_media_type",
+    )
     assert client.get("/v1/maps/town").json()["stats"]["keyframes"] == 3
 
 
 def _add_raw(client, content, headers=None, params=None, files=None, data=None):
-    return client.post("/v1/maps/town/keyframes", content=content, headers=headers or {}, params=params,
-                       files=files, data=data)
+    return client.post(
+        "/v1/maps/town/keyframes",
+        content=content,
+        headers=headers or {},
+        params=params,
+        files=files,
+        data=data,
+    )
 
 
 def test_keyframe_error_paths_write_nothing(client):
@@ -209,31 +263,77 @@ def test_keyframe_error_paths_write_nothing(client):
         (_add_raw(client, b"", raw, {"meta": pose}), 400, "empty_body"),
         (_add_raw(client, synthetic_scan(1).tobytes(), raw, {"meta": "{}"}), 422, "validation_error"),
         (_add_raw(client, synthetic_scan(1).tobytes(), raw, {"meta": "{not json"}), 422, "validation_error"),
-        (_add_raw(client, synthetic_scan(1).tobytes(), raw, {"meta": pose, "format": "las"}), 400,
-         "unknown_format"),
+        (
+            _add_raw(client, synthetic_scan(1).tobytes(), raw, {"meta": pose, "format": "las"}),
+            400,
+            "unknown_format",
+        ),
         (_add_raw(client, b"x" * 400_001, raw, {"meta": pose}), 413, "body_too_large"),
-        (_add_raw(client, np.zeros((20_001, 4), np.float32).tobytes()[:320_016], raw, {"meta": pose}), 413,
-         "too_many_points"),
-        (_add_raw(client, (np.ones((100, 4), np.float32) * 1000).tobytes(), raw, {"meta": pose}), 422,
-         "empty_scan"),  # every point beyond max_range
+        (
+            _add_raw(client, np.zeros((20_001, 4), np.float32).tobytes()[:320_016], raw, {"meta": pose}),
+            413,
+            "too_many_points",
+        ),
+        (
+            _add_raw(client, (np.ones((100, 4), np.float32) * 1000).tobytes(), raw, {"meta": pose}),
+            422,
+            "empty_scan",
+        ),  # every point beyond max_range
         (_add_raw(client, write_npy(np.ones((8, 8))), raw, {"meta": pose}), 422, "range_image_shape"),
         (client.post("/v1/maps/town/keyframes", json={"pose": pose_at(0, 0)}), 400, "missing_scan"),
-        (client.post("/v1/maps/town/keyframes", json={"pose": pose_at(0, 0), "points": [[1.0] * 4] * 51}), 413,
-         "too_many_points"),
-        (client.post("/v1/maps/town/keyframes", json={"pose": pose_at(0, 0), "points": [[1.0, 2.0]]}), 400,
-         "bad_points"),
-        (client.post("/v1/maps/town/keyframes", data=meta_form(pose=pose_at(0, 0)),
-                     files={"other": ("x", b"1")}), 400, "missing_scan"),
-        (client.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(1)),
-                     data=meta_form(pose={"matrix": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]})),
-         422, "validation_error"),
-        (client.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(1)),
-                     data=meta_form(pose={"position": [0, 0, 0], "quaternion": [0, 0, 0, 0]})),
-         422, "validation_error"),
-        (client.post("/v1/maps/nomap/keyframes", files=scan_files(synthetic_scan(1)),
-                     data=meta_form(pose=pose_at(0, 0))), 404, "map_not_found"),
-        (client.post("/v1/maps/town/keyframes", content=b"--xx\r\nContent-Disposition: form-data\r\n\r\n",
-                     headers={"content-type": "multipart/form-data"}), 400, "bad_multipart"),
+        (
+            client.post("/v1/maps/town/keyframes", json={"pose": pose_at(0, 0), "points": [[1.0] * 4] * 51}),
+            413,
+            "too_many_points",
+        ),
+        (
+            client.post("/v1/maps/town/keyframes", json={"pose": pose_at(0, 0), "points": [[1.0, 2.0]]}),
+            400,
+            "bad_points",
+        ),
+        (
+            client.post(
+                "/v1/maps/town/keyframes", data=meta_form(pose=pose_at(0, 0)), files={"other": ("x", b"1")}
+            ),
+            400,
+            "missing_scan",
+        ),
+        (
+            client.post(
+                "/v1/maps/town/keyframes",
+                files=scan_files(synthetic_scan(1)),
+                data=meta_form(pose={"matrix": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}),
+            ),
+            422,
+            "validation_error",
+        ),
+        (
+            client.post(
+                "/v1/maps/town/keyframes",
+                files=scan_files(synthetic_scan(1)),
+                data=meta_form(pose={"position": [0, 0, 0], "quaternion": [0, 0, 0, 0]}),
+            ),
+            422,
+            "validation_error",
+        ),
+        (
+            client.post(
+                "/v1/maps/nomap/keyframes",
+                files=scan_files(synthetic_scan(1)),
+                data=meta_form(pose=pose_at(0, 0)),
+            ),
+            404,
+            "map_not_found",
+        ),
+        (
+            client.post(
+                "/v1/maps/town/keyframes",
+                content=b"--xx\r\nContent-Disposition: form-data\r\n\r\n",
+                headers={"content-type": "multipart/form-data"},
+            ),
+            400,
+            "bad_multipart",
+        ),
     ]
     for r, status, code in cases:
         _err(r, status, code)
@@ -285,8 +385,11 @@ def test_query_filters(client):
     cut = sorted(sims.values())[3]
     assert set(top_ids(filters={"min_similarity": cut})) == {k for k, v in sims.items() if v >= cut}
     _err(_query(client, q, k=10, filters={"exclude_session_last_n": 2}), 422, "validation_error")
-    _err(_query(client, q, k=10, session_id="s1", filters={"exclude_session_within_s": 2}), 422,
-         "validation_error")
+    _err(
+        _query(client, q, k=10, session_id="s1", filters={"exclude_session_within_s": 2}),
+        422,
+        "validation_error",
+    )
     _err(_query(client, q, filters={"radius_m": 3}), 422, "validation_error")
     _err(_query(client, q, k=21), 422, "k_too_large")
     _err(_query(client, q, k=0), 422, "validation_error")
@@ -315,8 +418,12 @@ def test_localize_queries_then_adds(client):
     body = r.json()
     assert body["hits"][0]["keyframe_id"] == first  # the new keyframe is not among the hits
     assert body["keyframe"]["id"] != first and body["keyframe"]["session_id"] == "s2"
-    r = client.post("/v1/maps/town/localize", params={"add": "false"}, files=scan_files(synthetic_scan(4)),
-                    data=meta_form(**meta))
+    r = client.post(
+        "/v1/maps/town/localize",
+        params={"add": "false"},
+        files=scan_files(synthetic_scan(4)),
+        data=meta_form(**meta),
+    )
     assert r.json()["keyframe"] is None
     assert client.get("/v1/maps/town").json()["stats"]["keyframes"] == 2
 
@@ -327,8 +434,12 @@ def test_snapshot_roundtrip_and_reembed(client):
     ids = [_add(client, s, x=s)["id"] for s in range(4)]
     archive = client.get("/v1/maps/town/snapshot")
     assert archive.status_code == 200 and archive.headers["content-type"] == "application/gzip"
-    r = client.post("/v1/maps/import", params={"name": "copy"}, content=archive.content,
-                    headers={"content-type": "application/gzip"})
+    r = client.post(
+        "/v1/maps/import",
+        params={"name": "copy"},
+        content=archive.content,
+        headers={"content-type": "application/gzip"},
+    )
     assert r.status_code == 201, r.text
     assert r.json()["stats"]["keyframes"] == 4
     a = _query(client, synthetic_scan(2), k=4).json()["hits"]
@@ -369,19 +480,31 @@ def test_import_rejects_unsafe_archives(client):
         manifest = tar.extractfile("manifest.json").read()
         rows = tar.extractfile("keyframes.jsonl").read()
     cases = [
-        (_tar([("../manifest.json", manifest, "file"), ("keyframes.jsonl", rows, "file")]), 400,
-         "unsafe_archive_path"),
+        (
+            _tar([("../manifest.json", manifest, "file"), ("keyframes.jsonl", rows, "file")]),
+            400,
+            "unsafe_archive_path",
+        ),
         (_tar([("/abs/manifest.json", manifest, "file")]), 400, "unsafe_archive_path"),
         (_tar([("manifest.json", b"", "link"), ("keyframes.jsonl", rows, "file")]), 400, "bad_snapshot"),
         (_tar([("manifest.json", manifest, "file"), ("extra.txt", b"x", "file")]), 400, "bad_snapshot"),
         (_tar([("manifest.json", manifest, "file")]), 400, "bad_snapshot"),
-        (_tar([("manifest.json", manifest, "file"), ("keyframes.jsonl", b"\0" * 3_000_000, "file")]), 413,
-         "decompression_bomb"),
+        (
+            _tar([("manifest.json", manifest, "file"), ("keyframes.jsonl", b"\0" * 3_000_000, "file")]),
+            413,
+            "decompression_bomb",
+        ),
         (_tar([("manifest.json", b"{}", "file"), ("keyframes.jsonl", rows, "file")]), 400, "bad_snapshot"),
-        (_tar([("manifest.json", manifest, "file"), ("keyframes.jsonl", rows + rows, "file")]), 400,
-         "bad_snapshot"),  # more rows than the manifest says
-        (_tar([("manifest.json", manifest, "file"), ("keyframes.jsonl", b'{"pose": 1}\n', "file")]), 400,
-         "bad_snapshot"),
+        (
+            _tar([("manifest.json", manifest, "file"), ("keyframes.jsonl", rows + rows, "file")]),
+            400,
+            "bad_snapshot",
+        ),  # more rows than the manifest says
+        (
+            _tar([("manifest.json", manifest, "file"), ("keyframes.jsonl", b'{"pose": 1}\n', "file")]),
+            400,
+            "bad_snapshot",
+        ),
         (b"not an archive at all", 400, "bad_snapshot"),
     ]
     for data, status, code in cases:
@@ -401,8 +524,15 @@ def test_snapshot_of_another_model_needs_reembed(tmp_path, checkpoint):
         r = c.post("/v1/maps/import", content=archive)
         assert r.status_code == 201 and r.json()["needs_reembed"] is True
         _err(_query(c, synthetic_scan(1)), 409, "map_needs_reembed")
-        _err(c.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(1)),
-                    data=meta_form(pose=pose_at(0, 0))), 409, "map_needs_reembed")
+        _err(
+            c.post(
+                "/v1/maps/town/keyframes",
+                files=scan_files(synthetic_scan(1)),
+                data=meta_form(pose=pose_at(0, 0)),
+            ),
+            409,
+            "map_needs_reembed",
+        )
         assert c.post("/v1/maps/town/reembed").json()["reembedded"] == 3
         top = _query(c, synthetic_scan(1), k=1).json()["hits"][0]
         assert top["similarity"] == pytest.approx(1.0, abs=1e-4) and top["timestamp"] == 0.0

@@ -1,4 +1,4 @@
-"""Dockerfile and docker-compose.yml: lint clean (hadolint), every referenced file exists, same install as CI."""
+"""Dockerfile and docker-compose.yml: hadolint clean, every referenced file exists, same install as CI."""
 
 import re
 import shutil
@@ -18,8 +18,9 @@ def _hadolint() -> str:
 
 
 def test_hadolint_passes():
-    out = subprocess.run([_hadolint(), "--failure-threshold", "info", str(DOCKERFILE)], capture_output=True,
-                         text=True)
+    out = subprocess.run(
+        [_hadolint(), "--failure-threshold", "info", str(DOCKERFILE)], capture_output=True, text=True
+    )
     assert out.returncode == 0, out.stdout + out.stderr
 
 
@@ -37,7 +38,7 @@ def test_every_copied_path_exists_and_is_not_dockerignored():
         assert src not in ignored, f"{src} is copied but .dockerignore drops it"
     # The package list in pyproject must be what the image copies.
     pyproject = (ROOT / "pyproject.toml").read_text()
-    for pkg in re.search(r'include = \[([^\]]*)\]', pyproject).group(1).replace('"', "").split(","):
+    for pkg in re.search(r"include = \[([^\]]*)\]", pyproject).group(1).replace('"', "").split(","):
         name = pkg.strip().rstrip("*")
         assert f"COPY {name} ./{name}" in DOCKERFILE.read_text(), f"package {name} is not copied"
 

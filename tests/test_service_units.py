@@ -25,7 +25,9 @@ def _entries(vecs, sessions=None, times=None, xs=None):
     sessions = sessions or ["s"] * n
     times = times if times is not None else list(range(n))
     xs = xs if xs is not None else list(range(n))
-    return [Entry(100 + i, vecs[i], np.array([xs[i], 0.0, 0.0]), float(times[i]), sessions[i]) for i in range(n)]
+    return [
+        Entry(100 + i, vecs[i], np.array([xs[i], 0.0, 0.0]), float(times[i]), sessions[i]) for i in range(n)
+    ]
 
 
 # ----------------------------------------------------------------------------------------------- index
@@ -75,11 +77,18 @@ def test_index_rejects_wrong_dimension():
 
 # ----------------------------------------------------------------------------------------------- store
 def _frame(i, dim=8, image=True):
-    return NewKeyframe(pose=np.eye(4) + np.diag([0, 0, 0, 0]), timestamp=float(i), robot_id="r", session_id="s",
-                       tags=["x"], metadata={"i": i}, descriptor=np.full(dim, i, np.float32),
-                       column_features=codec.encode_features(np.full((2, 4), i)),
-                       range_image=codec.encode_range_image(np.full((2, 4), 3.0)) if image else None,
-                       model_checksum="m1")
+    return NewKeyframe(
+        pose=np.eye(4) + np.diag([0, 0, 0, 0]),
+        timestamp=float(i),
+        robot_id="r",
+        session_id="s",
+        tags=["x"],
+        metadata={"i": i},
+        descriptor=np.full(dim, i, np.float32),
+        column_features=codec.encode_features(np.full((2, 4), i)),
+        range_image=codec.encode_range_image(np.full((2, 4), 3.0)) if image else None,
+        model_checksum="m1",
+    )
 
 
 def test_store_roundtrip_survives_reopen(tmp_path):

@@ -57,5 +57,5 @@ AdminAccess = Annotated[Principal, Depends(_require("admin"))]
 
 
 def errors(*statuses: int) -> dict[int | str, dict[str, object]]:
-    """OpenAPI ``responses`` entries: every listed status answers with ErrorOut (plus 401, 403 and 422 always)."""
+    """OpenAPI ``responses``: each listed status (and always 401, 403, 422) answers with ErrorOut."""
     return {s: {"model": ErrorOut} for s in sorted({401, 403, 422, *statuses})}

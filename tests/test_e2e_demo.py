@@ -1,0 +1,22 @@
+"""`cctnet demo` end to end on the simulator's tiny preset with the tiny random-weight model (mechanics)."""
+
+import math
+
+import pytest
+
+from service.demo import PLOT_NAME, run_demo
+from tests.service_util import make_checkpoint
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
+
+
+def test_demo_runs_and_writes_its_plot(tmp_path, capsys):
+    model = make_checkpoint(tmp_path / "tiny.pt")
+    summary = run_demo(out_dir=tmp_path / "out", model_path=model, preset="tiny")
+    out = capsys.readouterr().out
+    assert "recall@1" in out and "latency per localize call" in out
+    assert summary["keyframes"] == summary["frames"] > 0
+    assert summary["revisits"] > 0 and 0.0 <= summary["recall_at_1"] <= 1.0
+    assert math.isfinite(summary["rtt_p50_ms"])
+    png = tmp_path / "out" / PLOT_NAME
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
