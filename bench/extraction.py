@@ -111,12 +111,23 @@ def run(
 ) -> list[dict[str, Any]]:
     """Measure every model; returns one row per model (see the module docstring for the columns)."""
     import torch
+
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _measure(names, batches, repeats, train_step, configs or model_configs(height, width))
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _measure(
+    names: tuple[str, ...], batches: tuple[int, ...], repeats: int, train_step: bool, configs: dict[str, Any]
+) -> list[dict[str, Any]]:
+    import torch
     from tqdm import tqdm
 
     from model.cctnet import build_model, count_parameters
 
-    torch.set_num_threads(threads)
-    configs = configs or model_configs(height, width)
     unknown = set(names) - set(configs)
     if unknown:
         raise ValueError(f"unknown models {sorted(unknown)}; known: {', '.join(configs)}")

@@ -34,7 +34,10 @@ def test_run_on_tiny_models():
     tiny = CCTNetConfig(height=16, width=32, ccm_channels=(4,) * 9, d_model=8, heads=2, ffn_dim=16,
                         netvlad_clusters=4, descriptor_dim=8)
     configs = {"cctnet": tiny, "overlap_transformer": replace(tiny, arch="overlap_transformer")}
-    rows = extraction.run(("cctnet", "overlap_transformer"), batches=(1, 2), repeats=1, configs=configs)
+    threads = torch.get_num_threads()
+    names = ("cctnet", "overlap_transformer")
+    rows = extraction.run(names, batches=(1, 2), repeats=1, threads=1, configs=configs)
+    assert torch.get_num_threads() == threads  # restored
     assert [r["model"] for r in rows] == ["cctnet", "overlap_transformer"]
     for r in rows:
         assert r["params_M"] > 0 and r["GFLOPs_per_scan"] > 0

@@ -16,6 +16,16 @@ from model.cctnet import (
 )
 from model.losses import overlap_regression_loss
 
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread avoids OpenMP spin-waiting on the shared 2-core machine (up to 20x slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 WIDTH = 48  # test images are narrow: equivariance does not depend on W
 TINY = CCTNetConfig(
     height=16,
@@ -203,16 +213,16 @@ def test_config_round_trip_and_validation():
 
 @pytest.mark.parametrize("variant", ["cctnet", "overlap_transformer"])
 def test_a_few_adam_steps_fit_fixed_overlap_targets(variant):
-    """End-to-end learning signal: the Eq. (9) loss on a fixed batch must drop clearly within 25 steps."""
+    """End-to-end learning signal: the Eq. (9) loss on a fixed batch must drop clearly within 12 steps."""
     torch.manual_seed(0)
     net = build_model(VARIANTS[variant]).train()
-    x = _image(16, batch=8, seed=3)
-    target = torch.rand(4, 4, generator=torch.Generator().manual_seed(0))
-    optimiser = torch.optim.Adam(net.parameters(), lr=1e-3)
+    x = _image(16, width=24, batch=6, seed=3)
+    target = torch.rand(3, 3, generator=torch.Generator().manual_seed(0))
+    optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
     losses = []
-    for _ in range(25):
+    for _ in range(12):
         d = net(x)
-        loss = overlap_regression_loss(d[:4], d[4:], target)
+        loss = overlap_regression_loss(d[:3], d[3:], target)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()

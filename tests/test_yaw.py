@@ -7,6 +7,16 @@ from model.range_image import PRESETS, project
 from model.yaw import circular_correlation, estimate_yaw, estimate_yaw_batch
 from tests.scenes import rotate_z, scene_points
 
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one thread avoids OpenMP spin-waiting on the shared 2-core machine (up to 20x slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 SPEC = PRESETS["VLP-16"]  # 16 x 900: 0.4 deg per column
 ANGLES = (0.0, 17.3, 90.0, 180.0, 271.8)
 TINY = CCTNetConfig(
