@@ -25,6 +25,8 @@ def sim(preset: str = typer.Option("demo", help="tiny, demo, train, val or test"
         plots: bool = typer.Option(False, help="also write world_NN.png / frame_NN.png into OUT"),
         trajectory: str = typer.Option(None, help="KITTI sequence dir (poses.txt, calib.txt): build "
                                                   "the world along its poses, not the preset's route"),
+        density: float = typer.Option(None, help="movable-object density for every sequence "
+                                                 "(0 = static world; presets use 0.6-1.5)"),
         ) -> None:
     """Generate synthetic LiDAR sequences (KITTI layout plus sim_meta.json) from a simulator preset."""
     from sim.generate import generate_preset
@@ -33,7 +35,8 @@ def sim(preset: str = typer.Option("demo", help="tiny, demo, train, val or test"
     if preset not in PRESET_NAMES:
         raise typer.BadParameter(f"unknown preset {preset!r}; known: {', '.join(PRESET_NAMES)}",
                                  param_hint="--preset")
-    metas = generate_preset(preset, seed, out, show_progress=True, plots=plots, trajectory=trajectory)
+    metas = generate_preset(preset, seed, out, show_progress=True, plots=plots, trajectory=trajectory,
+                            density=density)
     for meta in metas:
         s = meta["summary"]
         typer.echo(f"sequence {meta['sequence']}: {s['frames']} frames, {s['path_length_m']:.0f} m, "

@@ -155,15 +155,21 @@ def generate_sequence(cfg: SequenceConfig, seed: int, out: Path | str,
 
 
 def generate_preset(name: str, seed: int, out: Path | str, show_progress: bool = True,
-                    plots: bool = False, trajectory: Path | str | None = None) -> list[dict[str, Any]]:
+                    plots: bool = False, trajectory: Path | str | None = None,
+                    density: float | None = None) -> list[dict[str, Any]]:
     """Write every sequence of a preset, with one tqdm bar over all frames (and optional PNG plots).
 
     With ``trajectory`` (a KITTI sequence directory with ``poses.txt``, optionally ``calib.txt`` and
     ``times.txt``), one sequence ``00`` is built along those poses with the preset's first configuration.
+    ``density`` replaces every sequence's movable-object density (0 = static world), to sweep occlusion.
     """
     from tqdm import tqdm
 
     configs = get_sim_preset(name)
+    if density is not None:
+        if density < 0:
+            raise ValueError(f"density must be >= 0, got {density}")
+        configs = [replace(c, movables=replace(c.movables, density=density)) for c in configs]
     if trajectory is not None:
         from sim.external import plan_from_kitti
 

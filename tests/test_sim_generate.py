@@ -179,6 +179,17 @@ def test_world_along_an_external_kitti_trajectory(tiny_out, tiny_cfg, tmp_path):
     assert len(set(rebuilt.frame_meta("visit").tolist())) >= 2
 
 
+def test_density_zero_gives_a_static_world(tmp_path):
+    from sim.generate import generate_preset
+
+    metas = generate_preset("tiny", 0, tmp_path, show_progress=False, density=0.0)
+    assert sum(metas[0]["frames"]["movables"]) == 0
+    assert sum(metas[0]["frames"]["movable_points"]) == 0
+    assert metas[0]["config"]["movables"]["density"] == 0.0
+    with pytest.raises(ValueError, match="density"):
+        generate_preset("tiny", 0, tmp_path, show_progress=False, density=-1.0)
+
+
 def test_external_trajectory_validates():
     from sim.external import plan_external
 
