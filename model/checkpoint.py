@@ -35,6 +35,7 @@ FORMAT_VERSION = 1
 _REQUIRED_KEYS = ("format", "format_version", "config", "spec", "meta", "weights_dtype", "state_dict")
 _HASH_CHUNK = 1 << 20
 _VERSION_HASH_CHARS = 12
+ENCODE_CHUNK = 16  # scans per forward pass in encode: bounds the W x W attention memory of big batches
 
 
 class CheckpointError(Exception):
@@ -112,14 +113,20 @@ class LoadedModel:
         shape = tuple(range_images.shape)
         if len(shape) != 3 or shape[1:] != self.spec.shape:
             raise ValueError(f"expected range images [B, {self.spec.beams}, {self.spec.width}], got {shape}")
-        x = prepare_input(range_images, self.config.range_scale).to(self.device)
+        if shape[0] == 0:
+            return (
+                np.zeros((0, self.config.descriptor_dim), dtype=np.float32),
+                np.zeros((0, self.config.d_model, self.spec.width), dtype=np.float32),
+            )
+        descriptors, features = [], []
         with torch.inference_mode():
-            features = self.net.forward_features(x)
-            descriptors = self.net.forward_head(features)
-        return (
-            descriptors.float().cpu().numpy(),
-            features.float().cpu().numpy(),
-        )
+            for start in range(0, shape[0], ENCODE_CHUNK):
+                chunk = range_images[start : start + ENCODE_CHUNK]
+                x = prepare_input(chunk, self.config.range_scale).to(self.device)
+                feats = self.net.forward_features(x)
+                descriptors.append(self.net.forward_head(feats).float().cpu().numpy())
+                features.append(feats.float().cpu().numpy())
+        return np.concatenate(descriptors), np.concatenate(features)
 
 
 def _fail(path: Path, reason: str) -> CheckpointError:

@@ -85,6 +85,19 @@ def test_half_precision_storage(tmp_path):
     np.testing.assert_allclose(desc16, desc32, atol=1e-2)
 
 
+def test_encode_in_chunks_and_empty_batch(tmp_path, monkeypatch):
+    save_checkpoint(tmp_path / "m.pt", _trained_looking_net(), SPEC)
+    loaded = load_model(tmp_path / "m.pt")
+    r = _ranges(5)
+    whole = loaded.encode(r)
+    monkeypatch.setattr("model.checkpoint.ENCODE_CHUNK", 2)
+    chunked = loaded.encode(r)
+    for a, b in zip(whole, chunked, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+    desc, feats = loaded.encode(np.zeros((0, *SPEC.shape), dtype=np.float32))
+    assert desc.shape == (0, 16) and feats.shape == (0, 16, 40)
+
+
 def test_encode_rejects_wrong_geometry(tmp_path):
     save_checkpoint(tmp_path / "m.pt", _trained_looking_net(), SPEC)
     loaded = load_model(tmp_path / "m.pt")
