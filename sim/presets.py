@@ -55,8 +55,7 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
         ],
         "val": [SequenceConfig("00", VAL_TOWN, RouteConfig(legs=("loop", "loop_rev")), sensor=bench,
                                town_seed=200, seed_offset=10)],
-        "test": [SequenceConfig("00", CITY, RouteConfig(legs=("loop", "excursion", "loop_rev"),
-                                                        excursion_length=150.0),
+        "test": [SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev", "loop")),
                                 movables=MovablesConfig(density=1.2), sensor=bench, town_seed=300,
                                 seed_offset=20)],
     }
