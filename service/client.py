@@ -356,6 +356,7 @@ class Client:
         index_kind: str = "flat",
         description: str = "",
         keep_range_images: bool = True,
+        store_column_features: bool = True,
     ) -> MapInfo:
         body = _clean(
             {
@@ -365,6 +366,7 @@ class Client:
                 "index_kind": index_kind,
                 "description": description,
                 "keep_range_images": keep_range_images,
+                "store_column_features": store_column_features,
             }
         )
         return MapInfo.parse(self._call("POST", "/v1/maps", json=body).json())

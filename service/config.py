@@ -31,6 +31,9 @@ class Settings(BaseSettings):
     max_batch_scans: int = Field(64, gt=0, description="most scans in one batch insert")
     max_k: int = Field(100, gt=0, description="largest k of a query")
     max_page: int = Field(500, gt=0, description="largest page of a list")
+    max_import_bytes: int = Field(
+        1024**3, gt=0, description="largest snapshot archive accepted by import (admin only)"
+    )
     max_snapshot_bytes: int = Field(2 * 1024**3, gt=0, description="most uncompressed bytes in an import")
     max_snapshot_ratio: float = Field(200.0, gt=1, description="largest compression ratio of an import")
 

@@ -108,6 +108,7 @@ def map_public(state: ServiceState, record: MapRecord) -> MapPublic:
     return MapPublic(name=record.name, geometry=LidarGeometry(**record.geometry),
                      index_kind=record.index_kind,
                      description=record.description, keep_range_images=record.keep_range_images,
+                     store_column_features=record.store_column_features,
                      created_at=record.created_at, model_checksum=record.model_checksum,
                      needs_reembed=needs_reembed(state, record), stats=MapStats(keyframes=count, bytes=size))
 
@@ -144,7 +145,8 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
     """Durable insert, then the index. Both happen or, on a store failure, neither."""
     frames = [NewKeyframe(pose=m.pose.to_matrix(), timestamp=m.timestamp, robot_id=m.robot_id,
                           session_id=m.session_id, tags=m.tags, metadata=m.metadata, descriptor=e.descriptor,
-                          column_features=codec.encode_features(e.features),
+                          column_features=codec.encode_features(e.features) if record.store_column_features
+                          else b"",
                           range_image=codec.encode_range_image(e.image) if record.keep_range_images else None,
                           model_checksum=state.model.checksum)
               for m, e in zip(metas, embedded, strict=True)]
@@ -155,8 +157,21 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
 
 
 # ------------------------------------------------------------------------------------------------- search
-def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
-           session_id: str | None, timestamp: float | None) -> list[Hit]:
+async def hit_features(state: ServiceState, ids: list[int]) -> dict[int, np.ndarray]:
+    """Column features of the hits: stored ones decoded, the others recomputed from the range images."""
+    blobs = state.store.get_column_features(ids)
+    out = {kid: codec.decode_features(b) for kid, b in blobs.items() if b}
+    missing = [kid for kid in ids if kid in blobs and not blobs[kid]]
+    if missing:
+        images = state.store.get_range_images(missing)
+        have = [kid for kid in missing if images.get(kid) is not None]
+        results = await state.encoder.encode_many([codec.decode_range_image(images[k]) for k in have])
+        out.update({kid: feat for kid, (_, feat) in zip(have, results, strict=True)})
+    return out
+
+
+async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
+                 session_id: str | None, timestamp: float | None) -> list[Hit]:
     from model.yaw import estimate_yaw
 
     index = get_index(state, record)
@@ -170,13 +185,13 @@ def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filt
     ranked = index.search(query.descriptor, k, excluded, filters.min_similarity)
     ids = [kid for kid, _ in ranked]
     frames = state.store.get_keyframes(record.id, ids)
-    features = state.store.get_column_features(ids)
+    features = await hit_features(state, ids)
     hits = []
     for kid, sim in ranked:
         kf = frames.get(kid)
-        if kf is None:  # deleted between the search and the lookup
+        if kf is None or kid not in features:  # deleted between the search and the lookup
             continue
-        yaw, score = estimate_yaw(query.features, codec.decode_features(features[kid]))
+        yaw, score = estimate_yaw(query.features, features[kid])
         hits.append(Hit(keyframe_id=kid, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
                         yaw_deg=float(yaw), yaw_score=float(score), pose=PoseOut.from_matrix(kf.pose),
                         timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
@@ -203,7 +218,7 @@ async def reembed(state: ServiceState, record: MapRecord) -> int:
 
     async def flush() -> None:
         results = await state.encoder.encode_many([img for _, img in pending])
-        rows.extend(Embedding(kid, d, codec.encode_features(f))
+        rows.extend(Embedding(kid, d, codec.encode_features(f) if record.store_column_features else b"")
                     for (kid, _), (d, f) in zip(pending, results, strict=True))
         pending.clear()
 

@@ -113,6 +113,11 @@ class MapCreate(BaseModel):
     description: str = Field("", max_length=1000)
     keep_range_images: bool = Field(True, description="store each scan's compressed range image so the map "
                                                       "can be re-embedded when the model changes")
+    store_column_features: bool = Field(
+        True, description="store each keyframe's column features (float16, about 0.4 MB for the full "
+                          "256x900 CCTNet) so the yaw of a hit costs no forward pass; false recomputes them "
+                          "for the k hits of each query from the stored range images (one extra batched "
+                          "forward pass per query, about 8x less storage); needs keep_range_images")
 
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"name": "town", "sensor": "HDL-64E", "index_kind": "flat", "description": "depot loop"}]})
@@ -121,6 +126,9 @@ class MapCreate(BaseModel):
     def _sensor_or_geometry(self) -> MapCreate:
         if self.sensor is not None and self.geometry is not None:
             raise ValueError("give either sensor (a preset) or geometry, not both")
+        if not self.store_column_features and not self.keep_range_images:
+            raise ValueError("store_column_features=false needs keep_range_images=true (yaw is recomputed "
+                             "from the stored range images)")
         return self
 
 
@@ -135,6 +143,7 @@ class MapPublic(BaseModel):
     index_kind: IndexKind
     description: str
     keep_range_images: bool
+    store_column_features: bool
     created_at: float = Field(description="Unix time, seconds")
     model_checksum: str = Field(description="sha256 of the checkpoint that made the map's descriptors")
     needs_reembed: bool = Field(description="true when the loaded model differs from model_checksum")

@@ -48,6 +48,7 @@ def build_snapshot(rows: MapSnapshotRows) -> bytes:
     manifest = {"format": SNAPSHOT_FORMAT, "version": SNAPSHOT_VERSION, "keyframes": len(rows.keyframes),
                 "map": {"name": m.name, "geometry": m.geometry, "index_kind": m.index_kind,
                         "description": m.description, "keep_range_images": m.keep_range_images,
+                        "store_column_features": m.store_column_features,
                         "model_checksum": m.model_checksum}}
     lines = "".join(json.dumps(_row(*r)) + "\n" for r in rows.keyframes).encode()
     buf = io.BytesIO()
@@ -147,7 +148,10 @@ def parse_snapshot(members: dict[str, bytes], descriptor_dim: int | None) -> Imp
             descriptor = np.frombuffer(_blob(row["descriptor"], "descriptor", line) or b"", dtype="<f4")
             features = _blob(row["column_features"], "column_features", line) or b""
             image = _blob(row.get("range_image"), "range_image", line, optional=True)
-            codec.decode_features(features)
+            if features:
+                codec.decode_features(features)
+            elif image is None:
+                raise _bad(f"row {line}: neither column features nor a range image")
             if image is not None:
                 codec.decode_range_image(image)
             frame = NewKeyframe(pose=pose.reshape(4, 4), timestamp=float(row["timestamp"]),

@@ -120,6 +120,12 @@ def test_map_lifecycle_and_pagination(client):
         ({"name": "x", "geometry": {**TINY_GEOMETRY, "fov_up_deg": -30.0}}, 422, "bad_geometry"),
         ({"name": "x", "geometry": TINY_GEOMETRY, "index_kind": "ivf"}, 422, "validation_error"),
         ({"name": "x", "sensor": "VLP-16", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
+        (
+            {"name": "x", "geometry": TINY_GEOMETRY, "store_column_features": False,
+             "keep_range_images": False},
+            422,
+            "validation_error",
+        ),
     ],
 )
 def test_map_create_errors(client, body, status, code):
@@ -341,8 +347,10 @@ def test_keyframe_error_paths_write_nothing(client):
 
 
 # ----------------------------------------------------------------------------------------------- query
-def test_query_returns_the_inserted_scan_first_with_yaw(client):
-    _map(client)
+@pytest.mark.parametrize("stored_features", [True, False])
+def test_query_returns_the_inserted_scan_first_with_yaw(client, stored_features):
+    # stored_features=False: the yaw comes from features recomputed from the stored range images.
+    _map(client, store_column_features=stored_features)
     ids = [_add(client, s, x=10 * s)["id"] for s in range(8)]
     for s in (0, 3, 7):
         r = _query(client, synthetic_scan(s), k=3)
@@ -555,3 +563,26 @@ def test_restart_keeps_maps_keyframes_and_answers(tmp_path, checkpoint):
     for b, a in zip(before, after, strict=True):
         assert [h["keyframe_id"] for h in b] == [h["keyframe_id"] for h in a]
         assert [h["similarity"] for h in b] == pytest.approx([h["similarity"] for h in a])
+
+
+def test_recomputed_features_give_the_same_answers_in_less_space(client):
+    _map(client, "stored")
+    _map(client, "lean", store_column_features=False)
+    for s in range(4):
+        _add(client, s, x=s, name="stored")
+        _add(client, s, x=s, name="lean")
+    q = rotate_z(synthetic_scan(2), 45.0)
+    a = _query(client, q, name="stored", k=4).json()["hits"]
+    b = _query(client, q, name="lean", k=4).json()["hits"]
+    assert [h["timestamp"] for h in a] == [h["timestamp"] for h in b]
+    # float16 storage vs exact recomputation: the yaw agrees to a small fraction of a column
+    assert [h["yaw_deg"] for h in a] == pytest.approx([h["yaw_deg"] for h in b], abs=0.5)
+    stats = {n: client.get(f"/v1/maps/{n}").json() for n in ("stored", "lean")}
+    assert stats["lean"]["store_column_features"] is False
+    assert stats["lean"]["stats"]["bytes"] < stats["stored"]["stats"]["bytes"]
+    archive = client.get("/v1/maps/lean/snapshot").content
+    r = client.post("/v1/maps/import", params={"name": "lean-copy"}, content=archive)
+    assert r.status_code == 201 and r.json()["store_column_features"] is False
+    c = _query(client, q, name="lean-copy", k=4).json()["hits"]
+    assert [h["yaw_deg"] for h in c] == pytest.approx([h["yaw_deg"] for h in b], abs=1e-6)
+    assert client.post("/v1/maps/lean/reembed").json()["reembedded"] == 4

@@ -44,7 +44,8 @@ async def create_map(body: MapCreate, state: State, _: WriteAccess) -> MapPublic
     ops.check_geometry(state, spec)
     try:
         record = await run_in_threadpool(state.store.create_map, body.name, spec.to_dict(), body.index_kind,
-                                         body.description, body.keep_range_images, state.model.checksum)
+                                         body.description, body.keep_range_images, state.model.checksum,
+                                         body.store_column_features)
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {body.name!r} exists") from exc
     ops.index_map(state, record)

@@ -25,7 +25,7 @@ async def query_map(map_name: str, request: Request, state: State, _: ReadAccess
     ops.check_k(state, meta.k)
     clock = ops.Clock()
     (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
-    hits = ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
+    hits = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
     clock.lap("search")
     return QueryOut(map=record.name, hits=hits, timings=clock.timings())
 
@@ -42,7 +42,7 @@ async def localize(map_name: str, request: Request, state: State, _: WriteAccess
     ops.check_k(state, meta.k)
     clock = ops.Clock()
     (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
-    hits = ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
+    hits = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
     clock.lap("search")
     keyframe = None
     if add:

@@ -41,7 +41,7 @@ async def import_map(request: Request, state: State, _: AdminAccess,
                      name: Annotated[str | None, Query(pattern=MAP_NAME_PATTERN)] = None) -> MapPublic:
     """Create a map from a snapshot (admin), under its own name or ``?name=``. Nothing is written unless
     the whole archive is valid. A snapshot of another model is imported with ``needs_reembed``."""
-    archive = await read_body(request, state.settings.max_body_bytes)
+    archive = await read_body(request, state.settings.max_import_bytes)
     members = read_members(archive, state.settings.max_snapshot_bytes, state.settings.max_snapshot_ratio)
     imported = parse_snapshot(members, None)
     m_checksum = str(imported.map["model_checksum"])
@@ -61,7 +61,8 @@ async def import_map(request: Request, state: State, _: AdminAccess,
     try:
         record = await run_in_threadpool(state.store.create_map, target, spec.to_dict(), kind,
                                          str(imported.map["description"]),
-                                         bool(imported.map["keep_range_images"]), m_checksum)
+                                         bool(imported.map["keep_range_images"]), m_checksum,
+                                         bool(imported.map.get("store_column_features", True)))
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {target!r} exists; pass ?name=") from exc
     try:

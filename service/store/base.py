@@ -32,6 +32,7 @@ class MapRecord:
     keep_range_images: bool
     created_at: float
     model_checksum: str
+    store_column_features: bool = True
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,7 @@ class NewKeyframe:
     tags: list[str]
     metadata: dict[str, Any]
     descriptor: np.ndarray  # (D,) float32
-    column_features: bytes  # compressed, see service/codec.py
+    column_features: bytes  # compressed (service/codec.py); b"" when the map recomputes them
     range_image: bytes | None  # compressed, or None when the map does not keep them
     model_checksum: str
 
@@ -94,7 +95,8 @@ class MapStore(ABC):
     # ------------------------------------------------------------------ maps
     @abstractmethod
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
-                   keep_range_images: bool, model_checksum: str) -> MapRecord:
+                   keep_range_images: bool, model_checksum: str,
+                   store_column_features: bool = True) -> MapRecord:
         """Raises MapExists when the name is taken."""
 
     @abstractmethod
@@ -136,6 +138,9 @@ class MapStore(ABC):
 
     @abstractmethod
     def get_column_features(self, ids: list[int]) -> dict[int, bytes]: ...
+
+    @abstractmethod
+    def get_range_images(self, ids: list[int]) -> dict[int, bytes | None]: ...
 
     @abstractmethod
     def iter_range_images(self, map_id: int) -> Iterator[tuple[int, bytes | None]]:

@@ -43,7 +43,8 @@ CREATE TABLE IF NOT EXISTS maps (
     description TEXT NOT NULL,
     keep_range_images INTEGER NOT NULL,
     created_at REAL NOT NULL,
-    model_checksum TEXT NOT NULL
+    model_checksum TEXT NOT NULL,
+    store_column_features INTEGER NOT NULL DEFAULT 1
 );
 CREATE TABLE IF NOT EXISTS keyframes (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -70,6 +71,8 @@ CREATE TABLE IF NOT EXISTS api_keys (
 );
 """
 
+_MAP_COLS = ("id, name, geometry, index_kind, description, keep_range_images, created_at, model_checksum, "
+             "store_column_features")
 _KF_COLS = ("id, map_id, pose, timestamp, robot_id, session_id, tags, metadata, descriptor, created_at, "
             "range_image IS NOT NULL, model_checksum")
 
@@ -77,7 +80,7 @@ _KF_COLS = ("id, map_id, pose, timestamp, robot_id, session_id, tags, metadata, 
 def _map(row: tuple[Any, ...]) -> MapRecord:
     return MapRecord(id=row[0], name=row[1], geometry=json.loads(row[2]), index_kind=row[3],
                      description=row[4], keep_range_images=bool(row[5]), created_at=row[6],
-                     model_checksum=row[7])
+                     model_checksum=row[7], store_column_features=bool(row[8]))
 
 
 def _kf(row: tuple[Any, ...]) -> KeyframeRecord:
@@ -103,8 +106,15 @@ class SqliteMapStore(MapStore):
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
         self._db.executescript(_SCHEMA)
+        self._migrate()
         self._db.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)",
                          (str(SCHEMA_VERSION),))
+
+    def _migrate(self) -> None:
+        """Columns added after the first release (stores written by an older build)."""
+        columns = {row[1] for row in self._db.execute("PRAGMA table_info(maps)")}
+        if "store_column_features" not in columns:
+            self._db.execute("ALTER TABLE maps ADD COLUMN store_column_features INTEGER NOT NULL DEFAULT 1")
 
     # ------------------------------------------------------------------ plumbing
     def _tx(self) -> _Transaction:
@@ -120,14 +130,15 @@ class SqliteMapStore(MapStore):
 
     # ------------------------------------------------------------------ maps
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
-                   keep_range_images: bool, model_checksum: str) -> MapRecord:
+                   keep_range_images: bool, model_checksum: str,
+                   store_column_features: bool = True) -> MapRecord:
         try:
             with self._tx() as cur:
                 cur.execute(
                     "INSERT INTO maps(name, geometry, index_kind, description, keep_range_images, created_at,"
-                    " model_checksum) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    " model_checksum, store_column_features) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                     (name, json.dumps(geometry), index_kind, description, int(keep_range_images), time.time(),
-                     model_checksum))
+                     model_checksum, int(store_column_features)))
         except sqlite3.IntegrityError as exc:
             raise MapExists(f"a map named {name!r} exists") from exc
         record = self.get_map(name)
@@ -136,11 +147,12 @@ class SqliteMapStore(MapStore):
         return record
 
     def get_map(self, name: str) -> MapRecord | None:
-        row = self._one("SELECT * FROM maps WHERE name = ?", (name,))
+        row = self._one(f"SELECT {_MAP_COLS} FROM maps WHERE name = ?", (name,))
         return _map(row) if row else None
 
     def list_maps(self, after: str | None, limit: int) -> list[MapRecord]:
-        rows = self._all("SELECT * FROM maps WHERE name > ? ORDER BY name LIMIT ?", (after or "", limit))
+        rows = self._all(f"SELECT {_MAP_COLS} FROM maps WHERE name > ? ORDER BY name LIMIT ?",
+                         (after or "", limit))
         return [_map(r) for r in rows]
 
     def delete_map(self, map_id: int) -> None:
@@ -218,6 +230,16 @@ class SqliteMapStore(MapStore):
                 out[int(kid)] = bytes(blob)
         return out
 
+    def get_range_images(self, ids: list[int]) -> dict[int, bytes | None]:
+        out: dict[int, bytes | None] = {}
+        for start in range(0, len(ids), ITER_CHUNK):
+            chunk = [int(i) for i in ids[start:start + ITER_CHUNK]]
+            marks = ",".join("?" * len(chunk))
+            for kid, blob in self._all(f"SELECT id, range_image FROM keyframes WHERE id IN ({marks})",
+                                       tuple(chunk)):
+                out[int(kid)] = bytes(blob) if blob is not None else None
+        return out
+
     def iter_range_images(self, map_id: int) -> Iterator[tuple[int, bytes | None]]:
         last = 0
         while True:
@@ -239,7 +261,7 @@ class SqliteMapStore(MapStore):
             cur.execute("UPDATE maps SET model_checksum = ? WHERE id = ?", (model_checksum, map_id))
 
     def snapshot_rows(self, map_id: int) -> MapSnapshotRows:
-        row = self._one("SELECT * FROM maps WHERE id = ?", (map_id,))
+        row = self._one(f"SELECT {_MAP_COLS} FROM maps WHERE id = ?", (map_id,))
         if row is None:
             raise KeyError(map_id)
         blobs = {int(k): (bytes(c), bytes(r) if r is not None else None) for k, c, r in self._all(
