@@ -91,10 +91,13 @@ class LidarSpec:
 PRESETS: dict[str, LidarSpec] = {
     # KITTI's Velodyne HDL-64E as used by OverlapNet / OverlapTransformer / CCTNet: 64x900, +3/-25 deg.
     "HDL-64E": LidarSpec("HDL-64E", beams=64, width=900, fov_up_deg=3.0, fov_down_deg=25.0, max_range=80.0),
-    "HDL-32E": LidarSpec("HDL-32E", beams=32, width=900, fov_up_deg=10.67, fov_down_deg=30.67, max_range=80.0),
+    "HDL-32E": LidarSpec("HDL-32E", beams=32, width=900, fov_up_deg=10.67, fov_down_deg=30.67,
+                         max_range=80.0),
     "VLP-16": LidarSpec("VLP-16", beams=16, width=900, fov_up_deg=15.0, fov_down_deg=15.0, max_range=80.0),
-    "OS1-64": LidarSpec("OS1-64", beams=64, width=1024, fov_up_deg=22.5, fov_down_deg=22.5, max_range=120.0),
-    "OS1-128": LidarSpec("OS1-128", beams=128, width=1024, fov_up_deg=22.5, fov_down_deg=22.5, max_range=120.0),
+    "OS1-64": LidarSpec("OS1-64", beams=64, width=1024, fov_up_deg=22.5, fov_down_deg=22.5,
+                        max_range=120.0),
+    "OS1-128": LidarSpec("OS1-128", beams=128, width=1024, fov_up_deg=22.5, fov_down_deg=22.5,
+                         max_range=120.0),
 }
 
 
