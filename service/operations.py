@@ -182,7 +182,7 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
                                         filters.exclude_session_last_n, filters.exclude_ids, prior,
                                         filters.radius_m)
 
-    ranked = index.search(query.descriptor, k, excluded, filters.min_similarity)
+    ranked = await run_in_threadpool(index.search, query.descriptor, k, excluded, filters.min_similarity)
     ids = [kid for kid, _ in ranked]
     frames = state.store.get_keyframes(record.id, ids)
     features = await hit_features(state, ids)

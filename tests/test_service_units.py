@@ -236,3 +236,22 @@ def test_settings_from_env_and_auth_only_off_on_loopback(monkeypatch):
     for host in ("0.0.0.0", "10.1.2.3", "myhost"):
         with pytest.raises(ValueError, match="loopback"):
             Settings(host=host, auth_enabled=False).check()
+
+
+def test_store_migrates_a_maps_table_without_store_column_features(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "old.sqlite3"
+    db = sqlite3.connect(path)
+    db.execute("CREATE TABLE maps (id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL UNIQUE, "
+               "geometry TEXT NOT NULL, index_kind TEXT NOT NULL, description TEXT NOT NULL, "
+               "keep_range_images INTEGER NOT NULL, created_at REAL NOT NULL, model_checksum TEXT NOT NULL)")
+    db.execute("INSERT INTO maps VALUES (1, 'old', '{}', 'flat', '', 1, 0.0, 'm0')")
+    db.commit()
+    db.close()
+    store = SqliteMapStore(path)
+    old = store.get_map("old")
+    assert old.store_column_features is True and old.model_checksum == "m0"
+    new = store.create_map("new", {}, "flat", "", True, "m1", store_column_features=False)
+    assert new.store_column_features is False
+    store.close()
