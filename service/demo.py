@@ -96,7 +96,7 @@ def run_demo(
             "level. Train one (cctnet train) or pass --model."
         )
         model = _untrained_checkpoint(out / "untrained.pt")
-    seq = KittiSequence(_simulate(out / f"sim_{preset}", seed, preset))
+    seq = KittiSequence(_simulate(out / f"sim_{preset}_seed{seed}", seed, preset))
     meta = seq.meta or {}
     revisit_of = np.asarray(meta["frames"]["revisit_of"])
     radius = float(meta["revisit_radius_m"])
