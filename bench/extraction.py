@@ -3,7 +3,8 @@
 Usage::
 
     python -m bench.extraction                      # full-size models, 64x900, batches 1 and 16
-    python -m bench.extraction --batches 1 --repeats 2 --archs cctnet
+    python -m bench.extraction --batches 1 --repeats 2 --models cctnet
+    python -m bench.extraction --models overlap_transformer --training-config configs/cctnet.json
 
 For each model: parameter count, FLOPs per scan (``torch.utils.flop_counter.FlopCounterMode`` on one
 forward pass with the MHA fast path off so that attention is counted as plain matmuls/SDPA; a FLOP is
@@ -48,6 +49,16 @@ def model_configs(height: int, width: int) -> dict[str, Any]:
         "cctnet_rtm_off": replace(base, rtm=False),
         "cctnet_circular_off": replace(base, circular=False),
     }
+
+
+def config_from_training_json(path: Path, height: int, width: int) -> Any:
+    """The model of a training config file (``configs/*.json``: its ``model`` overrides of CCTNetConfig)."""
+    import json
+
+    from model.cctnet import CCTNetConfig
+
+    overrides = json.loads(Path(path).read_text()).get("model", {})
+    return CCTNetConfig.from_dict({"height": height, "width": width, **overrides})
 
 
 def random_input(batch: int, height: int, width: int, seed: int = 0) -> Any:
@@ -173,18 +184,25 @@ def _measure(
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--models", nargs="+", default=list(DEFAULT_MODELS), choices=MODELS)
+    parser.add_argument("--models", nargs="*", default=list(DEFAULT_MODELS), choices=MODELS)
     parser.add_argument("--batches", nargs="+", type=int, default=list(DEFAULT_BATCHES))
     parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS)
     parser.add_argument("--threads", type=int, default=DEFAULT_THREADS)
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=900)
+    parser.add_argument("--training-config", type=Path, action="append", default=[],
+                        help="also bench the model of a training config JSON (repeatable), named by its stem")
     parser.add_argument("--no-train-step", action="store_true", help="skip the training-step timing")
     parser.add_argument("--out", type=Path, default=None,
                         help="JSON path (default bench/results/extraction.json)")
     args = parser.parse_args(argv)
-    rows = run(tuple(args.models), tuple(args.batches), args.repeats, args.threads, args.height, args.width,
-               train_step=not args.no_train_step)
+    configs = model_configs(args.height, args.width)
+    names = list(args.models)
+    for path in args.training_config:
+        configs[path.stem] = config_from_training_json(path, args.height, args.width)
+        names.append(path.stem)
+    rows = run(tuple(names), tuple(args.batches), args.repeats, args.threads, args.height, args.width,
+               train_step=not args.no_train_step, configs=configs)
     main_columns = [c for c in rows[0] if not c.endswith(f"_vs_{BASELINE}")]
     print(format_table(rows, main_columns))
     path = write_result("extraction", {"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows},

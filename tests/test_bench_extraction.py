@@ -45,3 +45,10 @@ def test_run_on_tiny_models():
     assert rows[1]["ms_per_scan_b1_vs_overlap_transformer"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="unknown models"):
         extraction.run(("nope",), configs=configs)
+
+
+def test_config_from_training_json(tmp_path):
+    path = tmp_path / "small.json"
+    path.write_text('{"name": "x", "model": {"d_model": 32, "heads": 2, "rtm": false}}')
+    config = extraction.config_from_training_json(path, 32, 100)
+    assert (config.height, config.width, config.d_model, config.heads, config.rtm) == (32, 100, 32, 2, False)
