@@ -21,6 +21,7 @@ import json
 import math
 import platform
 import random
+import shutil
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -58,6 +59,8 @@ class TrainConfig:
         augment_roll: roll each image by a random number of columns (a random yaw; labels unchanged).
         val_every, val_max_frames, val_exclusion: validation cadence, subsample and exclusion window.
         checkpoint_every: steps between ``last.pt`` saves.
+        snapshot_steps: at these steps, copy the best-so-far model to ``best_step<N>.pt`` (so a longer run
+            also yields the model it would have selected with a shorter budget, for equal-budget tables).
         max_minutes: stop (and save) after this wall time, 0 = no limit; the run resumes later.
         threads: torch CPU threads (0 = leave torch's default).
         device: "auto" (CUDA when present, else CPU), "cpu" or "cuda".
@@ -84,6 +87,7 @@ class TrainConfig:
     val_max_frames: int = 0
     val_exclusion: int = 100
     checkpoint_every: int = 100
+    snapshot_steps: list[int] = field(default_factory=list)
     max_minutes: float = 0.0
     threads: int = 0
     device: str = "auto"
@@ -415,6 +419,8 @@ def train(config: TrainConfig) -> TrainResult:
                 if scores:
                     row[3:] = [f"{scores['val_recall_at_1']:.4f}", f"{scores['val_recall_at_1pct']:.4f}"]
             log.writerow(row)
+            if step in config.snapshot_steps and best_path.exists():
+                shutil.copyfile(best_path, run_dir / f"best_step{step}.pt")
             bar.update(1)
             bar.set_postfix(loss=f"{value:.4f}", best_val_r1=f"{best['val_recall_at_1']:.3f}")
             if step % config.checkpoint_every == 0:

@@ -54,11 +54,13 @@ def read_losses(run_dir: Path) -> list[float]:
 
 
 def test_tiny_run_lowers_the_loss_and_writes_its_outputs(tiny_data: Path, tmp_path: Path) -> None:
-    result = train(config(tiny_data, tmp_path))
+    result = train(config(tiny_data, tmp_path, val=str(tiny_data), val_every=30, val_exclusion=10,
+                          snapshot_steps=[30]))
     losses = read_losses(result.run_dir)
     assert len(losses) == 60
     assert np.mean(losses[-15:]) < 0.8 * np.mean(losses[:15])
-    for name in ("config.json", "log.csv", "loss.png", "last.pt", "best.pt"):
+    assert 0.0 <= result.best["val_recall_at_1"] <= 1.0 and result.best["step"] in (30, 60)
+    for name in ("config.json", "log.csv", "loss.png", "last.pt", "best.pt", "best_step30.pt", "val.json"):
         assert (result.run_dir / name).exists(), name
     resolved = json.loads((result.run_dir / "config.json").read_text())
     assert resolved["lidar"] == SMALL_LIDAR and resolved["batch"] == 6 and resolved["lr"] == 1e-3
