@@ -144,9 +144,15 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              rotate_queries: bool = typer.Option(False, help="roll each query by a random yaw"),
              lidar: str = typer.Option(None, help="LiDAR preset of the data [the checkpoint's, or HDL-64E]"),
              cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
-             device: str = typer.Option("cpu", help="cpu or cuda")) -> None:
+             device: str = typer.Option("cpu", help="cpu or cuda"),
+             threads: int = typer.Option(0, help="torch CPU threads (0 = torch's default)")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
+
+    import torch
+
+    if threads > 0:
+        torch.set_num_threads(threads)
 
     from model.evaluate import EvalConfig, run_evaluation
     from model.range_image import get_preset
