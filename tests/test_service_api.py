@@ -121,8 +121,12 @@ def test_map_lifecycle_and_pagination(client):
         ({"name": "x", "geometry": TINY_GEOMETRY, "index_kind": "ivf"}, 422, "validation_error"),
         ({"name": "x", "sensor": "VLP-16", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
         (
-            {"name": "x", "geometry": TINY_GEOMETRY, "store_column_features": False,
-             "keep_range_images": False},
+            {
+                "name": "x",
+                "geometry": TINY_GEOMETRY,
+                "store_column_features": False,
+                "keep_range_images": False,
+            },
             422,
             "validation_error",
         ),
@@ -140,7 +144,20 @@ def test_map_defaults_to_the_models_sensor(client):
 
 # ----------------------------------------------------------------------------------------------- keyframes
 @pytest.mark.parametrize(
-    "fmt", ["kitti", "pcd", "pcd_ascii", "ply", "ply_ascii", "npy", "range_npy", "json", "raw"]
+    "fmt",
+    [
+        "kitti",
+        "pcd",
+        "pcd_ascii",
+        "ply",
+        "ply_ascii",
+        "npy",
+        "range_npy",
+        "json",
+        "raw",
+        "raw_ply",
+        "raw_query",
+    ],
 )
 def test_every_input_format_gives_the_same_descriptor(client, fmt):
     pts = synthetic_scan(5)
@@ -152,6 +169,17 @@ def test_every_input_format_gives_the_same_descriptor(client, fmt):
     elif fmt == "raw":
         r = client.post(
             "/v1/descriptors", content=pts.tobytes(), headers={"content-type": "application/octet-stream"}
+        )
+    elif fmt == "raw_ply":  # the content type names the format; the body has no file name
+        r = client.post(
+            "/v1/descriptors", content=write_ply(pts), headers={"content-type": "application/x-ply"}
+        )
+    elif fmt == "raw_query":  # ?format= names it
+        r = client.post(
+            "/v1/descriptors",
+            content=write_pcd(pts, binary=False),
+            params={"format": "pcd"},
+            headers={"content-type": "application/octet-stream"},
         )
     else:
         data = {
