@@ -59,5 +59,6 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        codes = {404: "not_found", 405: "method_not_allowed"}
+        # 400 comes from FastAPI when a JSON body is not even text (invalid UTF-8): "bad_body".
+        codes = {400: "bad_body", 404: "not_found", 405: "method_not_allowed"}
         return _json(exc.status_code, codes.get(exc.status_code, "http_error"), str(exc.detail))

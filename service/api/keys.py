@@ -13,7 +13,7 @@ router = APIRouter(prefix="/v1/keys", tags=["keys"])
 
 
 @router.post("", operation_id="create_api_key", status_code=201, response_model=ApiKeyCreated,
-             responses=errors(422))
+             responses=errors(400, 422))
 async def create_key(body: ApiKeyCreate, state: State, _: AdminAccess) -> ApiKeyCreated:
     key = generate_key()
     rec = state.store.add_api_key(body.name, body.role, hash_key(key))

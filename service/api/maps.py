@@ -36,7 +36,7 @@ def spec_from(sensor: str | None, geometry: LidarGeometry | None, default: Lidar
 
 
 @router.post("", operation_id="create_map", status_code=201, response_model=MapPublic,
-             responses=errors(409, 422))
+             responses=errors(400, 409, 422))
 async def create_map(body: MapCreate, state: State, _: WriteAccess) -> MapPublic:
     """Create an empty map. The sensor geometry (a preset, explicit geometry, or by default the model's own)
     must make range images of the model's input size (422 ``geometry_mismatch`` otherwise)."""
