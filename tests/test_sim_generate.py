@@ -214,3 +214,14 @@ def test_agents_never_overlap_the_ego_car():
     assert closest["lead_car"] >= 4.0
     assert closest["oncoming_car"] > 2.5
     assert closest["pedestrian"] > 2.5
+
+
+def test_plots_write_pngs(tiny_cfg, tmp_path):
+    from sim.plots import plot_frame_movables, plot_world
+
+    plan = plan_sequence(tiny_cfg, 0)
+    world = plot_world(plan, tmp_path / "world.png")
+    frame = plot_frame_movables(plan, Lidar(tiny_cfg.sensor), 3, tmp_path / "frame.png")
+    for path in (world, frame):
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert path.stat().st_size > 10_000
