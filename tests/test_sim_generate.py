@@ -216,6 +216,7 @@ def test_agents_never_overlap_the_ego_car():
     assert closest["pedestrian"] > 2.5
 
 
+@pytest.mark.slow
 def test_plots_write_pngs(tiny_cfg, tmp_path):
     from sim.plots import plot_frame_movables, plot_world
 
