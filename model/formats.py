@@ -74,6 +74,28 @@ def read_kitti_bin(data: bytes | Path | str, max_points: int | None = None) -> n
     return np.frombuffer(raw, dtype="<f4").reshape(-1, 4).astype(np.float32, copy=True)
 
 
+def _check_npy_size(raw: bytes) -> None:
+    """Compare the header's claimed shape with the bytes that follow it, before ``np.load`` allocates the
+    claimed array (a 20-byte header can claim terabytes: numpy allocates first and reads after)."""
+    from numpy.lib import format as npy_format
+
+    buf = io.BytesIO(raw)
+    try:
+        version = npy_format.read_magic(buf)
+        if version == (1, 0):
+            shape, _, dtype = npy_format.read_array_header_1_0(buf)
+        else:
+            shape, _, dtype = npy_format.read_array_header_2_0(buf)
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError) as exc:
+        raise FormatError("bad_npy", f"cannot read the .npy header: {exc}") from exc
+    if dtype.hasobject:
+        raise FormatError("bad_npy", "the .npy array holds Python objects; only numeric arrays are read")
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    have = len(raw) - buf.tell()
+    if need > have:
+        raise FormatError("bad_npy", f"the .npy header promises {need} data bytes, the file has {have}")
+
+
 def read_npy(data: bytes | Path | str, max_points: int | None = None) -> Scan:
     """A ``.npy`` array: (N, 3) or (N, 4) points, or any other 2-D shape as an (H, W) range image in metres.
 
@@ -83,6 +105,7 @@ def read_npy(data: bytes | Path | str, max_points: int | None = None) -> Scan:
     raw = _raw(data)
     if not raw.startswith(_NPY_MAGIC):
         raise FormatError("bad_npy", "not a .npy file (missing the \\x93NUMPY magic)")
+    _check_npy_size(raw)
     try:
         arr = np.load(io.BytesIO(raw), allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
@@ -204,7 +227,10 @@ def read_pcd(data: bytes | Path | str, max_points: int | None = None) -> np.ndar
         fields.append((name, "<" + dt, (count,)) if count != 1 else (name, "<" + dt))
     if len(set(names)) != len(names):
         raise FormatError(code, "duplicate field names in FIELDS")
-    dtype = np.dtype(fields)
+    try:
+        dtype = np.dtype(fields)
+    except (ValueError, TypeError, OverflowError) as exc:  # e.g. a COUNT too large for numpy
+        raise FormatError(code, f"the PCD fields do not make a record type: {exc}") from exc
     mode = header["DATA"][0].lower() if header["DATA"] else ""
     if mode == "binary":
         need = n * dtype.itemsize
@@ -277,14 +303,19 @@ def read_ply(data: bytes | Path | str, max_points: int | None = None) -> np.ndar
     if has_list:
         raise FormatError(code, "list properties in the vertex element are not supported")
     names = [p[0] for p in props]
+    if len(set(names)) != len(names):
+        raise FormatError(code, "duplicate property names in the vertex element")
     _, intensity = _pick_xyz_i(names, code)
     _check_count(n, max_points)
     if fmt == "binary_little_endian":
         offset = 0
-        for _name, count, eprops, elist in elements[:index]:
+        for ename, count, eprops, elist in elements[:index]:
             if elist:
                 raise FormatError(code, "an element with list properties precedes vertex in a binary file")
-            offset += count * np.dtype([(p, "<" + t) for p, t in eprops]).itemsize
+            try:
+                offset += count * np.dtype([(p, "<" + t) for p, t in eprops]).itemsize
+            except ValueError as exc:  # duplicate property names
+                raise FormatError(code, f"element {ename}: {exc}") from exc
         dtype = np.dtype([(p, "<" + t) for p, t in props])
         need = offset + n * dtype.itemsize
         if len(body) < need:

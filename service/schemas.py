@@ -7,6 +7,7 @@ query parameter). See docs/api.md.
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any, Literal
 
@@ -38,8 +39,8 @@ class LidarGeometry(BaseModel):
     width: int = Field(gt=0, le=8192, description="image width (columns per revolution)")
     fov_up_deg: float = Field(ge=-90, le=90)
     fov_down_deg: float = Field(ge=-90, le=90, description="magnitude of the lowest elevation")
-    max_range: float = Field(gt=0)
-    min_range: float = Field(0.5, ge=0)
+    max_range: float = Field(gt=0, allow_inf_nan=False)
+    min_range: float = Field(0.5, ge=0, allow_inf_nan=False)
 
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"name": "HDL-64E", "beams": 64, "width": 900, "fov_up_deg": 3.0, "fov_down_deg": 25.0,
@@ -166,7 +167,7 @@ class ScanFields(BaseModel):
 
 class KeyframeCreate(ScanFields):
     pose: PoseIn
-    timestamp: float = Field(0.0, description="sensor time, seconds")
+    timestamp: float = Field(0.0, allow_inf_nan=False, description="sensor time, seconds")
     robot_id: str = Field("", max_length=MAX_ID_LEN)
     session_id: str = Field("", max_length=MAX_ID_LEN)
     tags: list[str] = Field(default_factory=list, max_length=MAX_TAGS)
@@ -175,6 +176,17 @@ class KeyframeCreate(ScanFields):
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"pose": _POSE_EXAMPLE, "timestamp": 12.3, "robot_id": "r1", "session_id": "2026-12-12a",
          "tags": ["depot"], "metadata": {"frame": 120}}]})
+
+    @field_validator("metadata")
+    @classmethod
+    def _finite_metadata(cls, v: dict[str, Any]) -> dict[str, Any]:
+        # NaN / Infinity parse (pydantic accepts the tokens) but JSON cannot carry them back: responses
+        # would show null in their place, so refuse them at the door.
+        try:
+            json.dumps(v, allow_nan=False)
+        except ValueError as exc:
+            raise ValueError("metadata must hold finite numbers only (no NaN or Infinity)") from exc
+        return v
 
 
 class KeyframeBatchCreate(BaseModel):
@@ -225,7 +237,8 @@ class QueryFilters(BaseModel):
 class QueryIn(ScanFields):
     k: int = Field(5, gt=0)
     session_id: str | None = Field(None, max_length=MAX_ID_LEN, description="the querying session")
-    timestamp: float | None = Field(None, description="the query's time (for exclude_session_within_s)")
+    timestamp: float | None = Field(None, allow_inf_nan=False,
+                                    description="the query's time (for exclude_session_within_s)")
     filters: QueryFilters = Field(default_factory=QueryFilters)
 
     model_config = ConfigDict(json_schema_extra={"examples": [

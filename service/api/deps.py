@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from fastapi.security import APIKeyHeader
 
 from service.app import ServiceState
@@ -14,6 +14,9 @@ from service.errors import ApiError
 from service.schemas import ErrorOut
 
 API_KEY_HEADER = "X-API-Key"
+# SQLite rowids are signed 64-bit: a larger id in a path would overflow the driver (500) instead of a 404.
+MAX_ROW_ID = 2**63 - 1
+RowId = Annotated[int, Path(ge=0, le=MAX_ROW_ID, description="a row id (64-bit)")]
 _api_key = APIKeyHeader(name=API_KEY_HEADER, auto_error=False,
                         description="an API key; roles: read < write < admin")
 

@@ -9,7 +9,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import operations as ops
 from service.api.bodies import scan_endpoint
-from service.api.deps import ReadAccess, State, WriteAccess, errors
+from service.api.deps import MAX_ROW_ID, ReadAccess, RowId, State, WriteAccess, errors
 from service.api.pagination import decode_cursor, encode_cursor
 from service.decode import parse_request
 from service.errors import ApiError
@@ -61,7 +61,7 @@ async def list_keyframes(map_name: str, state: State, _: ReadAccess, cursor: str
     record = ops.get_map(state, map_name)
     limit = min(limit, state.settings.max_page)
     after = decode_cursor("kf", cursor)
-    if after is not None and not after.isdigit():
+    if after is not None and not (after.isascii() and after.isdigit() and int(after) <= MAX_ROW_ID):
         raise ApiError(400, "bad_cursor", "the cursor is not one this API handed out")
     page = state.store.list_keyframes(record.id, int(after or 0), limit + 1)
     more = len(page) > limit
@@ -72,7 +72,7 @@ async def list_keyframes(map_name: str, state: State, _: ReadAccess, cursor: str
 
 @router.get("/{keyframe_id}", operation_id="get_keyframe", response_model=KeyframePublic,
             responses=errors(404))
-async def get_keyframe(map_name: str, keyframe_id: int, state: State, _: ReadAccess) -> KeyframePublic:
+async def get_keyframe(map_name: str, keyframe_id: RowId, state: State, _: ReadAccess) -> KeyframePublic:
     record = ops.get_map(state, map_name)
     kf = state.store.get_keyframe(record.id, keyframe_id)
     if kf is None:
@@ -81,7 +81,7 @@ async def get_keyframe(map_name: str, keyframe_id: int, state: State, _: ReadAcc
 
 
 @router.delete("/{keyframe_id}", operation_id="delete_keyframe", status_code=204, responses=errors(404))
-async def delete_keyframe(map_name: str, keyframe_id: int, state: State, _: WriteAccess) -> Response:
+async def delete_keyframe(map_name: str, keyframe_id: RowId, state: State, _: WriteAccess) -> Response:
     record = ops.get_map(state, map_name)
     if not await run_in_threadpool(state.store.delete_keyframe, record.id, keyframe_id):
         raise ApiError(404, "keyframe_not_found", f"map {map_name!r} has no keyframe {keyframe_id}")

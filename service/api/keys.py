@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from service.api.deps import AdminAccess, State, errors
+from service.api.deps import AdminAccess, RowId, State, errors
 from service.auth import generate_key, hash_key
 from service.errors import ApiError
 from service.schemas import ApiKeyCreate, ApiKeyCreated, ApiKeyList, ApiKeyPublic
@@ -27,7 +27,7 @@ async def list_keys(state: State, _: AdminAccess) -> ApiKeyList:
 
 
 @router.delete("/{key_id}", operation_id="delete_api_key", status_code=204, responses=errors(404))
-async def delete_key(key_id: int, state: State, _: AdminAccess) -> Response:
+async def delete_key(key_id: RowId, state: State, _: AdminAccess) -> Response:
     if not state.store.delete_api_key(key_id):
         raise ApiError(404, "api_key_not_found", f"no API key with id {key_id}")
     return Response(status_code=204)
