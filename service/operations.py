@@ -122,8 +122,13 @@ def check_geometry(state: ServiceState, spec: LidarSpec) -> None:
 
 
 # ------------------------------------------------------------------------------------------------- embedding
+def _decode_all(state: ServiceState, spec: LidarSpec, scans: list[RawScan]) -> list[np.ndarray]:
+    return [to_range_image(decode_scan(s, state.settings), spec) for s in scans]
+
+
 async def embed(state: ServiceState, spec: LidarSpec, scans: list[RawScan], clock: Clock) -> list[Embedded]:
-    images = [to_range_image(decode_scan(s, state.settings), spec) for s in scans]
+    # Parsing and projecting a 100k-point scan takes tens of ms: off the event loop, like the encoder.
+    images = await run_in_threadpool(_decode_all, state, spec, scans)
     clock.lap("decode")
     state.metrics.queue_depth.set(state.encoder.queue_depth + len(images))
     results = await state.encoder.encode_many(images)
