@@ -11,13 +11,16 @@ forward pass with the MHA fast path off so that attention is counted as plain ma
 one multiply or one add, so 2 per multiply-accumulate), CPU milliseconds per scan under
 ``torch.inference_mode`` (the service's path, ``LoadedModel.encode``) at each batch size, and the wall
 time of one training step (forward + Eq. 9 loss + backward + Adam) at the paper's batch of 12 (6 queries
-x 6 references). Timings interleave the models round by round so that a change of the shared machine's
+x 6 references). ``cpu_ms_per_scan_*`` is the process CPU time of the same calls: on a machine shared
+with other jobs it tracks the work done better than wall time (with several threads it also counts
+their spin-waiting). Timings interleave the models round by round so that a change of the shared machine's
 load hits all of them alike; the table reports medians and the ratio against the baseline.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -36,6 +39,7 @@ MODELS = ("cctnet", "overlap_transformer", "cctnet_rtm_off", "cctnet_circular_of
 DEFAULT_MODELS = ("cctnet", "overlap_transformer")
 BASELINE = "overlap_transformer"
 GIGA = 1e9
+MS_PER_S = 1e3
 
 
 def model_configs(height: int, width: int) -> dict[str, Any]:
@@ -161,7 +165,7 @@ def _measure(
                 for n in names:
                     if column.startswith("train"):
                         ms = time_calls(steps[n], repeats=1, warmup=0)[0]
-                        samples.setdefault((n, column), []).append(ms / 1e3)
+                        samples.setdefault((n, column), []).append(ms / MS_PER_S)
                         nets[n].eval()
                     else:
                         net, x = nets[n], inputs[batch]
@@ -170,14 +174,20 @@ def _measure(
                             with torch.inference_mode():
                                 net.forward_head(net.forward_features(x))
 
-                        ms = time_calls(call, repeats=1, warmup=1 if not samples.get((n, column)) else 0)[0]
+                        if not samples.get((n, column)):
+                            call()  # warm-up: one-off allocations and kernel selection
+                        cpu_start = time.process_time()
+                        ms = time_calls(call, repeats=1, warmup=0)[0]
+                        cpu_ms = (time.process_time() - cpu_start) * MS_PER_S
                         samples.setdefault((n, column), []).append(ms / batch)
+                        samples.setdefault((n, f"cpu_{column}"), []).append(cpu_ms / batch)
                     bar.update(1)
     for (n, column), values in samples.items():
         rows[n][column] = float(np.median(values))
     if BASELINE in rows:
+        measured = [c for c in rows[BASELINE] if c.endswith(tuple(f"_b{b}" for b in (*batches, TRAIN_BATCH)))]
         for n in names:
-            for column, _ in tasks:
+            for column in measured:
                 rows[n][f"{column}_vs_{BASELINE}"] = rows[n][column] / rows[BASELINE][column]
     return [rows[n] for n in names]
 

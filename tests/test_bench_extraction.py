@@ -42,7 +42,9 @@ def test_run_on_tiny_models():
     for r in rows:
         assert r["params_M"] > 0 and r["GFLOPs_per_scan"] > 0
         assert r["ms_per_scan_b1"] > 0 and r["ms_per_scan_b2"] > 0 and r["train_step_s_b12"] > 0
+        assert r["cpu_ms_per_scan_b1"] >= 0
     assert rows[1]["ms_per_scan_b1_vs_overlap_transformer"] == pytest.approx(1.0)
+    assert rows[1]["train_step_s_b12_vs_overlap_transformer"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="unknown models"):
         extraction.run(("nope",), configs=configs)
 
