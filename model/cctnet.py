@@ -41,6 +41,7 @@ ARCHS = (ARCH_CCTNET, ARCH_OVERLAP_TRANSFORMER)
 CCM_LAYOUT: tuple[tuple[tuple[int, int], int], ...] = (((5, 5), 1), ((3, 3), 5), ((1, 3), 3))
 CCM_DEPTH: int = sum(n for _, n in CCM_LAYOUT)  # 9 convolutions
 CCM_REDUCING: int = 6  # the 5x5 and 3x3 layers may stride vertically; the 1x3 layers never do
+HALVING_STRIDE: int = 2  # vertical stride of a reducing layer (Table 1: stride 2x1)
 
 DEFAULT_RANGE_SCALE: float = 50.0  # metres mapped to 1.0 at the network input
 
@@ -121,9 +122,10 @@ def vertical_strides(height: int) -> tuple[int, ...]:
         raise ValueError(f"height must be positive, got {height}")
     halvings = math.ceil(math.log2(height)) if height > 1 else 0
     if halvings <= CCM_REDUCING:
-        strides = [2] * halvings + [1] * (CCM_REDUCING - halvings)
+        strides = [HALVING_STRIDE] * halvings + [1] * (CCM_REDUCING - halvings)
     else:
-        strides = [2 ** (halvings - CCM_REDUCING + 1)] + [2] * (CCM_REDUCING - 1)
+        first = HALVING_STRIDE ** (halvings - CCM_REDUCING + 1)
+        strides = [first] + [HALVING_STRIDE] * (CCM_REDUCING - 1)
     return tuple(strides) + (1,) * (CCM_DEPTH - CCM_REDUCING)
 
 

@@ -13,6 +13,7 @@ import numpy as np
 FULL_TURN_DEG: float = 360.0
 HALF_TURN_DEG: float = 180.0
 _TINY: float = 1e-12
+MAX_SUBCOLUMN_OFFSET: float = 0.5  # a parabola vertex beyond half a column means the fit is not trustworthy
 
 
 def _wrap_deg(angle: np.ndarray) -> np.ndarray:
@@ -56,7 +57,7 @@ def estimate_yaw_batch(feat_query: np.ndarray, feat_refs: np.ndarray) -> tuple[n
     curvature = left - 2.0 * centre + right
     safe = np.abs(curvature) > _TINY
     offset = np.where(safe, 0.5 * (left - right) / np.where(safe, curvature, 1.0), 0.0)
-    offset = np.clip(offset, -0.5, 0.5)
+    offset = np.clip(offset, -MAX_SUBCOLUMN_OFFSET, MAX_SUBCOLUMN_OFFSET)
     yaw = _wrap_deg((peak + offset) * (FULL_TURN_DEG / width))
     return yaw, centre
 
