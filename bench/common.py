@@ -160,3 +160,26 @@ def sim_spec(preset: str = "tiny") -> Any:
     from sim.presets import get_sim_preset
 
     return get_sim_preset(preset)[0].sensor.spec()
+
+
+MATMUL_SIZE = 1024  # square fp32 matmul used to measure the machine's practical compute ceiling
+
+
+def matmul_gflops(threads: int, size: int = MATMUL_SIZE, repeats: int = 5) -> float:
+    """Best-of-``repeats`` GFLOP/s of a ``size`` x ``size`` fp32 torch matmul on ``threads`` threads.
+
+    2 * size**3 FLOPs per product (one multiply and one add per multiply-accumulate), the same counting
+    as ``torch.utils.flop_counter``. The best, not the median, estimates the ceiling under shared load.
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        a = torch.rand(size, size, generator=gen)
+        b = torch.rand(size, size, generator=gen)
+        best_ms = min(time_calls(lambda: torch.mm(a, b), repeats=repeats, warmup=1))
+    finally:
+        torch.set_num_threads(before)
+    return 2.0 * size**3 / (best_ms * 1e-3) / 1e9

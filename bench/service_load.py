@@ -6,12 +6,16 @@ Usage::
 
     python -m bench.service_load --clients 1 4 16 --duration 30
 
-For each mode the script measures, in this process and just before starting the service, the raw cost of
-one scan (projection + ``LoadedModel.encode``) at batch 1 and at the service's batch size, on the same
-number of torch threads as the service's encoder.  Then it starts the service (``service.process``),
-builds a map from simulated scans, and lets each robot post queries back to back for ``--duration``
-seconds.  The service overhead is ``(1000 / requests_per_s) / raw_ms_per_scan - 1``, where the raw figure
-is taken at the batch size the mode uses (1 without micro-batching).  The robots run in this process, so
+The script first measures, in this process, the raw cost of one scan (projection + ``LoadedModel.encode``)
+at batch 1 and at each batch size micro-batching can reach (``min(clients, max batch)``), interleaved, on
+the same number of torch threads as the service's encoder.  Then it starts two services
+(``service.process``), one per mode, builds the same map in each from simulated scans, and at each client
+count lets the robots post queries back to back for ``--duration`` seconds to one service, then the
+other (the order alternates between client counts).  The raw figures are measured again after the
+services stop, and the two measurements are averaged.  The realised mean batch size of each level comes from
+the service's ``cctnet_inference_batch_size`` histogram (``/metrics``).  The service overhead is
+``(1000 / requests_per_s) / raw_ms_per_scan - 1``, with the raw figure at the measured batch size nearest
+the realised one.  The robots run in this process, so
 the client's own HTTP work shares the machine with the service, as a robot fleet's would not.
 """
 
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import tempfile
 import time
@@ -74,8 +79,10 @@ def ensure_checkpoint(path: Path | None, workdir: Path) -> tuple[Path, str]:
     return out, f"random init (seed 0), default CCTNetConfig {spec.beams}x{spec.width}"
 
 
-def raw_model_ms(checkpoint: Path, scans: list[np.ndarray], batch: int, threads: int) -> dict[str, float]:
-    """Median ms per scan of projection + encode, and of encode alone, at ``batch``."""
+def raw_model_ms(checkpoint: Path, scans: list[np.ndarray], batches: tuple[int, ...], threads: int,
+                 rounds: int = RAW_REPEATS) -> dict[str, float]:
+    """Median ms per scan of projection + ``encode`` at each batch size (keys: the sizes as strings),
+    the sizes interleaved round by round, and ``projection_ms`` of one scan alone."""
     import torch
 
     from model.checkpoint import load_model
@@ -83,16 +90,44 @@ def raw_model_ms(checkpoint: Path, scans: list[np.ndarray], batch: int, threads:
 
     torch.set_num_threads(threads)
     model = load_model(checkpoint)
-    chunk = [scans[i % len(scans)] for i in range(batch)]
-    images = np.stack([project(p, model.spec).range for p in chunk])
+    sizes = sorted(set(batches))
+    chunks = {b: [scans[i % len(scans)] for i in range(b)] for b in sizes}
 
-    def full() -> None:
+    def full(chunk: list[np.ndarray]) -> None:
         model.encode(np.stack([project(p, model.spec).range for p in chunk]))
 
-    t_full = time_calls(full, RAW_REPEATS)
-    t_enc = time_calls(lambda: model.encode(images), RAW_REPEATS)
-    return {"batch": batch, "ms_per_scan": float(np.median(t_full)) / batch,
-            "encode_ms_per_scan": float(np.median(t_enc)) / batch}
+    full(chunks[sizes[0]])  # warm-up
+    samples: dict[int, list[float]] = {b: [] for b in sizes}
+    for _ in range(rounds):
+        for b in sizes:
+            samples[b].append(time_calls(lambda b=b: full(chunks[b]), repeats=1, warmup=0)[0] / b)
+    out = {str(b): float(np.median(v)) for b, v in samples.items()}
+    out["projection_ms"] = float(np.median(time_calls(lambda: project(scans[0], model.spec), rounds)))
+    return out
+
+
+def mean_raw(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    """Average of the raw figures taken before and after the service runs (load drifts meanwhile)."""
+    return {k: 0.5 * (before[k] + after[k]) for k in before}
+
+
+def nearest_batch(raw: dict[str, float], mean_batch: float) -> int:
+    """The measured raw batch size closest to the service's realised mean batch (ratio scale)."""
+    sizes = [int(k) for k in raw if k.isdigit()]
+    return min(sizes, key=lambda b: abs(np.log(b) - np.log(max(mean_batch, 1.0))))
+
+
+def batch_counters(url: str) -> tuple[float, float]:
+    """(sum, count) of the service's ``cctnet_inference_batch_size`` histogram, from ``/metrics``."""
+    import httpx
+
+    text = httpx.get(f"{url}/metrics", timeout=10.0).text
+    values = {}
+    for line in text.splitlines():
+        if line.startswith(("cctnet_inference_batch_size_sum", "cctnet_inference_batch_size_count")):
+            name, value = line.split()[:2]
+            values[name.rsplit("_", 1)[1]] = float(value)
+    return values.get("sum", 0.0), values.get("count", 0.0)
 
 
 async def _robots(url: str, scans: list[np.ndarray], clients: int, duration_s: float) -> dict[str, Any]:
@@ -162,28 +197,38 @@ def run(clients: tuple[int, ...] = DEFAULT_CLIENTS, duration_s: float = DEFAULT_
 
     modes = (Mode("micro_batching", batch, wait_ms), Mode("no_batching", 1, 0.0))
     scans = scans if scans is not None else sim_scans(n_scans)
+    sizes = (1, *(min(c, batch) for c in clients))
     rows: list[dict[str, Any]] = []
-    raw: dict[str, dict[str, float]] = {}
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, contextlib.ExitStack() as stack:
         ckpt, model_note = ensure_checkpoint(checkpoint, Path(tmp))
         spec_dict = load_model(ckpt).spec.to_dict()
-        for mode in modes:
-            raw[mode.name] = raw_model_ms(ckpt, scans, mode.batch_max_size, torch_threads)
-            raw_ms = raw[mode.name]["ms_per_scan"]
-            data = Path(tmp) / mode.name
-            with ServiceProcess(data, ckpt, extra_env=mode.env(torch_threads)) as svc:
-                build_map(svc.url, spec_dict, scans, keyframes)
-                for c in clients:
-                    res = asyncio.run(_robots(svc.url, scans, c, duration_s))
-                    row = {"mode": mode.name, "clients": c, "rps": res["rps"], "p50_ms": res["p50_ms"],
-                           "p99_ms": res["p99_ms"], "requests": res["requests"], "errors": res["errors"],
-                           "raw_ms_per_scan": raw_ms, "raw_batch": mode.batch_max_size,
-                           "overhead": (1e3 / res["rps"]) / raw_ms - 1.0,
-                           "loadavg_1m": os.getloadavg()[0], "detail": res}
-                    rows.append(row)
-                    print(format_table([row], ["mode", "clients", "rps", "p50_ms", "p99_ms", "requests",
-                                               "errors", "raw_ms_per_scan", "overhead", "loadavg_1m"]),
-                          flush=True)
+        raw_before = raw_model_ms(ckpt, scans, sizes, torch_threads)
+        services = {}
+        for mode in modes:  # both services up at once; only one is under load at any time
+            svc = stack.enter_context(ServiceProcess(Path(tmp) / mode.name, ckpt,
+                                                     extra_env=mode.env(torch_threads)))
+            build_map(svc.url, spec_dict, scans, keyframes)
+            services[mode.name] = svc
+        for i, c in enumerate(clients):
+            # alternate which mode goes first, so that a load drift does not favour one of them
+            for mode in modes if i % 2 == 0 else modes[::-1]:
+                url = services[mode.name].url
+                s0, n0 = batch_counters(url)
+                res = asyncio.run(_robots(url, scans, c, duration_s))
+                s1, n1 = batch_counters(url)
+                rows.append({"mode": mode.name, "clients": c, "rps": res["rps"], "p50_ms": res["p50_ms"],
+                             "p99_ms": res["p99_ms"], "requests": res["requests"], "errors": res["errors"],
+                             "mean_batch": (s1 - s0) / (n1 - n0) if n1 > n0 else float("nan"),
+                             "loadavg_1m": os.getloadavg()[0], "detail": res})
+                print(format_table(rows[-1:], ["mode", "clients", "rps", "p50_ms", "p99_ms", "requests",
+                                               "errors", "mean_batch", "loadavg_1m"]), flush=True)
+        stack.close()  # stop the services before measuring the raw model again
+        raw_after = raw_model_ms(ckpt, scans, sizes, torch_threads)
+    raw = mean_raw(raw_before, raw_after)
+    for r in rows:
+        r["raw_batch"] = nearest_batch(raw, r["mean_batch"])
+        r["raw_ms_per_scan"] = raw[str(r["raw_batch"])]
+        r["overhead"] = (1e3 / r["rps"]) / r["raw_ms_per_scan"] - 1.0
     by = {(r["mode"], r["clients"]): r for r in rows}
     ratios = {}
     for c in clients:
@@ -196,11 +241,13 @@ def run(clients: tuple[int, ...] = DEFAULT_CLIENTS, duration_s: float = DEFAULT_
                       "scans": len(scans), "points_per_scan_mean": float(np.mean([len(s) for s in scans])),
                       "torch_threads": torch_threads, "modes": [m.__dict__ for m in modes],
                       "model": model_note, "query_k": QUERY_K},
-           "raw_model": raw, "batching_throughput_ratio": ratios, "rows": rows}
+           "raw_model": {"mean": raw, "before": raw_before, "after": raw_after},
+           "batching_throughput_ratio": ratios, "rows": rows}
     path = write_result("service_load", doc, out)
     print()
     print(format_table(rows, ["mode", "clients", "rps", "p50_ms", "p99_ms", "requests", "errors",
-                              "raw_ms_per_scan", "overhead", "batching_speedup", "loadavg_1m"]))
+                              "mean_batch", "raw_batch", "raw_ms_per_scan", "overhead", "batching_speedup",
+                              "loadavg_1m"]))
     print(f"micro-batching throughput ratio by clients: {ratios}\nwrote {path}")
     return doc
 

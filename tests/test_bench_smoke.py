@@ -204,6 +204,32 @@ def test_service_load_tiny_run(tmp_path) -> None:
     for r in rows.values():
         assert r["errors"] == 0 and r["requests"] >= 1
         assert r["rps"] == pytest.approx(r["requests"] / r["detail"]["elapsed_s"])
-    assert rows[("no_batching", 1)]["raw_batch"] == 1 and rows[("micro_batching", 1)]["raw_batch"] == 16
+    # without micro-batching every forward pass holds one scan, whatever the load
+    for c in (1, 2):
+        assert rows[("no_batching", c)]["mean_batch"] == 1.0 and rows[("no_batching", c)]["raw_batch"] == 1
+    assert 1.0 <= rows[("micro_batching", 2)]["mean_batch"] <= 2.0
     assert set(doc["batching_throughput_ratio"]) == {"1", "2"}
-    assert json.loads((tmp_path / "sl.json").read_text())["raw_model"]["no_batching"]["batch"] == 1
+    raw = json.loads((tmp_path / "sl.json").read_text())["raw_model"]
+    assert set(raw["mean"]) == {"1", "2", "projection_ms"}
+    assert raw["mean"]["1"] == pytest.approx(0.5 * (raw["before"]["1"] + raw["after"]["1"]))
+    for r in rows.values():
+        assert r["raw_ms_per_scan"] == raw["mean"][str(r["raw_batch"])]
+        assert r["overhead"] == pytest.approx(1e3 / r["rps"] / r["raw_ms_per_scan"] - 1.0)
+
+
+def test_nearest_batch_on_ratio_scale() -> None:
+    from bench.service_load import nearest_batch
+
+    raw = {"1": 10.0, "4": 5.0, "16": 4.0, "projection_ms": 1.0}
+    assert nearest_batch(raw, 1.0) == 1
+    assert nearest_batch(raw, 2.5) == 4  # log-distance: 2.5 is nearer 4 than 1
+    assert nearest_batch(raw, 9.0) == 16
+    assert nearest_batch(raw, 0.5) == 1
+
+
+def test_matmul_gflops_restores_threads() -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    assert common.matmul_gflops(1, size=64, repeats=2) > 0
+    assert torch.get_num_threads() == before
