@@ -1,8 +1,12 @@
+from dataclasses import replace
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from model.cctnet import CCTNetConfig, build_model, prepare_input
+from model.formats import read_kitti_bin
 from model.range_image import PRESETS, project
 from model.yaw import circular_correlation, estimate_yaw, estimate_yaw_batch
 from tests.scenes import rotate_z, scene_points
@@ -18,6 +22,7 @@ def _one_torch_thread():
 
 
 SPEC = PRESETS["VLP-16"]  # 16 x 900: 0.4 deg per column
+REAL_SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti-real" / "000015.bin"
 ANGLES = (0.0, 17.3, 90.0, 180.0, 271.8)
 TINY = CCTNetConfig(
     height=16, width=900, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16, heads=2, ffn_dim=32,
@@ -103,3 +108,28 @@ def test_shape_errors():
         estimate_yaw(np.zeros((4, 30)), np.zeros((4, 31)))
     with pytest.raises(ValueError):
         estimate_yaw(np.zeros((4, 30)), np.zeros((2, 4, 30)))
+
+
+@pytest.mark.skipif(not REAL_SCAN.is_file(), reason=f"real KITTI scan not found at {REAL_SCAN}")
+def test_yaw_and_invariance_on_a_real_kitti_scan():
+    spec = PRESETS["HDL-64E"]
+    points = read_kitti_bin(REAL_SCAN)[:, :3]
+    torch.manual_seed(0)
+    net = build_model(replace(TINY, height=64)).train()
+    image = prepare_input(project(points, spec).range[None])
+    with torch.no_grad():
+        net(image)  # BatchNorm statistics from the scan, then eval mode
+        net.eval()
+        ref_feat = net.forward_features(image)
+        ref_desc = net.forward_head(ref_feat)
+        elsewhere = net(prepare_input(project(scene_points(spec), spec).range[None]))
+        other_distance = 1.0 - float((elsewhere * ref_desc).sum())
+        for angle in (17.3, 271.8):
+            query = prepare_input(project(rotate_z(points, angle), spec).range[None])
+            feat = net.forward_features(query)
+            yaw, _ = estimate_yaw(feat[0].numpy(), ref_feat[0].numpy())
+            assert _angle_error(angle, yaw) < 1.0
+            # not a whole-column rotation, so the image is resampled: nearly, not exactly, invariant.
+            # An untrained net maps every scan close together, so compare with another place's distance.
+            rotated_distance = 1.0 - float((net.forward_head(feat) * ref_desc).sum())
+            assert rotated_distance < 0.05 * other_distance
