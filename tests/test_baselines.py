@@ -12,16 +12,6 @@ from model.checkpoint import load_model, save_checkpoint
 from model.range_image import PRESETS, LidarSpec, project
 from tests.scenes import rotate_z, scene_points
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Tiny tensors: one thread avoids OpenMP spin-waiting on the shared 2-core machine (up to 20x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 SPEC = PRESETS["VLP-16"]
 
 

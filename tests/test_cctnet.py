@@ -16,16 +16,6 @@ from model.cctnet import (
 )
 from model.losses import overlap_regression_loss
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Tiny tensors: one thread avoids OpenMP spin-waiting on the shared 2-core machine (up to 20x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 WIDTH = 48  # test images are narrow: equivariance does not depend on W
 TINY = CCTNetConfig(
     height=16,

@@ -8,16 +8,6 @@ from model.cctnet import CCTNetConfig, build_model, prepare_input
 from model.checkpoint import FORMAT_VERSION, CheckpointError, file_sha256, load_model, save_checkpoint
 from model.range_image import LidarSpec
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Tiny tensors: one thread avoids OpenMP spin-waiting on the shared 2-core machine (up to 20x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 SPEC = LidarSpec("test-16", beams=16, width=40, fov_up_deg=15.0, fov_down_deg=15.0, max_range=80.0)
 TINY = CCTNetConfig(
     height=16, width=40, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16, heads=2, ffn_dim=32,
