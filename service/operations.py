@@ -30,7 +30,7 @@ from service.schemas import (
     QueryFilters,
     Timings,
 )
-from service.store.base import Embedding, KeyframeRecord, MapRecord, NewKeyframe
+from service.store.base import Embedding, KeyframeRecord, MapGone, MapRecord, NewKeyframe
 
 MS = 1000.0
 REEMBED_CHUNK = 64
@@ -79,8 +79,8 @@ def get_map(state: ServiceState, name: str) -> MapRecord:
 
 def get_index(state: ServiceState, record: MapRecord) -> MapIndex:
     index = state.indexes.get(record.id)
-    if index is None:  # pragma: no cover - every map is indexed at start-up and creation
-        raise ApiError(500, "index_missing", f"map {record.name!r} has no index")
+    if index is None:  # every map is indexed at start-up and creation: it was deleted under this request
+        raise ApiError(404, "map_not_found", f"map {record.name!r} was deleted")
     return index
 
 
@@ -155,7 +155,10 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
                           range_image=codec.encode_range_image(e.image) if record.keep_range_images else None,
                           model_checksum=state.model.checksum)
               for m, e in zip(metas, embedded, strict=True)]
-    added = await run_in_threadpool(state.store.add_keyframes, record.id, frames)
+    try:
+        added = await run_in_threadpool(state.store.add_keyframes, record.id, frames)
+    except MapGone as exc:
+        raise ApiError(404, "map_not_found", f"map {record.name!r} was deleted") from exc
     get_index(state, record).add(entry_of(kf) for kf in added)
     state.metrics.keyframes.labels(record.name).inc(len(added))
     return added

@@ -22,6 +22,10 @@ class MapExists(StoreError):
     pass
 
 
+class MapGone(StoreError):
+    """The map was deleted (by a concurrent request) before the write could happen."""
+
+
 @dataclass(frozen=True)
 class MapRecord:
     id: int
@@ -117,7 +121,7 @@ class MapStore(ABC):
     # ------------------------------------------------------------------ keyframes
     @abstractmethod
     def add_keyframes(self, map_id: int, frames: list[NewKeyframe]) -> list[KeyframeRecord]:
-        """All or nothing, in one transaction; ids increase in list order."""
+        """All or nothing, in one transaction; ids increase in list order. MapGone if the map was deleted."""
 
     @abstractmethod
     def get_keyframe(self, map_id: int, keyframe_id: int) -> KeyframeRecord | None: ...

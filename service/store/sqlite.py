@@ -23,6 +23,7 @@ from service.store.base import (
     Embedding,
     KeyframeRecord,
     MapExists,
+    MapGone,
     MapRecord,
     MapSnapshotRows,
     MapStore,
@@ -172,6 +173,8 @@ class SqliteMapStore(MapStore):
         now = time.time()
         ids = []
         with self._tx() as cur:
+            if cur.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
+                raise MapGone(f"map {map_id} no longer exists")
             for f in frames:
                 cur.execute(
                     "INSERT INTO keyframes(map_id, pose, timestamp, robot_id, session_id, tags, metadata,"
@@ -182,7 +185,8 @@ class SqliteMapStore(MapStore):
                      np.asarray(f.descriptor, dtype="<f4").tobytes(),
                      f.column_features, f.range_image, now, f.model_checksum))
                 ids.append(int(cur.lastrowid))
-        found = self.get_keyframes(map_id, ids)
+            # Read back inside the transaction: once committed, a concurrent map delete could remove the rows.
+            found = self.get_keyframes(map_id, ids)
         return [found[i] for i in ids]
 
     def get_keyframe(self, map_id: int, keyframe_id: int) -> KeyframeRecord | None:
