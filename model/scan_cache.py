@@ -54,6 +54,32 @@ def _fingerprint(seq_dir: Path, spec: LidarSpec) -> str:
     return digest.hexdigest()[:16]
 
 
+def is_complete(seq_dir: str | Path) -> bool:
+    """True when a sequence is fully written: poses.txt exists and is not older than any scan.
+
+    The simulator writes poses.txt (and its sidecar) after the last scan, so a sequence being (re)generated
+    fails this check and must not be cached.
+    """
+    seq_dir = Path(seq_dir)
+    poses = seq_dir / "poses.txt"
+    files = _sequence_files(seq_dir)
+    if not poses.exists() or not files:
+        return False
+    newest_scan = max(f.stat().st_mtime_ns for f in files)
+    return poses.stat().st_mtime_ns >= newest_scan
+
+
+def wait_until_complete(seq_dir: str | Path, timeout_s: float, poll_s: float = 15.0) -> None:
+    """Block until :func:`is_complete` (a split being regenerated next to a long run); TimeoutError after."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not is_complete(seq_dir):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"sequence {seq_dir} is incomplete (being written?) after {timeout_s:.0f} s")
+        time.sleep(poll_s)
+
+
 def load_sim_meta(seq_dir: Path) -> dict[str, Any]:
     """The simulator's sidecar ``sim_meta.json`` of a sequence, or {} for real data."""
     path = Path(seq_dir) / "sim_meta.json"
@@ -76,6 +102,8 @@ def cache_sequence(seq_dir: str | Path, spec: LidarSpec, cache_root: str | Path,
     from model.datasets import KittiSequence
 
     seq_dir = Path(seq_dir)
+    if not is_complete(seq_dir):
+        raise RuntimeError(f"sequence {seq_dir} is incomplete (poses.txt missing or older than its scans)")
     target = Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{_fingerprint(seq_dir, spec)}"
     info_path = target / INFO_FILE
     if info_path.exists():

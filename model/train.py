@@ -31,12 +31,13 @@ import numpy as np
 
 from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
 from model.range_image import LidarSpec, get_preset
-from model.scan_cache import CachedSequence, cache_sequence, find_sequences
+from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wait_until_complete
 
 LOSSES = ("overlap", "triplet")
 HIGH_OVERLAP: float = 0.5
 MID_OVERLAP: float = 0.1
 STATE_FORMAT = "cctnet-train-state"
+VAL_WAIT_S: float = 1800.0
 
 
 @dataclass
@@ -332,10 +333,16 @@ def train(config: TrainConfig) -> TrainResult:
 
     train_seqs = [s for root in config.train for s in load_split(root, spec, cache_dir, config.progress)]
     prepared = [prepare_sequence(s, config, config.progress) for s in train_seqs]
-    val_seqs = []
-    if config.val:
-        val_seqs = [subsample(s, config.val_max_frames)
-                    for s in load_split(config.val, spec, cache_dir, config.progress)]
+    val_seqs: list[CachedSequence] = []
+
+    def load_val() -> list[CachedSequence]:
+        # Loaded at the first validation, waiting if the split is being (re)generated meanwhile.
+        if not val_seqs and config.val:
+            for seq_dir in find_sequences(config.val):
+                wait_until_complete(seq_dir, VAL_WAIT_S)
+                val_seqs.append(subsample(cache_sequence(seq_dir, spec, cache_dir, progress=False),
+                                          config.val_max_frames))
+        return val_seqs
 
     model_cfg = CCTNetConfig.from_dict({"height": spec.beams, "width": spec.width, **config.model})
     net = build_model(model_cfg).to(device)
@@ -378,7 +385,7 @@ def train(config: TrainConfig) -> TrainResult:
 
     def run_validation(step: int, wall: float) -> dict[str, Any]:
         nonlocal best
-        if not val_seqs:
+        if not load_val():
             save_checkpoint(best_path, net, spec, meta(step, wall, {}))
             return {}
         scores = validate(encoder, val_seqs, config)
