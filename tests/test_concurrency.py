@@ -223,3 +223,24 @@ def test_map_deleted_under_traffic_answers_404_not_5xx(service):
         assert c.get(f"/v1/maps/{name}").json()["stats"]["keyframes"] == 0
         r = c.post(f"/v1/maps/{name}/query", files={"scan": ("q.bin", _scan(1))}, data={"meta": "{}"})
         assert r.status_code == 200 and r.json()["hits"] == []  # the old map's index did not leak in
+
+
+LOAD_CLIENTS = 16
+LOAD_DURATION_S = 120.0
+RSS_DRIFT_LIMIT_MIB_PER_MIN = 8.0  # second half of the run; the index itself grows ~1 KiB per insert
+
+
+@pytest.mark.slow
+def test_sixteen_clients_two_minutes_of_mixed_load(tmp_path):
+    """bench/load.py on the tiny model (many requests a second): zero errors, RSS flat in the second half."""
+    from bench.load import run_load
+
+    result = run_load(clients=LOAD_CLIENTS, duration_s=LOAD_DURATION_S,
+                      checkpoint=make_checkpoint(tmp_path / "tiny.pt"), workdir=tmp_path)
+    assert result["errors"] == 0, result["error_samples"]
+    assert result["server_alive_after"]
+    assert result["latency"]["query"]["n"] > 0 and result["latency"]["insert"]["n"] > 0
+    assert result["rss_mib"]["drift_second_half_mib_per_min"] < RSS_DRIFT_LIMIT_MIB_PER_MIN, result["rss_mib"]
+    p99 = result["latency"]["query"]["p99_ms"]
+    print(f"\nload: {result['requests']} requests, 0 errors, query p99 {p99:.0f} ms, "
+          f"RSS end {result['rss_mib']['end']:.0f} MiB")

@@ -1,0 +1,209 @@
+"""Sustained mixed load: 16 clients for 2 minutes of queries and inserts on one map of a real uvicorn process;
+every answer must be a 2xx; latency percentiles per operation and the server's resident memory over time.
+
+Usage::
+
+    python -m bench.load --clients 16 --duration 120 [--insert-fraction 0.3] [--checkpoint PATH]
+
+The clients are asyncio tasks in this process (httpx.AsyncClient, one connection each), so their own HTTP
+work shares the machine with the service. Each client, back to back, inserts a keyframe (multipart KITTI
+``.bin``) with probability ``--insert-fraction``, otherwise queries (k=5). The server's RSS
+(``/proc/<pid>/status``) is sampled every ``--sample-s`` seconds; "stable" is judged on the second half
+of the run, after the warm-up allocations (model, FAISS, SQLite page cache, uvicorn buffers): its drift
+there is reported in MiB per minute. The map grows during the run by design (inserts), at about 1 KiB of
+index memory per keyframe, which the report states alongside.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import random
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import format_table, latency_stats, sim_scans, write_result
+
+DEFAULT_CLIENTS = 16
+DEFAULT_DURATION_S = 120.0
+DEFAULT_INSERT_FRACTION = 0.3
+DEFAULT_SEED_KEYFRAMES = 32
+DEFAULT_SCANS = 24
+DEFAULT_SAMPLE_S = 5.0
+QUERY_K = 5
+REQUEST_TIMEOUT_S = 120.0
+MAP_NAME = "load"
+MS = 1000.0
+KIB_PER_MIB = 1024.0
+S_PER_MIN = 60.0
+
+
+def server_rss_kib(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise RuntimeError(f"no VmRSS for pid {pid}")
+
+
+@dataclass
+class Tally:
+    latencies_ms: dict[str, list[float]] = field(default_factory=lambda: {"query": [], "insert": []})
+    errors: list[str] = field(default_factory=list)
+    rss: list[tuple[float, int]] = field(default_factory=list)  # (seconds since start, KiB)
+
+
+def _insert_form(scan: bytes, i: int) -> tuple[dict, dict]:
+    meta = {"pose": {"position": [float(i), 0.0, 0.0]}, "timestamp": float(i), "session_id": "load"}
+    return {"scan": ("scan.bin", scan)}, {"meta": json.dumps(meta)}
+
+
+async def _client(url: str, scans: list[bytes], insert_fraction: float, deadline: float, seed: int,
+                  tally: Tally) -> None:
+    import httpx
+
+    rng = random.Random(seed)
+    async with httpx.AsyncClient(base_url=url, timeout=REQUEST_TIMEOUT_S) as c:
+        n = 0
+        while time.monotonic() < deadline:
+            scan = scans[rng.randrange(len(scans))]
+            op = "insert" if rng.random() < insert_fraction else "query"
+            start = time.perf_counter()
+            try:
+                if op == "insert":
+                    files, data = _insert_form(scan, seed * 1_000_000 + n)
+                    r = await c.post(f"/v1/maps/{MAP_NAME}/keyframes", files=files, data=data)
+                else:
+                    r = await c.post(f"/v1/maps/{MAP_NAME}/query", files={"scan": ("q.bin", scan)},
+                                     data={"meta": json.dumps({"k": QUERY_K})})
+            except httpx.HTTPError as exc:
+                tally.errors.append(f"{op}: {type(exc).__name__} {exc}")
+                continue
+            elapsed = (time.perf_counter() - start) * MS
+            if r.status_code // 100 != 2:
+                tally.errors.append(f"{op}: {r.status_code} {r.text[:200]}")
+            else:
+                tally.latencies_ms[op].append(elapsed)
+            n += 1
+
+
+async def _monitor(pid: int, start: float, deadline: float, sample_s: float, tally: Tally) -> None:
+    from tqdm import tqdm
+
+    total = deadline - start
+    with tqdm(total=round(total), unit="s", desc="load") as bar:
+        while True:
+            now = time.monotonic()
+            tally.rss.append((now - start, server_rss_kib(pid)))
+            bar.n = min(round(now - start), bar.total)
+            bar.set_postfix(requests=sum(len(v) for v in tally.latencies_ms.values()),
+                            errors=len(tally.errors), rss_mib=f"{tally.rss[-1][1] / KIB_PER_MIB:.0f}")
+            if now >= deadline:
+                return
+            await asyncio.sleep(min(sample_s, max(deadline - now, 0.0)))
+
+
+async def _drive(url: str, pid: int, scans: list[bytes], clients: int, duration_s: float,
+                 insert_fraction: float, sample_s: float) -> Tally:
+    tally = Tally()
+    start = time.monotonic()
+    deadline = start + duration_s
+    tasks = [_client(url, scans, insert_fraction, deadline, i + 1, tally) for i in range(clients)]
+    await asyncio.gather(_monitor(pid, start, deadline, sample_s, tally), *tasks)
+    tally.rss.append((time.monotonic() - start, server_rss_kib(pid)))
+    return tally
+
+
+def rss_drift_mib_per_min(rss: list[tuple[float, int]]) -> float:
+    """Theil-Sen slope (median of the pairwise slopes) of RSS over the second half of the run, MiB per
+    minute: a leak shows as a steady slope, while one transient allocation spike (a batch of large
+    activations, freed again) does not tilt it the way it tilts a least-squares fit."""
+    half = rss[-1][0] / 2
+    tail = [(t, k) for t, k in rss if t >= half]
+    slopes = [(k2 - k1) / (t2 - t1) for i, (t1, k1) in enumerate(tail) for t2, k2 in tail[i + 1:] if t2 > t1]
+    if not slopes:
+        return 0.0
+    return float(np.median(slopes) * S_PER_MIN / KIB_PER_MIB)
+
+
+def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATION_S,
+             insert_fraction: float = DEFAULT_INSERT_FRACTION, checkpoint: Path | None = None,
+             seed_keyframes: int = DEFAULT_SEED_KEYFRAMES, n_scans: int = DEFAULT_SCANS,
+             sample_s: float = DEFAULT_SAMPLE_S, workdir: Path | None = None) -> dict[str, Any]:
+    """Start a service, seed a map, run the load; return the figures (also what ``main`` writes)."""
+    import httpx
+
+    from bench.service_load import ensure_checkpoint
+    from service.process import ServiceProcess
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(workdir or tmp)
+        model, model_note = ensure_checkpoint(checkpoint, root)
+        scans = [np.ascontiguousarray(s, dtype="<f4").tobytes() for s in sim_scans(n_scans)]
+        with ServiceProcess(root / "data", model) as svc:
+            with httpx.Client(base_url=svc.url, timeout=REQUEST_TIMEOUT_S) as c:
+                r = c.post("/v1/maps", json={"name": MAP_NAME})
+                if r.status_code != 201:
+                    raise RuntimeError(f"cannot create the map: {r.status_code} {r.text}")
+                for i in range(seed_keyframes):
+                    files, data = _insert_form(scans[i % len(scans)], -i - 1)
+                    r = c.post(f"/v1/maps/{MAP_NAME}/keyframes", files=files, data=data)
+                    if r.status_code != 201:
+                        raise RuntimeError(f"cannot seed the map: {r.status_code} {r.text}")
+            rss_seeded = server_rss_kib(svc.pid)
+            tally = asyncio.run(_drive(svc.url, svc.pid, scans, clients, duration_s, insert_fraction,
+                                       sample_s))
+            with httpx.Client(base_url=svc.url, timeout=REQUEST_TIMEOUT_S) as c:
+                keyframes = c.get(f"/v1/maps/{MAP_NAME}").json()["stats"]["keyframes"]
+            alive = httpx.get(f"{svc.url}/healthz").status_code == 200
+    ops = {op: latency_stats(v).to_dict() for op, v in tally.latencies_ms.items() if v}
+    rss_kib = [k for _, k in tally.rss]
+    return {
+        "config": {"clients": clients, "duration_s": duration_s, "insert_fraction": insert_fraction,
+                   "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K},
+        "requests": sum(len(v) for v in tally.latencies_ms.values()) + len(tally.errors),
+        "errors": len(tally.errors), "error_samples": tally.errors[:20],
+        "throughput_rps": sum(len(v) for v in tally.latencies_ms.values()) / duration_s,
+        "latency": ops,
+        "keyframes_end": keyframes,
+        "server_alive_after": alive,
+        "rss_mib": {"after_seeding": rss_seeded / KIB_PER_MIB, "first_sample": rss_kib[0] / KIB_PER_MIB,
+                    "max": max(rss_kib) / KIB_PER_MIB, "end": rss_kib[-1] / KIB_PER_MIB,
+                    "drift_second_half_mib_per_min": rss_drift_mib_per_min(tally.rss),
+                    "samples": [(round(t, 1), round(k / KIB_PER_MIB, 1)) for t, k in tally.rss]},
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--clients", type=int, default=DEFAULT_CLIENTS)
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, help="seconds of load")
+    p.add_argument("--insert-fraction", type=float, default=DEFAULT_INSERT_FRACTION)
+    p.add_argument("--seed-keyframes", type=int, default=DEFAULT_SEED_KEYFRAMES)
+    p.add_argument("--scans", type=int, default=DEFAULT_SCANS, help="distinct simulated scans to send")
+    p.add_argument("--sample-s", type=float, default=DEFAULT_SAMPLE_S, help="RSS sampling period")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="model checkpoint (default: the shipped one, else a random full-size CCTNet)")
+    p.add_argument("--out", type=Path, default=None, help="JSON result [bench/results/load.json]")
+    args = p.parse_args(argv)
+    from bench.service_load import DEFAULT_CHECKPOINT
+
+    result = run_load(args.clients, args.duration, args.insert_fraction,
+                      args.checkpoint or DEFAULT_CHECKPOINT, args.seed_keyframes, args.scans, args.sample_s)
+    rows = [{"op": op, **s} for op, s in result["latency"].items()]
+    print(format_table(rows, ["op", "n", "mean_ms", "p50_ms", "p99_ms", "min_ms"]))
+    rss = result["rss_mib"]
+    print(f"requests {result['requests']}, errors {result['errors']}, {result['throughput_rps']:.1f} req/s, "
+          f"keyframes at the end {result['keyframes_end']}, server alive {result['server_alive_after']}")
+    print(f"server RSS MiB: after seeding {rss['after_seeding']:.1f}, max {rss['max']:.1f}, "
+          f"end {rss['end']:.1f}, second-half drift {rss['drift_second_half_mib_per_min']:+.2f} MiB/min")
+    print(f"wrote {write_result('load', result, args.out)}")
+
+
+if __name__ == "__main__":
+    main()
