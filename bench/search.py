@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import json
 import math
 import os
 import tempfile
@@ -358,6 +359,41 @@ def run(sizes: tuple[int, ...] = DEFAULT_SIZES, queries: int = 1000, k: int = 10
     return doc
 
 
+def plot(doc: dict[str, Any], path: Path) -> Path:
+    """Recall@1 against p50 latency, one panel per map size, one line per index family (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
+
+    sizes = sorted({r["n"] for r in doc["rows"]})
+    fig, axes = plt.subplots(1, len(sizes), figsize=(4.2 * len(sizes), 3.6), squeeze=False)
+    for ax, n in zip(axes[0], sizes, strict=True):
+        rows = [r for r in doc["rows"] if r["n"] == n]
+        for label in dict.fromkeys(r["index"] for r in rows):
+            pts = [r for r in rows if r["index"] == label]
+            ax.plot([r["p50_ms"] for r in pts], [r["recall@1"] for r in pts], "o-", label=label)
+            for r in pts:
+                if r["search"] != "-":
+                    ax.annotate(r["search"].split("=")[1], (r["p50_ms"], r["recall@1"]), fontsize=7,
+                                textcoords="offset points", xytext=(3, -9))
+        ax.axhline(0.99, color="grey", lw=0.8, ls="--")
+        ax.set_xscale("log")
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        load = max(r["loadavg_1m"] for r in rows)
+        ax.set_title(f"{n:,} keyframes (load <= {load:.1f})", fontsize=10)
+        ax.legend(fontsize=7, loc="lower right")
+        ax.set_xlabel("p50 single-query latency (ms, log)")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("recall@1 vs exact")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _ints(text: str) -> tuple[int, ...]:
     return tuple(int(v) for v in text.split(","))
 
@@ -376,10 +412,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-ivf", action="store_true")
     p.add_argument("--place-noise", type=float, default=DescriptorModel.place_noise)
     p.add_argument("--out", type=Path, default=None, help="JSON path (default bench/results/search.json)")
+    p.add_argument("--plot", type=Path, default=None, help="also write a recall/latency PNG here")
+    p.add_argument("--plot-from", type=Path, default=None,
+                   help="only plot an existing result JSON (to --plot), run nothing")
     a = p.parse_args(argv)
-    run(sizes=tuple(a.sizes), queries=a.queries, k=a.k, threads=a.threads, build_threads=a.build_threads,
-        hnsw_m=a.hnsw_m, ef_construction=a.ef_construction, ef_search=a.ef_search, nprobe=a.nprobe,
-        with_ivf=not a.no_ivf, model=DescriptorModel(place_noise=a.place_noise), out=a.out)
+    if a.plot_from is not None:
+        print(plot(json.loads(a.plot_from.read_text()), a.plot or a.plot_from.with_suffix(".png")))
+        return
+    doc = run(sizes=tuple(a.sizes), queries=a.queries, k=a.k, threads=a.threads,
+              build_threads=a.build_threads, hnsw_m=a.hnsw_m, ef_construction=a.ef_construction,
+              ef_search=a.ef_search, nprobe=a.nprobe, with_ivf=not a.no_ivf,
+              model=DescriptorModel(place_noise=a.place_noise), out=a.out)
+    if a.plot is not None:
+        print(plot(doc, a.plot))
 
 
 if __name__ == "__main__":
