@@ -3,8 +3,9 @@ a real server (auth on, admin key). No answer may be a 5xx, an undocumented stat
 declared schema, or a 2xx to data the schema calls invalid.
 
 Budget: ``CCTNET_FUZZ_EXAMPLES`` examples per operation and mode (positive and negative); the default makes
-just over 1,000 cases in about a minute. Generation is derandomised so CI runs repeat; set
-``CCTNET_FUZZ_RANDOM=1`` to explore new inputs. Failures are collected, one example per kind, and reported
+just over 1,000 cases (some operations have fewer distinct inputs) in about a minute on two busy cores.
+Generation is derandomised so CI runs repeat; set ``CCTNET_FUZZ_RANDOM=1`` to explore new inputs.
+Failures are collected, one example per kind, and reported
 together with a curl line that reproduces each.
 """
 
@@ -42,7 +43,8 @@ from tests.service_util import synthetic_scan  # noqa: E402
 pytestmark = pytest.mark.e2e
 
 SPEC = Path(__file__).resolve().parent.parent / "openapi" / "openapi.json"
-EXAMPLES = int(os.environ.get("CCTNET_FUZZ_EXAMPLES", "32"))
+DEFAULT_EXAMPLES = 36
+EXAMPLES = int(os.environ.get("CCTNET_FUZZ_EXAMPLES", str(DEFAULT_EXAMPLES)))
 MIN_CASES = 1000
 RANDOM = os.environ.get("CCTNET_FUZZ_RANDOM") == "1"
 MAP = "town"
@@ -186,7 +188,8 @@ def test_no_5xx_and_no_contract_violations(server):
     assert not tally.failures, (f"{len(tally.failures)} kinds of contract failure in {total} cases "
                                 f"(statuses {dict(tally.statuses)}):\n{report}")
     assert server_errors == 0
-    assert total >= min(MIN_CASES, EXAMPLES * 30), (total, dict(tally.tried))
+    if EXAMPLES >= DEFAULT_EXAMPLES:  # the CI budget must reach the promised number of cases
+        assert total >= MIN_CASES, (total, dict(tally.tried))
     assert all(n >= MIN_PER_OPERATION for (_, m), n in tally.tried.items() if m == "positive")
     assert httpx.get(f"{svc.url}/healthz").status_code == 200
     print(f"\ncontract fuzz: {total} cases, statuses {dict(sorted(tally.statuses.items()))}, "
