@@ -173,9 +173,47 @@ def describe(smap: SyntheticMap, seed: int) -> dict[str, float]:
                         smap.n - 1)
     same = j_same != i
     same_cos = np.einsum("ij,ij->i", x[i[same]], x[j_same[same]])
+    sample = x[rng.choice(smap.n, min(smap.n, STATS_PAIRS), replace=False)]
     return {"random_pair_cos_mean": float(random_cos.mean()), "random_pair_cos_p99": float(
         np.percentile(random_cos, 99)), "same_place_cos_mean": float(same_cos.mean()) if same.any() else
-        float("nan")}
+        float("nan"), "participation_ratio": participation_ratio(sample)}
+
+
+def participation_ratio(x: np.ndarray) -> float:
+    """Effective dimensionality ``(sum l)^2 / sum l^2`` of the covariance eigenvalues ``l`` of rows ``x``."""
+    centred = x - x.mean(axis=0, keepdims=True)
+    eig = np.linalg.eigvalsh(centred.T @ centred / max(len(x) - 1, 1))
+    eig = np.clip(eig, 0.0, None)
+    return float(eig.sum() ** 2 / max((eig**2).sum(), np.finfo(np.float64).tiny))
+
+
+def real_stats(checkpoint: Path, sequence: Path, frames: int, same_m: float = 3.0,
+               different_m: float = 30.0, batch: int = 8) -> dict[str, float]:
+    """The generator's statistics measured on a trained model's descriptors of a real (or simulated)
+    KITTI-layout sequence: same place = poses within ``same_m``, different = beyond ``different_m``."""
+    from tqdm import tqdm
+
+    from model.checkpoint import load_model
+    from model.datasets import KittiSequence
+    from model.range_image import project
+
+    model = load_model(checkpoint)
+    seq = KittiSequence(sequence)
+    idx = np.linspace(0, len(seq) - 1, min(frames, len(seq))).round().astype(int)
+    desc = []
+    for start in tqdm(range(0, len(idx), batch), desc="encode", leave=False):
+        images = np.stack([project(seq[int(i)].points, model.spec).range for i in idx[start:start + batch]])
+        desc.append(model.encode(images)[0])
+    d = np.concatenate(desc)
+    pos = seq.poses[idx, :3, 3]
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    cos = d @ d.T
+    upper = np.triu(np.ones_like(cos, dtype=bool), k=1)
+    same, diff = upper & (dist < same_m), upper & (dist > different_m)
+    return {"frames": int(len(idx)), "random_pair_cos_mean": float(cos[diff].mean()),
+            "random_pair_cos_p99": float(np.percentile(cos[diff], 99)),
+            "same_place_cos_mean": float(cos[same].mean()) if same.any() else float("nan"),
+            "same_place_pairs": int(same.sum()), "participation_ratio": participation_ratio(d)}
 
 
 # --------------------------------------------------------------------------------------------- indexes
@@ -415,7 +453,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--plot", type=Path, default=None, help="also write a recall/latency PNG here")
     p.add_argument("--plot-from", type=Path, default=None,
                    help="only plot an existing result JSON (to --plot), run nothing")
+    p.add_argument("--real-stats", nargs=2, type=Path, metavar=("CHECKPOINT", "SEQUENCE_DIR"), default=None,
+                   help="only print the generator's statistics measured on a model's real descriptors")
+    p.add_argument("--real-frames", type=int, default=300)
     a = p.parse_args(argv)
+    if a.real_stats is not None:
+        real = real_stats(a.real_stats[0], a.real_stats[1], a.real_frames)
+        synth = describe(make_map(10_000, DescriptorModel(place_noise=a.place_noise)), seed=0)
+        print(format_table([{"source": "real", **real}, {"source": "generator (10k)", **synth}],
+                           ["source", "random_pair_cos_mean", "random_pair_cos_p99", "same_place_cos_mean",
+                            "participation_ratio"]))
+        return
     if a.plot_from is not None:
         print(plot(json.loads(a.plot_from.read_text()), a.plot or a.plot_from.with_suffix(".png")))
         return

@@ -233,3 +233,12 @@ def test_matmul_gflops_restores_threads() -> None:
     before = torch.get_num_threads()
     assert common.matmul_gflops(1, size=64, repeats=2) > 0
     assert torch.get_num_threads() == before
+
+
+def test_participation_ratio_known_values() -> None:
+    rng = np.random.default_rng(0)
+    # isotropic in 4 dimensions -> about 4; all variance on one axis -> exactly 1
+    assert search.participation_ratio(rng.standard_normal((20000, 4))) == pytest.approx(4.0, rel=0.02)
+    line = np.zeros((100, 5))
+    line[:, 2] = rng.standard_normal(100)
+    assert search.participation_ratio(line) == pytest.approx(1.0)
