@@ -106,6 +106,29 @@ def raw_model_ms(checkpoint: Path, scans: list[np.ndarray], batches: tuple[int, 
     return out
 
 
+def hit_costs(checkpoint: Path, scans: list[np.ndarray], k: int = QUERY_K, rounds: int = RAW_REPEATS
+              ) -> dict[str, float]:
+    """In-process cost of the per-query work after the FAISS search, for ``k`` hits: decoding the stored
+    column features and estimating the relative yaw hit by hit (what the service does) or in one batch."""
+    from model.checkpoint import load_model
+    from model.range_image import project
+    from model.yaw import estimate_yaw, estimate_yaw_batch
+    from service import codec
+
+    model = load_model(checkpoint)
+    images = np.stack([project(scans[i % len(scans)], model.spec).range for i in range(k + 1)])
+    _, feats = model.encode(images)
+    query, refs = feats[0], feats[1:]
+    blobs = [codec.encode_features(f) for f in refs]
+
+    def med(fn: Any) -> float:
+        return float(np.median(time_calls(fn, rounds)))
+
+    return {"k": k, "decode_features_ms_per_hit": med(lambda: codec.decode_features(blobs[0])),
+            "estimate_yaw_ms_per_hit": med(lambda: estimate_yaw(query, refs[0])),
+            "estimate_yaw_batch_ms_for_k": med(lambda: estimate_yaw_batch(query, refs))}
+
+
 def mean_raw(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
     """Average of the raw figures taken before and after the service runs (load drifts meanwhile)."""
     return {k: 0.5 * (before[k] + after[k]) for k in before}
@@ -224,6 +247,7 @@ def run(clients: tuple[int, ...] = DEFAULT_CLIENTS, duration_s: float = DEFAULT_
                                                "errors", "mean_batch", "loadavg_1m"]), flush=True)
         stack.close()  # stop the services before measuring the raw model again
         raw_after = raw_model_ms(ckpt, scans, sizes, torch_threads)
+        post_search = hit_costs(ckpt, scans)
     raw = mean_raw(raw_before, raw_after)
     for r in rows:
         r["raw_batch"] = nearest_batch(raw, r["mean_batch"])
@@ -242,13 +266,15 @@ def run(clients: tuple[int, ...] = DEFAULT_CLIENTS, duration_s: float = DEFAULT_
                       "torch_threads": torch_threads, "modes": [m.__dict__ for m in modes],
                       "model": model_note, "query_k": QUERY_K},
            "raw_model": {"mean": raw, "before": raw_before, "after": raw_after},
+           "post_search_costs": post_search,
            "batching_throughput_ratio": ratios, "rows": rows}
     path = write_result("service_load", doc, out)
     print()
     print(format_table(rows, ["mode", "clients", "rps", "p50_ms", "p99_ms", "requests", "errors",
                               "mean_batch", "raw_batch", "raw_ms_per_scan", "overhead", "batching_speedup",
                               "loadavg_1m"]))
-    print(f"micro-batching throughput ratio by clients: {ratios}\nwrote {path}")
+    print(f"micro-batching throughput ratio by clients: {ratios}")
+    print(f"per-query work after the search (in-process): {post_search}\nwrote {path}")
     return doc
 
 

@@ -212,6 +212,8 @@ def test_service_load_tiny_run(tmp_path) -> None:
     raw = json.loads((tmp_path / "sl.json").read_text())["raw_model"]
     assert set(raw["mean"]) == {"1", "2", "projection_ms"}
     assert raw["mean"]["1"] == pytest.approx(0.5 * (raw["before"]["1"] + raw["after"]["1"]))
+    assert doc["post_search_costs"]["k"] == service_load.QUERY_K
+    assert doc["post_search_costs"]["estimate_yaw_ms_per_hit"] > 0
     for r in rows.values():
         assert r["raw_ms_per_scan"] == raw["mean"][str(r["raw_batch"])]
         assert r["overhead"] == pytest.approx(1e3 / r["rps"] / r["raw_ms_per_scan"] - 1.0)
