@@ -584,6 +584,10 @@ def build_corpus() -> list[Hostile]:
         Hostile("keyframe id not a number", "GET", f"/v1/maps/{MAP}/keyframes/1%3B%20DROP%20TABLE"),
         Hostile("keyframe id over int64", "GET", f"/v1/maps/{MAP}/keyframes/{2**70}"),
         Hostile("forged cursor", "GET", f"/v1/maps/{MAP}/keyframes", {"params": {"cursor": "kf:1 OR 1=1"}}),
+        Hostile("API key of non-ASCII bytes", "GET", "/v1/maps", {"headers": {"X-API-Key": b"cct_\xff\xfe"}},
+                status=frozenset({401}), code="invalid_api_key"),
+        Hostile("API key of 64 KiB", "GET", "/v1/maps", {"headers": {"X-API-Key": "k" * (64 << 10)}},
+                status=frozenset({401}), code="invalid_api_key"),
         Hostile(
             "forged cursor: unicode digit",
             "GET",

@@ -22,8 +22,9 @@ MIN_CASES = 30
 # Growth of the server's RSS over the whole corpus. The largest legitimate transient is a few MiB (1 MiB
 # bodies, a 3 MiB unpacked snapshot member); glibc keeps some freed arenas, so allow a margin, but far
 # less than any of the absurd claimed sizes (TiB) would take.
-RSS_GROWTH_LIMIT_KIB = 96 * 1024
+RSS_GROWTH_LIMIT_KIB = 48 * 1024
 TIMEOUT_S = 60.0
+HUGE_HEADER_BYTES = 1 << 20
 SEEN: dict[str, int] = {}
 
 
@@ -80,6 +81,20 @@ def test_lying_content_length_is_refused_before_reading(server):
     head = b"POST /v1/maps HTTP/1.1\r\nHost: x\r\nX-API-Key: " + key + b"\r\nContent-Length: ten\r\n\r\n"
     status = _raw_http(svc.url, head)
     assert b" 400 " in status, status
+    assert client.get("/healthz").status_code == 200
+
+
+def test_a_megabyte_of_headers_is_cut_off_and_the_server_stays_up(server):
+    """h11 refuses a header block this large at the protocol level (it answers 400 or resets the connection,
+    depending on how much was sent); the point is that nothing is buffered without bound and the server
+    lives on."""
+    svc, client = server
+    head = b"GET /v1/maps HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"p" * HUGE_HEADER_BYTES + b"\r\n\r\n"
+    try:
+        status = _raw_http(svc.url, head)
+        assert status == b"" or b" 400 " in status or b" 431 " in status, status
+    except (ConnectionResetError, BrokenPipeError):
+        pass
     assert client.get("/healthz").status_code == 200
 
 
