@@ -5,6 +5,7 @@ Usage::
     python -m bench.extraction                      # full-size models, 64x900, batches 1 and 16
     python -m bench.extraction --batches 1 --repeats 2 --models cctnet
     python -m bench.extraction --models overlap_transformer --training-config configs/cctnet.json
+    python -m bench.extraction --pipeline           # issue 6: from points, + Scan Context, 1 and 2 threads
 
 For each model: parameter count, FLOPs per scan (``torch.utils.flop_counter.FlopCounterMode`` on one
 forward pass with the MHA fast path off so that attention is counted as plain matmuls/SDPA; a FLOP is
@@ -20,7 +21,9 @@ load hits all of them alike; the table reports medians and the ratio against the
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -192,6 +195,135 @@ def _measure(
     return [rows[n] for n in names]
 
 
+# ------------------------------------------------------------------------------------------------
+# Issue 6 part 1: the whole extraction path from points, networks and Scan Context side by side.
+PIPELINE_BATCHES = (1, 8, 32)
+PIPELINE_THREADS = (1, 2)
+PIPELINE_MODELS = ("cctnet", "overlap_transformer", "scan_context", "projection")
+PIPELINE_SCANS = 32
+SCAN_CONTEXT = "scan_context"
+PROJECTION = "projection"  # the range-image projection alone, the part every model above includes
+MATMUL_SIZES = (512, 1024, 2048)
+
+
+def _network_call(net: Any, cfg: Any, spec: Any, chunk: list[np.ndarray]) -> Callable[[], None]:
+    """Points -> range images (Eq. 1-2) -> network input -> descriptors, for one batch."""
+    import torch
+
+    from model.cctnet import prepare_input
+    from model.range_image import project
+
+    def call() -> None:
+        images = np.stack([project(p, spec).range for p in chunk])
+        with torch.inference_mode():
+            net.forward_head(net.forward_features(prepare_input(images, cfg.range_scale)))
+
+    return call
+
+
+def _scan_context_call(sc: Any, spec: Any, chunk: list[np.ndarray]) -> Callable[[], None]:
+    """Points -> range image -> Scan Context grid, one scan after the other (it has no batched form)."""
+    from model.range_image import project
+
+    def call() -> None:
+        for p in chunk:
+            sc.describe(project(p, spec).range)
+
+    return call
+
+
+def _projection_call(spec: Any, chunk: list[np.ndarray]) -> Callable[[], None]:
+    """Points -> range image only: the share of every row above that is not the descriptor."""
+    from model.range_image import project
+
+    def call() -> None:
+        for p in chunk:
+            project(p, spec)
+
+    return call
+
+
+def run_pipeline(
+    names: tuple[str, ...] = PIPELINE_MODELS,
+    batches: tuple[int, ...] = PIPELINE_BATCHES,
+    threads: tuple[int, ...] = PIPELINE_THREADS,
+    repeats: int = DEFAULT_REPEATS,
+    scans: list[np.ndarray] | None = None,
+    configs: dict[str, Any] | None = None,
+    spec: Any = None,
+    matmul_sizes: tuple[int, ...] = MATMUL_SIZES,
+) -> dict[str, Any]:
+    """Issue 6 part 1: ms per scan from points (projection included) for the networks and Scan Context,
+    at each batch size and thread count, interleaved round by round; achieved GFLOP/s of the networks
+    against the best fp32 matmul rate measured in the same run at the same thread count."""
+    import torch
+    from tqdm import tqdm
+
+    from bench.common import matmul_gflops, sim_scans, sim_spec
+    from model.baselines.scan_context import ScanContext
+    from model.cctnet import build_model, prepare_input
+    from model.range_image import project
+
+    spec = spec if spec is not None else sim_spec()
+    scans = scans if scans is not None else sim_scans(PIPELINE_SCANS)
+    configs = configs or model_configs(spec.beams, spec.width)
+    extra = (SCAN_CONTEXT, PROJECTION)
+    unknown = set(names) - set(configs) - set(extra)
+    if unknown:
+        raise ValueError(f"unknown models {sorted(unknown)}; known: {', '.join([*configs, *extra])}")
+    before = torch.get_num_threads()
+    torch.manual_seed(0)
+    nets = {n: build_model(configs[n]).eval() for n in names if n not in extra}
+    gflops = {}
+    for n, net in nets.items():
+        x = prepare_input(project(scans[0], spec).range[None], configs[n].range_scale)
+        gflops[n] = count_flops(net, x) / GIGA
+    sc = ScanContext(spec)
+    calls = {}
+    for b in batches:
+        chunk = [scans[i % len(scans)] for i in range(b)]
+        for n in names:
+            if n == SCAN_CONTEXT:
+                calls[(n, b)] = _scan_context_call(sc, spec, chunk)
+            elif n == PROJECTION:
+                calls[(n, b)] = _projection_call(spec, chunk)
+            else:
+                calls[(n, b)] = _network_call(nets[n], configs[n], spec, chunk)
+    rows, ceilings = [], {}
+    try:
+        for t in threads:
+            torch.set_num_threads(t)
+            ceilings[t] = max(matmul_gflops(t, size) for size in matmul_sizes)
+            samples: dict[tuple[str, int], list[float]] = {}
+            cpu: dict[tuple[str, int], list[float]] = {}
+            for call in calls.values():
+                call()  # warm-up
+            with tqdm(total=repeats * len(calls), desc=f"extraction pipeline threads={t}", unit="run") as bar:
+                for _ in range(repeats):
+                    for (n, b), call in calls.items():
+                        c0 = time.process_time()
+                        samples.setdefault((n, b), []).append(time_calls(call, 1, warmup=0)[0] / b)
+                        cpu.setdefault((n, b), []).append((time.process_time() - c0) * MS_PER_S / b)
+                        bar.update(1)
+            for (n, b), values in samples.items():
+                ms = float(np.median(values))
+                row = {"threads": t, "batch": b, "model": n, "ms_per_scan": ms,
+                       "cpu_ms_per_scan": float(np.median(cpu[(n, b)])),
+                       "GFLOPs_per_scan": gflops.get(n), "loadavg_1m": os.getloadavg()[0]}
+                if n in gflops:
+                    row["GFLOP_per_s"] = gflops[n] / (ms / MS_PER_S)
+                    row["pct_of_matmul"] = 100.0 * row["GFLOP_per_s"] / ceilings[t]
+                rows.append(row)
+    finally:
+        torch.set_num_threads(before)
+    by = {(r["threads"], r["batch"], r["model"]): r for r in rows}
+    for r in rows:
+        base = by.get((r["threads"], r["batch"], BASELINE))
+        r[f"vs_{BASELINE}"] = r["ms_per_scan"] / base["ms_per_scan"] if base else None
+    return {"rows": rows, "matmul_gflops": {str(t): v for t, v in ceilings.items()},
+            "points_per_scan_mean": float(np.mean([len(s) for s in scans]))}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--models", nargs="*", default=list(DEFAULT_MODELS), choices=MODELS)
@@ -203,9 +335,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--training-config", type=Path, action="append", default=[],
                         help="also bench the model of a training config JSON (repeatable), named by its stem")
     parser.add_argument("--no-train-step", action="store_true", help="skip the training-step timing")
+    parser.add_argument("--pipeline", action="store_true",
+                        help="issue 6 part 1 instead: points -> descriptor for CCTNet, the OT-style net "
+                             "and Scan Context at batches 1 8 32 (or --batches) on 1 and 2 threads "
+                             "(--pipeline-threads), with GFLOP/s against the measured matmul rate")
+    parser.add_argument("--pipeline-threads", nargs="+", type=int, default=list(PIPELINE_THREADS))
     parser.add_argument("--out", type=Path, default=None,
                         help="JSON path (default bench/results/extraction.json)")
     args = parser.parse_args(argv)
+    if args.pipeline:
+        batches = tuple(args.batches) if args.batches != list(DEFAULT_BATCHES) else PIPELINE_BATCHES
+        doc = run_pipeline(batches=batches, threads=tuple(args.pipeline_threads), repeats=args.repeats)
+        print(format_table(doc["rows"], ["threads", "batch", "model", "ms_per_scan", "cpu_ms_per_scan",
+                                         f"vs_{BASELINE}", "GFLOP_per_s", "pct_of_matmul", "loadavg_1m"]))
+        print(f"matmul GFLOP/s by threads: {doc['matmul_gflops']}")
+        path = write_result("extraction_pipeline", {"args": {k: str(v) for k, v in vars(args).items()},
+                                                    **doc}, args.out)
+        print(f"wrote {path}")
+        return
     configs = model_configs(args.height, args.width)
     names = list(args.models)
     for path in args.training_config:

@@ -244,3 +244,39 @@ def test_participation_ratio_known_values() -> None:
     line = np.zeros((100, 5))
     line[:, 2] = rng.standard_normal(100)
     assert search.participation_ratio(line) == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------------- extraction (issue 6 part 1)
+
+
+def test_extraction_pipeline_tiny_run() -> None:
+    from dataclasses import replace
+
+    import torch
+
+    from bench import extraction
+    from model.cctnet import CCTNetConfig
+    from tests.service_util import TINY_SPEC, synthetic_scan
+
+    tiny = CCTNetConfig(height=TINY_SPEC.beams, width=TINY_SPEC.width, ccm_channels=(4,) * 9, d_model=8,
+                        heads=2, ffn_dim=16, netvlad_clusters=4, descriptor_dim=8)
+    configs = {"cctnet": tiny, "overlap_transformer": replace(tiny, arch="overlap_transformer")}
+    threads = torch.get_num_threads()
+    doc = extraction.run_pipeline(batches=(1, 3), threads=(1, 2), repeats=1, configs=configs,
+                                  scans=[synthetic_scan(i) for i in range(2)], spec=TINY_SPEC,
+                                  matmul_sizes=(64,))
+    assert torch.get_num_threads() == threads
+    rows = {(r["threads"], r["batch"], r["model"]): r for r in doc["rows"]}
+    assert set(rows) == {(t, b, m) for t in (1, 2) for b in (1, 3) for m in extraction.PIPELINE_MODELS}
+    assert set(doc["matmul_gflops"]) == {"1", "2"} and min(doc["matmul_gflops"].values()) > 0
+    for (t, _, m), r in rows.items():
+        assert r["ms_per_scan"] > 0
+        if m in configs:
+            assert r["GFLOP_per_s"] == pytest.approx(r["GFLOPs_per_scan"] / (r["ms_per_scan"] / 1e3))
+            assert r["pct_of_matmul"] == pytest.approx(100 * r["GFLOP_per_s"] / doc["matmul_gflops"][str(t)])
+        else:
+            assert "GFLOP_per_s" not in r  # Scan Context and projection are not counted in FLOPs
+        if m == "overlap_transformer":
+            assert r["vs_overlap_transformer"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="unknown models"):
+        extraction.run_pipeline(names=("nope",), configs=configs, scans=[synthetic_scan(0)], spec=TINY_SPEC)
