@@ -119,13 +119,14 @@ def demo(out: str = typer.Option("demo_out", help="directory for the plot and th
 def train(config: str = typer.Option(..., "--config", help="training config JSON (see configs/)"),
           steps: int = typer.Option(None, help="override the config's step count"),
           max_minutes: float = typer.Option(None, help="stop (resumably) after this many minutes"),
-          device: str = typer.Option(None, help="auto, cpu or cuda [config]")) -> None:
+          device: str = typer.Option(None, help="auto, cpu or cuda [config]"),
+          threads: int = typer.Option(None, help="torch CPU threads [config]")) -> None:
     """Train CCTNet (or an ablation / baseline net); resumes from runs/<name>/last.pt when it exists."""
     from model.train import TrainConfig
     from model.train import train as run_training
 
-    overrides = {k: v for k, v in {"steps": steps, "max_minutes": max_minutes, "device": device}.items()
-                 if v is not None}
+    given = {"steps": steps, "max_minutes": max_minutes, "device": device, "threads": threads}
+    overrides = {k: v for k, v in given.items() if v is not None}
     result = run_training(TrainConfig.from_file(config, overrides))
     typer.echo(f"run {result.run_dir}: {result.steps} steps in {result.wall_seconds:.0f} s; "
                f"best validation {result.best}")
