@@ -64,19 +64,31 @@ class MapIndex:
         return len(self._ids)
 
     def add(self, entries: Iterable[Entry]) -> None:
+        """Append entries; one whose keyframe is already indexed is skipped (an insert racing a re-embed's
+        rebuild may find its row already read from the store)."""
         entries = list(entries)
+        with self._lock:
+            self._add_locked(entries)
+
+    def _add_locked(self, entries: list[Entry]) -> None:
+        present = set(self._ids)  # O(n) per insert, like remove(); fine for maps of ~1e5 keyframes
+        fresh = []
+        for e in entries:
+            if e.keyframe_id not in present:
+                present.add(e.keyframe_id)
+                fresh.append(e)
+        entries = fresh
         if not entries:
             return
         vecs = np.stack([np.asarray(e.descriptor, dtype=np.float32) for e in entries])
         if vecs.shape[1] != self.dim:
             raise ValueError(f"descriptor dim {vecs.shape[1]} != index dim {self.dim}")
-        with self._lock:
-            self._faiss.add(np.ascontiguousarray(vecs))
-            self._ids.extend(e.keyframe_id for e in entries)
-            self._vectors = np.concatenate([self._vectors, vecs])
-            self._positions = np.concatenate([self._positions, np.stack([e.position for e in entries])])
-            self._times = np.concatenate([self._times, [e.timestamp for e in entries]])
-            self._sessions.extend(e.session_id for e in entries)
+        self._faiss.add(np.ascontiguousarray(vecs))
+        self._ids.extend(e.keyframe_id for e in entries)
+        self._vectors = np.concatenate([self._vectors, vecs])
+        self._positions = np.concatenate([self._positions, np.stack([e.position for e in entries])])
+        self._times = np.concatenate([self._times, [e.timestamp for e in entries]])
+        self._sessions.extend(e.session_id for e in entries)
 
     def remove(self, keyframe_ids: Iterable[int]) -> int:
         drop = set(keyframe_ids)
@@ -96,14 +108,16 @@ class MapIndex:
             return removed
 
     def replace_all(self, entries: Iterable[Entry]) -> None:
-        """Drop everything and add ``entries`` (re-embedding)."""
+        """Drop everything and add ``entries`` (re-embedding). ``entries`` (a store read) is consumed before
+        the lock is taken, so searches meanwhile see the old contents, never an empty or half-built index."""
+        entries = list(entries)
         with self._lock:
             self._ids, self._sessions = [], []
             self._vectors = np.zeros((0, self.dim), dtype=np.float32)
             self._positions = np.zeros((0, 3), dtype=np.float64)
             self._times = np.zeros(0, dtype=np.float64)
             self._faiss = self._new_faiss()
-        self.add(entries)
+            self._add_locked(entries)
 
     def excluded_positions(self, session_id: str | None, timestamp: float | None, within_s: float | None,
                            last_n: int | None, exclude_ids: Iterable[int], prior_xyz: np.ndarray | None,

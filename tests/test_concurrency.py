@@ -228,6 +228,8 @@ def test_map_deleted_under_traffic_answers_404_not_5xx(service):
 LOAD_CLIENTS = 16
 LOAD_DURATION_S = 120.0
 RSS_DRIFT_LIMIT_MIB_PER_MIN = 8.0  # second half of the run; the index itself grows ~1 KiB per insert
+REBUILD_ROW_DELAY_S = 0.002
+SEARCH_PAUSE_S = 0.0002
 
 
 @pytest.mark.slow
@@ -244,3 +246,62 @@ def test_sixteen_clients_two_minutes_of_mixed_load(tmp_path):
     p99 = result["latency"]["query"]["p99_ms"]
     print(f"\nload: {result['requests']} requests, 0 errors, query p99 {p99:.0f} ms, "
           f"RSS end {result['rss_mib']['end']:.0f} MiB")
+
+
+# ------------------------------------------------------------------------------------------------- the index
+def _entry(kid: int, rng: np.random.Generator, dim: int = 8):
+    from service.index import Entry
+
+    v = rng.normal(size=dim).astype(np.float32)
+    return Entry(kid, v / np.linalg.norm(v), np.zeros(3), float(kid), "s")
+
+
+def test_index_rebuild_never_shows_an_empty_index_to_a_search():
+    """Re-embedding rebuilds a map's index from the store while queries search it (searches run in worker
+    threads). Found: the rebuild emptied the index, then read the store and refilled it, so a search in
+    between got no hits at all."""
+    from service.index import MapIndex
+
+    rng = np.random.default_rng(0)
+    entries = [_entry(i, rng) for i in range(1, 51)]
+    index = MapIndex(8)
+    index.add(entries)
+
+    def slow_store_read():  # the store is read page by page while the rebuild runs
+        for e in entries:
+            time.sleep(REBUILD_ROW_DELAY_S)
+            yield e
+
+    counts: list[int] = []
+    stop = threading.Event()
+
+    def searcher() -> None:
+        while not stop.is_set():
+            counts.append(len(index.search(entries[0].descriptor, 10)))
+            time.sleep(SEARCH_PAUSE_S)  # let the rebuilding thread have the GIL
+
+    t = threading.Thread(target=searcher)
+    t.start()
+    index.replace_all(slow_store_read())
+    stop.set()
+    t.join()
+    assert len(counts) > 0 and min(counts) == 10, f"a search saw {min(counts)} hits during the rebuild"
+    assert len(index) == len(entries)
+
+
+def test_index_add_of_a_present_keyframe_is_a_no_op():
+    """Found by reasoning about the same rebuild: an insert commits to the store, the rebuild reads the store
+    (with the new row), then the insert adds its entry to the index: the keyframe was in it twice and came
+    back twice in one answer. Adding an id that is present must change nothing."""
+    from service.index import MapIndex
+
+    rng = np.random.default_rng(1)
+    entries = [_entry(i, rng) for i in range(1, 6)]
+    index = MapIndex(8)
+    index.replace_all(entries)
+    index.add([entries[-1]])
+    assert len(index) == len(entries)
+    hits = index.search(entries[-1].descriptor, 10)
+    assert sorted(k for k, _ in hits) == [1, 2, 3, 4, 5]
+    index.remove([5])
+    assert [k for k, _ in index.search(entries[-1].descriptor, 10)].count(5) == 0
