@@ -196,10 +196,12 @@ def _verify(c: httpx.Client, ledger: Ledger, rng: random.Random) -> int:
     probes = rng.sample(sorted(ledger.acked), min(QUERY_PROBES, len(ledger.acked)))
     for kid in probes:
         seed = by_id[kid]["metadata"]["seed"]
-        r = c.post(f"/v1/maps/{MAP}/query", files={"scan": ("q.bin", _scan(seed))}, data={"meta": '{"k": 1}'})
+        r = c.post(f"/v1/maps/{MAP}/query", files={"scan": ("q.bin", _scan(seed))}, data={"meta": '{"k": 3}'})
         assert r.status_code == 200, r.text
-        hit = r.json()["hits"][0]
-        assert hit["keyframe_id"] == kid and hit["similarity"] == pytest.approx(1.0, abs=1e-4)
+        sims = {h["keyframe_id"]: h["similarity"] for h in r.json()["hits"]}
+        # Its own keyframe comes back at the top similarity (~1; a random tiny model may tie another scan).
+        assert sims.get(kid) == pytest.approx(1.0, abs=1e-4)
+        assert sims[kid] == pytest.approx(max(sims.values()))
     return len(frames)
 
 
