@@ -8,6 +8,7 @@ to trust, absolute milliseconds only describe that run.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -165,11 +166,14 @@ def sim_spec(preset: str = "tiny") -> Any:
 MATMUL_SIZE = 1024  # square fp32 matmul used to measure the machine's practical compute ceiling
 
 
-def matmul_gflops(threads: int, size: int = MATMUL_SIZE, repeats: int = 5) -> float:
+def matmul_gflops(threads: int, size: int = MATMUL_SIZE, repeats: int = 5,
+                  cpu_time: bool = False) -> float:
     """Best-of-``repeats`` GFLOP/s of a ``size`` x ``size`` fp32 torch matmul on ``threads`` threads.
 
     2 * size**3 FLOPs per product (one multiply and one add per multiply-accumulate), the same counting
     as ``torch.utils.flop_counter``. The best, not the median, estimates the ceiling under shared load.
+    With ``cpu_time`` the rate is per second of this process's CPU time instead of wall time: on a
+    machine shared with other jobs that is the compute rate of the cores while they run this work.
     """
     import torch
 
@@ -179,7 +183,13 @@ def matmul_gflops(threads: int, size: int = MATMUL_SIZE, repeats: int = 5) -> fl
         gen = torch.Generator().manual_seed(0)
         a = torch.rand(size, size, generator=gen)
         b = torch.rand(size, size, generator=gen)
-        best_ms = min(time_calls(lambda: torch.mm(a, b), repeats=repeats, warmup=1))
+        torch.mm(a, b)  # warm-up
+        best_s = math.inf
+        for _ in range(repeats):
+            t0, c0 = time.perf_counter(), time.process_time()
+            torch.mm(a, b)
+            elapsed = time.process_time() - c0 if cpu_time else time.perf_counter() - t0
+            best_s = min(best_s, elapsed)
     finally:
         torch.set_num_threads(before)
-    return 2.0 * size**3 / (best_ms * 1e-3) / 1e9
+    return 2.0 * size**3 / max(best_s, 1e-9) / 1e9

@@ -289,11 +289,12 @@ def run_pipeline(
                 calls[(n, b)] = _projection_call(spec, chunk)
             else:
                 calls[(n, b)] = _network_call(nets[n], configs[n], spec, chunk)
-    rows, ceilings = [], {}
+    rows, ceilings, cpu_ceilings = [], {}, {}
     try:
         for t in threads:
             torch.set_num_threads(t)
             ceilings[t] = max(matmul_gflops(t, size) for size in matmul_sizes)
+            cpu_ceilings[t] = max(matmul_gflops(t, size, cpu_time=True) for size in matmul_sizes)
             samples: dict[tuple[str, int], list[float]] = {}
             cpu: dict[tuple[str, int], list[float]] = {}
             for call in calls.values():
@@ -313,6 +314,9 @@ def run_pipeline(
                 if n in gflops:
                     row["GFLOP_per_s"] = gflops[n] / (ms / MS_PER_S)
                     row["pct_of_matmul"] = 100.0 * row["GFLOP_per_s"] / ceilings[t]
+                    # per CPU-second: robust to other jobs taking the cores (with 2 threads, spin-waits count)
+                    row["GFLOP_per_cpu_s"] = gflops[n] / max(row["cpu_ms_per_scan"] / MS_PER_S, 1e-9)
+                    row["pct_of_matmul_cpu"] = 100.0 * row["GFLOP_per_cpu_s"] / cpu_ceilings[t]
                 rows.append(row)
     finally:
         torch.set_num_threads(before)
@@ -321,6 +325,7 @@ def run_pipeline(
         base = by.get((r["threads"], r["batch"], BASELINE))
         r[f"vs_{BASELINE}"] = r["ms_per_scan"] / base["ms_per_scan"] if base else None
     return {"rows": rows, "matmul_gflops": {str(t): v for t, v in ceilings.items()},
+            "matmul_gflops_per_cpu_s": {str(t): v for t, v in cpu_ceilings.items()},
             "points_per_scan_mean": float(np.mean([len(s) for s in scans]))}
 
 
@@ -347,8 +352,10 @@ def main(argv: list[str] | None = None) -> None:
         batches = tuple(args.batches) if args.batches != list(DEFAULT_BATCHES) else PIPELINE_BATCHES
         doc = run_pipeline(batches=batches, threads=tuple(args.pipeline_threads), repeats=args.repeats)
         print(format_table(doc["rows"], ["threads", "batch", "model", "ms_per_scan", "cpu_ms_per_scan",
-                                         f"vs_{BASELINE}", "GFLOP_per_s", "pct_of_matmul", "loadavg_1m"]))
-        print(f"matmul GFLOP/s by threads: {doc['matmul_gflops']}")
+                                         f"vs_{BASELINE}", "GFLOP_per_s", "pct_of_matmul", "GFLOP_per_cpu_s",
+                                         "pct_of_matmul_cpu", "loadavg_1m"]))
+        print(f"matmul GFLOP/s by threads: {doc['matmul_gflops']}, per CPU-s: "
+              f"{doc['matmul_gflops_per_cpu_s']}")
         path = write_result("extraction_pipeline", {"args": {k: str(v) for k, v in vars(args).items()},
                                                     **doc}, args.out)
         print(f"wrote {path}")

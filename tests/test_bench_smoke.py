@@ -234,6 +234,7 @@ def test_matmul_gflops_restores_threads() -> None:
 
     before = torch.get_num_threads()
     assert common.matmul_gflops(1, size=64, repeats=2) > 0
+    assert common.matmul_gflops(2, size=64, repeats=2, cpu_time=True) > 0
     assert torch.get_num_threads() == before
 
 
@@ -274,6 +275,7 @@ def test_extraction_pipeline_tiny_run() -> None:
         if m in configs:
             assert r["GFLOP_per_s"] == pytest.approx(r["GFLOPs_per_scan"] / (r["ms_per_scan"] / 1e3))
             assert r["pct_of_matmul"] == pytest.approx(100 * r["GFLOP_per_s"] / doc["matmul_gflops"][str(t)])
+            assert r["GFLOP_per_cpu_s"] == pytest.approx(r["GFLOPs_per_scan"] / (r["cpu_ms_per_scan"] / 1e3))
         else:
             assert "GFLOP_per_s" not in r  # Scan Context and projection are not counted in FLOPs
         if m == "overlap_transformer":
