@@ -65,6 +65,8 @@ class TrainConfig:
         max_minutes: stop (and save) after this wall time, 0 = no limit; the run resumes later.
         threads: torch CPU threads (0 = leave torch's default).
         device: "auto" (CUDA when present, else CPU), "cpu" or "cuda".
+        init_from: a checkpoint (shipped format) whose weights start a fresh run (fine-tuning, lr drops);
+            its ``model`` config must match.
     """
 
     name: str = "cctnet"
@@ -92,6 +94,7 @@ class TrainConfig:
     max_minutes: float = 0.0
     threads: int = 0
     device: str = "auto"
+    init_from: str = ""
     delta: float = DEFAULT_DELTA
     runs_dir: str = "runs"
     cache_dir: str = "runs/cache"
@@ -351,6 +354,13 @@ def train(config: TrainConfig) -> TrainResult:
     encoder = NetEncoder(net, spec, device, config.name)
 
     state_path, best_path, log_path = run_dir / "last.pt", run_dir / "best.pt", run_dir / "log.csv"
+    if config.init_from and not state_path.exists():
+        from model.checkpoint import load_model
+
+        start_model = load_model(config.init_from, device=device)
+        if start_model.config != model_cfg:
+            raise ValueError(f"init_from {config.init_from}: model config differs from the run's")
+        net.load_state_dict(start_model.net.state_dict())
     start_step, wall_before, best = 0, 0.0, {"val_recall_at_1": -1.0}
     if state_path.exists():
         state = torch.load(state_path, map_location=device, weights_only=False)

@@ -124,3 +124,17 @@ def test_ship_checkpoint_keeps_fp16_only_within_cosine(tmp_path: Path) -> None:
     assert info["bytes"] < source.stat().st_size
     shipped = load_model(tmp_path / "shipped.pt")
     assert shipped.meta["steps"] == 3 and shipped.meta["test_metrics"] == {"recall_at_1": 0.5}
+
+
+def test_init_from_starts_with_the_given_weights(tiny_data: Path, tmp_path: Path) -> None:
+    first = train(config(tiny_data, tmp_path / "a", steps=5))
+    source = torch.load(first.run_dir / "best.pt", weights_only=True)["state_dict"]
+    start = str(first.run_dir / "best.pt")
+    tuned = train(config(tiny_data, tmp_path / "b", steps=1, lr=1e-12, init_from=start))
+    after = torch.load(tuned.run_dir / "last.pt", weights_only=False)["net"]
+    for key, value in source.items():
+        if value.is_floating_point() and "running" not in key:
+            torch.testing.assert_close(after[key], value, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="model config differs"):
+        train(config(tiny_data, tmp_path / "c", steps=1, init_from=str(first.run_dir / "best.pt"),
+                     model={**TINY_MODEL, "d_model": 8}))
