@@ -45,6 +45,25 @@ def overlap_regression_loss(
     return err.sum() if reduction == "sum" else err.mean()
 
 
+def overlap_cosine_loss(
+    dq: torch.Tensor, dr: torch.Tensor, overlap: torch.Tensor, reduction: str = "mean"
+) -> torch.Tensor:
+    """Eq. (9) with the overlap regressed by ``max(cos, 0)`` instead of Sim of Eq. (11).
+
+    Eq. (11) maps cos in [-1, 1] to [0, 1], so Eq. (9) asks every non-overlapping pair for cos = -1: more
+    than two descriptors can never all be antipodal, and with most batch pairs at overlap 0 those
+    unreachable targets dominate the gradient and squeeze the overlapping pairs to cos ~ 2 Over - 1.
+    Clipping the cosine at 0 asks non-overlapping scans only to be orthogonal (reachable in 256-d) and
+    gives overlapping pairs the whole range cos = Over. The ranking (by cosine) is the same as Eq. (12).
+    """
+    _check_overlap(dq, dr, overlap)
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
+    cos = 2.0 * similarity(dq, dr) - 1.0
+    err = (cos.clamp(min=0.0) - overlap.to(dq.dtype)).abs()
+    return err.sum() if reduction == "sum" else err.mean()
+
+
 def lazy_quadruplet_loss(
     dq: torch.Tensor,
     dr: torch.Tensor,

@@ -94,3 +94,22 @@ def test_triplet_shape_errors():
         lazy_quadruplet_loss(Q, R, torch.zeros(1, 3))
     with pytest.raises(ValueError, match="d_other"):
         lazy_quadruplet_loss(Q, R, OVERLAP, torch.zeros(2, 2))
+
+
+def test_overlap_cosine_loss_hand_worked():
+    from model.losses import overlap_cosine_loss
+
+    dq = torch.tensor([[2.0, 0.0]])
+    dr = torch.tensor([[1.0, 0.0], [0.0, 3.0], [-1.0, 0.0]])  # cos = 1, 0, -1 -> clipped 1, 0, 0
+    overlap = torch.tensor([[0.5, 0.0, 0.0]])
+    assert float(overlap_cosine_loss(dq, dr, overlap, reduction="sum")) == pytest.approx(0.5)
+    assert float(overlap_cosine_loss(dq, dr, overlap)) == pytest.approx(0.5 / 3)
+
+
+def test_overlap_cosine_loss_leaves_orthogonal_or_opposite_negatives_alone():
+    from model.losses import overlap_cosine_loss
+
+    dq = torch.tensor([[1.0, 0.2]], requires_grad=True)
+    dr = torch.tensor([[-1.0, 0.1]])  # cos < 0 and overlap 0: already where the loss wants it
+    overlap_cosine_loss(dq, dr, torch.zeros(1, 1)).backward()
+    assert torch.count_nonzero(dq.grad) == 0
