@@ -33,7 +33,7 @@ from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
 from model.range_image import LidarSpec, get_preset
 from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wait_until_complete
 
-LOSSES = ("overlap", "triplet")
+LOSSES = ("overlap", "overlap_cosine", "triplet")
 HIGH_OVERLAP: float = 0.5
 MID_OVERLAP: float = 0.1
 STATE_FORMAT = "cctnet-train-state"
@@ -65,6 +65,8 @@ class TrainConfig:
         max_minutes: stop (and save) after this wall time, 0 = no limit; the run resumes later.
         threads: torch CPU threads (0 = leave torch's default).
         device: "auto" (CUDA when present, else CPU), "cpu" or "cuda".
+        group_size: queries per sampled place (1 = independent queries; 2 = each place also gives a
+            high-overlap second query, so the 6 x 6 matrix holds more positive pairs).
         init_from: a checkpoint (shipped format) whose weights start a fresh run (fine-tuning, lr drops);
             its ``model`` config must match.
     """
@@ -95,6 +97,7 @@ class TrainConfig:
     threads: int = 0
     device: str = "auto"
     init_from: str = ""
+    group_size: int = 1
     delta: float = DEFAULT_DELTA
     runs_dir: str = "runs"
     cache_dir: str = "runs/cache"
@@ -106,8 +109,8 @@ class TrainConfig:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if len(self.mix) != 3 or min(self.mix) < 0 or sum(self.mix) <= 0:
             raise ValueError(f"mix needs three non-negative shares, got {self.mix}")
-        if self.steps < 1 or self.batch < 2 or self.lr <= 0 or self.frame_stride < 1:
-            raise ValueError("steps >= 1, batch >= 2, lr > 0 and frame_stride >= 1 are required")
+        if self.steps < 1 or self.batch < 2 or self.lr <= 0 or self.frame_stride < 1 or self.group_size < 1:
+            raise ValueError("need steps >= 1, batch >= 2, lr > 0, frame_stride >= 1, group_size >= 1")
         if isinstance(self.train, str):
             self.train = [self.train]
 
@@ -206,7 +209,16 @@ class BatchSampler:
         """(queries [B,h,w] float32, references [B,h,w] float32, overlap [B,B] float32)."""
         ts = self.sequences[int(self.rng.choice(len(self.sequences), p=self.weights))]
         n = len(ts.frames)
-        queries = self.rng.choice(n, size=self.config.batch, replace=n < self.config.batch)
+        group = self.config.group_size
+        places = -(-self.config.batch // group)
+        anchors = self.rng.choice(n, size=places, replace=n < places)
+        queries_list: list[int] = []
+        for a in anchors:
+            queries_list.append(int(a))
+            for _ in range(group - 1):  # more queries at the same place: more positive pairs per batch
+                pool = ts.revisit_high[a] if len(ts.revisit_high[a]) else ts.high[a]
+                queries_list.append(int(self.rng.choice(pool)) if len(pool) else int(self.rng.integers(n)))
+        queries = np.array(queries_list[: self.config.batch])
         refs = np.array([self._partner(ts, int(q)) for q in queries])
         overlap = ts.overlap[np.ix_(queries, refs)].astype(np.float32)
         q_img = np.asarray(ts.seq.ranges[ts.frames[queries]], dtype=np.float32)
@@ -322,7 +334,7 @@ def train(config: TrainConfig) -> TrainResult:
 
     from model.cctnet import CCTNetConfig, build_model, count_parameters, prepare_input
     from model.checkpoint import save_checkpoint
-    from model.losses import lazy_quadruplet_loss, overlap_regression_loss
+    from model.losses import lazy_quadruplet_loss, overlap_cosine_loss, overlap_regression_loss
 
     if config.threads > 0:
         torch.set_num_threads(config.threads)
@@ -421,6 +433,8 @@ def train(config: TrainConfig) -> TrainResult:
             target = torch.from_numpy(overlap).to(device)
             if config.loss == "overlap":
                 loss = overlap_regression_loss(dq, dr, target, reduction=config.loss_reduction)
+            elif config.loss == "overlap_cosine":
+                loss = overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction)
             else:
                 loss = lazy_quadruplet_loss(dq, dr, target)
             optimiser.zero_grad(set_to_none=True)

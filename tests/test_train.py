@@ -138,3 +138,26 @@ def test_init_from_starts_with_the_given_weights(tiny_data: Path, tmp_path: Path
     with pytest.raises(ValueError, match="model config differs"):
         train(config(tiny_data, tmp_path / "c", steps=1, init_from=str(first.run_dir / "best.pt"),
                      model={**TINY_MODEL, "d_model": 8}))
+
+
+def test_grouped_sampler_pairs_queries_at_one_place() -> None:
+    from model.range_image import LidarSpec
+    from model.scan_cache import CachedSequence
+    from model.train import BatchSampler, TrainingSequence
+
+    n = 12
+    spec = LidarSpec.from_dict(SMALL_LIDAR)
+    seq = CachedSequence("s", np.ones((n, 16, 120), dtype=np.float16), np.stack([np.eye(4)] * n), spec)
+    overlap = np.eye(n, dtype=np.float32)
+    for k in range(0, n, 2):  # frames 2k and 2k+1 are the same place
+        overlap[k, k + 1] = overlap[k + 1, k] = 0.8
+    high = [np.array([i ^ 1]) for i in range(n)]
+    empty = [np.zeros(0, dtype=np.int64)] * n
+    ts = TrainingSequence(seq, np.arange(n), overlap, high, empty, high, empty)
+    cfg = TrainConfig(group_size=2, mix=(1.0, 0.0, 0.0), augment_roll=False)
+    sampler = BatchSampler([ts], cfg, np.random.default_rng(0))
+    for _ in range(5):
+        q, r, ov = sampler.sample()
+        assert q.shape == r.shape == (6, 16, 120) and ov.shape == (6, 6)
+        # Each place gives two queries and each query a high partner: a 2x2 block of positives per place.
+        assert np.count_nonzero(ov >= 0.8) >= 12
