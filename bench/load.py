@@ -3,15 +3,17 @@ every answer must be a 2xx; latency percentiles per operation and the server's r
 
 Usage::
 
-    python -m bench.load --clients 16 --duration 120 [--insert-fraction 0.3] [--checkpoint PATH]
+    python -m bench.load --clients 16 --duration 120 [--warmup 30] [--insert-fraction 0.3] [--checkpoint PATH]
 
 The clients are asyncio tasks in this process (httpx.AsyncClient, one connection each), so their own HTTP
 work shares the machine with the service. Each client, back to back, inserts a keyframe (multipart KITTI
-``.bin``) with probability ``--insert-fraction``, otherwise queries (k=5). The server's RSS
-(``/proc/<pid>/status``) is sampled every ``--sample-s`` seconds; "stable" is judged on the second half
-of the run, after the warm-up allocations (model, FAISS, SQLite page cache, uvicorn buffers): its drift
-there is reported in MiB per minute. The map grows during the run by design (inserts), at about 1 KiB of
-index memory per keyframe, which the report states alongside.
+``.bin``) with probability ``--insert-fraction``, otherwise queries (k=5). The same load first runs
+``--warmup`` seconds unmeasured (errors still count): the server's memory climbs while the encoder meets
+ever larger micro-batches (their activations) and the allocator settles, so a drift measured from a
+cold start would be warm-up, not a leak. During the measured ``--duration`` the server's RSS
+(``/proc/<pid>/status``) is sampled every ``--sample-s`` seconds and its drift reported in MiB per minute
+(Theil-Sen slope). The map grows during the run by design (inserts), at about 1 KiB of index memory per
+keyframe.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ DEFAULT_INSERT_FRACTION = 0.3
 DEFAULT_SEED_KEYFRAMES = 32
 DEFAULT_SCANS = 24
 DEFAULT_SAMPLE_S = 5.0
+DEFAULT_WARMUP_S = 30.0
 QUERY_K = 5
 REQUEST_TIMEOUT_S = 120.0
 MAP_NAME = "load"
@@ -120,12 +123,10 @@ async def _drive(url: str, pid: int, scans: list[bytes], clients: int, duration_
 
 
 def rss_drift_mib_per_min(rss: list[tuple[float, int]]) -> float:
-    """Theil-Sen slope (median of the pairwise slopes) of RSS over the second half of the run, MiB per
-    minute: a leak shows as a steady slope, while one transient allocation spike (a batch of large
-    activations, freed again) does not tilt it the way it tilts a least-squares fit."""
-    half = rss[-1][0] / 2
-    tail = [(t, k) for t, k in rss if t >= half]
-    slopes = [(k2 - k1) / (t2 - t1) for i, (t1, k1) in enumerate(tail) for t2, k2 in tail[i + 1:] if t2 > t1]
+    """Theil-Sen slope (median of the pairwise slopes) of RSS samples (seconds, KiB), MiB per minute: a
+    leak shows as a steady slope, while one transient allocation spike (a batch of large activations,
+    freed again) does not tilt it the way it tilts a least-squares fit."""
+    slopes = [(k2 - k1) / (t2 - t1) for i, (t1, k1) in enumerate(rss) for t2, k2 in rss[i + 1:] if t2 > t1]
     if not slopes:
         return 0.0
     return float(np.median(slopes) * S_PER_MIN / KIB_PER_MIB)
@@ -134,7 +135,8 @@ def rss_drift_mib_per_min(rss: list[tuple[float, int]]) -> float:
 def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATION_S,
              insert_fraction: float = DEFAULT_INSERT_FRACTION, checkpoint: Path | None = None,
              seed_keyframes: int = DEFAULT_SEED_KEYFRAMES, n_scans: int = DEFAULT_SCANS,
-             sample_s: float = DEFAULT_SAMPLE_S, workdir: Path | None = None) -> dict[str, Any]:
+             sample_s: float = DEFAULT_SAMPLE_S, workdir: Path | None = None,
+             warmup_s: float = DEFAULT_WARMUP_S) -> dict[str, Any]:
     """Start a service, seed a map, run the load; return the figures (also what ``main`` writes)."""
     import httpx
 
@@ -156,15 +158,18 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                     if r.status_code != 201:
                         raise RuntimeError(f"cannot seed the map: {r.status_code} {r.text}")
             rss_seeded = server_rss_kib(svc.pid)
+            warm = asyncio.run(_drive(svc.url, svc.pid, scans, clients, warmup_s, insert_fraction, sample_s))
             tally = asyncio.run(_drive(svc.url, svc.pid, scans, clients, duration_s, insert_fraction,
                                        sample_s))
+            tally.errors = warm.errors + tally.errors
             with httpx.Client(base_url=svc.url, timeout=REQUEST_TIMEOUT_S) as c:
                 keyframes = c.get(f"/v1/maps/{MAP_NAME}").json()["stats"]["keyframes"]
             alive = httpx.get(f"{svc.url}/healthz").status_code == 200
     ops = {op: latency_stats(v).to_dict() for op, v in tally.latencies_ms.items() if v}
     rss_kib = [k for _, k in tally.rss]
     return {
-        "config": {"clients": clients, "duration_s": duration_s, "insert_fraction": insert_fraction,
+        "config": {"clients": clients, "duration_s": duration_s, "warmup_s": warmup_s,
+                   "insert_fraction": insert_fraction,
                    "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K},
         "requests": sum(len(v) for v in tally.latencies_ms.values()) + len(tally.errors),
         "errors": len(tally.errors), "error_samples": tally.errors[:20],
@@ -172,9 +177,9 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
         "latency": ops,
         "keyframes_end": keyframes,
         "server_alive_after": alive,
-        "rss_mib": {"after_seeding": rss_seeded / KIB_PER_MIB, "first_sample": rss_kib[0] / KIB_PER_MIB,
+        "rss_mib": {"after_seeding": rss_seeded / KIB_PER_MIB, "after_warmup": rss_kib[0] / KIB_PER_MIB,
                     "max": max(rss_kib) / KIB_PER_MIB, "end": rss_kib[-1] / KIB_PER_MIB,
-                    "drift_second_half_mib_per_min": rss_drift_mib_per_min(tally.rss),
+                    "drift_mib_per_min": rss_drift_mib_per_min(tally.rss),
                     "samples": [(round(t, 1), round(k / KIB_PER_MIB, 1)) for t, k in tally.rss]},
     }
 
@@ -183,6 +188,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--clients", type=int, default=DEFAULT_CLIENTS)
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, help="seconds of load")
+    p.add_argument("--warmup", type=float, default=DEFAULT_WARMUP_S, help="seconds of unmeasured load first")
     p.add_argument("--insert-fraction", type=float, default=DEFAULT_INSERT_FRACTION)
     p.add_argument("--seed-keyframes", type=int, default=DEFAULT_SEED_KEYFRAMES)
     p.add_argument("--scans", type=int, default=DEFAULT_SCANS, help="distinct simulated scans to send")
@@ -194,14 +200,16 @@ def main(argv: list[str] | None = None) -> None:
     from bench.service_load import DEFAULT_CHECKPOINT
 
     result = run_load(args.clients, args.duration, args.insert_fraction,
-                      args.checkpoint or DEFAULT_CHECKPOINT, args.seed_keyframes, args.scans, args.sample_s)
+                      args.checkpoint or DEFAULT_CHECKPOINT, args.seed_keyframes, args.scans, args.sample_s,
+                      warmup_s=args.warmup)
     rows = [{"op": op, **s} for op, s in result["latency"].items()]
     print(format_table(rows, ["op", "n", "mean_ms", "p50_ms", "p99_ms", "min_ms"]))
     rss = result["rss_mib"]
     print(f"requests {result['requests']}, errors {result['errors']}, {result['throughput_rps']:.1f} req/s, "
           f"keyframes at the end {result['keyframes_end']}, server alive {result['server_alive_after']}")
-    print(f"server RSS MiB: after seeding {rss['after_seeding']:.1f}, max {rss['max']:.1f}, "
-          f"end {rss['end']:.1f}, second-half drift {rss['drift_second_half_mib_per_min']:+.2f} MiB/min")
+    print(f"server RSS MiB: after seeding {rss['after_seeding']:.1f}, "
+          f"after warm-up {rss['after_warmup']:.1f}, max {rss['max']:.1f}, end {rss['end']:.1f}, "
+          f"drift {rss['drift_mib_per_min']:+.2f} MiB/min")
     print(f"wrote {write_result('load', result, args.out)}")
 
 

@@ -227,14 +227,14 @@ def test_map_deleted_under_traffic_answers_404_not_5xx(service):
 
 LOAD_CLIENTS = 16
 LOAD_DURATION_S = 120.0
-RSS_DRIFT_LIMIT_MIB_PER_MIN = 8.0  # second half of the run; the index itself grows ~1 KiB per insert
+RSS_DRIFT_LIMIT_MIB_PER_MIN = 8.0  # after the warm-up; the index itself grows ~1 KiB per insert
 REBUILD_ROW_DELAY_S = 0.002
 SEARCH_PAUSE_S = 0.0002
 
 
 @pytest.mark.slow
 def test_sixteen_clients_two_minutes_of_mixed_load(tmp_path):
-    """bench/load.py on the tiny model (many requests a second): zero errors, RSS flat in the second half."""
+    """bench/load.py on the tiny model: zero errors, RSS flat after the warm-up."""
     from bench.load import run_load
 
     result = run_load(clients=LOAD_CLIENTS, duration_s=LOAD_DURATION_S,
@@ -242,7 +242,7 @@ def test_sixteen_clients_two_minutes_of_mixed_load(tmp_path):
     assert result["errors"] == 0, result["error_samples"]
     assert result["server_alive_after"]
     assert result["latency"]["query"]["n"] > 0 and result["latency"]["insert"]["n"] > 0
-    assert result["rss_mib"]["drift_second_half_mib_per_min"] < RSS_DRIFT_LIMIT_MIB_PER_MIN, result["rss_mib"]
+    assert result["rss_mib"]["drift_mib_per_min"] < RSS_DRIFT_LIMIT_MIB_PER_MIN, result["rss_mib"]
     p99 = result["latency"]["query"]["p99_ms"]
     print(f"\nload: {result['requests']} requests, 0 errors, query p99 {p99:.0f} ms, "
           f"RSS end {result['rss_mib']['end']:.0f} MiB")
