@@ -324,6 +324,7 @@ def run_pipeline(
     for r in rows:
         base = by.get((r["threads"], r["batch"], BASELINE))
         r[f"vs_{BASELINE}"] = r["ms_per_scan"] / base["ms_per_scan"] if base else None
+        r[f"cpu_vs_{BASELINE}"] = r["cpu_ms_per_scan"] / base["cpu_ms_per_scan"] if base else None
     return {"rows": rows, "matmul_gflops": {str(t): v for t, v in ceilings.items()},
             "matmul_gflops_per_cpu_s": {str(t): v for t, v in cpu_ceilings.items()},
             "points_per_scan_mean": float(np.mean([len(s) for s in scans]))}
@@ -352,7 +353,8 @@ def main(argv: list[str] | None = None) -> None:
         batches = tuple(args.batches) if args.batches != list(DEFAULT_BATCHES) else PIPELINE_BATCHES
         doc = run_pipeline(batches=batches, threads=tuple(args.pipeline_threads), repeats=args.repeats)
         print(format_table(doc["rows"], ["threads", "batch", "model", "ms_per_scan", "cpu_ms_per_scan",
-                                         f"vs_{BASELINE}", "GFLOP_per_s", "pct_of_matmul", "GFLOP_per_cpu_s",
+                                         f"vs_{BASELINE}", f"cpu_vs_{BASELINE}", "GFLOP_per_s",
+                                         "pct_of_matmul", "GFLOP_per_cpu_s",
                                          "pct_of_matmul_cpu", "loadavg_1m"]))
         print(f"matmul GFLOP/s by threads: {doc['matmul_gflops']}, per CPU-s: "
               f"{doc['matmul_gflops_per_cpu_s']}")

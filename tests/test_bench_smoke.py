@@ -280,5 +280,6 @@ def test_extraction_pipeline_tiny_run() -> None:
             assert "GFLOP_per_s" not in r  # Scan Context and projection are not counted in FLOPs
         if m == "overlap_transformer":
             assert r["vs_overlap_transformer"] == pytest.approx(1.0)
+            assert r["cpu_vs_overlap_transformer"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="unknown models"):
         extraction.run_pipeline(names=("nope",), configs=configs, scans=[synthetic_scan(0)], spec=TINY_SPEC)
