@@ -39,11 +39,12 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
     tiny_route = RouteConfig(legs=("loop", "loop_rev"), loop_blocks=(1, 1), speed=(12.0, 14.0),
                              speed_period=40.0)
     demo_route = RouteConfig(legs=("loop", "loop_rev", "loop"), loop_blocks=(1, 1), speed=(1.8, 2.2))
+    # The demo uses the benchmark splits' HDL-64E laser layout, on which the shipped model was trained.
     bench = SensorConfig(beam_layout="hdl64e")
     return {
         "tiny": [SequenceConfig("00", SMALL_TOWN, tiny_route, sensor=SensorConfig(columns=900), town_seed=1)],
         "demo": [SequenceConfig("00", TownConfig(blocks_x=4, blocks_y=4, block_size=70.0), demo_route,
-                                sensor=SensorConfig(columns=1200), town_seed=2)],
+                                sensor=SensorConfig(beam_layout="hdl64e", columns=1200), town_seed=2)],
         # Benchmark splits: each sequence in its own town (train towns 100-102, val 200, test 300).
         "train": [
             SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev")), sensor=bench, town_seed=100,
