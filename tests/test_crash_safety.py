@@ -151,6 +151,10 @@ def _writer(url: str, kind: str, wid: int, cycle: int, ledger: Ledger, stop: thr
                 with ledger.lock:
                     ledger.unacked.add(tag)
                 return
+            except Exception as exc:  # noqa: BLE001 - a dead writer must fail the cycle, not end silently
+                with ledger.lock:
+                    ledger.errors.append(f"{kind} writer crashed: {exc!r}")
+                return
             if ids is None:
                 with ledger.lock:
                     ledger.errors.append(f"{kind} insert refused: {r.status_code} {r.text[:300]}")

@@ -59,7 +59,7 @@ def test_map_200_keyframes_query_restart_kill(service):
             assert top_id == ids[i] and top_sim == pytest.approx(1.0, abs=1e-4)
         res = c.query("town", synthetic_scan(5), k=3, session_id="run1", timestamp=5.0,
                       filters={"exclude_session_within_s": 3.0})
-        assert all(abs(h.timestamp - 5.0) >= 3.0 for h in res.hits)
+        assert len(res.hits) == 3 and all(abs(h.timestamp - 5.0) >= 3.0 for h in res.hits)
         assert set(res.timings) == {"decode_ms", "encode_ms", "search_ms", "total_ms"}
         with pytest.raises(NotFound) as err:
             c.query("nowhere", synthetic_scan(1))
@@ -89,14 +89,20 @@ def test_concurrent_robots_share_forward_passes(service):
         async with AsyncClient(service.url) as client:
             return await asyncio.gather(*(robot(client, r) for r in range(8)))
 
+    def batch_counts() -> tuple[float, float]:
+        with Client(service.url) as c:
+            text = c._call("GET", "/metrics").text
+        counts = {line.split()[0]: float(line.split()[1]) for line in text.splitlines()
+                  if line.startswith("cctnet_inference_batch_size_")}
+        return counts["cctnet_inference_batch_size_count"], counts["cctnet_inference_batch_size_sum"]
+
+    batches_before, scans_before = batch_counts()
     results = asyncio.run(fleet())
     assert all(res[0].hits[0].similarity == pytest.approx(1.0, abs=1e-4) for res in results)
-    with Client(service.url) as c:
-        text = c._call("GET", "/metrics").text
-    counts = {line.split()[0]: float(line.split()[1]) for line in text.splitlines()
-              if line.startswith("cctnet_inference_batch_size_")}
-    batches, scans = counts["cctnet_inference_batch_size_count"], counts["cctnet_inference_batch_size_sum"]
-    assert scans > batches  # some forward pass served more than one request
+    batches_after, scans_after = batch_counts()
+    # the 16 queries of the fleet went through fewer forward passes than queries
+    assert scans_after - scans_before == 16
+    assert batches_after - batches_before < 16
 
 
 def test_snapshot_import_through_the_client(service):

@@ -16,17 +16,6 @@ from model.scan_cache import CachedSequence
 SPEC = LidarSpec("small", beams=16, width=120, fov_up_deg=3.0, fov_down_deg=25.0, max_range=80.0)
 
 
-@pytest.fixture(autouse=True)
-def single_torch_thread():
-    """One torch thread: on a shared 2-core machine, intra-op threads spin against other jobs (20x slower)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def line_sequence(n: int) -> CachedSequence:
     """Frames on a line, 1 m apart; then the same line driven back (frame i revisits frame 2n-1-i)."""
     xs = np.r_[np.arange(n), np.arange(n)[::-1]].astype(np.float64)

@@ -5,16 +5,6 @@ import torch
 
 from model.losses import lazy_quadruplet_loss, overlap_regression_loss, similarity
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """Tiny tensors: one thread avoids OpenMP spin-waiting on the shared 2-core machine (up to 20x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 DQ = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
 DR = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [3.0, 3.0]])
 HALF_PLUS = (1 + 1 / math.sqrt(2)) / 2  # Sim at 45 degrees

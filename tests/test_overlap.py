@@ -21,17 +21,6 @@ from model.range_image import LidarSpec, project
 SPEC = LidarSpec("test", beams=16, width=120, fov_up_deg=10.0, fov_down_deg=20.0, max_range=50.0)
 
 
-@pytest.fixture(autouse=True)
-def single_torch_thread():
-    """One torch thread: on a shared 2-core machine, intra-op threads spin against other jobs (20x slower)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def pose(x: float = 0.0, y: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
     c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
     mat = np.eye(4)

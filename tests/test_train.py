@@ -19,17 +19,6 @@ TINY_MODEL = {"ccm_channels": [4, 4, 8, 8, 8, 8, 8, 8, 8], "d_model": 16, "heads
               "netvlad_clusters": 8, "descriptor_dim": 16}
 
 
-@pytest.fixture(autouse=True)
-def single_torch_thread():
-    """One torch thread: on a shared 2-core machine, intra-op threads spin against other jobs (20x slower)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from sim.generate import generate_preset
