@@ -41,6 +41,14 @@ def _unpack(blob: bytes, dtype: str) -> np.ndarray:
     return np.frombuffer(raw, dtype=dtype).reshape(rows, cols)
 
 
+def blob_shape(blob: bytes) -> tuple[int, int]:
+    """(rows, columns) from a blob's header, without decompressing it."""
+    if len(blob) < _HEADER.size:
+        raise CodecError("blob too short")
+    rows, cols = _HEADER.unpack_from(blob)
+    return int(rows), int(cols)
+
+
 def encode_range_image(img: np.ndarray) -> bytes:
     img = np.asarray(img, dtype=np.float32)
     cm = np.where(img > 0, np.clip(np.rint(img * CM_PER_M), 1, _MAX_CM), _EMPTY).astype("<u2")

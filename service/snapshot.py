@@ -121,6 +121,20 @@ def _blob(value: Any, field: str, line: int, optional: bool = False) -> bytes | 
         raise _bad(f"row {line}: {field} is not valid base64") from exc
 
 
+def check_blob_shapes(imported: ImportedMap, image_shape: tuple[int, int],
+                      feature_shape: tuple[int, int] | None) -> None:
+    """Refuse rows whose range image does not match the map's geometry, or whose column features do not
+    match the loaded model (``feature_shape`` None: another model, the map is re-embedded before use)."""
+    for line, frame in enumerate(imported.keyframes):
+        if frame.range_image is not None and codec.blob_shape(frame.range_image) != image_shape:
+            raise _bad(f"row {line}: range image is {codec.blob_shape(frame.range_image)}, the map's "
+                       f"geometry makes {image_shape}")
+        if feature_shape is not None and frame.column_features and \
+                codec.blob_shape(frame.column_features) != feature_shape:
+            raise _bad(f"row {line}: column features are {codec.blob_shape(frame.column_features)}, the "
+                       f"model makes {feature_shape}")
+
+
 def parse_snapshot(members: dict[str, bytes], descriptor_dim: int | None) -> ImportedMap:
     """Validate the manifest and every row. ``descriptor_dim`` is checked when the model matches."""
     try:

@@ -1,5 +1,6 @@
 """In-process API tests (TestClient with the lifespan): every endpoint, every error path's status and code."""
 
+import base64
 import io
 import json
 import tarfile
@@ -546,6 +547,30 @@ def test_import_rejects_unsafe_archives(client):
     for data, status, code in cases:
         _err(client.post("/v1/maps/import", params={"name": "imp"}, content=data), status, code)
     _err(client.post("/v1/maps/import", params={"name": "Bad Name"}, content=good), 422, "validation_error")
+    assert [m["name"] for m in client.get("/v1/maps").json()["items"]] == ["town"]
+
+
+def test_import_rejects_blobs_of_the_wrong_shape(client):
+    from service import codec
+
+    _map(client)
+    _add(client, 1)
+    good = client.get("/v1/maps/town/snapshot").content
+    with tarfile.open(fileobj=io.BytesIO(good)) as tar:
+        manifest = tar.extractfile("manifest.json").read()
+        row = json.loads(tar.extractfile("keyframes.jsonl").read())
+    image = codec.decode_range_image(base64.b64decode(row["range_image"]))
+    features = codec.decode_features(base64.b64decode(row["column_features"]))
+    bad_rows = [
+        {**row, "range_image": base64.b64encode(codec.encode_range_image(image[:, :-1])).decode()},
+        {**row, "column_features": base64.b64encode(codec.encode_features(features[:-1])).decode()},
+    ]
+    for bad in bad_rows:
+        archive = _tar([("manifest.json", manifest, "file"),
+                        ("keyframes.jsonl", json.dumps(bad).encode(), "file")])
+        r = client.post("/v1/maps/import", params={"name": "imp"}, content=archive)
+        _err(r, 400, "bad_snapshot")
+        assert "row 0" in r.json()["detail"]
     assert [m["name"] for m in client.get("/v1/maps").json()["items"]] == ["town"]
 
 

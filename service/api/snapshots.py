@@ -14,7 +14,7 @@ from service.api.deps import AdminAccess, ReadAccess, State, errors
 from service.decode import read_body
 from service.errors import ApiError
 from service.schemas import MAP_NAME_PATTERN, MapPublic
-from service.snapshot import build_snapshot, parse_snapshot, read_members
+from service.snapshot import build_snapshot, check_blob_shapes, parse_snapshot, read_members
 from service.store.base import MapExists
 
 router = APIRouter(tags=["snapshots"])
@@ -55,6 +55,9 @@ async def import_map(request: Request, state: State, _: AdminAccess,
     except (TypeError, ValueError) as exc:
         raise ApiError(400, "bad_snapshot", f"invalid geometry: {exc}") from exc
     ops.check_geometry(state, spec)
+    same_model = m_checksum == state.model.checksum
+    feature_shape = (int(state.model.config.d_model), spec.width) if same_model else None
+    check_blob_shapes(imported, spec.shape, feature_shape)
     kind = str(imported.map["index_kind"])
     if kind not in ("flat", "hnsw"):
         raise ApiError(400, "bad_snapshot", f"unknown index kind {kind!r}")

@@ -265,12 +265,15 @@ class SqliteMapStore(MapStore):
             cur.execute("UPDATE maps SET model_checksum = ? WHERE id = ?", (model_checksum, map_id))
 
     def snapshot_rows(self, map_id: int) -> MapSnapshotRows:
-        row = self._one(f"SELECT {_MAP_COLS} FROM maps WHERE id = ?", (map_id,))
-        if row is None:
-            raise KeyError(map_id)
-        blobs = {int(k): (bytes(c), bytes(r) if r is not None else None) for k, c, r in self._all(
-            "SELECT id, column_features, range_image FROM keyframes WHERE map_id = ?", (map_id,))}
-        frames = [(kf, *blobs[kf.id]) for kf in self.iter_keyframes(map_id)]
+        # One consistent view: the store lock (re-entrant) keeps writers out between the reads below, so a
+        # keyframe inserted or deleted meanwhile cannot be missing from one of them.
+        with self._lock:
+            row = self._one(f"SELECT {_MAP_COLS} FROM maps WHERE id = ?", (map_id,))
+            if row is None:
+                raise KeyError(map_id)
+            blobs = {int(k): (bytes(c), bytes(r) if r is not None else None) for k, c, r in self._all(
+                "SELECT id, column_features, range_image FROM keyframes WHERE map_id = ?", (map_id,))}
+            frames = [(kf, *blobs[kf.id]) for kf in self.iter_keyframes(map_id)]
         return MapSnapshotRows(map=_map(row), keyframes=frames)
 
     # ------------------------------------------------------------------ api keys
