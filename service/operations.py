@@ -167,11 +167,14 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
 # ------------------------------------------------------------------------------------------------- search
 async def hit_features(state: ServiceState, ids: list[int]) -> dict[int, np.ndarray]:
     """Column features of the hits: stored ones decoded, the others recomputed from the range images."""
-    blobs = state.store.get_column_features(ids)
-    out = {kid: codec.decode_features(b) for kid, b in blobs.items() if b}
+    def stored() -> tuple[dict[int, bytes], dict[int, np.ndarray]]:
+        blobs = state.store.get_column_features(ids)
+        return blobs, {kid: codec.decode_features(b) for kid, b in blobs.items() if b}
+
+    blobs, out = await run_in_threadpool(stored)
     missing = [kid for kid in ids if kid in blobs and not blobs[kid]]
     if missing:
-        images = state.store.get_range_images(missing)
+        images = await run_in_threadpool(state.store.get_range_images, missing)
         have = [kid for kid in missing if images.get(kid) is not None]
         results = await state.encoder.encode_many([codec.decode_range_image(images[k]) for k in have])
         out.update({kid: feat for kid, (_, feat) in zip(have, results, strict=True)})
@@ -180,7 +183,7 @@ async def hit_features(state: ServiceState, ids: list[int]) -> dict[int, np.ndar
 
 async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
                  session_id: str | None, timestamp: float | None) -> list[Hit]:
-    from model.yaw import estimate_yaw
+    from model.yaw import estimate_yaw_batch
 
     index = get_index(state, record)
     prior = filters.pose_prior.to_matrix()[:3, 3] if filters.pose_prior is not None else None
@@ -192,14 +195,17 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     ranked = await run_in_threadpool(index.search, query.descriptor, k, excluded, filters.min_similarity)
     ids = [kid for kid, _ in ranked]
-    frames = state.store.get_keyframes(record.id, ids)
+    frames = await run_in_threadpool(state.store.get_keyframes, record.id, ids)
     features = await hit_features(state, ids)
+    # keyframes deleted between the search and the lookup are dropped
+    present = [(kid, sim) for kid, sim in ranked if kid in frames and kid in features]
+    if not present:
+        return []
+    yaws, scores = await run_in_threadpool(
+        estimate_yaw_batch, query.features, np.stack([features[kid] for kid, _ in present]))
     hits = []
-    for kid, sim in ranked:
-        kf = frames.get(kid)
-        if kf is None or kid not in features:  # deleted between the search and the lookup
-            continue
-        yaw, score = estimate_yaw(query.features, features[kid])
+    for (kid, sim), yaw, score in zip(present, yaws, scores, strict=True):
+        kf = frames[kid]
         hits.append(Hit(keyframe_id=kid, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
                         yaw_deg=float(yaw), yaw_score=float(score), pose=PoseOut.from_matrix(kf.pose),
                         timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
