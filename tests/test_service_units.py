@@ -125,6 +125,17 @@ def test_store_batch_insert_rolls_back_on_failure(tmp_path):
     store.close()
 
 
+def test_store_creates_a_map_with_its_keyframes_in_one_transaction(tmp_path):
+    store = SqliteMapStore(tmp_path / "db.sqlite3")
+    m = store.create_map("copy", {}, "flat", "", True, "m1", keyframes=[_frame(0), _frame(1)])
+    assert store.map_stats(m.id)[0] == 2
+    bad = NewKeyframe(**{**_frame(1).__dict__, "metadata": {"x": object()}})  # not JSON-serialisable
+    with pytest.raises(TypeError):
+        store.create_map("half", {}, "flat", "", True, "m1", keyframes=[_frame(0), bad])
+    assert store.get_map("half") is None  # neither the map nor its first keyframe was written
+    store.close()
+
+
 def test_acknowledged_write_survives_a_killed_process(tmp_path):
     """A child process commits and is SIGKILLed without closing; the rows are there afterwards."""
     import multiprocessing as mp

@@ -65,13 +65,9 @@ async def import_map(request: Request, state: State, _: AdminAccess,
         record = await run_in_threadpool(state.store.create_map, target, spec.to_dict(), kind,
                                          str(imported.map["description"]),
                                          bool(imported.map["keep_range_images"]), m_checksum,
-                                         bool(imported.map.get("store_column_features", True)))
+                                         bool(imported.map.get("store_column_features", True)),
+                                         imported.keyframes)
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {target!r} exists; pass ?name=") from exc
-    try:
-        await run_in_threadpool(state.store.add_keyframes, record.id, imported.keyframes)
-    except Exception:
-        await run_in_threadpool(state.store.delete_map, record.id)
-        raise
     ops.index_map(state, record)
     return ops.map_public(state, record)

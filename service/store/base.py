@@ -7,7 +7,7 @@ Blobs (column features, range images) are opaque compressed bytes here; service/
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -100,8 +100,10 @@ class MapStore(ABC):
     @abstractmethod
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
                    keep_range_images: bool, model_checksum: str,
-                   store_column_features: bool = True) -> MapRecord:
-        """Raises MapExists when the name is taken."""
+                   store_column_features: bool = True,
+                   keyframes: Sequence[NewKeyframe] = ()) -> MapRecord:
+        """Raises MapExists when the name is taken. ``keyframes`` are inserted in the same transaction
+        (snapshot import: a crash leaves either the whole map or nothing)."""
 
     @abstractmethod
     def get_map(self, name: str) -> MapRecord | None: ...

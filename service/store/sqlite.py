@@ -12,7 +12,7 @@ import json
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -132,16 +132,18 @@ class SqliteMapStore(MapStore):
     # ------------------------------------------------------------------ maps
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
                    keep_range_images: bool, model_checksum: str,
-                   store_column_features: bool = True) -> MapRecord:
-        try:
-            with self._tx() as cur:
+                   store_column_features: bool = True,
+                   keyframes: Sequence[NewKeyframe] = ()) -> MapRecord:
+        with self._tx() as cur:
+            try:
                 cur.execute(
                     "INSERT INTO maps(name, geometry, index_kind, description, keep_range_images, created_at,"
                     " model_checksum, store_column_features) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                     (name, json.dumps(geometry), index_kind, description, int(keep_range_images), time.time(),
                      model_checksum, int(store_column_features)))
-        except sqlite3.IntegrityError as exc:
-            raise MapExists(f"a map named {name!r} exists") from exc
+            except sqlite3.IntegrityError as exc:
+                raise MapExists(f"a map named {name!r} exists") from exc
+            self._insert_keyframes(cur, int(cur.lastrowid), keyframes)
         record = self.get_map(name)
         if record is None:  # pragma: no cover - the insert above committed
             raise RuntimeError("map vanished after insert")
@@ -170,24 +172,28 @@ class SqliteMapStore(MapStore):
 
     # ------------------------------------------------------------------ keyframes
     def add_keyframes(self, map_id: int, frames: list[NewKeyframe]) -> list[KeyframeRecord]:
-        now = time.time()
-        ids = []
         with self._tx() as cur:
             if cur.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
                 raise MapGone(f"map {map_id} no longer exists")
-            for f in frames:
-                cur.execute(
-                    "INSERT INTO keyframes(map_id, pose, timestamp, robot_id, session_id, tags, metadata,"
-                    " descriptor, column_features, range_image, created_at, model_checksum)"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (map_id, np.asarray(f.pose, dtype="<f8").tobytes(), f.timestamp, f.robot_id, f.session_id,
-                     json.dumps(f.tags), json.dumps(f.metadata),
-                     np.asarray(f.descriptor, dtype="<f4").tobytes(),
-                     f.column_features, f.range_image, now, f.model_checksum))
-                ids.append(int(cur.lastrowid))
+            ids = self._insert_keyframes(cur, map_id, frames)
             # Read back inside the transaction: once committed, a concurrent map delete could remove the rows.
             found = self.get_keyframes(map_id, ids)
         return [found[i] for i in ids]
+
+    @staticmethod
+    def _insert_keyframes(cur: sqlite3.Cursor, map_id: int, frames: Sequence[NewKeyframe]) -> list[int]:
+        now = time.time()
+        ids = []
+        for f in frames:
+            cur.execute(
+                "INSERT INTO keyframes(map_id, pose, timestamp, robot_id, session_id, tags, metadata,"
+                " descriptor, column_features, range_image, created_at, model_checksum)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (map_id, np.asarray(f.pose, dtype="<f8").tobytes(), f.timestamp, f.robot_id, f.session_id,
+                 json.dumps(f.tags), json.dumps(f.metadata), np.asarray(f.descriptor, dtype="<f4").tobytes(),
+                 f.column_features, f.range_image, now, f.model_checksum))
+            ids.append(int(cur.lastrowid))
+        return ids
 
     def get_keyframe(self, map_id: int, keyframe_id: int) -> KeyframeRecord | None:
         row = self._one(f"SELECT {_KF_COLS} FROM keyframes WHERE map_id = ? AND id = ?",
