@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Request
 
 from service import operations as ops
 from service.api.bodies import scan_endpoint
 from service.api.deps import ReadAccess, State, WriteAccess, errors
 from service.api.maps import spec_from
+from service.app import ServiceState
 from service.decode import parse_request
 from service.schemas import DescriptorIn, DescriptorOut, LocalizeIn, LocalizeOut, QueryIn, QueryOut
 
@@ -19,15 +22,22 @@ SCAN_ERRORS = errors(400, 404, 409, 413, 415, 422)
              responses=SCAN_ERRORS, openapi_extra=scan_endpoint(QueryIn))
 async def query_map(map_name: str, request: Request, state: State, _: ReadAccess) -> QueryOut:
     """Top-k places for a scan, best first, after the filters. Read-only."""
+    record, _meta, _query, hits, clock = await _query_scan(map_name, request, state, QueryIn)
+    return QueryOut(map=record.name, hits=hits, timings=clock.timings())
+
+
+async def _query_scan(map_name: str, request: Request, state: ServiceState,
+                      model: type[QueryIn] | type[LocalizeIn]) -> tuple[Any, Any, Any, list[Any], ops.Clock]:
+    """Shared by query and localize: parse, embed, search (timed)."""
     record = ops.get_map(state, map_name)
     ops.require_current(state, record)
-    meta, scans = await parse_request(request, QueryIn, state.settings)
+    meta, scans = await parse_request(request, model, state.settings)
     ops.check_k(state, meta.k)
     clock = ops.Clock()
     (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
     hits = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
     clock.lap("search")
-    return QueryOut(map=record.name, hits=hits, timings=clock.timings())
+    return record, meta, query, hits, clock
 
 
 @router.post("/v1/maps/{map_name}/localize", operation_id="localize", response_model=LocalizeOut,
@@ -36,14 +46,7 @@ async def localize(map_name: str, request: Request, state: State, _: WriteAccess
                    add: bool = True) -> LocalizeOut:
     """SLAM loop-closure mode: query with the scan (its session and time drive the session filters), then,
     with ``add=true``, add it as a keyframe, in one call. The query never sees the new keyframe."""
-    record = ops.get_map(state, map_name)
-    ops.require_current(state, record)
-    meta, scans = await parse_request(request, LocalizeIn, state.settings)
-    ops.check_k(state, meta.k)
-    clock = ops.Clock()
-    (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
-    hits = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
-    clock.lap("search")
+    record, meta, query, hits, clock = await _query_scan(map_name, request, state, LocalizeIn)
     keyframe = None
     if add:
         (added,) = await ops.add_keyframes(state, record, [meta], [query])
