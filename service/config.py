@@ -46,7 +46,9 @@ class Settings(BaseSettings):
         1, ge=0, description="torch intra-op threads of the encoder; 0 = torch default"
     )
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
-    hnsw_ef_search: int = Field(64, gt=0)
+    # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
+    # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.
+    hnsw_ef_search: int = Field(256, gt=0, description="HNSW search breadth (efSearch)")
 
     @property
     def db_path(self) -> Path:

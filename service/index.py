@@ -36,7 +36,7 @@ def cosine_to_similarity(cos: np.ndarray | float) -> np.ndarray | float:
 class MapIndex:
     """One map's vectors. Thread-safe: searches and writes take a lock."""
 
-    def __init__(self, dim: int, kind: str = "flat", hnsw_m: int = 32, hnsw_ef_search: int = 64) -> None:
+    def __init__(self, dim: int, kind: str = "flat", hnsw_m: int = 32, hnsw_ef_search: int = 256) -> None:
         if kind not in ("flat", "hnsw"):
             raise ValueError(f"unknown index kind {kind!r}")
         self.dim = dim
