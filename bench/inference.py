@@ -37,7 +37,6 @@ DEFAULT_BATCHES = (1, 8)
 DEFAULT_THREADS = (2,)
 DEFAULT_ROUNDS = 5
 DEFAULT_SCANS = 16
-ONNX_OPSET = 17
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent.parent / "model" / "weights" / "cctnet.pt"
 ALL_VARIANTS = ("eager_no_grad", "inference_mode", "channels_last", "fold_bn", "torchscript",
                 "torch_compile", "onnxruntime", "onnxruntime_int8", "torch_int8_linear")
@@ -56,18 +55,9 @@ class Variant:
 
 def _both(net: Any) -> Any:
     """``nn.Module`` returning (descriptors, column features), the pair the service encoder needs."""
-    from torch import nn
+    from model.onnx_encoder import both_outputs
 
-    class Both(nn.Module):
-        def __init__(self, inner: nn.Module) -> None:
-            super().__init__()
-            self.inner = inner
-
-        def forward(self, x):  # noqa: ANN001, ANN202 - traced/exported, keep it plain
-            feat = self.inner.forward_features(x)
-            return self.inner.forward_head(feat), feat
-
-    return Both(net).eval()
+    return both_outputs(net)
 
 
 def _torch_runner(module: Any, grad_mode: str = "inference",
@@ -122,17 +112,10 @@ def _mha_fastpath(enabled: bool):  # noqa: ANN202
 
 
 def export_onnx(net: Any, height: int, width: int, path: Path) -> Path:
-    """Export (descriptors, features) with a dynamic batch axis (TorchScript-based exporter)."""
-    import torch
+    """Export (descriptors, features) with a dynamic batch axis (model.onnx_encoder, the service's path)."""
+    from model.onnx_encoder import export_onnx as export
 
-    x = torch.zeros(2, 1, height, width)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(_both(net), (x,), str(path), dynamo=False, input_names=["range"],
-                          output_names=["descriptor", "features"], opset_version=ONNX_OPSET,
-                          dynamic_axes={"range": {0: "batch"}, "descriptor": {0: "batch"},
-                                        "features": {0: "batch"}})
-    return path
+    return export(net, height, width, path)
 
 
 def _ort_runner(path: Path, threads: int) -> Runner:

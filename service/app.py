@@ -54,7 +54,12 @@ def load_state(state: ServiceState) -> None:
                                "(set CCTNET_MODEL_PATH or pass --model)")
     state.model = load_model(settings.model_path)
     state.store = SqliteMapStore(settings.db_path)
-    state.encoder = BatchEncoder(state.model, settings.batch_max_size, settings.batch_max_wait_ms / 1000.0,
+    runner: Any = state.model
+    if settings.encoder_backend == "onnx":
+        from model.onnx_encoder import OnnxEncoder
+
+        runner = OnnxEncoder(state.model, settings.torch_threads)
+    state.encoder = BatchEncoder(runner, settings.batch_max_size, settings.batch_max_wait_ms / 1000.0,
                                  on_batch=state.metrics.batch_size.observe, threads=settings.torch_threads)
     state.encoder.start()
     state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,

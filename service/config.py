@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -45,6 +46,9 @@ class Settings(BaseSettings):
     torch_threads: int = Field(
         1, ge=0, description="torch intra-op threads of the encoder; 0 = torch default"
     )
+    encoder_backend: Literal["torch", "onnx"] = Field(
+        "torch", description="'onnx' runs the model through ONNX Runtime (needs the bench extra): "
+        "1.7-2.2x faster on one CPU thread with the shipped model, same descriptors (docs/benchmarks.md)")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

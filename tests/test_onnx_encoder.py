@@ -1,0 +1,42 @@
+"""The ONNX Runtime encoder gives the descriptors and features of the PyTorch one, in the service too."""
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from model.checkpoint import load_model
+from service.app import create_app
+from service.config import Settings
+from tests.service_util import make_checkpoint, synthetic_scan
+
+pytest.importorskip("onnxruntime", reason="the onnx encoder is optional: pip install -e '.[bench]'")
+
+
+def test_onnx_encoder_matches_torch(tmp_path):
+    from model.onnx_encoder import OnnxEncoder
+
+    loaded = load_model(make_checkpoint(tmp_path / "m.pt"))
+    images = np.random.default_rng(0).uniform(-1, 40, (3, *loaded.spec.shape)).astype(np.float32)
+    d_torch, f_torch = loaded.encode(images)
+    d_onnx, f_onnx = OnnxEncoder(loaded).encode(images)
+    assert d_onnx.shape == d_torch.shape and f_onnx.shape == f_torch.shape
+    np.testing.assert_allclose(d_onnx, d_torch, atol=1e-4)
+    np.testing.assert_allclose(f_onnx, f_torch, rtol=1e-3, atol=1e-4)
+    assert OnnxEncoder(loaded).encode(images[:0])[0].shape == (0, d_torch.shape[1])
+    with pytest.raises(ValueError, match="expected range images"):
+        OnnxEncoder(loaded).encode(images[:, :-1])
+
+
+def test_service_answers_the_same_with_either_backend(tmp_path):
+    model_path = make_checkpoint(tmp_path / "m.pt")
+    answers = {}
+    for backend in ("torch", "onnx"):
+        settings = Settings(data_dir=tmp_path / backend, model_path=model_path, auth_enabled=False,
+                            encoder_backend=backend)
+        with TestClient(create_app(settings)) as client:
+            assert client.post("/v1/descriptors", content=synthetic_scan(3).tobytes(),
+                               headers={"content-type": "application/octet-stream"}).status_code == 200
+            r = client.post("/v1/descriptors", content=synthetic_scan(3).tobytes(),
+                            headers={"content-type": "application/octet-stream"})
+            answers[backend] = np.array(r.json()["descriptor"])
+    np.testing.assert_allclose(answers["onnx"], answers["torch"], atol=1e-4)
