@@ -517,9 +517,19 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
     return paths
 
 
+def torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
-                  baselines: list[str], device: str = "cpu", progress: bool = True) -> list[Any]:
-    """Scorers for the named checkpoints (label, path) and baselines ("scan_context", "fast_histogram")."""
+                  baselines: list[str], device: str = "cpu", progress: bool = True,
+                  backend: str = "torch") -> list[Any]:
+    """Scorers for the named checkpoints (label, path) and baselines ("scan_context", "fast_histogram").
+
+    ``backend="onnx"`` encodes through ONNX Runtime (model/onnx_encoder.py), the service's fast path.
+    """
     from model.checkpoint import load_model
 
     scorers: list[Any] = []
@@ -527,6 +537,12 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
         model = load_model(path, device=device)
         if model.spec.shape != seq.spec.shape:
             raise ValueError(f"{path}: model geometry {model.spec.shape} != data {seq.spec.shape}")
+        if backend == "onnx":
+            from model.onnx_encoder import OnnxEncoder
+
+            model = OnnxEncoder(model, threads=max(1, torch_threads()))
+        elif backend != "torch":
+            raise ValueError(f"unknown backend {backend!r}; known: torch, onnx")
         scorers.append(NetworkScorer(model, seq, config, name=label, progress=progress))
     for name in baselines:
         if name == "scan_context":
@@ -540,10 +556,12 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
 
 def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                    baselines: list[str], out_dir: Path, cache_dir: Path | None, device: str = "cpu",
-                   progress: bool = True, title: str | None = None) -> tuple[list[MethodResult], dict]:
+                   progress: bool = True, title: str | None = None,
+                   backend: str = "torch") -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
-    scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress)
+    scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
+                            backend=backend)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

@@ -66,6 +66,7 @@ class OnnxEncoder:
         self.model = model
         self.spec = model.spec
         self.config = model.config
+        self.name = model.name
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1

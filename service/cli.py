@@ -146,7 +146,9 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              lidar: str = typer.Option(None, help="LiDAR preset of the data [the checkpoint's, or HDL-64E]"),
              cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
              device: str = typer.Option("cpu", help="cpu or cuda"),
-             threads: int = typer.Option(0, help="torch CPU threads (0 = torch's default)")) -> None:
+             threads: int = typer.Option(0, help="torch CPU threads (0 = torch's default)"),
+             backend: str = typer.Option("torch", help="torch, or onnx (ONNX Runtime, as the service's "
+                                                       "CCTNET_ENCODER_BACKEND)")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -175,7 +177,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
     for seq_dir in find_sequences(split):
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
-        _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device)
+        _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
+                                 backend=backend)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

@@ -138,3 +138,38 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     for png in ("pr_curves.png", "recall_at_n.png", "trajectory.png", "recall_vs_movables.png"):
         assert (out / "00" / png).stat().st_size > 1000
     assert "R@1%" in result.output
+
+
+def test_cli_eval_onnx_backend_reproduces_torch_recall(tiny_data: Path, tmp_path: Path) -> None:
+    pytest.importorskip("onnxruntime", reason="the onnx backend is optional")
+    import torch
+    from typer.testing import CliRunner
+
+    from model.cctnet import CCTNetConfig, build_model
+    from model.checkpoint import save_checkpoint
+    from service.cli import app
+
+    torch.manual_seed(1)
+    net = build_model(CCTNetConfig(height=16, width=120, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
+                                   heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
+    recalls = {}
+    for backend in ("torch", "onnx"):
+        out = tmp_path / backend
+        args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
+                "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--baselines", "none",
+                "--backend", backend]
+        result = CliRunner().invoke(app, args)
+        assert result.exit_code == 0, result.output
+        (method,) = json.loads((out / "00" / "results.json").read_text())["methods"]
+        recalls[backend] = (method["queries_with_match"], method["recall_at_1"])
+    # A random tiny net puts many scans at near-equal similarity, so float-level differences between the
+    # runtimes may swap tied candidates: allow one query either way (the shipped model gives identical
+    # tables on the test split, docs/benchmarks.md).
+    (n_torch, r1_torch), (n_onnx, r1_onnx) = recalls["torch"], recalls["onnx"]
+    assert n_onnx == n_torch > 0 and abs(r1_onnx - r1_torch) <= 1.0 / n_torch + 1e-9
+    result = CliRunner().invoke(app, ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}",
+                                      "--out", str(tmp_path / "x"), "--cache", str(tmp_path / "cache"),
+                                      "--baselines", "none", "--backend", "tpu"])
+    assert result.exit_code != 0 and "unknown backend" in str(result.exception)
