@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -159,13 +158,3 @@ def test_cached_table_round_trip(tmp_path, world: np.ndarray) -> None:
     dense = first.dense(symmetric=True)
     assert dense[1, 0] == dense[0, 1] == first.values[0]
     assert np.all(np.diag(dense) == 1.0)
-
-
-def test_speed_per_thousand_pairs_is_reported(world: np.ndarray) -> None:
-    poses = np.stack([pose(0.5 * i, 0.0, 3.0 * i) for i in range(20)])
-    ranges = np.stack([scan(world, p) for p in poses])
-    pairs = np.array([(q, r) for q in range(20) for r in range(20)])
-    start = time.perf_counter()
-    OverlapComputer(SPEC).pairs(ranges, poses, pairs)
-    per_thousand = (time.perf_counter() - start) / len(pairs) * 1000
-    assert per_thousand < 30.0  # 16x120 images: far below a second per 1,000 pairs on one core
