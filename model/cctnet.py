@@ -104,11 +104,15 @@ class CCTNetConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CCTNetConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown CCTNetConfig fields: {sorted(unknown)}")
-        return cls(**data)
+        return cls(**known_fields(cls, data, "CCTNetConfig fields"))
+
+
+def known_fields(cls: type, data: dict[str, Any], what: str) -> dict[str, Any]:
+    """``data`` unchanged if every key is a field of the dataclass ``cls``, else a ValueError naming them."""
+    unknown = set(data) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {what}: {sorted(unknown)}")
+    return data
 
 
 def vertical_strides(height: int) -> tuple[int, ...]:

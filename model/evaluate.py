@@ -517,12 +517,6 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
     return paths
 
 
-def torch_threads() -> int:
-    import torch
-
-    return torch.get_num_threads()
-
-
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                   baselines: list[str], device: str = "cpu", progress: bool = True,
                   backend: str = "torch") -> list[Any]:
@@ -538,9 +532,11 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
         if model.spec.shape != seq.spec.shape:
             raise ValueError(f"{path}: model geometry {model.spec.shape} != data {seq.spec.shape}")
         if backend == "onnx":
+            import torch
+
             from model.onnx_encoder import OnnxEncoder
 
-            model = OnnxEncoder(model, threads=max(1, torch_threads()))
+            model = OnnxEncoder(model, threads=torch.get_num_threads())
         elif backend != "torch":
             raise ValueError(f"unknown backend {backend!r}; known: torch, onnx")
         scorers.append(NetworkScorer(model, seq, config, name=label, progress=progress))

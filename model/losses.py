@@ -38,11 +38,7 @@ def overlap_regression_loss(
     Args:
         reduction: "sum" (the paper's form) or "mean" (same minimiser, batch-size independent scale).
     """
-    _check_overlap(dq, dr, overlap)
-    if reduction not in REDUCTIONS:
-        raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
-    err = (similarity(dq, dr) - overlap.to(dq.dtype)).abs()
-    return err.sum() if reduction == "sum" else err.mean()
+    return _l1(similarity(dq, dr), dq, dr, overlap, reduction)
 
 
 def overlap_cosine_loss(
@@ -56,11 +52,17 @@ def overlap_cosine_loss(
     Clipping the cosine at 0 asks non-overlapping scans only to be orthogonal (reachable in 256-d) and
     gives overlapping pairs the whole range cos = Over. The ranking (by cosine) is the same as Eq. (12).
     """
+    cos = 2.0 * similarity(dq, dr) - 1.0
+    return _l1(cos.clamp(min=0.0), dq, dr, overlap, reduction)
+
+
+def _l1(pred: torch.Tensor, dq: torch.Tensor, dr: torch.Tensor, overlap: torch.Tensor,
+        reduction: str) -> torch.Tensor:
+    """``sum`` or ``mean`` of ``|pred - overlap|`` over the query x reference pairs."""
     _check_overlap(dq, dr, overlap)
     if reduction not in REDUCTIONS:
         raise ValueError(f"reduction must be one of {REDUCTIONS}, got {reduction!r}")
-    cos = 2.0 * similarity(dq, dr) - 1.0
-    err = (cos.clamp(min=0.0) - overlap.to(dq.dtype)).abs()
+    err = (pred - overlap.to(dq.dtype)).abs()
     return err.sum() if reduction == "sum" else err.mean()
 
 
