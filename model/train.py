@@ -34,6 +34,7 @@ from model.range_image import LidarSpec, get_preset
 from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wait_until_complete
 
 LOSSES = ("overlap", "overlap_cosine", "triplet")
+PAIRS = ("query_reference", "all")
 HIGH_OVERLAP: float = 0.5
 MID_OVERLAP: float = 0.1
 STATE_FORMAT = "cctnet-train-state"
@@ -67,6 +68,10 @@ class TrainConfig:
         device: "auto" (CUDA when present, else CPU), "cpu" or "cuda".
         group_size: queries per sampled place (1 = independent queries; 2 = each place also gives a
             high-overlap second query, so the 6 x 6 matrix holds more positive pairs).
+        pairs: (overlap losses) "query_reference" supervises the B x B query-reference pairs of a batch
+            (the paper's Eq. 9); "all" supervises every pair of its 2B images (query-query and
+            reference-reference too: three times the labels from the same forward pass; each pair is a
+            (query, reference) pair of Eq. 9).
         init_from: a checkpoint (shipped format) whose weights start a fresh run (fine-tuning, lr drops);
             its ``model`` config must match.
     """
@@ -98,6 +103,7 @@ class TrainConfig:
     device: str = "auto"
     init_from: str = ""
     group_size: int = 1
+    pairs: str = "query_reference"
     delta: float = DEFAULT_DELTA
     runs_dir: str = "runs"
     cache_dir: str = "runs/cache"
@@ -111,6 +117,8 @@ class TrainConfig:
             raise ValueError(f"mix needs three non-negative shares, got {self.mix}")
         if self.steps < 1 or self.batch < 2 or self.lr <= 0 or self.frame_stride < 1 or self.group_size < 1:
             raise ValueError("need steps >= 1, batch >= 2, lr > 0, frame_stride >= 1, group_size >= 1")
+        if self.pairs not in PAIRS:
+            raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
             self.train = [self.train]
 
@@ -203,8 +211,9 @@ class BatchSampler:
                 return r
         return int(self.rng.integers(n))
 
-    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(queries [B,h,w] float32, references [B,h,w] float32, overlap [B,B] float32)."""
+    def sample(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(queries [B,h,w] float32, references [B,h,w] float32, query x reference overlap [B,B] float32,
+        overlap among all 2B images [2B,2B] float32 with 1 on the diagonal)."""
         ts = self.sequences[int(self.rng.choice(len(self.sequences), p=self.weights))]
         n = len(ts.frames)
         group = self.config.group_size
@@ -219,11 +228,14 @@ class BatchSampler:
         queries = np.array(queries_list[: self.config.batch])
         refs = np.array([self._partner(ts, int(q)) for q in queries])
         overlap = ts.overlap[np.ix_(queries, refs)].astype(np.float32)
+        both = np.concatenate([queries, refs])
+        full = ts.overlap[np.ix_(both, both)].astype(np.float32)
+        np.fill_diagonal(full, 1.0)  # a scan overlaps itself wholly (Sim of a descriptor with itself is 1)
         q_img = np.asarray(ts.seq.ranges[ts.frames[queries]], dtype=np.float32)
         r_img = np.asarray(ts.seq.ranges[ts.frames[refs]], dtype=np.float32)
         if self.config.augment_roll:
             q_img, r_img = self._roll(q_img), self._roll(r_img)
-        return q_img, r_img, overlap
+        return q_img, r_img, overlap, full
 
     def _roll(self, images: np.ndarray) -> np.ndarray:
         shifts = self.rng.integers(0, images.shape[2], len(images))
@@ -424,11 +436,14 @@ def train(config: TrainConfig) -> TrainResult:
                disable=not config.progress)
     try:
         while step < config.steps:
-            q_img, r_img, overlap = sampler.sample()
+            q_img, r_img, overlap, full_overlap = sampler.sample()
             x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
             desc = net(x)
-            dq, dr = desc[: config.batch], desc[config.batch:]
-            target = torch.from_numpy(overlap).to(device)
+            if config.pairs == "all" and config.loss != "triplet":
+                dq, dr, target = desc, desc, torch.from_numpy(full_overlap).to(device)
+            else:
+                dq, dr = desc[: config.batch], desc[config.batch:]
+                target = torch.from_numpy(overlap).to(device)
             if config.loss == "overlap":
                 loss = overlap_regression_loss(dq, dr, target, reduction=config.loss_reduction)
             elif config.loss == "overlap_cosine":

@@ -79,11 +79,19 @@ def test_triplet_loss_runs(tiny_data: Path, tmp_path: Path) -> None:
     assert all(np.isfinite(read_losses(result.run_dir)))
 
 
+def test_all_pairs_cosine_run_lowers_the_loss(tiny_data: Path, tmp_path: Path) -> None:
+    result = train(config(tiny_data, tmp_path, steps=40, loss="overlap_cosine", pairs="all"))
+    losses = read_losses(result.run_dir)
+    assert np.mean(losses[-10:]) < 0.8 * np.mean(losses[:10])
+
+
 def test_config_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown training config keys"):
         TrainConfig.from_dict({"stepz": 3})
     with pytest.raises(ValueError, match="loss must be"):
         TrainConfig(loss="l2")
+    with pytest.raises(ValueError, match="pairs must be"):
+        TrainConfig(pairs="some")
     with pytest.raises(ValueError, match="mix"):
         TrainConfig(mix=(0.0, 0.0, 0.0))
     path = tmp_path / "c.json"
@@ -146,7 +154,10 @@ def test_grouped_sampler_pairs_queries_at_one_place() -> None:
     cfg = TrainConfig(group_size=2, mix=(1.0, 0.0, 0.0), augment_roll=False)
     sampler = BatchSampler([ts], cfg, np.random.default_rng(0))
     for _ in range(5):
-        q, r, ov = sampler.sample()
-        assert q.shape == r.shape == (6, 16, 120) and ov.shape == (6, 6)
+        q, r, ov, full = sampler.sample()
+        assert q.shape == r.shape == (6, 16, 120) and ov.shape == (6, 6) and full.shape == (12, 12)
+        np.testing.assert_array_equal(full[:6, 6:], ov)  # the query x reference block is the same labels
+        np.testing.assert_array_equal(np.diag(full), np.ones(12))
+        np.testing.assert_array_equal(full, full.T)
         # Each place gives two queries and each query a high partner: a 2x2 block of positives per place.
         assert np.count_nonzero(ov >= 0.8) >= 12
