@@ -1,8 +1,8 @@
 """ONNX Runtime encoder: the same (descriptors, column features) as ``LoadedModel.encode``, faster on CPU.
 
 bench/inference.py measured it as the fastest exact CPU variant (1.3-2.2x over eager PyTorch on one
-thread, cosine 1 - 1e-7 to the fp32 reference, docs/benchmarks.md section 2). Needs the optional packages
-``onnx`` and ``onnxruntime`` (``pip install -e '.[bench]'``).
+thread, cosine 1 - 1e-7 to the fp32 reference, docs/benchmarks.md section 2); the service's default
+backend. Needs ``onnx`` and ``onnxruntime`` (core dependencies of the project).
 """
 
 from __future__ import annotations
@@ -61,8 +61,8 @@ class OnnxEncoder:
         try:
             import onnxruntime as ort
         except ImportError as exc:  # pragma: no cover - depends on the installed extras
-            raise RuntimeError("the onnx encoder needs onnx and onnxruntime: "
-                               "pip install -e '.[bench]'") from exc
+            raise RuntimeError("the onnx encoder needs onnx and onnxruntime (pip install onnx onnxruntime), "
+                               "or set CCTNET_ENCODER_BACKEND=torch") from exc
         self.model = model
         self.spec = model.spec
         self.config = model.config

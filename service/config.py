@@ -46,9 +46,13 @@ class Settings(BaseSettings):
     torch_threads: int = Field(
         1, ge=0, description="torch intra-op threads of the encoder; 0 = torch default"
     )
+    # bench/inference.py and bench/service_load.py (docs/benchmarks.md): ONNX Runtime is 1.7-2.2x faster per
+    # scan on one thread with the shipped model and 1.4-1.7x the request rate at 16 robots, with descriptors
+    # equal to PyTorch's (cosine 1 - 1e-7) and the identical test-split table. The cost: a one-off export at
+    # start-up (1.4 s for the shipped model).
     encoder_backend: Literal["torch", "onnx"] = Field(
-        "torch", description="'onnx' runs the model through ONNX Runtime (needs the bench extra): "
-        "1.7-2.2x faster on one CPU thread with the shipped model, same descriptors (docs/benchmarks.md)")
+        "onnx", description="'onnx' exports the model once at start-up and runs it with ONNX Runtime; "
+        "'torch' runs it with PyTorch eagerly")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

@@ -9,8 +9,6 @@ from service.app import create_app
 from service.config import Settings
 from tests.service_util import make_checkpoint, synthetic_scan
 
-pytest.importorskip("onnxruntime", reason="the onnx encoder is optional: pip install -e '.[bench]'")
-
 
 def test_onnx_encoder_matches_torch(tmp_path):
     from model.onnx_encoder import OnnxEncoder
