@@ -28,6 +28,7 @@ from model.scan_cache import CachedSequence
 
 CRITERIA = ("overlap", "distance")
 ENCODE_BATCH: int = 32
+BASELINES = ("scan_context", "fast_histogram", "m2dp", "map_closures")
 SCAN_CONTEXT_CANDIDATES: int = 25
 """Scan Context re-ranks this many ring-key nearest neighbours with its full distance (its paper uses 10)."""
 
@@ -178,6 +179,85 @@ class ScanContextScorer:
 
     def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
         return np.array([self.method.relative_yaw(self.query[q], self.db[r]) for q, r in pairs])
+
+
+
+class M2DPScorer:
+    """M2DP (package ``m2dp``): similarity = -Euclidean distance of the 192-d descriptors, vectorised."""
+
+    def __init__(self, seq: CachedSequence, config: EvalConfig, progress: bool = True) -> None:
+        from tqdm import tqdm
+
+        from model.baselines.m2dp import M2DPDescriptor
+
+        self.name = "M2DP"
+        self.method = M2DPDescriptor(seq.spec)
+        shifts = query_shifts(seq, config)
+        n = len(seq)
+        start = time.perf_counter()
+        self.db = np.stack([self.method.describe(np.asarray(seq.ranges[i], dtype=np.float32))
+                            for i in tqdm(range(n), desc="m2dp", unit="scan", disable=not progress)])
+        self.query = self.db if shifts is None else np.stack([
+            self.method.describe(_rolled(seq.ranges, shifts, np.array([i]))[0]) for i in range(n)])
+        self.encode_ms = (time.perf_counter() - start) / n * 1000 / (1 if shifts is None else 2)
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        return -np.linalg.norm(self.db[database] - self.query[query], axis=1)
+
+
+class MapClosuresScorer:
+    """MapClosures (package ``map-closures``) on local maps of ``window`` frames aggregated with the
+    ground-truth poses (model/baselines/map_closures.py says exactly how).
+
+    All frames are fed to the package once, in order; query ``i`` keeps the candidates among frames ``< i``
+    with their inlier counts. ``scores`` ranks the protocol's database by inliers; non-candidates rank after
+    every candidate, in a fixed random order (seeded), so only Recall@1 and the PR curve are the method's own.
+    ``yaw_many`` reads the yaw of the package's reference-to-query transform.
+    """
+
+    def __init__(self, seq: CachedSequence, config: EvalConfig, window: int | None = None,
+                 progress: bool = True) -> None:
+        from tqdm import tqdm
+
+        from model.baselines.map_closures import WINDOW, LocalMapBuilder, MapClosuresDatabase
+
+        if config.rotate_queries:
+            raise ValueError("map_closures does not support --rotate-queries (each local map is both a "
+                             "query and a database entry of the package)")
+        window = WINDOW if window is None else window
+        if window > max(1, config.exclusion):
+            raise ValueError(f"map_closures window ({window}) must not exceed the exclusion window")
+        self.name = "MapClosures"
+        self.window = window
+        builder = LocalMapBuilder(seq.ranges, seq.poses, seq.spec, window=window)
+        database = MapClosuresDatabase()
+        n = len(seq)
+        start = time.perf_counter()
+        self.candidates: list[dict[int, tuple[int, np.ndarray]]] = [
+            database.add_and_match(i, builder.local_map(i))
+            for i in tqdm(range(n), desc="map closures", unit="map", disable=not progress)]
+        self.encode_ms = (time.perf_counter() - start) / n * 1000
+        self.tie_break = np.random.default_rng(config.seed).uniform(0.0, 0.5, n)
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        out = self.tie_break[database] - 1.0
+        cand = self.candidates[query]
+        if cand:
+            ids = np.array(list(cand), dtype=np.int64)
+            inliers = np.array([cand[j][0] for j in ids], dtype=np.float64)
+            pos = np.searchsorted(database, ids)  # the database is sorted (frame indices)
+            ok = (pos < len(database)) & (database[np.minimum(pos, len(database) - 1)] == ids)
+            out[pos[ok]] = inliers[ok] + self.tie_break[ids[ok]]
+        return out
+
+    def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
+        from model.baselines.map_closures import pose_yaw_deg
+
+        out = np.full(len(pairs), np.nan)
+        for k, (q, r) in enumerate(pairs):
+            if int(r) in self.candidates[int(q)]:
+                out[k] = pose_yaw_deg(self.candidates[int(q)][int(r)][1])
+        return out
 
 
 MATCH_SEARCH_CHUNK: int = 16
@@ -438,8 +518,10 @@ def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config
                 # Rolling the query image by +s columns turns its cloud by -s columns' worth of yaw.
                 true = metrics.wrap_degrees(true - shifts[good[:, 0]] * seq.spec.column_deg)
             err = metrics.yaw_errors(estimated, true)
-            result.yaw_error_mean_deg = float(err.mean())
-            result.yaw_error_median_deg = float(np.median(err))
+            err = err[np.isfinite(err)]  # a method may give no yaw for some pairs (MapClosures: NaN)
+            if len(err):
+                result.yaw_error_mean_deg = float(err.mean())
+                result.yaw_error_median_deg = float(np.median(err))
     return result
 
 
@@ -517,15 +599,39 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
     return paths
 
 
+def check_baselines(baselines: list[str]) -> None:
+    """ValueError for an unknown name, ImportError (naming the pip command) for a missing package.
+
+    "map_closures:N" sets the local-map window to N frames (default ``map_closures.WINDOW``).
+    """
+    for name in baselines:
+        base, sep, arg = name.partition(":")
+        if base not in BASELINES or (sep and (base != "map_closures" or not arg.isdigit() or int(arg) < 1)):
+            raise ValueError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)} "
+                             "(map_closures:N sets its local-map window to N frames)")
+        if base == "m2dp":
+            from model.baselines.m2dp import load_m2dp
+
+            load_m2dp()
+        elif base == "map_closures":
+            from model.baselines.map_closures import load_package
+
+            load_package()
+
+
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                   baselines: list[str], device: str = "cpu", progress: bool = True,
                   backend: str = "torch") -> list[Any]:
-    """Scorers for the named checkpoints (label, path) and baselines ("scan_context", "fast_histogram").
+    """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
+
+    "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
+    this raises ImportError naming the pip command before any other scorer is built.
 
     ``backend="onnx"`` encodes through ONNX Runtime (model/onnx_encoder.py), the service's fast path.
     """
     from model.checkpoint import load_model
 
+    check_baselines(baselines)
     scorers: list[Any] = []
     for label, path in checkpoints:
         model = load_model(path, device=device)
@@ -545,8 +651,14 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             scorers.append(ScanContextScorer(seq, config, progress=progress))
         elif name == "fast_histogram":
             scorers.append(FastHistogramScorer(seq, config))
+        elif name == "m2dp":
+            scorers.append(M2DPScorer(seq, config, progress=progress))
+        elif name.partition(":")[0] == "map_closures":
+            window = name.partition(":")[2]
+            scorers.append(MapClosuresScorer(seq, config, window=int(window) if window else None,
+                                             progress=progress))
         else:
-            raise ValueError(f"unknown baseline {name!r}; known: scan_context, fast_histogram")
+            raise ValueError(f"unknown baseline {name!r}; known: {', '.join(BASELINES)}")
     return scorers
 
 

@@ -136,7 +136,10 @@ def train(config: str = typer.Option(..., "--config", help="training config JSON
 def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequences/NN) to evaluate on"),
              checkpoint: list[str] = typer.Option(None, help="LABEL=PATH or PATH; repeatable "  # noqa: B008
                                                   "[model/weights/cctnet.pt]"),
-             baselines: str = typer.Option("scan_context,fast_histogram", help="comma list, or 'none'"),
+             baselines: str = typer.Option("scan_context,fast_histogram",
+                                           help="comma list of scan_context, fast_histogram, m2dp, "
+                                                "map_closures[:WINDOW frames, default 5], or 'none'; m2dp "
+                                                "and map_closures need pip install -e '.[baselines]'"),
              out: str = typer.Option("results/eval", help="directory for the tables and plots"),
              exclusion: int = typer.Option(100, help="frames excluded before each query"),
              criterion: str = typer.Option("overlap", help="overlap (> threshold) or distance (<= 4 m)"),
@@ -172,6 +175,12 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
     else:
         spec = get_preset(lidar or "HDL-64E")
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
+    from model.evaluate import check_baselines
+
+    try:
+        check_baselines(names)  # before the ground truth, which can take minutes
+    except (ValueError, ImportError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--baselines") from exc
     config = EvalConfig(exclusion=exclusion, criterion=criterion, overlap_threshold=overlap_threshold,
                         distance_threshold=distance_threshold, rotate_queries=rotate_queries)
     for seq_dir in find_sequences(split):
