@@ -103,6 +103,23 @@ def index_map(state: ServiceState, record: MapRecord) -> None:
     state.metrics.keyframes.labels(record.name).set(state.store.map_stats(record.id)[0])
 
 
+def index_new_map(state: ServiceState, record: MapRecord) -> None:
+    """Index a map that this request has just created (create, import), or 404 ``map_not_found`` when an
+    admin deleted it in the meantime, leaving no index and no metric of it behind.
+
+    The delete can win as soon as the creating transaction commits: it drops the index and the metric after
+    its store delete, and if that happens before this request creates them, they would outlive the map.
+    Checking the store after indexing closes the gap: a delete whose store write came before the check is
+    seen here and undone here; one that comes after it also drops what this request created.
+    """
+    index_map(state, record)
+    current = state.store.get_map(record.name)
+    if current is None or current.id != record.id:
+        state.indexes.drop(record.id)
+        state.metrics.keyframes.remove(record.name)
+        raise ApiError(404, "map_not_found", f"map {record.name!r} was deleted while it was being created")
+
+
 def map_public(state: ServiceState, record: MapRecord) -> MapPublic:
     count, size = state.store.map_stats(record.id)
     return MapPublic(name=record.name, geometry=LidarGeometry(**record.geometry),

@@ -36,10 +36,11 @@ def spec_from(sensor: str | None, geometry: LidarGeometry | None, default: Lidar
 
 
 @router.post("", operation_id="create_map", status_code=201, response_model=MapPublic,
-             responses=errors(400, 409, 422))
+             responses=errors(400, 404, 409, 422))
 async def create_map(body: MapCreate, state: State, _: WriteAccess) -> MapPublic:
     """Create an empty map. The sensor geometry (a preset, explicit geometry, or by default the model's own)
-    must make range images of the model's input size (422 ``geometry_mismatch`` otherwise)."""
+    must make range images of the model's input size (422 ``geometry_mismatch`` otherwise). 404
+    ``map_not_found`` when an admin deleted the new map before this request finished."""
     spec = spec_from(body.sensor, body.geometry, state.model.spec)
     ops.check_geometry(state, spec)
     try:
@@ -48,7 +49,7 @@ async def create_map(body: MapCreate, state: State, _: WriteAccess) -> MapPublic
                                          body.store_column_features)
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {body.name!r} exists") from exc
-    ops.index_map(state, record)
+    ops.index_new_map(state, record)
     return ops.map_public(state, record)
 
 

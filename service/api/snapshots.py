@@ -34,13 +34,14 @@ async def snapshot_map(map_name: str, state: State, _: ReadAccess) -> Response:
 
 
 @router.post("/v1/maps/import", operation_id="import_map", status_code=201, response_model=MapPublic,
-             responses=errors(400, 409, 413, 422),
+             responses=errors(400, 404, 409, 413, 422),
              openapi_extra={"requestBody": {"required": True, "content": {ARCHIVE_MEDIA_TYPE: {
                  "schema": {"type": "string", "format": "binary"}}}}})
 async def import_map(request: Request, state: State, _: AdminAccess,
                      name: Annotated[str | None, Query(pattern=MAP_NAME_PATTERN)] = None) -> MapPublic:
     """Create a map from a snapshot (admin), under its own name or ``?name=``. Nothing is written unless
-    the whole archive is valid. A snapshot of another model is imported with ``needs_reembed``."""
+    the whole archive is valid. A snapshot of another model is imported with ``needs_reembed``. 404
+    ``map_not_found`` when an admin deleted the new map before the import finished."""
     archive = await read_body(request, state.settings.max_import_bytes)
     members = read_members(archive, state.settings.max_snapshot_bytes, state.settings.max_snapshot_ratio)
     imported = parse_snapshot(members, None)
@@ -69,5 +70,5 @@ async def import_map(request: Request, state: State, _: AdminAccess,
                                          imported.keyframes)
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {target!r} exists; pass ?name=") from exc
-    ops.index_map(state, record)
+    ops.index_new_map(state, record)
     return ops.map_public(state, record)

@@ -144,9 +144,11 @@ class SqliteMapStore(MapStore):
             except sqlite3.IntegrityError as exc:
                 raise MapExists(f"a map named {name!r} exists") from exc
             self._insert_keyframes(cur, int(cur.lastrowid), keyframes)
-        record = self.get_map(name)
-        if record is None:  # pragma: no cover - the insert above committed
-            raise RuntimeError("map vanished after insert")
+            # Read back inside the transaction: once committed, an admin's delete of the new map may win the
+            # lock first (it found the map by name), and a read-back after the commit would find nothing.
+            record = self.get_map(name)
+        if record is None:  # pragma: no cover - the insert above is in this transaction
+            raise RuntimeError("map vanished inside its own transaction")
         return record
 
     def get_map(self, name: str) -> MapRecord | None:
