@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import random
 import tempfile
 import time
@@ -45,6 +46,8 @@ MAP_NAME = "load"
 MS = 1000.0
 KIB_PER_MIB = 1024.0
 S_PER_MIN = 60.0
+ENVELOPE_WINDOW_S = 60.0  # the lower envelope: the least RSS sample of each window (batch spikes removed)
+ARENA_ENV = "MALLOC_ARENA_MAX"  # glibc heap arenas; inherited by the server process
 
 
 def server_rss_kib(pid: int) -> int:
@@ -132,6 +135,22 @@ def rss_drift_mib_per_min(rss: list[tuple[float, int]]) -> float:
     return float(np.median(slopes) * S_PER_MIN / KIB_PER_MIB)
 
 
+def lower_envelope(rss: list[tuple[float, int]],
+                   window_s: float = ENVELOPE_WINDOW_S) -> list[tuple[float, float]]:
+    """(window start s, least RSS MiB in the window): the floor the RSS returns to between batch spikes, the
+    figure a leak would raise."""
+    floors: dict[int, int] = {}
+    for t, k in rss:
+        w = int(t // window_s)
+        floors[w] = min(k, floors.get(w, k))
+    return [(w * window_s, round(k / KIB_PER_MIB, 1)) for w, k in sorted(floors.items())]
+
+
+def second_half(rss: list[tuple[float, int]]) -> list[tuple[float, int]]:
+    end = rss[-1][0] if rss else 0.0
+    return [(t, k) for t, k in rss if t >= end / 2]
+
+
 def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATION_S,
              insert_fraction: float = DEFAULT_INSERT_FRACTION, checkpoint: Path | None = None,
              seed_keyframes: int = DEFAULT_SEED_KEYFRAMES, n_scans: int = DEFAULT_SCANS,
@@ -143,6 +162,7 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
     from bench.service_load import ensure_checkpoint
     from service.process import ServiceProcess
 
+    load_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(workdir or tmp)
         model, model_note = ensure_checkpoint(checkpoint, root)
@@ -170,7 +190,9 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
     return {
         "config": {"clients": clients, "duration_s": duration_s, "warmup_s": warmup_s,
                    "insert_fraction": insert_fraction,
-                   "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K},
+                   "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K,
+                   "malloc_arena_max": os.environ.get(ARENA_ENV)},
+        "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "requests": sum(len(v) for v in tally.latencies_ms.values()) + len(tally.errors),
         "errors": len(tally.errors), "error_samples": tally.errors[:20],
         "throughput_rps": sum(len(v) for v in tally.latencies_ms.values()) / duration_s,
@@ -180,6 +202,8 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
         "rss_mib": {"after_seeding": rss_seeded / KIB_PER_MIB, "after_warmup": rss_kib[0] / KIB_PER_MIB,
                     "max": max(rss_kib) / KIB_PER_MIB, "end": rss_kib[-1] / KIB_PER_MIB,
                     "drift_mib_per_min": rss_drift_mib_per_min(tally.rss),
+                    "drift_second_half_mib_per_min": rss_drift_mib_per_min(second_half(tally.rss)),
+                    "lower_envelope": lower_envelope(tally.rss),
                     "samples": [(round(t, 1), round(k / KIB_PER_MIB, 1)) for t, k in tally.rss]},
     }
 
@@ -209,7 +233,9 @@ def main(argv: list[str] | None = None) -> None:
           f"keyframes at the end {result['keyframes_end']}, server alive {result['server_alive_after']}")
     print(f"server RSS MiB: after seeding {rss['after_seeding']:.1f}, "
           f"after warm-up {rss['after_warmup']:.1f}, max {rss['max']:.1f}, end {rss['end']:.1f}, "
-          f"drift {rss['drift_mib_per_min']:+.2f} MiB/min")
+          f"drift {rss['drift_mib_per_min']:+.2f} MiB/min, "
+          f"second half {rss['drift_second_half_mib_per_min']:+.2f}")
+    print("lower envelope (s, MiB):", rss["lower_envelope"])
     print(f"wrote {write_result('load', result, args.out)}")
 
 
