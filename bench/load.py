@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from bench.common import format_table, latency_stats, sim_scans, write_result
+from service.config import Settings
 
 DEFAULT_CLIENTS = 16
 DEFAULT_DURATION_S = 120.0
@@ -191,7 +192,8 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
         "config": {"clients": clients, "duration_s": duration_s, "warmup_s": warmup_s,
                    "insert_fraction": insert_fraction,
                    "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K,
-                   "malloc_arena_max": os.environ.get(ARENA_ENV)},
+                   "malloc_arena_max": os.environ.get(ARENA_ENV),
+                   "encoder_backend": Settings().encoder_backend},
         "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "requests": sum(len(v) for v in tally.latencies_ms.values()) + len(tally.errors),
         "errors": len(tally.errors), "error_samples": tally.errors[:20],
