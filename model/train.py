@@ -36,6 +36,8 @@ from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wai
 LOSSES = ("overlap", "overlap_cosine", "triplet")
 PAIRS = ("query_reference", "all")
 HIGH_OVERLAP: float = 0.5
+BANK_BATCH: int = 16  # scans per forward pass when (re)encoding the hard-negative bank
+POSITIVE_OVERLAP: float = 0.3  # evaluation's true-match threshold: lower-overlap frames are negatives
 MID_OVERLAP: float = 0.1
 STATE_FORMAT = "cctnet-train-state"
 VAL_WAIT_S: float = 1800.0
@@ -72,6 +74,13 @@ class TrainConfig:
             (the paper's Eq. 9); "all" supervises every pair of its 2B images (query-query and
             reference-reference too: three times the labels from the same forward pass; each pair is a
             (query, reference) pair of Eq. 9).
+        hard_share: probability that a reference is a hard negative: one of the ``hard_pool`` frames whose
+            descriptors are currently most similar to the query's while their overlap is below
+            ``POSITIVE_OVERLAP`` (the frames that would be false top-1 matches in evaluation). Eq. (9) is
+            unchanged; only the sampling of its low-overlap pairs is. 0 = random low-overlap pairs only.
+        hard_pool: how many of the most similar low-overlap frames a hard negative is drawn from.
+        hard_refresh_every: steps between re-encoding every training frame into the descriptor bank that
+            hard negatives are mined from (the batch's own descriptors update it after every step too).
         init_from: a checkpoint (shipped format) whose weights start a fresh run (fine-tuning, lr drops);
             its ``model`` config must match.
     """
@@ -104,6 +113,9 @@ class TrainConfig:
     init_from: str = ""
     group_size: int = 1
     pairs: str = "query_reference"
+    hard_share: float = 0.0
+    hard_pool: int = 10
+    hard_refresh_every: int = 250
     delta: float = DEFAULT_DELTA
     runs_dir: str = "runs"
     cache_dir: str = "runs/cache"
@@ -117,6 +129,8 @@ class TrainConfig:
             raise ValueError(f"mix needs three non-negative shares, got {self.mix}")
         if self.steps < 1 or self.batch < 2 or self.lr <= 0 or self.frame_stride < 1 or self.group_size < 1:
             raise ValueError("need steps >= 1, batch >= 2, lr > 0, frame_stride >= 1, group_size >= 1")
+        if not 0.0 <= self.hard_share <= 1.0 or self.hard_pool < 1 or self.hard_refresh_every < 1:
+            raise ValueError("need 0 <= hard_share <= 1, hard_pool >= 1 and hard_refresh_every >= 1")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
@@ -155,6 +169,7 @@ class TrainingSequence:
     mid: list[np.ndarray]
     revisit_high: list[np.ndarray]
     revisit_mid: list[np.ndarray]
+    bank: np.ndarray | None = None  # [len(frames), D] descriptors for hard-negative mining, None = not yet
 
 
 def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -> TrainingSequence:
@@ -195,7 +210,22 @@ class BatchSampler:
         mix = np.asarray(config.mix, dtype=np.float64)
         self.mix = mix / mix.sum()
 
+    def _hard_negative(self, ts: TrainingSequence, q: int) -> int | None:
+        """A low-overlap frame among the ``hard_pool`` most similar to ``q`` by the bank, or None."""
+        if ts.bank is None:
+            return None
+        sims = ts.bank @ ts.bank[q]
+        low = np.nonzero(ts.overlap[q] < POSITIVE_OVERLAP)[0]
+        if not len(low):
+            return None
+        pool = low[np.argsort(-sims[low])[: self.config.hard_pool]]
+        return int(self.rng.choice(pool))
+
     def _partner(self, ts: TrainingSequence, q: int) -> int:
+        if self.config.hard_share > 0 and self.rng.random() < self.config.hard_share:
+            hard = self._hard_negative(ts, q)
+            if hard is not None:
+                return hard
         band = self.rng.choice(3, p=self.mix)
         n = len(ts.frames)
         if band < 2:
@@ -227,6 +257,7 @@ class BatchSampler:
                 queries_list.append(int(self.rng.choice(pool)) if len(pool) else int(self.rng.integers(n)))
         queries = np.array(queries_list[: self.config.batch])
         refs = np.array([self._partner(ts, int(q)) for q in queries])
+        self.last = (ts, np.concatenate([queries, refs]))
         overlap = ts.overlap[np.ix_(queries, refs)].astype(np.float32)
         both = np.concatenate([queries, refs])
         full = ts.overlap[np.ix_(both, both)].astype(np.float32)
@@ -236,6 +267,12 @@ class BatchSampler:
         if self.config.augment_roll:
             q_img, r_img = self._roll(q_img), self._roll(r_img)
         return q_img, r_img, overlap, full
+
+    def update_bank(self, descriptors: np.ndarray) -> None:
+        """Write the last batch's descriptors (queries then references) into its sequence's bank."""
+        ts, frames = self.last
+        if ts.bank is not None:
+            ts.bank[frames] = descriptors
 
     def _roll(self, images: np.ndarray) -> np.ndarray:
         shifts = self.rng.integers(0, images.shape[2], len(images))
@@ -265,6 +302,14 @@ class NetEncoder:
             desc = self.net.forward_head(features)
         self.net.train(was_training)
         return desc.float().cpu().numpy(), features.float().cpu().numpy()
+
+
+def refresh_banks(encoder: NetEncoder, sequences: list[TrainingSequence], batch: int) -> None:
+    """Encode every training frame with the current network (eval mode) into its sequence's bank."""
+    for ts in sequences:
+        parts = [encoder.encode(np.asarray(ts.seq.ranges[ts.frames[i:i + batch]], dtype=np.float32))[0]
+                 for i in range(0, len(ts.frames), batch)]
+        ts.bank = np.concatenate(parts).astype(np.float32)
 
 
 def resolve_spec(lidar: str | dict[str, Any]) -> LidarSpec:
@@ -394,6 +439,8 @@ def train(config: TrainConfig) -> TrainResult:
         sampler.rng = np.random.default_rng()
         sampler.rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
+        for ts, bank in zip(prepared, state.get("banks") or [], strict=False):
+            ts.bank = bank
     new_log = not log_path.exists() or start_step == 0
     log_file = log_path.open("w" if new_log else "a", newline="")
     log = csv.writer(log_file)
@@ -412,7 +459,8 @@ def train(config: TrainConfig) -> TrainResult:
         tmp = state_path.with_suffix(".tmp")
         torch.save({"format": STATE_FORMAT, "net": net.state_dict(), "optimiser": optimiser.state_dict(),
                     "step": step, "wall_seconds": wall, "best": best, "rng": sampler.rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state()}, tmp)
+                    "torch_rng": torch.get_rng_state(),
+                    "banks": [ts.bank for ts in prepared] if config.hard_share > 0 else None}, tmp)
         tmp.replace(state_path)
 
     def run_validation(step: int, wall: float) -> dict[str, Any]:
@@ -436,6 +484,8 @@ def train(config: TrainConfig) -> TrainResult:
                disable=not config.progress)
     try:
         while step < config.steps:
+            if config.hard_share > 0 and (step % config.hard_refresh_every == 0 or prepared[0].bank is None):
+                refresh_banks(encoder, prepared, BANK_BATCH)
             q_img, r_img, overlap, full_overlap = sampler.sample()
             x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
             desc = net(x)
@@ -450,6 +500,8 @@ def train(config: TrainConfig) -> TrainResult:
                 loss = overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction)
             else:
                 loss = lazy_quadruplet_loss(dq, dr, target)
+            if config.hard_share > 0:
+                sampler.update_bank(desc.detach().float().cpu().numpy())
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

@@ -161,3 +161,36 @@ def test_grouped_sampler_pairs_queries_at_one_place() -> None:
         np.testing.assert_array_equal(full, full.T)
         # Each place gives two queries and each query a high partner: a 2x2 block of positives per place.
         assert np.count_nonzero(ov >= 0.8) >= 12
+
+
+def test_hard_negatives_are_the_most_similar_low_overlap_frames() -> None:
+    from model.range_image import LidarSpec
+    from model.scan_cache import CachedSequence
+    from model.train import POSITIVE_OVERLAP, BatchSampler, TrainingSequence
+
+    n = 8
+    spec = LidarSpec.from_dict(SMALL_LIDAR)
+    seq = CachedSequence("s", np.ones((n, 16, 120), dtype=np.float16), np.stack([np.eye(4)] * n), spec)
+    overlap = np.eye(n, dtype=np.float32)
+    overlap[0, 1] = overlap[1, 0] = 0.9  # frame 1 is the same place as frame 0: never a negative of it
+    bank = np.zeros((n, 4), dtype=np.float32)
+    bank[:, 0] = [1.0, 0.99, 0.1, 0.95, 0.2, 0.3, 0.9, 0.0]  # similar to frame 0: 1, 3, 6 (in that order)
+    bank[:, 1] = np.sqrt(1.0 - bank[:, 0] ** 2)
+    empty = [np.zeros(0, dtype=np.int64)] * n
+    ts = TrainingSequence(seq, np.arange(n), overlap, empty, empty, empty, empty, bank=bank)
+    cfg = TrainConfig(hard_share=1.0, hard_pool=2, augment_roll=False)
+    sampler = BatchSampler([ts], cfg, np.random.default_rng(0))
+    picks = {sampler._partner(ts, 0) for _ in range(50)}
+    assert picks == {3, 6}, picks  # the two most similar frames whose overlap is below the threshold
+    assert overlap[0, 3] < POSITIVE_OVERLAP
+    q, r, _, _ = sampler.sample()
+    sampler.update_bank(np.full((12, 4), 0.5, dtype=np.float32))
+    assert np.all(ts.bank[sampler.last[1]] == 0.5)
+
+
+def test_hard_negative_run_resumes_exactly(tiny_data: Path, tmp_path: Path) -> None:
+    hard = {"loss": "overlap_cosine", "hard_share": 0.5, "hard_refresh_every": 7, "checkpoint_every": 5}
+    straight = train(config(tiny_data, tmp_path / "a", steps=16, **hard))
+    train(config(tiny_data, tmp_path / "b", steps=10, **hard))
+    resumed = train(config(tiny_data, tmp_path / "b", steps=16, **hard))
+    assert read_losses(resumed.run_dir) == pytest.approx(read_losses(straight.run_dir), rel=1e-4)
