@@ -35,6 +35,7 @@ from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wai
 
 LOSSES = ("overlap", "overlap_cosine", "triplet")
 PAIRS = ("query_reference", "all")
+LR_SCHEDULES = ("constant", "cosine")
 HIGH_OVERLAP: float = 0.5
 BANK_BATCH: int = 16  # scans per forward pass when (re)encoding the hard-negative bank
 POSITIVE_OVERLAP: float = 0.3  # evaluation's true-match threshold: lower-overlap frames are negatives
@@ -74,6 +75,9 @@ class TrainConfig:
             (the paper's Eq. 9); "all" supervises every pair of its 2B images (query-query and
             reference-reference too: three times the labels from the same forward pass; each pair is a
             (query, reference) pair of Eq. 9).
+        lr_schedule: "constant" (lr throughout) or "cosine" (from lr at step 0 down to lr_min at ``steps``,
+            computed from the step alone, so a resumed run continues the same curve).
+        lr_min: the cosine schedule's final learning rate.
         hard_share: probability that a reference is a hard negative: one of the ``hard_pool`` frames whose
             descriptors are currently most similar to the query's while their overlap is below
             ``POSITIVE_OVERLAP`` (the frames that would be false top-1 matches in evaluation). Eq. (9) is
@@ -113,6 +117,8 @@ class TrainConfig:
     init_from: str = ""
     group_size: int = 1
     pairs: str = "query_reference"
+    lr_schedule: str = "constant"
+    lr_min: float = 1e-5
     hard_share: float = 0.0
     hard_pool: int = 10
     hard_refresh_every: int = 250
@@ -131,6 +137,8 @@ class TrainConfig:
             raise ValueError("need steps >= 1, batch >= 2, lr > 0, frame_stride >= 1, group_size >= 1")
         if not 0.0 <= self.hard_share <= 1.0 or self.hard_pool < 1 or self.hard_refresh_every < 1:
             raise ValueError("need 0 <= hard_share <= 1, hard_pool >= 1 and hard_refresh_every >= 1")
+        if self.lr_schedule not in LR_SCHEDULES or not 0 <= self.lr_min <= self.lr:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES} and 0 <= lr_min <= lr")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
@@ -302,6 +310,14 @@ class NetEncoder:
             desc = self.net.forward_head(features)
         self.net.train(was_training)
         return desc.float().cpu().numpy(), features.float().cpu().numpy()
+
+
+def learning_rate(config: TrainConfig, step: int) -> float:
+    """The learning rate of step ``step`` (0-based) under the configured schedule."""
+    if config.lr_schedule == "constant":
+        return config.lr
+    progress = min(step / config.steps, 1.0)
+    return config.lr_min + 0.5 * (config.lr - config.lr_min) * (1.0 + math.cos(math.pi * progress))
 
 
 def refresh_banks(encoder: NetEncoder, sequences: list[TrainingSequence], batch: int) -> None:
@@ -486,6 +502,8 @@ def train(config: TrainConfig) -> TrainResult:
         while step < config.steps:
             if config.hard_share > 0 and (step % config.hard_refresh_every == 0 or prepared[0].bank is None):
                 refresh_banks(encoder, prepared, BANK_BATCH)
+            for group in optimiser.param_groups:
+                group["lr"] = learning_rate(config, step)
             q_img, r_img, overlap, full_overlap = sampler.sample()
             x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
             desc = net(x)

@@ -194,3 +194,15 @@ def test_hard_negative_run_resumes_exactly(tiny_data: Path, tmp_path: Path) -> N
     train(config(tiny_data, tmp_path / "b", steps=10, **hard))
     resumed = train(config(tiny_data, tmp_path / "b", steps=16, **hard))
     assert read_losses(resumed.run_dir) == pytest.approx(read_losses(straight.run_dir), rel=1e-4)
+
+
+def test_cosine_schedule_runs_from_lr_to_lr_min() -> None:
+    from model.train import learning_rate
+
+    cfg = TrainConfig(steps=100, lr=1e-3, lr_schedule="cosine", lr_min=1e-5)
+    assert learning_rate(cfg, 0) == pytest.approx(1e-3)
+    assert learning_rate(cfg, 50) == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert learning_rate(cfg, 100) == pytest.approx(1e-5)
+    assert learning_rate(TrainConfig(lr=3e-4), 77) == 3e-4
+    with pytest.raises(ValueError, match="lr_schedule"):
+        TrainConfig(lr_schedule="step")
