@@ -137,7 +137,8 @@ class TrainConfig:
             raise ValueError("need steps >= 1, batch >= 2, lr > 0, frame_stride >= 1, group_size >= 1")
         if not 0.0 <= self.hard_share <= 1.0 or self.hard_pool < 1 or self.hard_refresh_every < 1:
             raise ValueError("need 0 <= hard_share <= 1, hard_pool >= 1 and hard_refresh_every >= 1")
-        if self.lr_schedule not in LR_SCHEDULES or not 0 <= self.lr_min <= self.lr:
+        if self.lr_schedule not in LR_SCHEDULES or (self.lr_schedule == "cosine"
+                                                     and not 0 <= self.lr_min <= self.lr):
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES} and 0 <= lr_min <= lr")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")

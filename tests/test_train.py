@@ -206,3 +206,6 @@ def test_cosine_schedule_runs_from_lr_to_lr_min() -> None:
     assert learning_rate(TrainConfig(lr=3e-4), 77) == 3e-4
     with pytest.raises(ValueError, match="lr_schedule"):
         TrainConfig(lr_schedule="step")
+    with pytest.raises(ValueError, match="lr_min"):
+        TrainConfig(lr=1e-4, lr_schedule="cosine", lr_min=1e-3)
+    assert TrainConfig(lr=1e-6).lr_min > 1e-6  # a constant schedule ignores lr_min
