@@ -37,9 +37,9 @@ LOSSES = ("overlap", "overlap_cosine", "triplet")
 PAIRS = ("query_reference", "all")
 LR_SCHEDULES = ("constant", "cosine")
 HIGH_OVERLAP: float = 0.5
-BANK_BATCH: int = 16  # scans per forward pass when (re)encoding the hard-negative bank
-POSITIVE_OVERLAP: float = 0.3  # evaluation's true-match threshold: lower-overlap frames are negatives
 MID_OVERLAP: float = 0.1
+POSITIVE_OVERLAP: float = 0.3  # evaluation's true-match threshold: lower-overlap frames are negatives
+BANK_BATCH: int = 16  # scans per forward pass when (re)encoding the hard-negative bank
 STATE_FORMAT = "cctnet-train-state"
 VAL_WAIT_S: float = 1800.0
 
@@ -266,9 +266,9 @@ class BatchSampler:
                 queries_list.append(int(self.rng.choice(pool)) if len(pool) else int(self.rng.integers(n)))
         queries = np.array(queries_list[: self.config.batch])
         refs = np.array([self._partner(ts, int(q)) for q in queries])
-        self.last = (ts, np.concatenate([queries, refs]))
         overlap = ts.overlap[np.ix_(queries, refs)].astype(np.float32)
         both = np.concatenate([queries, refs])
+        self.last = (ts, both)  # for update_bank
         full = ts.overlap[np.ix_(both, both)].astype(np.float32)
         np.fill_diagonal(full, 1.0)  # a scan overlaps itself wholly (Sim of a descriptor with itself is 1)
         q_img = np.asarray(ts.seq.ranges[ts.frames[queries]], dtype=np.float32)
