@@ -23,9 +23,12 @@ RUN useradd --create-home --uid 10001 cctnet \
 USER 10001
 
 # The checkpoint shipped in model/weights/ is installed as package data and loaded by default.
+# Two glibc heap arenas: under 16-client load this halved the RSS drift and lowered the level by ~150 MiB
+# (docs/reliability.md, runs H / I).
 ENV CCTNET_HOST=0.0.0.0 \
     CCTNET_PORT=8000 \
-    CCTNET_DATA_DIR=/data
+    CCTNET_DATA_DIR=/data \
+    MALLOC_ARENA_MAX=2
 VOLUME ["/data"]
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \

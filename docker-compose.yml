@@ -9,6 +9,7 @@ services:
     environment:
       CCTNET_HOST: 0.0.0.0
       CCTNET_DATA_DIR: /data
+      MALLOC_ARENA_MAX: "2"
     volumes:
       - cctnet-data:/data
     restart: unless-stopped
