@@ -218,6 +218,7 @@ class BatchSampler:
         self.weights = sizes / sizes.sum()
         mix = np.asarray(config.mix, dtype=np.float64)
         self.mix = mix / mix.sum()
+        self.last: tuple[TrainingSequence, np.ndarray] | None = None  # the last batch, for update_bank
 
     def _hard_negative(self, ts: TrainingSequence, q: int) -> int | None:
         """A low-overlap frame among the ``hard_pool`` most similar to ``q`` by the bank, or None."""
@@ -268,7 +269,7 @@ class BatchSampler:
         refs = np.array([self._partner(ts, int(q)) for q in queries])
         overlap = ts.overlap[np.ix_(queries, refs)].astype(np.float32)
         both = np.concatenate([queries, refs])
-        self.last = (ts, both)  # for update_bank
+        self.last = (ts, both)
         full = ts.overlap[np.ix_(both, both)].astype(np.float32)
         np.fill_diagonal(full, 1.0)  # a scan overlaps itself wholly (Sim of a descriptor with itself is 1)
         q_img = np.asarray(ts.seq.ranges[ts.frames[queries]], dtype=np.float32)
@@ -279,6 +280,8 @@ class BatchSampler:
 
     def update_bank(self, descriptors: np.ndarray) -> None:
         """Write the last batch's descriptors (queries then references) into its sequence's bank."""
+        if self.last is None:
+            raise RuntimeError("update_bank needs a sampled batch")
         ts, frames = self.last
         if ts.bank is not None:
             ts.bank[frames] = descriptors

@@ -509,13 +509,17 @@ def _tar(members, mode="w:gz"):
     return buf.getvalue()
 
 
-def test_import_rejects_unsafe_archives(client):
+def _snapshot_of_one_keyframe(client) -> tuple[bytes, bytes, bytes]:
+    """A map "town" with one keyframe; its snapshot archive, manifest and keyframe rows (bytes)."""
     _map(client)
     _add(client, 1)
     good = client.get("/v1/maps/town/snapshot").content
     with tarfile.open(fileobj=io.BytesIO(good)) as tar:
-        manifest = tar.extractfile("manifest.json").read()
-        rows = tar.extractfile("keyframes.jsonl").read()
+        return good, tar.extractfile("manifest.json").read(), tar.extractfile("keyframes.jsonl").read()
+
+
+def test_import_rejects_unsafe_archives(client):
+    good, manifest, rows = _snapshot_of_one_keyframe(client)
     cases = [
         (
             _tar([("../manifest.json", manifest, "file"), ("keyframes.jsonl", rows, "file")]),
@@ -553,12 +557,8 @@ def test_import_rejects_unsafe_archives(client):
 def test_import_rejects_blobs_of_the_wrong_shape(client):
     from service import codec
 
-    _map(client)
-    _add(client, 1)
-    good = client.get("/v1/maps/town/snapshot").content
-    with tarfile.open(fileobj=io.BytesIO(good)) as tar:
-        manifest = tar.extractfile("manifest.json").read()
-        row = json.loads(tar.extractfile("keyframes.jsonl").read())
+    _, manifest, rows = _snapshot_of_one_keyframe(client)
+    row = json.loads(rows)
     image = codec.decode_range_image(base64.b64decode(row["range_image"]))
     features = codec.decode_features(base64.b64decode(row["column_features"]))
     bad_rows = [
