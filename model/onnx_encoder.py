@@ -55,9 +55,13 @@ class OnnxEncoder:
     Args:
         model: a ``model.checkpoint.LoadedModel``; its network is exported once, at construction.
         threads: ONNX Runtime intra-op threads (the service's ``torch_threads`` setting; 0 = its default).
+        memory_arena: ``SessionOptions.enable_cpu_mem_arena``: ONNX Runtime's CPU arena, which keeps the
+            buffers of earlier runs for reuse and extends itself when a run needs more (the service's
+            ``onnx_memory_arena`` setting). Off, every buffer goes back to the process allocator after a run;
+            the outputs are the same.
     """
 
-    def __init__(self, model: Any, threads: int = 1) -> None:
+    def __init__(self, model: Any, threads: int = 1, memory_arena: bool = True) -> None:
         try:
             import onnxruntime as ort
         except ImportError as exc:  # pragma: no cover - depends on the installed extras
@@ -71,6 +75,7 @@ class OnnxEncoder:
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.enable_cpu_mem_arena = memory_arena
         with tempfile.TemporaryDirectory(prefix="cctnet-onnx-") as tmp:
             path = export_onnx(model.net.cpu(), model.spec.beams, model.spec.width, Path(tmp) / "cctnet.onnx")
             self._session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

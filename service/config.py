@@ -53,6 +53,10 @@ class Settings(BaseSettings):
     encoder_backend: Literal["torch", "onnx"] = Field(
         "onnx", description="'onnx' exports the model once at start-up and runs it with ONNX Runtime; "
         "'torch' runs it with PyTorch eagerly")
+    onnx_memory_arena: bool = Field(
+        True, description="onnx backend: ONNX Runtime's CPU memory arena (enable_cpu_mem_arena), which keeps "
+        "the buffers of earlier forward passes for reuse and grows when a larger batch needs more; false "
+        "returns every buffer to the process allocator after each pass (same outputs)")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

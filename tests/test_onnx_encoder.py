@@ -38,3 +38,30 @@ def test_service_answers_the_same_with_either_backend(tmp_path):
                             headers={"content-type": "application/octet-stream"})
             answers[backend] = np.array(r.json()["descriptor"])
     np.testing.assert_allclose(answers["onnx"], answers["torch"], atol=1e-4)
+
+
+def test_onnx_encoder_outputs_identical_with_the_memory_arena_on_and_off(tmp_path):
+    from model.onnx_encoder import OnnxEncoder
+
+    loaded = load_model(make_checkpoint(tmp_path / "m.pt"))
+    with_arena, without = OnnxEncoder(loaded, memory_arena=True), OnnxEncoder(loaded, memory_arena=False)
+    assert with_arena._session.get_session_options().enable_cpu_mem_arena
+    assert not without._session.get_session_options().enable_cpu_mem_arena
+    rng = np.random.default_rng(1)
+    for batch in (1, 4, 2, 4, 3):  # new and repeated batch shapes, as the service's micro-batches come
+        images = rng.uniform(-1, 40, (batch, *loaded.spec.shape)).astype(np.float32)
+        d_on, f_on = with_arena.encode(images)
+        d_off, f_off = without.encode(images)
+        np.testing.assert_array_equal(d_off, d_on)
+        np.testing.assert_array_equal(f_off, f_on)
+
+
+def test_service_passes_the_onnx_memory_arena_setting(tmp_path, monkeypatch):
+    monkeypatch.setenv("CCTNET_ONNX_MEMORY_ARENA", "false")
+    settings = Settings(data_dir=tmp_path / "d", model_path=make_checkpoint(tmp_path / "m.pt"),
+                        auth_enabled=False, encoder_backend="onnx")
+    assert settings.onnx_memory_arena is False
+    with TestClient(create_app(settings)) as client:
+        runner = client.app.state.service.encoder.model
+        assert not runner._session.get_session_options().enable_cpu_mem_arena
+    assert Settings().onnx_memory_arena is False and Settings(onnx_memory_arena=True).onnx_memory_arena
