@@ -12,8 +12,15 @@ work shares the machine with the service. Each client, back to back, inserts a k
 ever larger micro-batches (their activations) and the allocator settles, so a drift measured from a
 cold start would be warm-up, not a leak. During the measured ``--duration`` the server's RSS
 (``/proc/<pid>/status``) is sampled every ``--sample-s`` seconds and its drift reported in MiB per minute
-(Theil-Sen slope). The map grows during the run by design (inserts), at about 1 KiB of index memory per
-keyframe.
+(Theil-Sen slope). The map grows during the run by design (inserts): the service keeps, per keyframe, the
+descriptor twice (FAISS and the index's numpy copy, 2 x 256 float32 for the shipped model), its position,
+time, id and session in memory, about 2.2 KiB; the column features and range images live in SQLite, on
+disk. Each sample also splits the RSS into anonymous, file-backed and shared-memory pages
+(``RssAnon`` / ``RssFile`` / ``RssShmem``) and counts the keyframes the map holds (seeded plus acknowledged
+inserts), so that the growth can be set against the data; ``/proc/<pid>/smaps`` is summed by kind of
+mapping after the warm-up and at the end. ``--malloc-trim`` attaches gdb to the server after the run and
+calls glibc's ``malloc_trim(0)``: the RSS it gives back is memory freed by the program but kept by the
+allocator (fragmentation), not live data.
 """
 
 from __future__ import annotations
@@ -23,6 +30,8 @@ import asyncio
 import json
 import os
 import random
+import shutil
+import subprocess
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -49,13 +58,55 @@ KIB_PER_MIB = 1024.0
 S_PER_MIN = 60.0
 ENVELOPE_WINDOW_S = 60.0  # the lower envelope: the least RSS sample of each window (batch spikes removed)
 ARENA_ENV = "MALLOC_ARENA_MAX"  # glibc heap arenas; inherited by the server process
+STATUS_FIELDS = ("VmRSS", "RssAnon", "RssFile", "RssShmem")
+GDB_TIMEOUT_S = 120.0
+
+
+def server_memory_kib(pid: int) -> dict[str, int]:
+    """``VmRSS`` and its split into ``RssAnon`` / ``RssFile`` / ``RssShmem`` (KiB, /proc/<pid>/status)."""
+    found = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key = line.split(":", 1)[0]
+        if key in STATUS_FIELDS:
+            found[key] = int(line.split()[1])
+    if "VmRSS" not in found:
+        raise RuntimeError(f"no VmRSS for pid {pid}")
+    return found
 
 
 def server_rss_kib(pid: int) -> int:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    raise RuntimeError(f"no VmRSS for pid {pid}")
+    return server_memory_kib(pid)["VmRSS"]
+
+
+def smaps_by_kind(pid: int) -> dict[str, float]:
+    """RSS (MiB) of the process's mappings summed by kind: ``heap`` (glibc's main arena, brk),
+    ``anon`` (anonymous mmaps: the other glibc arenas, large allocations, ONNX Runtime's and FAISS's
+    buffers), ``file`` (libraries, the model, SQLite), ``other`` (stack, vdso, ...)."""
+    kinds = {"heap": 0, "anon": 0, "file": 0, "other": 0}
+    kind = "other"
+    for line in Path(f"/proc/{pid}/smaps").read_text().splitlines():
+        parts = line.split()
+        if parts and "-" in parts[0] and len(parts) >= 5 and not parts[0].endswith(":"):
+            name = parts[5] if len(parts) > 5 else ""
+            kind = ("heap" if name == "[heap]" else "anon" if not name
+                    else "file" if name.startswith("/") else "other")
+        elif parts and parts[0] == "Rss:":
+            kinds[kind] += int(parts[1])
+    return {k: round(v / KIB_PER_MIB, 1) for k, v in kinds.items()}
+
+
+def malloc_trim(pid: int) -> dict[str, Any]:
+    """Call glibc's ``malloc_trim(0)`` in the server through gdb; RSS (MiB) before and after."""
+    gdb = shutil.which("gdb")
+    if gdb is None:
+        return {"error": "gdb not found"}
+    before = server_rss_kib(pid)
+    done = subprocess.run([gdb, "-p", str(pid), "-batch", "-nx", "-ex", "call (int)malloc_trim(0)"],
+                          capture_output=True, text=True, timeout=GDB_TIMEOUT_S, check=False)
+    after = server_rss_kib(pid)
+    return {"rss_before_mib": round(before / KIB_PER_MIB, 1), "rss_after_mib": round(after / KIB_PER_MIB, 1),
+            "released_mib": round((before - after) / KIB_PER_MIB, 1), "gdb_rc": done.returncode,
+            "returned": "$1 = 1" in done.stdout}
 
 
 @dataclass
@@ -63,6 +114,19 @@ class Tally:
     latencies_ms: dict[str, list[float]] = field(default_factory=lambda: {"query": [], "insert": []})
     errors: list[str] = field(default_factory=list)
     rss: list[tuple[float, int]] = field(default_factory=list)  # (seconds since start, KiB)
+    # (seconds since start, RssAnon, RssFile, RssShmem KiB, keyframes in the map)
+    memory: list[tuple[float, int, int, int, int]] = field(default_factory=list)
+    keyframes_before: int = 0  # in the map when this phase started
+
+    @property
+    def keyframes(self) -> int:
+        return self.keyframes_before + len(self.latencies_ms["insert"])
+
+    def sample(self, pid: int, t: float) -> None:
+        m = server_memory_kib(pid)
+        self.rss.append((t, m["VmRSS"]))
+        split = (m.get("RssAnon", 0), m.get("RssFile", 0), m.get("RssShmem", 0))
+        self.memory.append((t, *split, self.keyframes))
 
 
 def _insert_form(scan: bytes, i: int) -> tuple[dict, dict]:
@@ -106,7 +170,7 @@ async def _monitor(pid: int, start: float, deadline: float, sample_s: float, tal
     with tqdm(total=round(total), unit="s", desc="load") as bar:
         while True:
             now = time.monotonic()
-            tally.rss.append((now - start, server_rss_kib(pid)))
+            tally.sample(pid, now - start)
             bar.n = min(round(now - start), bar.total)
             bar.set_postfix(requests=sum(len(v) for v in tally.latencies_ms.values()),
                             errors=len(tally.errors), rss_mib=f"{tally.rss[-1][1] / KIB_PER_MIB:.0f}")
@@ -116,13 +180,13 @@ async def _monitor(pid: int, start: float, deadline: float, sample_s: float, tal
 
 
 async def _drive(url: str, pid: int, scans: list[bytes], clients: int, duration_s: float,
-                 insert_fraction: float, sample_s: float) -> Tally:
-    tally = Tally()
+                 insert_fraction: float, sample_s: float, keyframes_before: int = 0) -> Tally:
+    tally = Tally(keyframes_before=keyframes_before)
     start = time.monotonic()
     deadline = start + duration_s
     tasks = [_client(url, scans, insert_fraction, deadline, i + 1, tally) for i in range(clients)]
     await asyncio.gather(_monitor(pid, start, deadline, sample_s, tally), *tasks)
-    tally.rss.append((time.monotonic() - start, server_rss_kib(pid)))
+    tally.sample(pid, time.monotonic() - start)
     return tally
 
 
@@ -156,7 +220,7 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
              insert_fraction: float = DEFAULT_INSERT_FRACTION, checkpoint: Path | None = None,
              seed_keyframes: int = DEFAULT_SEED_KEYFRAMES, n_scans: int = DEFAULT_SCANS,
              sample_s: float = DEFAULT_SAMPLE_S, workdir: Path | None = None,
-             warmup_s: float = DEFAULT_WARMUP_S) -> dict[str, Any]:
+             warmup_s: float = DEFAULT_WARMUP_S, trim: bool = False) -> dict[str, Any]:
     """Start a service, seed a map, run the load; return the figures (also what ``main`` writes)."""
     import httpx
 
@@ -179,13 +243,17 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                     if r.status_code != 201:
                         raise RuntimeError(f"cannot seed the map: {r.status_code} {r.text}")
             rss_seeded = server_rss_kib(svc.pid)
-            warm = asyncio.run(_drive(svc.url, svc.pid, scans, clients, warmup_s, insert_fraction, sample_s))
+            warm = asyncio.run(_drive(svc.url, svc.pid, scans, clients, warmup_s, insert_fraction, sample_s,
+                                      seed_keyframes))
+            smaps_warm = smaps_by_kind(svc.pid)
             tally = asyncio.run(_drive(svc.url, svc.pid, scans, clients, duration_s, insert_fraction,
-                                       sample_s))
+                                       sample_s, warm.keyframes))
             tally.errors = warm.errors + tally.errors
+            smaps_end = smaps_by_kind(svc.pid)
             with httpx.Client(base_url=svc.url, timeout=REQUEST_TIMEOUT_S) as c:
                 keyframes = c.get(f"/v1/maps/{MAP_NAME}").json()["stats"]["keyframes"]
             alive = httpx.get(f"{svc.url}/healthz").status_code == 200
+            trimmed = malloc_trim(svc.pid) if trim else None
     ops = {op: latency_stats(v).to_dict() for op, v in tally.latencies_ms.items() if v}
     rss_kib = [k for _, k in tally.rss]
     return {
@@ -193,12 +261,14 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                    "insert_fraction": insert_fraction,
                    "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K,
                    "malloc_arena_max": os.environ.get(ARENA_ENV),
-                   "encoder_backend": Settings().encoder_backend},
+                   "encoder_backend": Settings().encoder_backend,
+                   "onnx_memory_arena": Settings().onnx_memory_arena},
         "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "requests": sum(len(v) for v in tally.latencies_ms.values()) + len(tally.errors),
         "errors": len(tally.errors), "error_samples": tally.errors[:20],
         "throughput_rps": sum(len(v) for v in tally.latencies_ms.values()) / duration_s,
         "latency": ops,
+        "keyframes_after_warmup": warm.keyframes,
         "keyframes_end": keyframes,
         "server_alive_after": alive,
         "rss_mib": {"after_seeding": rss_seeded / KIB_PER_MIB, "after_warmup": rss_kib[0] / KIB_PER_MIB,
@@ -206,7 +276,12 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                     "drift_mib_per_min": rss_drift_mib_per_min(tally.rss),
                     "drift_second_half_mib_per_min": rss_drift_mib_per_min(second_half(tally.rss)),
                     "lower_envelope": lower_envelope(tally.rss),
-                    "samples": [(round(t, 1), round(k / KIB_PER_MIB, 1)) for t, k in tally.rss]},
+                    "samples": [(round(t, 1), round(k / KIB_PER_MIB, 1)) for t, k in tally.rss],
+                    # (s, RssAnon, RssFile, RssShmem MiB, keyframes in the map)
+                    "split_samples": [(round(t, 1), round(a / KIB_PER_MIB, 1), round(f / KIB_PER_MIB, 1),
+                                       round(sh / KIB_PER_MIB, 1), n) for t, a, f, sh, n in tally.memory],
+                    "smaps_after_warmup": smaps_warm, "smaps_end": smaps_end,
+                    "malloc_trim": trimmed},
     }
 
 
@@ -222,12 +297,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--checkpoint", type=Path, default=None,
                    help="model checkpoint (default: the shipped one, else a random full-size CCTNet)")
     p.add_argument("--out", type=Path, default=None, help="JSON result [bench/results/load.json]")
+    p.add_argument("--malloc-trim", action="store_true",
+                   help="after the run, call malloc_trim(0) in the server (gdb) and record the RSS it frees")
     args = p.parse_args(argv)
     from bench.service_load import DEFAULT_CHECKPOINT
 
     result = run_load(args.clients, args.duration, args.insert_fraction,
                       args.checkpoint or DEFAULT_CHECKPOINT, args.seed_keyframes, args.scans, args.sample_s,
-                      warmup_s=args.warmup)
+                      warmup_s=args.warmup, trim=args.malloc_trim)
     rows = [{"op": op, **s} for op, s in result["latency"].items()]
     print(format_table(rows, ["op", "n", "mean_ms", "p50_ms", "p99_ms", "min_ms"]))
     rss = result["rss_mib"]
@@ -238,6 +315,10 @@ def main(argv: list[str] | None = None) -> None:
           f"drift {rss['drift_mib_per_min']:+.2f} MiB/min, "
           f"second half {rss['drift_second_half_mib_per_min']:+.2f}")
     print("lower envelope (s, MiB):", rss["lower_envelope"])
+    print(f"keyframes after warm-up {result['keyframes_after_warmup']}; smaps MiB after warm-up "
+          f"{rss['smaps_after_warmup']}, at the end {rss['smaps_end']}")
+    if rss["malloc_trim"] is not None:
+        print("malloc_trim(0):", rss["malloc_trim"])
     print(f"wrote {write_result('load', result, args.out)}")
 
 
