@@ -60,6 +60,7 @@ ENVELOPE_WINDOW_S = 60.0  # the lower envelope: the least RSS sample of each win
 ARENA_ENV = "MALLOC_ARENA_MAX"  # glibc heap arenas; inherited by the server process
 STATUS_FIELDS = ("VmRSS", "RssAnon", "RssFile", "RssShmem")
 GDB_TIMEOUT_S = 120.0
+QUIET_S = 1.0  # after the warm-up's last answer, before gdb stops the server for malloc_stats
 
 
 def server_memory_kib(pid: int) -> dict[str, int]:
@@ -95,14 +96,41 @@ def smaps_by_kind(pid: int) -> dict[str, float]:
     return {k: round(v / KIB_PER_MIB, 1) for k, v in kinds.items()}
 
 
-def malloc_trim(pid: int) -> dict[str, Any]:
-    """Call glibc's ``malloc_trim(0)`` in the server through gdb; RSS (MiB) before and after."""
+def _gdb_call(pid: int, expression: str) -> subprocess.CompletedProcess[str] | None:
     gdb = shutil.which("gdb")
     if gdb is None:
-        return {"error": "gdb not found"}
-    before = server_rss_kib(pid)
-    done = subprocess.run([gdb, "-p", str(pid), "-batch", "-nx", "-ex", "call (int)malloc_trim(0)"],
+        return None
+    return subprocess.run([gdb, "-p", str(pid), "-batch", "-nx", "-ex", f"call {expression}"],
                           capture_output=True, text=True, timeout=GDB_TIMEOUT_S, check=False)
+
+
+def malloc_stats(pid: int, log_path: Path) -> dict[str, Any]:
+    """glibc's own account (``malloc_stats()``, called in the server through gdb, printed on its stderr,
+    which is the service log): the bytes its arenas hold from the system and the bytes in use by live
+    allocations, mmapped chunks included (MiB). Python's small-object arenas and anything mmapped
+    directly are outside it. Call it while no request is in flight (it takes the arena locks)."""
+    size = log_path.stat().st_size if log_path.exists() else 0
+    done = _gdb_call(pid, "(void)malloc_stats()")
+    if done is None:
+        return {"error": "gdb not found"}
+    with open(log_path, "rb") as f:
+        f.seek(size)
+        text = f.read().decode(errors="replace")
+    total = text.rpartition("Total (incl. mmap):")[2].splitlines()
+    fields = {ln.split("=")[0].strip(): int(ln.split("=")[1]) for ln in total if "=" in ln}
+    if "in use bytes" not in fields:
+        return {"error": f"no malloc_stats output (gdb rc {done.returncode})"}
+    return {"system_mib": round(fields["system bytes"] / KIB_PER_MIB**2, 1),
+            "in_use_mib": round(fields["in use bytes"] / KIB_PER_MIB**2, 1),
+            "arenas": text.count("Arena ")}
+
+
+def malloc_trim(pid: int) -> dict[str, Any]:
+    """Call glibc's ``malloc_trim(0)`` in the server through gdb; RSS (MiB) before and after."""
+    before = server_rss_kib(pid)
+    done = _gdb_call(pid, "(int)malloc_trim(0)")
+    if done is None:
+        return {"error": "gdb not found"}
     after = server_rss_kib(pid)
     return {"rss_before_mib": round(before / KIB_PER_MIB, 1), "rss_after_mib": round(after / KIB_PER_MIB, 1),
             "released_mib": round((before - after) / KIB_PER_MIB, 1), "gdb_rc": done.returncode,
@@ -220,7 +248,7 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
              insert_fraction: float = DEFAULT_INSERT_FRACTION, checkpoint: Path | None = None,
              seed_keyframes: int = DEFAULT_SEED_KEYFRAMES, n_scans: int = DEFAULT_SCANS,
              sample_s: float = DEFAULT_SAMPLE_S, workdir: Path | None = None,
-             warmup_s: float = DEFAULT_WARMUP_S, trim: bool = False) -> dict[str, Any]:
+             warmup_s: float = DEFAULT_WARMUP_S, trim: bool = False, stats: bool = False) -> dict[str, Any]:
     """Start a service, seed a map, run the load; return the figures (also what ``main`` writes)."""
     import httpx
 
@@ -246,6 +274,9 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
             warm = asyncio.run(_drive(svc.url, svc.pid, scans, clients, warmup_s, insert_fraction, sample_s,
                                       seed_keyframes))
             smaps_warm = smaps_by_kind(svc.pid)
+            if stats:
+                time.sleep(QUIET_S)
+            stats_warm = malloc_stats(svc.pid, svc.log_path) if stats else None
             tally = asyncio.run(_drive(svc.url, svc.pid, scans, clients, duration_s, insert_fraction,
                                        sample_s, warm.keyframes))
             tally.errors = warm.errors + tally.errors
@@ -253,6 +284,7 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
             with httpx.Client(base_url=svc.url, timeout=REQUEST_TIMEOUT_S) as c:
                 keyframes = c.get(f"/v1/maps/{MAP_NAME}").json()["stats"]["keyframes"]
             alive = httpx.get(f"{svc.url}/healthz").status_code == 200
+            stats_end = malloc_stats(svc.pid, svc.log_path) if stats else None
             trimmed = malloc_trim(svc.pid) if trim else None
     ops = {op: latency_stats(v).to_dict() for op, v in tally.latencies_ms.items() if v}
     rss_kib = [k for _, k in tally.rss]
@@ -281,8 +313,61 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                     "split_samples": [(round(t, 1), round(a / KIB_PER_MIB, 1), round(f / KIB_PER_MIB, 1),
                                        round(sh / KIB_PER_MIB, 1), n) for t, a, f, sh, n in tally.memory],
                     "smaps_after_warmup": smaps_warm, "smaps_end": smaps_end,
+                    "malloc_stats_after_warmup": stats_warm, "malloc_stats_end": stats_end,
                     "malloc_trim": trimmed},
     }
+
+
+KIB_PER_KEYFRAME = 2.2  # what the service holds in memory per keyframe (module docstring)
+
+
+def plot_memory(runs: list[tuple[str, dict[str, Any]]], out: Path) -> Path:
+    """Two panels: the server's RSS over each measured run (thin: every sample; dots: the per-minute lower
+    envelope), and the rise of the lower envelope above its first minute against the keyframes added, with
+    the line the data alone would draw (``KIB_PER_KEYFRAME``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_t, ax_k) = plt.subplots(1, 2, figsize=(13, 4.8))
+    most_added = 0
+    for label, r in runs:
+        rss = r["rss_mib"]
+        t = [s[0] / S_PER_MIN for s in rss["samples"]]
+        line, = ax_t.plot(t, [s[1] for s in rss["samples"]], lw=0.8, alpha=0.7, label=label)
+        env = rss["lower_envelope"]
+        ax_t.plot([(w + ENVELOPE_WINDOW_S / 2) / S_PER_MIN for w, _ in env], [m for _, m in env], "o-",
+                  color=line.get_color(), ms=3, lw=1.5)
+        split = rss.get("split_samples") or []
+        if split:
+            floors: dict[int, tuple[float, int]] = {}  # window -> (least RSS, keyframes at that sample)
+            for (ts, total), (_, _, _, _, n) in zip(rss["samples"], split, strict=True):
+                w = int(ts // ENVELOPE_WINDOW_S)
+                if w not in floors or total < floors[w][0]:
+                    floors[w] = (total, n)
+            pts = [floors[w] for w in sorted(floors)]
+            base_mib, base_n = pts[0]
+            ax_k.plot([n - base_n for _, n in pts], [m - base_mib for m, _ in pts], "o-",
+                      color=line.get_color(), ms=3, label=label)
+            most_added = max(most_added, pts[-1][1] - base_n)
+    ax_t.set_xlabel("minutes after the warm-up")
+    ax_t.set_ylabel("server RSS (MiB)")
+    ax_t.set_title("RSS: samples every 5 s, dots = least sample per minute")
+    ax_t.legend(fontsize=8)
+    ax_t.grid(alpha=0.3)
+    ax_k.plot([0, most_added], [0, most_added * KIB_PER_KEYFRAME / KIB_PER_MIB], "k--",
+              label=f"data alone ({KIB_PER_KEYFRAME} KiB per keyframe)")
+    ax_k.set_xlabel("keyframes added since the first minute")
+    ax_k.set_ylabel("lower envelope above its first minute (MiB)")
+    ax_k.set_title("growth against the map's growth")
+    ax_k.legend(fontsize=8)
+    ax_k.grid(alpha=0.3)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -299,12 +384,25 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, default=None, help="JSON result [bench/results/load.json]")
     p.add_argument("--malloc-trim", action="store_true",
                    help="after the run, call malloc_trim(0) in the server (gdb) and record the RSS it frees")
+    p.add_argument("--malloc-stats", action="store_true",
+                   help="glibc's malloc_stats() in the server (gdb) after the warm-up and at the end")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG",
+                   help="run nothing: plot the RSS of the --from results into PNG")
+    p.add_argument("--from", dest="sources", nargs="+", default=[], metavar="LABEL=JSON",
+                   help="results to plot, each LABEL=path (or a path: its stem is the label)")
     args = p.parse_args(argv)
+    if args.plot is not None:
+        runs = []
+        for src in args.sources:
+            label, _, path = src.rpartition("=")
+            runs.append((label or Path(path).stem, json.loads(Path(path).read_text())))
+        print(f"wrote {plot_memory(runs, args.plot)}")
+        return
     from bench.service_load import DEFAULT_CHECKPOINT
 
     result = run_load(args.clients, args.duration, args.insert_fraction,
                       args.checkpoint or DEFAULT_CHECKPOINT, args.seed_keyframes, args.scans, args.sample_s,
-                      warmup_s=args.warmup, trim=args.malloc_trim)
+                      warmup_s=args.warmup, trim=args.malloc_trim, stats=args.malloc_stats)
     rows = [{"op": op, **s} for op, s in result["latency"].items()]
     print(format_table(rows, ["op", "n", "mean_ms", "p50_ms", "p99_ms", "min_ms"]))
     rss = result["rss_mib"]
@@ -317,6 +415,9 @@ def main(argv: list[str] | None = None) -> None:
     print("lower envelope (s, MiB):", rss["lower_envelope"])
     print(f"keyframes after warm-up {result['keyframes_after_warmup']}; smaps MiB after warm-up "
           f"{rss['smaps_after_warmup']}, at the end {rss['smaps_end']}")
+    if rss["malloc_stats_end"] is not None:
+        print("malloc_stats after warm-up:", rss["malloc_stats_after_warmup"], "at the end:",
+              rss["malloc_stats_end"])
     if rss["malloc_trim"] is not None:
         print("malloc_trim(0):", rss["malloc_trim"])
     print(f"wrote {write_result('load', result, args.out)}")
