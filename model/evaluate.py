@@ -30,6 +30,8 @@ CRITERIA = ("overlap", "distance")
 ENCODE_BATCH: int = 32
 BASELINES = ("scan_context", "fast_histogram", "m2dp", "map_closures")
 SCAN_CONTEXT_CANDIDATES: int = 25
+# Re-ranked candidates score this plus their alignment peak (in [-1, 1]); descriptor scores lie in [0, 1].
+RERANK_OFFSET: float = 3.0
 """Scan Context re-ranks this many ring-key nearest neighbours with its full distance (its paper uses 10)."""
 
 
@@ -125,6 +127,43 @@ class NetworkScorer:
             fr = self.model.encode(np.asarray(self.seq.ranges[chunk[:, 1]], dtype=np.float32))[1]
             out[lo:lo + len(chunk)] = [estimate_yaw(a, b)[0] for a, b in zip(fq, fr, strict=True)]
         return out
+
+
+class RerankScorer:
+    """A ``NetworkScorer`` whose best ``candidates`` frames are re-ordered by range-image alignment
+    (model/rerank.py): they score ``RERANK_OFFSET`` + the alignment peak, the rest keep their descriptor
+    score, so every re-ranked candidate stays above every other frame. The yaw comes from the alignment."""
+
+    def __init__(self, base: NetworkScorer, candidates: int) -> None:
+        if candidates < 1:
+            raise ValueError(f"candidates must be >= 1, got {candidates}")
+        self.base = base
+        self.candidates = candidates
+        self.name = f"{base.name} + align@{candidates}"
+        self.seq = base.seq
+        self.shifts = base.shifts
+        self.encode_ms = base.encode_ms
+
+    def _query_image(self, query: int) -> np.ndarray:
+        return _rolled(self.seq.ranges, self.shifts, np.array([query]))[0]
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        from model.rerank import align
+
+        scores = np.asarray(self.base.scores(query, database), dtype=np.float64).copy()
+        k = min(self.candidates, len(database))
+        if k == 0:
+            return scores
+        top = np.argpartition(-scores, k - 1)[:k]
+        _, alignment = align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
+        scores[top] = RERANK_OFFSET + alignment
+        return scores
+
+    def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
+        from model.rerank import align
+
+        return np.array([align(self._query_image(int(q)), np.asarray(self.seq.ranges[[int(r)]]))[0][0]
+                         for q, r in pairs])
 
 
 class FastHistogramScorer:
@@ -621,8 +660,11 @@ def check_baselines(baselines: list[str]) -> None:
 
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                   baselines: list[str], device: str = "cpu", progress: bool = True,
-                  backend: str = "torch") -> list[Any]:
+                  backend: str = "torch", rerank: int = 0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
+
+    ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
+    re-ordered by range-image alignment (``RerankScorer``, model/rerank.py).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -646,6 +688,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
         elif backend != "torch":
             raise ValueError(f"unknown backend {backend!r}; known: torch, onnx")
         scorers.append(NetworkScorer(model, seq, config, name=label, progress=progress))
+        if rerank > 0:
+            scorers.append(RerankScorer(scorers[-1], rerank))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -665,11 +709,11 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
 def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                    baselines: list[str], out_dir: Path, cache_dir: Path | None, device: str = "cpu",
                    progress: bool = True, title: str | None = None,
-                   backend: str = "torch") -> tuple[list[MethodResult], dict]:
+                   backend: str = "torch", rerank: int = 0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
-                            backend=backend)
+                            backend=backend, rerank=rerank)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

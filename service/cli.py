@@ -151,7 +151,10 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              device: str = typer.Option("cpu", help="cpu or cuda"),
              threads: int = typer.Option(0, help="torch CPU threads (0 = torch's default)"),
              backend: str = typer.Option("torch", help="torch, or onnx (ONNX Runtime, as the service's "
-                                                       "CCTNET_ENCODER_BACKEND)")) -> None:
+                                                       "CCTNET_ENCODER_BACKEND)"),
+             rerank: int = typer.Option(0, min=0, help="also score each checkpoint with its best N "
+                                        "candidates re-ranked by range-image alignment (model/rerank.py; the "
+                                        "service's CCTNET_RERANK_CANDIDATES); 0 = off")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -187,7 +190,7 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
-                                 backend=backend)
+                                 backend=backend, rerank=rerank)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

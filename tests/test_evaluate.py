@@ -120,12 +120,12 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
     out = tmp_path / "eval"
     args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
-            "--exclusion", "10", "--cache", str(tmp_path / "cache")]
+            "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--rerank", "5"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     table = json.loads((out / "00" / "results.json").read_text())
     names = [m["name"] for m in table["methods"]]
-    assert names == ["Tiny", "Scan Context", "Fast Histogram"]
+    assert names == ["Tiny", "Tiny + align@5", "Scan Context", "Fast Histogram"]
     for m in table["methods"]:
         assert m["queries_with_match"] > 0
         assert 0.0 <= m["recall_at_1"] <= m["recall_at_1pct"] <= 1.0 or math.isclose(

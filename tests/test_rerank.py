@@ -1,0 +1,93 @@
+"""Range-image alignment re-ranking (model/rerank.py) and its evaluation scorer (model/evaluate.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.evaluate import RERANK_OFFSET, EvalConfig, NetworkScorer, RerankScorer
+from model.range_image import PRESETS, project
+from model.rerank import align, alignment_input, rerank_order
+from model.scan_cache import CachedSequence
+from tests.scenes import rotate_z, scene_points
+
+SPEC = PRESETS["VLP-16"]  # 16 x 900: 0.4 deg per column
+
+
+def _angle_error(a: float, b: float) -> float:
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
+@pytest.mark.parametrize("angle", [0.0, 33.2, 180.0, -97.6])
+def test_rotated_scan_aligns_with_its_yaw_and_beats_translated_scans(angle: float) -> None:
+    points = scene_points(SPEC)
+    reference = project(points, SPEC).range
+    query = project(rotate_z(points, angle), SPEC).range
+    # the same scene seen from 3, 8 and 15 m away: the scan itself (rotated) must align best
+    shifted = [project(points - np.array([d, 0.0, 0.0]), SPEC).range for d in (3.0, 8.0, 15.0)]
+    yaw, score = align(query, np.stack([*shifted, reference]))
+    assert rerank_order(score)[0] == 3
+    assert _angle_error(yaw[3], angle) < 1.0  # within ~2 columns
+    assert score[3] > 0.9
+
+
+def test_integer_column_shift_is_exact() -> None:
+    image = np.random.default_rng(0).uniform(1.0, 60.0, size=SPEC.shape).astype(np.float32)
+    image[:, ::7] = -1.0  # empty pixels
+    yaw, score = align(np.roll(image, -25, axis=1), image[None])
+    assert yaw[0] == pytest.approx(25 * 0.4, abs=1e-9)
+    assert score[0] == pytest.approx(1.0)
+
+
+def test_empty_pixels_count_as_zero_and_shapes_are_checked() -> None:
+    image = np.array([[-1.0, 2.5, 0.0, 7.0]], dtype=np.float32)
+    assert alignment_input(image).tolist() == [[0.0, 2.5, 0.0, 7.0]]
+    assert align(np.ones((4, 8)), np.ones((0, 4, 8)))[0].shape == (0,)
+    with pytest.raises(ValueError, match="candidates"):
+        align(np.ones((4, 8)), np.ones((2, 4, 9)))
+    with pytest.raises(ValueError, match="query"):
+        align(np.ones(8), np.ones((2, 4, 8)))
+
+
+def test_rerank_order_is_stable_on_ties() -> None:
+    assert rerank_order(np.array([0.2, 0.9, 0.2, 0.9])).tolist() == [1, 3, 0, 2]
+
+
+class FixedEncoder:
+    """A model stand-in whose descriptors are given per frame (the encoder is not what is under test)."""
+
+    class config:  # noqa: N801 - mimics LoadedModel.config
+        descriptor_dim = 2
+
+    name = "fixed"
+
+    def __init__(self, descriptors: np.ndarray) -> None:
+        self.descriptors = descriptors
+        self.calls = 0
+
+    def encode(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = self.descriptors[self.calls:self.calls + len(images)]
+        self.calls += len(images)
+        return out, np.zeros((len(images), 1, images.shape[-1]), dtype=np.float32)
+
+
+def test_rerank_scorer_reorders_only_the_best_candidates() -> None:
+    rng = np.random.default_rng(3)
+    images = rng.uniform(1.0, 60.0, size=(6, *SPEC.shape)).astype(np.float32)
+    images[5] = np.roll(images[1], 40, axis=1)  # the query (frame 5) is frame 1 turned
+    # descriptors: frames 2 and 3 look most like the query, frame 1 third, frames 0 and 4 last
+    angles = np.radians([80.0, 20.0, 5.0, 10.0, 90.0, 0.0])
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 6), SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database = np.arange(5)
+    plain = base.scores(5, database)
+    assert np.argsort(-plain)[:3].tolist() == [2, 3, 1]
+    scorer = RerankScorer(base, candidates=3)
+    scores = scorer.scores(5, database)
+    assert int(np.argmax(scores)) == 1  # alignment finds the turned scan among the 3 candidates
+    assert (scores[[1, 2, 3]] >= RERANK_OFFSET - 1.0).all()
+    assert scores[[0, 4]].tolist() == plain[[0, 4]].tolist()  # the rest keep their descriptor score
+    assert _angle_error(scorer.yaw_many(np.array([[5, 1]]))[0], -40 * 0.4) < 1e-6
+    with pytest.raises(ValueError, match="candidates"):
+        RerankScorer(base, candidates=0)
