@@ -23,12 +23,13 @@ from __future__ import annotations
 import json
 from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import httpx
 import numpy as np
 
 DEFAULT_TIMEOUT_S = 60.0
+Ranking = Literal["descriptor", "range_alignment"]
 API_KEY_HEADER = "X-API-Key"
 
 __all__ = [
@@ -176,14 +177,24 @@ class Hit:
 
 @dataclass(frozen=True)
 class QueryResult:
+    """``ranking``: ``"range_alignment"`` when the hits are the descriptor's best candidates re-ordered by
+    range-image alignment (``Hit.yaw_score``; similarities need not decrease), ``"descriptor"`` when they
+    are in descriptor similarity order."""
+
     hits: list[Hit]
     timings: dict[str, float]
     keyframe: Keyframe | None = None  # localize with add=True
+    ranking: Ranking = "descriptor"
 
     @classmethod
     def parse(cls, d: dict[str, Any]) -> QueryResult:
         kf = d.get("keyframe")
-        return cls([Hit.parse(h) for h in d["hits"]], dict(d["timings"]), Keyframe.parse(kf) if kf else None)
+        # a service from before re-ranking sends no ranking: its hits are in descriptor order
+        ranking = d.get("ranking", "descriptor")
+        if ranking not in ("descriptor", "range_alignment"):
+            raise ValueError(f"unknown ranking {ranking!r}")
+        return cls([Hit.parse(h) for h in d["hits"]], dict(d["timings"]), Keyframe.parse(kf) if kf else None,
+                   ranking)
 
 
 @dataclass(frozen=True)
@@ -277,6 +288,7 @@ class _Requests:
         timestamp: float | None,
         filters: dict[str, Any] | None,
         fmt: str | None,
+        rerank: bool,
     ) -> dict[str, Any]:
         return _clean(
             {
@@ -284,6 +296,7 @@ class _Requests:
                 "session_id": session_id,
                 "timestamp": timestamp,
                 "filters": filters or {},
+                "rerank": rerank,
                 "format": fmt,
             }
         )
@@ -462,8 +475,10 @@ class Client:
         session_id: str | None = None,
         timestamp: float | None = None,
         filters: dict[str, Any] | None = None,
+        rerank: bool = True,
     ) -> QueryResult:
-        meta = _Requests.query_meta(k, session_id, timestamp, filters, fmt)
+        """Top-k places; ``rerank=False`` keeps the descriptor's order (see ``QueryResult.ranking``)."""
+        meta = _Requests.query_meta(k, session_id, timestamp, filters, fmt, rerank)
         files = [_scan_file(points, scan_bytes, filename)]
         return QueryResult.parse(
             self._call("POST", f"/v1/maps/{map_name}/query", **_Requests.multipart(meta, files)).json()
@@ -482,9 +497,10 @@ class Client:
         session_id: str = "",
         filters: dict[str, Any] | None = None,
         metadata: dict[str, Any] | None = None,
+        rerank: bool = True,
     ) -> QueryResult:
         meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, metadata, None)
-        meta.update(k=k, filters=filters or {})
+        meta.update(k=k, filters=filters or {}, rerank=rerank)
         return QueryResult.parse(
             self._call(
                 "POST",
@@ -600,8 +616,9 @@ class AsyncClient:
         session_id: str | None = None,
         timestamp: float | None = None,
         filters: dict[str, Any] | None = None,
+        rerank: bool = True,
     ) -> QueryResult:
-        meta = _Requests.query_meta(k, session_id, timestamp, filters, None)
+        meta = _Requests.query_meta(k, session_id, timestamp, filters, None, rerank)
         response = await self._call(
             "POST",
             f"/v1/maps/{map_name}/query",
@@ -621,9 +638,10 @@ class AsyncClient:
         robot_id: str = "",
         session_id: str = "",
         filters: dict[str, Any] | None = None,
+        rerank: bool = True,
     ) -> QueryResult:
         meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, None, None)
-        meta.update(k=k, filters=filters or {})
+        meta.update(k=k, filters=filters or {}, rerank=rerank)
         response = await self._call(
             "POST",
             f"/v1/maps/{map_name}/localize",

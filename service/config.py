@@ -57,6 +57,12 @@ class Settings(BaseSettings):
         True, description="onnx backend: ONNX Runtime's CPU memory arena (enable_cpu_mem_arena), which keeps "
         "the buffers of earlier forward passes for reuse and grows when a larger batch needs more; false "
         "returns every buffer to the process allocator after each pass (same outputs)")
+    # model/rerank.py's docstring: on the val split with the shipped model, re-ranking the descriptor's
+    # best 50 lifted Recall@1 0.527 -> 0.650 (overlap criterion; 25: 0.596, 100: 0.644) and
+    # 0.130 -> 0.561 (4 m criterion).
+    rerank_candidates: int = Field(
+        50, ge=0, description="0 = off; how many descriptor candidates are re-ranked by range-image "
+        "alignment (model/rerank.py) before the k best are returned; needs maps that keep their range images")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

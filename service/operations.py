@@ -2,7 +2,8 @@
 
 Keyframes keep their column features (float16, zlib) so that the yaw of every hit comes from one
 cross-correlation, with no extra forward pass; when the map keeps range images (the default) a map can
-also be re-embedded with a new model.
+also be re-embedded with a new model, and queries re-rank the descriptor's best candidates by range-image
+alignment (model/rerank.py, ``search``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from model.range_image import LidarSpec
+from model.rerank import align, rerank_order
 from service import codec
 from service.app import ServiceState
 from service.decode import RawScan, decode_scan, to_range_image
@@ -28,6 +30,7 @@ from service.schemas import (
     MapStats,
     PoseOut,
     QueryFilters,
+    Ranking,
     Timings,
 )
 from service.store.base import Embedding, KeyframeRecord, MapGone, MapRecord, NewKeyframe
@@ -48,7 +51,7 @@ class Clock:
 
     def __init__(self) -> None:
         self.start = time.perf_counter()
-        self.stages = {"decode": 0.0, "encode": 0.0, "search": 0.0}
+        self.stages = {"decode": 0.0, "encode": 0.0, "search": 0.0, "rerank": 0.0}
         self._last = self.start
 
     def lap(self, stage: str) -> None:
@@ -58,7 +61,8 @@ class Clock:
 
     def timings(self) -> Timings:
         return Timings(decode_ms=self.stages["decode"], encode_ms=self.stages["encode"],
-                       search_ms=self.stages["search"], total_ms=(time.perf_counter() - self.start) * MS)
+                       search_ms=self.stages["search"], rerank_ms=self.stages["rerank"],
+                       total_ms=(time.perf_counter() - self.start) * MS)
 
 
 # ------------------------------------------------------------------------------------------------- maps
@@ -198,8 +202,58 @@ async def hit_features(state: ServiceState, ids: list[int]) -> dict[int, np.ndar
     return out
 
 
+@dataclass
+class SearchResult:
+    hits: list[Hit]
+    ranking: Ranking
+
+
+@dataclass
+class Aligned:
+    keyframe_id: int
+    yaw_deg: float
+    score: float
+
+
+def range_alignment(state: ServiceState, query_image: np.ndarray, ids: list[int]) -> list[Aligned] | None:
+    """The candidates ``ids`` (descriptor order) aligned with the query's range image, best alignment first
+    (ties keep the descriptor's order); None when one of them has no stored range image of the query's
+    shape. Candidates deleted since the search are left out. One store read, then numpy: run it in a
+    thread."""
+    blobs = state.store.get_range_images(ids)
+    present = [kid for kid in ids if kid in blobs]
+    if any(blobs[kid] is None for kid in present):
+        return None
+    if not present:
+        return []
+    images = [codec.decode_range_image(blobs[kid]) for kid in present]
+    if any(img.shape != query_image.shape for img in images):
+        return None
+    yaws, scores = align(query_image, np.stack(images))
+    return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(scores)]
+
+
 async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
-                 session_id: str | None, timestamp: float | None) -> list[Hit]:
+                 session_id: str | None, timestamp: float | None, clock: Clock,
+                 rerank: bool = True) -> SearchResult:
+    """The k best keyframes for the query after the filters (and ``min_similarity``), best first.
+
+    Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best
+    ``max(k, settings.rerank_candidates)`` candidates, the query's range image is aligned with each of
+    theirs (``model.rerank.align``, one store read), and the k best aligned are returned; each hit's yaw and
+    yaw_score come from that alignment, its similarity is still the descriptor's Eq. 11 value. The time of
+    that stage goes to the clock's ``rerank`` stage.
+
+    Descriptor order (ranking ``descriptor``, column-feature yaw, as before re-ranking existed) when:
+      * re-ranking is off: ``settings.rerank_candidates`` is 0 (``CCTNET_RERANK_CANDIDATES=0``) or the
+        request said ``rerank: false``;
+      * the map was created with ``keep_range_images: false``;
+      * some candidate has no stored range image (or one of another shape than the query's): then the
+        descriptor's first k candidates are returned.
+
+    Keyframes deleted between the search and the store reads are dropped, so fewer than k hits can come
+    back.
+    """
     from model.yaw import estimate_yaw_batch
 
     index = get_index(state, record)
@@ -210,24 +264,40 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
                                         filters.exclude_session_last_n, filters.exclude_ids, prior,
                                         filters.radius_m)
 
-    ranked = await run_in_threadpool(index.search, query.descriptor, k, excluded, filters.min_similarity)
-    ids = [kid for kid, _ in ranked]
-    frames = await run_in_threadpool(state.store.get_keyframes, record.id, ids)
-    features = await hit_features(state, ids)
+    candidates = state.settings.rerank_candidates if rerank and record.keep_range_images else 0
+    ranked = await run_in_threadpool(index.search, query.descriptor, max(k, candidates), excluded,
+                                     filters.min_similarity)
+    frames = await run_in_threadpool(state.store.get_keyframes, record.id, [kid for kid, _ in ranked])
     # keyframes deleted between the search and the lookup are dropped
-    present = [(kid, sim) for kid, sim in ranked if kid in frames and kid in features]
-    if not present:
-        return []
-    yaws, scores = await run_in_threadpool(
-        estimate_yaw_batch, query.features, np.stack([features[kid] for kid, _ in present]))
-    hits = []
-    for (kid, sim), yaw, score in zip(present, yaws, scores, strict=True):
+    ranked = [(kid, sim) for kid, sim in ranked if kid in frames]
+    similarity = dict(ranked)
+
+    def hit(kid: int, yaw: float, score: float) -> Hit:
         kf = frames[kid]
-        hits.append(Hit(keyframe_id=kid, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
-                        yaw_deg=float(yaw), yaw_score=float(score), pose=PoseOut.from_matrix(kf.pose),
-                        timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
-                        metadata=kf.metadata))
-    return hits
+        sim = similarity[kid]
+        return Hit(keyframe_id=kid, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
+                   yaw_deg=yaw, yaw_score=score, pose=PoseOut.from_matrix(kf.pose),
+                   timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
+                   metadata=kf.metadata)
+
+    if candidates and all(frames[kid].has_range_image for kid, _ in ranked):
+        clock.lap("search")
+        aligned = await run_in_threadpool(range_alignment, state, query.image, [kid for kid, _ in ranked])
+        clock.lap("rerank")
+        if aligned is not None:
+            return SearchResult([hit(a.keyframe_id, a.yaw_deg, a.score) for a in aligned[:k]],
+                                "range_alignment")
+
+    ranked = ranked[:k]
+    ids = [kid for kid, _ in ranked]
+    features = await hit_features(state, ids)
+    present = [kid for kid in ids if kid in features]
+    if not present:
+        return SearchResult([], "descriptor")
+    yaws, scores = await run_in_threadpool(
+        estimate_yaw_batch, query.features, np.stack([features[kid] for kid in present]))
+    return SearchResult([hit(kid, float(yaw), float(score))
+                         for kid, yaw, score in zip(present, yaws, scores, strict=True)], "descriptor")
 
 
 def check_k(state: ServiceState, k: int) -> None:

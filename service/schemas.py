@@ -234,12 +234,19 @@ class QueryFilters(BaseModel):
         return self
 
 
+RERANK_DESCRIPTION = (
+    "re-rank the descriptor's best CCTNET_RERANK_CANDIDATES (default 50) candidates by range-image "
+    "alignment before the k best are returned (see QueryOut.ranking); false keeps the descriptor's order")
+Ranking = Literal["descriptor", "range_alignment"]
+
+
 class QueryIn(ScanFields):
     k: int = Field(5, gt=0)
     session_id: str | None = Field(None, max_length=MAX_ID_LEN, description="the querying session")
     timestamp: float | None = Field(None, allow_inf_nan=False,
                                     description="the query's time (for exclude_session_within_s)")
     filters: QueryFilters = Field(default_factory=QueryFilters)
+    rerank: bool = Field(True, description=RERANK_DESCRIPTION)
 
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"k": 5, "session_id": "2026-12-12a", "timestamp": 300.0,
@@ -261,18 +268,27 @@ class LocalizeIn(KeyframeCreate):
 
     k: int = Field(5, gt=0)
     filters: QueryFilters = Field(default_factory=QueryFilters)
+    rerank: bool = Field(True, description=RERANK_DESCRIPTION)
 
 
 class Hit(BaseModel):
     keyframe_id: int
-    similarity: float = Field(description="Eq. 11: (cos(dq, dr) + 1) / 2, in [0, 1]")
+    similarity: float = Field(
+        description="Eq. 11: (cos(dq, dr) + 1) / 2 of the descriptors, in [0, 1]. Hits are sorted by it only "
+                    "when the response's ranking is 'descriptor'; with 'range_alignment' they are sorted by "
+                    "yaw_score, so similarities need not decrease down the list")
     overlap_estimate: float = Field(
         description="estimated scan overlap (Eq. 10) in [0, 1]. The model is trained so that the "
                     "similarity regresses the overlap (Eq. 9), so this is the similarity clipped to [0, 1]; "
                     "it is only as good as the model's training")
     yaw_deg: float = Field(description="relative yaw of the query against the keyframe, degrees in "
-                                       "(-180, 180]: the query is the keyframe rotated by yaw_deg about z")
-    yaw_score: float = Field(description="peak of the column-feature cross-correlation (confidence)")
+                                       "(-180, 180]: the query is the keyframe rotated by yaw_deg about z. "
+                                       "From the range-image alignment when the ranking is "
+                                       "'range_alignment', else from the column features")
+    yaw_score: float = Field(
+        description="peak of the normalised circular cross-correlation that gave yaw_deg, in [-1, 1]: of the "
+                    "two range images when the ranking is 'range_alignment' (the score the hits are sorted "
+                    "by), of the column features when it is 'descriptor' (a confidence of the yaw only)")
     pose: PoseOut
     timestamp: float
     robot_id: str
@@ -285,12 +301,20 @@ class Timings(BaseModel):
     decode_ms: float
     encode_ms: float
     search_ms: float
+    rerank_ms: float = Field(description="re-ranking: loading the candidates' range images and aligning the "
+                                          "query with them; 0 when that stage did not run")
     total_ms: float
 
 
 class QueryOut(BaseModel):
     map: str
     hits: list[Hit]
+    ranking: Ranking = Field(
+        description="'range_alignment': the descriptor's best max(k, CCTNET_RERANK_CANDIDATES) candidates "
+                    "(after the filters) were re-ordered by how well the query's range image aligns with "
+                    "theirs (yaw_score) and the first k kept; 'descriptor': hits in descriptor similarity "
+                    "order (re-ranking off by setting or request, the map keeps no range images, or a "
+                    "candidate has none)")
     timings: Timings
 
 

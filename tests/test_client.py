@@ -103,7 +103,8 @@ def test_query_sends_kitti_bytes_and_meta_and_parses_hits():
         seen["key"] = request.headers.get("X-API-Key")
         seen["body"] = request.read()
         seen["ctype"] = request.headers["content-type"]
-        return httpx.Response(200, json={"map": "town", "hits": [HIT], "timings": {"total_ms": 1.0}})
+        return httpx.Response(200, json={"map": "town", "hits": [HIT], "ranking": "range_alignment",
+                                         "timings": {"total_ms": 1.0, "rerank_ms": 0.5}})
 
     pts = np.arange(12, dtype=np.float32).reshape(4, 3)
     with cc.Client("http://x", api_key="k1", transport=httpx.MockTransport(handler)) as c:
@@ -111,10 +112,34 @@ def test_query_sends_kitti_bytes_and_meta_and_parses_hits():
     assert seen["key"] == "k1" and seen["ctype"].startswith("multipart/form-data")
     expected = np.concatenate([pts, np.zeros((4, 1), np.float32)], axis=1).astype("<f4").tobytes()
     assert expected in seen["body"]
-    assert json.dumps({"k": 3, "filters": {"min_similarity": 0.5}}).encode() in seen["body"]
+    assert json.dumps({"k": 3, "filters": {"min_similarity": 0.5}, "rerank": True}).encode() in seen["body"]
     hit = res.hits[0]
     assert isinstance(hit, cc.Hit) and hit.keyframe_id == 7 and hit.metadata == {"a": 1}
     assert hit.pose.matrix.shape == (4, 4)
+    assert res.ranking == "range_alignment" and res.timings["rerank_ms"] == 0.5
+
+
+def test_rerank_option_and_ranking_of_query_and_localize():
+    metas = []
+
+    def handler(request):
+        body = request.read().decode("latin-1")
+        metas.append(json.loads(body.split('name="meta"\r\n\r\n', 1)[1].split("\r\n", 1)[0]))
+        ranking = "range_alignment" if metas[-1]["rerank"] else "descriptor"
+        return httpx.Response(200, json={"map": "town", "hits": [HIT], "ranking": ranking,
+                                         "timings": {"total_ms": 1.0}})
+
+    pts = np.zeros((4, 3), np.float32)
+    with cc.Client("http://x", transport=httpx.MockTransport(handler)) as c:
+        assert c.query("town", pts, rerank=False).ranking == "descriptor"
+        assert c.localize("town", np.eye(4), pts).ranking == "range_alignment"
+        assert c.localize("town", np.eye(4), pts, rerank=False, add=False).ranking == "descriptor"
+    assert [m["rerank"] for m in metas] == [False, True, False]
+    # a service from before re-ranking sends no ranking: its hits are in descriptor order
+    legacy = cc.QueryResult.parse({"map": "town", "hits": [HIT], "timings": {"total_ms": 1.0}})
+    assert legacy.ranking == "descriptor"
+    with pytest.raises(ValueError):
+        cc.QueryResult.parse({"map": "town", "hits": [], "ranking": "magic", "timings": {}})
 
 
 def test_scan_argument_checks():

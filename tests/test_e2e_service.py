@@ -60,7 +60,8 @@ def test_map_200_keyframes_query_restart_kill(service):
         res = c.query("town", synthetic_scan(5), k=3, session_id="run1", timestamp=5.0,
                       filters={"exclude_session_within_s": 3.0})
         assert len(res.hits) == 3 and all(abs(h.timestamp - 5.0) >= 3.0 for h in res.hits)
-        assert set(res.timings) == {"decode_ms", "encode_ms", "search_ms", "total_ms"}
+        assert set(res.timings) == {"decode_ms", "encode_ms", "search_ms", "rerank_ms", "total_ms"}
+        assert res.ranking == "range_alignment"
         with pytest.raises(NotFound) as err:
             c.query("nowhere", synthetic_scan(1))
         assert err.value.code == "map_not_found"

@@ -378,13 +378,15 @@ def test_keyframe_error_paths_write_nothing(client):
 # ----------------------------------------------------------------------------------------------- query
 @pytest.mark.parametrize("stored_features", [True, False])
 def test_query_returns_the_inserted_scan_first_with_yaw(client, stored_features):
-    # stored_features=False: the yaw comes from features recomputed from the stored range images.
+    # The descriptor path (rerank=false: tests/test_rerank_service.py covers re-ranking): the yaw comes from
+    # the column features, stored or (stored_features=False) recomputed from the stored range images.
     _map(client, store_column_features=stored_features)
     ids = [_add(client, s, x=10 * s)["id"] for s in range(8)]
     for s in (0, 3, 7):
-        r = _query(client, synthetic_scan(s), k=3)
+        r = _query(client, synthetic_scan(s), k=3, rerank=False)
         assert r.status_code == 200
         body = r.json()
+        assert body["ranking"] == "descriptor"
         top = body["hits"][0]
         assert top["keyframe_id"] == ids[s]
         assert top["similarity"] == pytest.approx(1.0, abs=1e-5)
@@ -392,9 +394,10 @@ def test_query_returns_the_inserted_scan_first_with_yaw(client, stored_features)
         assert abs(top["yaw_deg"]) < 1e-6 + 360 / TINY_SPEC.width / 2
         sims = [h["similarity"] for h in body["hits"]]
         assert sims == sorted(sims, reverse=True) and all(0 <= v <= 1 for v in sims)
-        assert set(body["timings"]) == {"decode_ms", "encode_ms", "search_ms", "total_ms"}
+        assert set(body["timings"]) == {"decode_ms", "encode_ms", "search_ms", "rerank_ms", "total_ms"}
+        assert body["timings"]["rerank_ms"] == 0.0
     # The same place seen rotated by 90 degrees: the yaw comes back as 90 (16 columns of 5.625 deg).
-    top = _query(client, rotate_z(synthetic_scan(3), 90.0), k=1).json()["hits"][0]
+    top = _query(client, rotate_z(synthetic_scan(3), 90.0), k=1, rerank=False).json()["hits"][0]
     assert top["keyframe_id"] == ids[3]
     assert top["yaw_deg"] == pytest.approx(90.0, abs=360 / TINY_SPEC.width)
 
@@ -625,8 +628,9 @@ def test_recomputed_features_give_the_same_answers_in_less_space(client):
         _add(client, s, x=s, name="stored")
         _add(client, s, x=s, name="lean")
     q = rotate_z(synthetic_scan(2), 45.0)
-    a = _query(client, q, name="stored", k=4).json()["hits"]
-    b = _query(client, q, name="lean", k=4).json()["hits"]
+    # rerank=False: the column-feature yaw is what differs between the two maps
+    a = _query(client, q, name="stored", k=4, rerank=False).json()["hits"]
+    b = _query(client, q, name="lean", k=4, rerank=False).json()["hits"]
     assert [h["timestamp"] for h in a] == [h["timestamp"] for h in b]
     # float16 storage vs exact recomputation: the yaw agrees to a small fraction of a column
     assert [h["yaw_deg"] for h in a] == pytest.approx([h["yaw_deg"] for h in b], abs=0.5)
@@ -636,6 +640,6 @@ def test_recomputed_features_give_the_same_answers_in_less_space(client):
     archive = client.get("/v1/maps/lean/snapshot").content
     r = client.post("/v1/maps/import", params={"name": "lean-copy"}, content=archive)
     assert r.status_code == 201 and r.json()["store_column_features"] is False
-    c = _query(client, q, name="lean-copy", k=4).json()["hits"]
+    c = _query(client, q, name="lean-copy", k=4, rerank=False).json()["hits"]
     assert [h["yaw_deg"] for h in c] == pytest.approx([h["yaw_deg"] for h in b], abs=1e-6)
     assert client.post("/v1/maps/lean/reembed").json()["reembedded"] == 4

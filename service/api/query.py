@@ -21,13 +21,15 @@ SCAN_ERRORS = errors(400, 404, 409, 413, 415, 422)
 @router.post("/v1/maps/{map_name}/query", operation_id="query_map", response_model=QueryOut,
              responses=SCAN_ERRORS, openapi_extra=scan_endpoint(QueryIn))
 async def query_map(map_name: str, request: Request, state: State, _: ReadAccess) -> QueryOut:
-    """Top-k places for a scan, best first, after the filters. Read-only."""
-    record, _meta, _query, hits, clock = await _query_scan(map_name, request, state, QueryIn)
-    return QueryOut(map=record.name, hits=hits, timings=clock.timings())
+    """Top-k places for a scan, best first, after the filters; by default the descriptor's best candidates
+    re-ranked by range-image alignment (``ranking`` says which order the hits are in). Read-only."""
+    record, _meta, _query, found, clock = await _query_scan(map_name, request, state, QueryIn)
+    return QueryOut(map=record.name, hits=found.hits, ranking=found.ranking, timings=clock.timings())
 
 
 async def _query_scan(map_name: str, request: Request, state: ServiceState,
-                      model: type[QueryIn] | type[LocalizeIn]) -> tuple[Any, Any, Any, list[Any], ops.Clock]:
+                      model: type[QueryIn] | type[LocalizeIn]
+                      ) -> tuple[Any, Any, Any, ops.SearchResult, ops.Clock]:
     """Shared by query and localize: parse, embed, search (timed)."""
     record = ops.get_map(state, map_name)
     ops.require_current(state, record)
@@ -35,9 +37,10 @@ async def _query_scan(map_name: str, request: Request, state: ServiceState,
     ops.check_k(state, meta.k)
     clock = ops.Clock()
     (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
-    hits = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp)
+    found = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp,
+                             clock, rerank=meta.rerank)
     clock.lap("search")
-    return record, meta, query, hits, clock
+    return record, meta, query, found, clock
 
 
 @router.post("/v1/maps/{map_name}/localize", operation_id="localize", response_model=LocalizeOut,
@@ -46,12 +49,13 @@ async def localize(map_name: str, request: Request, state: State, _: WriteAccess
                    add: bool = True) -> LocalizeOut:
     """SLAM loop-closure mode: query with the scan (its session and time drive the session filters), then,
     with ``add=true``, add it as a keyframe, in one call. The query never sees the new keyframe."""
-    record, meta, query, hits, clock = await _query_scan(map_name, request, state, LocalizeIn)
+    record, meta, query, found, clock = await _query_scan(map_name, request, state, LocalizeIn)
     keyframe = None
     if add:
         (added,) = await ops.add_keyframes(state, record, [meta], [query])
         keyframe = ops.keyframe_public(record, added)
-    return LocalizeOut(map=record.name, hits=hits, keyframe=keyframe, timings=clock.timings())
+    return LocalizeOut(map=record.name, hits=found.hits, ranking=found.ranking, keyframe=keyframe,
+                       timings=clock.timings())
 
 
 @router.post("/v1/descriptors", operation_id="describe_scan", response_model=DescriptorOut,

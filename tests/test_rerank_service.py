@@ -1,0 +1,238 @@
+"""Range-alignment re-ranking in the service (model/rerank.py behind POST .../query and .../localize).
+
+In-process (TestClient with the lifespan, real SQLite and FAISS) with the tiny random-weight model: the
+order and yaw of re-ranked hits are checked exactly against ``model.rerank.align`` on the same range
+images, and every fallback to the descriptor's order is checked by name.
+"""
+
+import io
+import json
+import tarfile
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from model.range_image import range_image
+from model.rerank import align
+from service import codec
+from service.app import create_app
+from service.config import Settings
+from tests.service_util import (
+    TINY_GEOMETRY,
+    TINY_SPEC,
+    make_checkpoint,
+    meta_form,
+    pose_at,
+    rotate_z,
+    scan_files,
+    synthetic_scan,
+)
+
+COLUMN_DEG = 360.0 / TINY_SPEC.width  # 5.625
+N_PLACES = 8
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return make_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt")
+
+
+def _client(tmp_path, checkpoint, **kw) -> TestClient:
+    return TestClient(create_app(Settings(data_dir=tmp_path / "data", model_path=checkpoint,
+                                          auth_enabled=False, **kw)))
+
+
+@pytest.fixture
+def client(tmp_path, checkpoint):
+    with _client(tmp_path, checkpoint) as c:
+        yield c
+
+
+def _map(c, name="town", **kw):
+    r = c.post("/v1/maps", json={"name": name, "geometry": TINY_GEOMETRY, **kw})
+    assert r.status_code == 201, r.text
+
+
+def _places(c, name="town", n=N_PLACES) -> list[int]:
+    ids = []
+    for s in range(n):
+        r = c.post(f"/v1/maps/{name}/keyframes", files=scan_files(synthetic_scan(s)),
+                   data=meta_form(pose=pose_at(10.0 * s, 0.0), session_id="s1", timestamp=float(s)))
+        assert r.status_code == 201, r.text
+        ids.append(r.json()["id"])
+    return ids
+
+
+def _query(c, points, name="town", **meta) -> dict:
+    r = c.post(f"/v1/maps/{name}/query", files=scan_files(points), data=meta_form(**meta))
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def _descriptor_sorted(body: dict) -> bool:
+    sims = [h["similarity"] for h in body["hits"]]
+    return sims == sorted(sims, reverse=True)
+
+
+def test_rotated_scan_comes_back_first_with_the_alignment_yaw(client):
+    _map(client)
+    ids = _places(client)
+    truth = 37.0  # 6.58 columns: not a whole shift
+    query = rotate_z(synthetic_scan(3), truth)
+    body = _query(client, query, k=N_PLACES)
+    assert body["ranking"] == "range_alignment"
+    top = body["hits"][0]
+    assert top["keyframe_id"] == ids[3]
+    assert abs(top["yaw_deg"] - truth) <= 1.5 * COLUMN_DEG
+    assert body["timings"]["rerank_ms"] > 0
+    # Exactly model.rerank.align on the same images: the query projected as the service does, the stored
+    # ones through the store's centimetre codec. Every keyframe is a candidate (8 < 50).
+    q_img = range_image(query, TINY_SPEC)
+    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
+                                                                                     TINY_SPEC)))
+                       for s in range(N_PLACES)])
+    yaws, scores = align(q_img, stored)
+    want = np.argsort(-scores, kind="stable")
+    assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
+    assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
+    assert [h["yaw_deg"] for h in body["hits"]] == pytest.approx(yaws[want], abs=1e-6)
+    # the similarity stays the descriptor's Eq. 11 value, whatever the order
+    plain = _query(client, query, k=N_PLACES, rerank=False)["hits"]
+    plain = {h["keyframe_id"]: h["similarity"] for h in plain}
+    assert {h["keyframe_id"]: h["similarity"] for h in body["hits"]} == pytest.approx(plain)
+
+
+def test_reranking_finds_a_place_the_descriptor_ranks_lower(client):
+    # With the tiny random model, scan 6 seen rotated by 60 deg is 5th by descriptor and 1st by alignment
+    # (seeded: the same every run), and its hits are then not in similarity order.
+    _map(client)
+    ids = _places(client)
+    query = rotate_z(synthetic_scan(6), 60.0)
+    plain = _query(client, query, k=N_PLACES, rerank=False)
+    assert plain["hits"][0]["keyframe_id"] != ids[6]
+    body = _query(client, query, k=N_PLACES)
+    assert body["hits"][0]["keyframe_id"] == ids[6] and not _descriptor_sorted(body)
+    assert body["hits"][0]["yaw_deg"] == pytest.approx(60.0, abs=1.5 * COLUMN_DEG)
+
+
+def test_every_query_of_a_stored_scan_finds_it_at_zero_yaw(client):
+    _map(client)
+    ids = _places(client)
+    for s in range(N_PLACES):
+        top = _query(client, synthetic_scan(s), k=1)["hits"][0]
+        assert top["keyframe_id"] == ids[s]
+        assert top["yaw_score"] == pytest.approx(1.0, abs=1e-4) and abs(top["yaw_deg"]) < COLUMN_DEG / 2
+
+
+def test_localize_reranks_and_can_be_told_not_to(client):
+    _map(client)
+    ids = _places(client)
+    meta = {"pose": pose_at(30.0, 0.0), "session_id": "s2", "timestamp": 50.0, "k": 3}
+    scan = rotate_z(synthetic_scan(3), -90.0)
+    r = client.post("/v1/maps/town/localize", params={"add": "false"}, files=scan_files(scan),
+                    data=meta_form(**meta))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["ranking"] == "range_alignment" and body["hits"][0]["keyframe_id"] == ids[3]
+    assert body["hits"][0]["yaw_deg"] == pytest.approx(-90.0, abs=COLUMN_DEG)
+    r = client.post("/v1/maps/town/localize", params={"add": "false"}, files=scan_files(scan),
+                    data=meta_form(**meta, rerank=False))
+    assert r.json()["ranking"] == "descriptor" and _descriptor_sorted(r.json())
+
+
+def test_rerank_false_gives_the_descriptor_order(client):
+    _map(client)
+    _places(client)
+    query = rotate_z(synthetic_scan(5), 20.0)
+    body = _query(client, query, k=N_PLACES, rerank=False)
+    assert body["ranking"] == "descriptor" and _descriptor_sorted(body)
+    assert body["timings"]["rerank_ms"] == 0.0
+
+
+def test_zero_candidates_setting_turns_it_off(tmp_path, checkpoint, monkeypatch):
+    monkeypatch.setenv("CCTNET_RERANK_CANDIDATES", "0")
+    with _client(tmp_path, checkpoint) as c:
+        _map(c)
+        _places(c)
+        on = _query(c, rotate_z(synthetic_scan(5), 20.0), k=N_PLACES)  # rerank defaults to true
+        assert on["ranking"] == "descriptor" and _descriptor_sorted(on)
+        assert on["timings"]["rerank_ms"] == 0.0
+
+
+def test_map_without_range_images_falls_back(client):
+    _map(client, keep_range_images=False)
+    ids = _places(client)
+    body = _query(client, rotate_z(synthetic_scan(2), 45.0), k=4)
+    assert body["ranking"] == "descriptor" and _descriptor_sorted(body)
+    assert body["hits"][0]["keyframe_id"] == ids[2]  # column-feature yaw, as before re-ranking
+    assert body["hits"][0]["yaw_deg"] == pytest.approx(45.0, abs=COLUMN_DEG)
+
+
+def test_a_candidate_without_a_range_image_falls_back(client):
+    # A snapshot may hold rows without a range image; imported into a map that keeps them, those rows are
+    # candidates that cannot be aligned.
+    _map(client)
+    _places(client)
+    with tarfile.open(fileobj=io.BytesIO(client.get("/v1/maps/town/snapshot").content)) as tar:
+        manifest = tar.extractfile("manifest.json").read()
+        rows = [json.loads(line) for line in tar.extractfile("keyframes.jsonl").read().splitlines()]
+    rows[4]["range_image"] = None
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        for name, data in (("manifest.json", manifest),
+                           ("keyframes.jsonl", "\n".join(json.dumps(r) for r in rows).encode())):
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    r = client.post("/v1/maps/import", params={"name": "mixed"}, content=buf.getvalue())
+    assert r.status_code == 201, r.text
+    assert r.json()["keep_range_images"] is True
+    query = rotate_z(synthetic_scan(1), 30.0)
+    body = _query(client, query, name="mixed", k=3)
+    assert body["ranking"] == "descriptor" and _descriptor_sorted(body)
+    # excluding the keyframe without an image, every candidate aligns again
+    bare = [k["id"] for k in client.get("/v1/maps/mixed/keyframes").json()["items"]
+            if not k["has_range_image"]]
+    assert len(bare) == 1
+    body = _query(client, query, name="mixed", k=3, filters={"exclude_ids": bare})
+    assert body["ranking"] == "range_alignment"
+
+
+def test_k_beyond_the_candidates_and_filters_under_reranking(tmp_path, checkpoint):
+    with _client(tmp_path, checkpoint, rerank_candidates=3) as c:
+        _map(c)
+        ids = _places(c)
+        query = rotate_z(synthetic_scan(6), 60.0)
+        # k above the candidate count: max(k, 3) candidates are aligned, k come back, all distinct
+        body = _query(c, query, k=6)
+        got = [h["keyframe_id"] for h in body["hits"]]
+        assert body["ranking"] == "range_alignment" and len(set(got)) == 6 and got[0] == ids[6]
+        scores = [h["yaw_score"] for h in body["hits"]]
+        assert scores == sorted(scores, reverse=True)
+        # k above the map's size: every keyframe, once
+        assert sorted(h["keyframe_id"] for h in _query(c, query, k=20)["hits"]) == ids
+        # the filters still decide the candidates
+        body = _query(c, query, k=5, filters={"exclude_ids": [ids[6], ids[5]]})
+        got = [h["keyframe_id"] for h in body["hits"]]
+        assert body["ranking"] == "range_alignment" and len(got) == 5 and not {ids[6], ids[5]} & set(got)
+        body = _query(c, query, k=5, filters={"pose_prior": pose_at(20.0, 0.0), "radius_m": 10.5})
+        assert {h["keyframe_id"] for h in body["hits"]} == {ids[1], ids[2], ids[3]}
+        body = _query(c, query, k=5, session_id="s1", filters={"exclude_session_last_n": 3})
+        assert not {ids[5], ids[6], ids[7]} & {h["keyframe_id"] for h in body["hits"]}
+        sims = {h["keyframe_id"]: h["similarity"] for h in _query(c, query, k=8, rerank=False)["hits"]}
+        cut = sorted(sims.values())[4]
+        body = _query(c, query, k=8, filters={"min_similarity": cut})
+        assert {h["keyframe_id"] for h in body["hits"]} == {k for k, v in sims.items() if v >= cut}
+
+
+def test_only_the_descriptors_best_candidates_are_reranked(tmp_path, checkpoint):
+    # rerank_candidates=3: with k=1 the top hit is the best-aligned of the descriptor's first three
+    with _client(tmp_path, checkpoint, rerank_candidates=3) as c:
+        _map(c)
+        _places(c)
+        query = rotate_z(synthetic_scan(2), 10.0)
+        first3 = [h["keyframe_id"] for h in _query(c, query, k=3, rerank=False)["hits"]]
+        three = _query(c, query, k=3)["hits"]
+        assert {h["keyframe_id"] for h in three} == set(first3)
+        assert _query(c, query, k=1)["hits"][0]["keyframe_id"] == three[0]["keyframe_id"]
