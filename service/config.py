@@ -53,10 +53,14 @@ class Settings(BaseSettings):
     encoder_backend: Literal["torch", "onnx"] = Field(
         "onnx", description="'onnx' exports the model once at start-up and runs it with ONNX Runtime; "
         "'torch' runs it with PyTorch eagerly")
+    # bench/load.py, 10 minutes at 16 clients (docs/reliability.md): with the arena the server's RSS rose
+    # 1372 -> 1482 MiB (lower envelope) and was still rising; without it it stayed at 576-610 MiB. The cost:
+    # 23.5 -> 16.3 req/s in the same pair of (contended) runs.
     onnx_memory_arena: bool = Field(
-        True, description="onnx backend: ONNX Runtime's CPU memory arena (enable_cpu_mem_arena), which keeps "
-        "the buffers of earlier forward passes for reuse and grows when a larger batch needs more; false "
-        "returns every buffer to the process allocator after each pass (same outputs)")
+        False, description="onnx backend: ONNX Runtime's CPU memory arena (enable_cpu_mem_arena), which "
+        "keeps the buffers of earlier forward passes for reuse and grows when a batch does not fit what it "
+        "holds (faster; the resident memory rose throughout 10 minutes of load); false returns every buffer "
+        "to the process allocator after each pass (same outputs)")
     # model/rerank.py's docstring: on the val split with the shipped model, re-ranking the descriptor's
     # best 50 lifted Recall@1 0.527 -> 0.650 (overlap criterion; 25: 0.596, 100: 0.644) and
     # 0.130 -> 0.561 (4 m criterion).

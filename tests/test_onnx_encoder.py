@@ -57,6 +57,10 @@ def test_onnx_encoder_outputs_identical_with_the_memory_arena_on_and_off(tmp_pat
 
 
 def test_service_passes_the_onnx_memory_arena_setting(tmp_path, monkeypatch):
+    monkeypatch.delenv("CCTNET_ONNX_MEMORY_ARENA", raising=False)
+    assert Settings().onnx_memory_arena is False  # the default: resident memory stays flat (reliability.md)
+    monkeypatch.setenv("CCTNET_ONNX_MEMORY_ARENA", "true")
+    assert Settings().onnx_memory_arena is True
     monkeypatch.setenv("CCTNET_ONNX_MEMORY_ARENA", "false")
     settings = Settings(data_dir=tmp_path / "d", model_path=make_checkpoint(tmp_path / "m.pt"),
                         auth_enabled=False, encoder_backend="onnx")
@@ -64,4 +68,4 @@ def test_service_passes_the_onnx_memory_arena_setting(tmp_path, monkeypatch):
     with TestClient(create_app(settings)) as client:
         runner = client.app.state.service.encoder.model
         assert not runner._session.get_session_options().enable_cpu_mem_arena
-    assert Settings().onnx_memory_arena is False and Settings(onnx_memory_arena=True).onnx_memory_arena
+    assert Settings(onnx_memory_arena=True).onnx_memory_arena
