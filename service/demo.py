@@ -4,7 +4,8 @@ Every frame goes through ``localize`` (query, then add) as a SLAM front end woul
 robot's own recent past (the frames driven in the last ``revisit_exclude_m`` metres). On frames the
 simulator marks as revisits the top hit counts as correct when it lies within ``revisit_radius_m`` of
 the query. Prints recall@1, similarity / overlap estimate / yaw of the hits against the ground-truth
-relative heading, latency, and writes a plot of the trajectory with the detected loops.
+relative heading, latency (with the re-ranking stage's ``rerank_ms``), and writes a plot of the trajectory
+with the detected loops. ``CCTNET_RERANK_CANDIDATES=0`` in the environment runs it in descriptor order.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ class Step:
     rtt_ms: float
     encode_ms: float
     search_ms: float
+    rerank_ms: float
+    ranking: str
 
 
 def _wrap(deg: float) -> float:
@@ -148,6 +151,8 @@ def run_demo(
                     rtt_ms=rtt,
                     encode_ms=res.timings["encode_ms"],
                     search_ms=res.timings["search_ms"],
+                    rerank_ms=res.timings.get("rerank_ms", 0.0),
+                    ranking=res.ranking,
                 )
             )
         stored = client.get_map(MAP_NAME).keyframes
@@ -164,6 +169,7 @@ def _report(steps: list[Step], radius: float, exclude_s: float, stored: int) -> 
     rtt = np.array([s.rtt_ms for s in steps])
     enc = np.array([s.encode_ms for s in steps])
     srch = np.array([s.search_ms for s in steps])
+    reranked = np.array([s.rerank_ms for s in steps if s.ranking == "range_alignment"])
     other = [s.similarity for s in steps if not s.revisit and s.hit_frame is not None]
     summary = {
         "frames": len(steps),
@@ -180,6 +186,8 @@ def _report(steps: list[Step], radius: float, exclude_s: float, stored: int) -> 
         "rtt_p95_ms": float(np.percentile(rtt, 95)),
         "encode_p50_ms": float(np.percentile(enc, 50)),
         "search_p50_ms": float(np.percentile(srch, 50)),
+        "reranked": len(reranked),
+        "rerank_p50_ms": float(np.percentile(reranked, 50)) if len(reranked) else float("nan"),
     }
     print(
         f"\n{summary['frames']} scans driven, {stored} keyframes stored; own-past exclusion {exclude_s:.0f} s"
@@ -200,6 +208,10 @@ def _report(steps: list[Step], radius: float, exclude_s: float, stored: int) -> 
         f"latency per localize call: p50 {summary['rtt_p50_ms']:.1f} ms, "
         f"p95 {summary['rtt_p95_ms']:.1f} ms (server: encode p50 {summary['encode_p50_ms']:.1f} ms, "
         f"search p50 {summary['search_p50_ms']:.2f} ms)"
+    )
+    print(
+        f"re-ranked by range-image alignment: {summary['reranked']}/{len(steps)} queries"
+        + (f", rerank p50 {summary['rerank_p50_ms']:.2f} ms" if len(reranked) else "")
     )
     print(
         "\nsample hits on revisits "

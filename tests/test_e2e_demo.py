@@ -18,5 +18,8 @@ def test_demo_runs_and_writes_its_plot(tmp_path, capsys):
     assert summary["keyframes"] == summary["frames"] > 0
     assert summary["revisits"] > 0 and 0.0 <= summary["recall_at_1"] <= 1.0
     assert math.isfinite(summary["rtt_p50_ms"])
+    # the demo's map keeps range images, so every localize call was re-ranked
+    assert summary["reranked"] == summary["frames"] and math.isfinite(summary["rerank_p50_ms"])
+    assert "re-ranked by range-image alignment" in out
     png = tmp_path / "out" / PLOT_NAME
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
