@@ -26,26 +26,43 @@ from model.yaw import estimate_yaw_batch
 
 # Ranges are correlated as metres; empty pixels (model.range_image.INVALID_RANGE, -1) count as 0 m.
 EMPTY_AS: float = 0.0
+# Images are averaged over blocks of ROW_POOL beams x COLUMN_POOL columns before the correlation (64 x 900 ->
+# 16 x 450). On val (50 candidates, overlap criterion) Recall@1 was 0.647 unpooled and 0.650 pooled while the
+# alignment took 8 instead of 179 ms per query (2 busy cores); blocks of 8 x 2 gave 0.634.
+ROW_POOL: int = 4
+COLUMN_POOL: int = 2
 
 
-def alignment_input(range_images: np.ndarray) -> np.ndarray:
-    """Range images ``[..., H, W]`` as correlated: float32 metres with empty pixels set to ``EMPTY_AS``."""
+def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:
+    """Range images ``[..., H, W]`` as correlated: float32 metres, empty pixels set to ``EMPTY_AS``, averaged
+    over blocks of ``row_pool`` x ``column_pool`` pixels. Rows that do not fill a block are dropped; a
+    ``column_pool`` that does not divide W is replaced by 1, since a column shift must stay a whole shift."""
     images = np.asarray(range_images, dtype=np.float32)
-    return np.where(images > 0, images, np.float32(EMPTY_AS)).astype(np.float32)
+    images = np.where(images > 0, images, np.float32(EMPTY_AS)).astype(np.float32)
+    height, width = images.shape[-2:]
+    rows = max(1, min(row_pool, height))
+    cols = column_pool if column_pool >= 1 and width % column_pool == 0 else 1
+    if rows == 1 and cols == 1:
+        return images
+    bands = height // rows
+    blocks = images[..., : bands * rows, :].reshape(*images.shape[:-2], bands, rows, width // cols, cols)
+    return blocks.mean(axis=(-3, -1)).astype(np.float32)
 
 
-def align(query_range: np.ndarray, candidate_ranges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def align(query_range: np.ndarray, candidate_ranges: np.ndarray, row_pool: int = ROW_POOL,
+          column_pool: int = COLUMN_POOL) -> tuple[np.ndarray, np.ndarray]:
     """Relative yaw (degrees, the convention of ``model.yaw.estimate_yaw``) and alignment score of the query
     range image ``[H, W]`` against each candidate ``[N, H, W]``; the score is the normalised circular
-    cross-correlation at its peak, in [-1, 1]."""
-    query = alignment_input(query_range)
-    candidates = alignment_input(candidate_ranges)
-    if query.ndim != 2 or candidates.ndim != 3 or candidates.shape[1:] != query.shape:
-        raise ValueError(f"expected query [H, W] and candidates [N, H, W], got {query.shape}, "
-                         f"{candidates.shape}")
-    if len(candidates) == 0:
+    cross-correlation at its peak, in [-1, 1]. The yaw's resolution is ``column_pool`` columns, refined
+    below that by the parabola through the peak."""
+    query_range, candidate_ranges = np.asarray(query_range), np.asarray(candidate_ranges)
+    if query_range.ndim != 2 or candidate_ranges.ndim != 3 or candidate_ranges.shape[1:] != query_range.shape:
+        raise ValueError(f"expected query [H, W] and candidates [N, H, W], got {query_range.shape}, "
+                         f"{candidate_ranges.shape}")
+    if len(candidate_ranges) == 0:
         return np.zeros(0), np.zeros(0)
-    return estimate_yaw_batch(query, candidates)
+    return estimate_yaw_batch(alignment_input(query_range, row_pool, column_pool),
+                              alignment_input(candidate_ranges, row_pool, column_pool))
 
 
 def rerank_order(scores: np.ndarray) -> np.ndarray:

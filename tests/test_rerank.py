@@ -31,12 +31,21 @@ def test_rotated_scan_aligns_with_its_yaw_and_beats_translated_scans(angle: floa
     assert score[3] > 0.9
 
 
-def test_integer_column_shift_is_exact() -> None:
-    image = np.random.default_rng(0).uniform(1.0, 60.0, size=SPEC.shape).astype(np.float32)
+@pytest.mark.parametrize(("shift", "row_pool", "column_pool"), [(25, 1, 1), (24, 4, 2), (30, 3, 2)])
+def test_whole_column_shifts_are_exact(shift: int, row_pool: int, column_pool: int) -> None:
+    image = np.random.default_rng(shift).uniform(1.0, 60.0, size=SPEC.shape).astype(np.float32)
     image[:, ::7] = -1.0  # empty pixels
-    yaw, score = align(np.roll(image, -25, axis=1), image[None])
-    assert yaw[0] == pytest.approx(25 * 0.4, abs=1e-9)
+    yaw, score = align(np.roll(image, -shift, axis=1), image[None], row_pool, column_pool)
+    assert yaw[0] == pytest.approx(shift * 0.4, abs=1e-9)
     assert score[0] == pytest.approx(1.0)
+
+
+def test_pooling_averages_blocks_and_keeps_whole_shifts() -> None:
+    image = np.arange(4 * 6, dtype=np.float32).reshape(4, 6) + 1.0
+    pooled = alignment_input(image, row_pool=2, column_pool=3)
+    assert pooled.tolist() == [[(1 + 2 + 3 + 7 + 8 + 9) / 6, (4 + 5 + 6 + 10 + 11 + 12) / 6],
+                               [(13 + 14 + 15 + 19 + 20 + 21) / 6, (16 + 17 + 18 + 22 + 23 + 24) / 6]]
+    assert alignment_input(image, row_pool=3, column_pool=4).shape == (1, 6)  # 4 does not divide 6: no pooling
 
 
 def test_empty_pixels_count_as_zero_and_shapes_are_checked() -> None:
