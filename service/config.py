@@ -61,9 +61,9 @@ class Settings(BaseSettings):
         "keeps the buffers of earlier forward passes for reuse and grows when a batch does not fit what it "
         "holds (faster; the resident memory rose throughout 10 minutes of load); false returns every buffer "
         "to the process allocator after each pass (same outputs)")
-    # model/rerank.py's docstring: on the val split with the shipped model, re-ranking the descriptor's
-    # best 50 lifted Recall@1 0.527 -> 0.650 (overlap criterion; 25: 0.596, 100: 0.644) and
-    # 0.130 -> 0.561 (4 m criterion).
+    # docs/evaluation.md "Session 3" (val split, shipped model): re-ranking the descriptor's best 50 lifted
+    # Recall@1 0.527 -> 0.650 (overlap criterion; unpooled 25: 0.591, 50: 0.647, 100: 0.658) and
+    # 0.130 -> 0.540 (4 m criterion).
     rerank_candidates: int = Field(
         50, ge=0, description="0 = off; how many descriptor candidates are re-ranked by range-image "
         "alignment (model/rerank.py) before the k best are returned; needs maps that keep their range images")

@@ -283,3 +283,18 @@ def test_extraction_pipeline_tiny_run() -> None:
             assert r["cpu_vs_overlap_transformer"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="unknown models"):
         extraction.run_pipeline(names=("nope",), configs=configs, scans=[synthetic_scan(0)], spec=TINY_SPEC)
+
+
+# ------------------------------------------------------------------------------------------- rerank
+
+
+def test_rerank_bench_tiny_run(tmp_path) -> None:
+    from bench import rerank
+
+    out = tmp_path / "rerank.json"
+    rerank.main(["--candidates", "3,6", "--repeats", "1", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert [r["candidates"] for r in doc["rows"]] == [3, 6]
+    for row in doc["rows"]:
+        assert row["stage_p50_ms"] == pytest.approx(row["decode_p50_ms"] + row["align_pooled_p50_ms"])
+        assert 0.0 < row["decode_share"] < 1.0 and row["blob_kib"] > 0

@@ -1,0 +1,65 @@
+"""Cost of the service's re-ranking stage per query: decoding the candidates' stored range images and
+aligning the query with them (model/rerank.py), pooled (the default) against unpooled, same run.
+
+Usage::
+
+    python -m bench.rerank [--candidates 25,50,100] [--repeats 20] [--out PATH]
+
+The images are simulated HDL-64E scans projected to 64 x 900 and stored with the service's codec, so the
+decode step is the service's own. The ratios (unpooled / pooled alignment, decode share) are the figures to
+compare across machines; the milliseconds describe this run and its load (recorded).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import format_table, latency_stats, sim_scans, time_calls, write_result
+
+DEFAULT_CANDIDATES = (25, 50, 100)
+DEFAULT_REPEATS = 20
+DISTINCT_SCANS = 24  # candidates reuse these images; the cost does not depend on which scans they are
+
+
+def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
+    from model.range_image import PRESETS, range_image
+    from model.rerank import align
+    from service import codec
+
+    spec = PRESETS["HDL-64E"]
+    images = [range_image(scan[:, :3], spec) for scan in sim_scans(DISTINCT_SCANS, preset="train")]
+    blobs = [codec.encode_range_image(img) for img in images]
+    query = images[0]
+    rows = []
+    for n in candidates:
+        chosen = [blobs[i % len(blobs)] for i in range(n)]
+        decoded = np.stack([codec.decode_range_image(b) for b in chosen])
+        decode = latency_stats(time_calls(lambda c=chosen: [codec.decode_range_image(b) for b in c], repeats))
+        pooled = latency_stats(time_calls(lambda d=decoded: align(query, d), repeats))
+        unpooled = latency_stats(time_calls(lambda d=decoded: align(query, d, 1, 1), repeats))
+        rows.append({"candidates": n, "decode_p50_ms": decode.p50_ms, "align_pooled_p50_ms": pooled.p50_ms,
+                     "align_unpooled_p50_ms": unpooled.p50_ms,
+                     "unpooled_over_pooled": unpooled.p50_ms / pooled.p50_ms,
+                     "stage_p50_ms": decode.p50_ms + pooled.p50_ms,
+                     "decode_share": decode.p50_ms / (decode.p50_ms + pooled.p50_ms),
+                     "blob_kib": float(np.mean([len(b) for b in chosen]) / 1024)})
+    return {"repeats": repeats, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--candidates", default=",".join(map(str, DEFAULT_CANDIDATES)))
+    p.add_argument("--repeats", type=int, default=DEFAULT_REPEATS)
+    p.add_argument("--out", type=Path, default=None, help="JSON result [bench/results/rerank.json]")
+    args = p.parse_args(argv)
+    result = measure(tuple(int(c) for c in args.candidates.split(",")), args.repeats)
+    print(format_table(result["rows"]))
+    print(f"wrote {write_result('rerank', result, args.out)}")
+
+
+if __name__ == "__main__":
+    main()
