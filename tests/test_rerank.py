@@ -45,7 +45,8 @@ def test_pooling_averages_blocks_and_keeps_whole_shifts() -> None:
     pooled = alignment_input(image, row_pool=2, column_pool=3)
     assert pooled.tolist() == [[(1 + 2 + 3 + 7 + 8 + 9) / 6, (4 + 5 + 6 + 10 + 11 + 12) / 6],
                                [(13 + 14 + 15 + 19 + 20 + 21) / 6, (16 + 17 + 18 + 22 + 23 + 24) / 6]]
-    assert alignment_input(image, row_pool=3, column_pool=4).shape == (1, 6)  # 4 does not divide 6: no pooling
+    # 4 does not divide 6: no column pooling (a shift must stay whole); the 4th row is dropped
+    assert alignment_input(image, row_pool=3, column_pool=4).shape == (1, 6)
 
 
 def test_empty_pixels_count_as_zero_and_shapes_are_checked() -> None:
