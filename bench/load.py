@@ -294,7 +294,8 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                    "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K,
                    "malloc_arena_max": os.environ.get(ARENA_ENV),
                    "encoder_backend": Settings().encoder_backend,
-                   "onnx_memory_arena": Settings().onnx_memory_arena},
+                   "onnx_memory_arena": Settings().onnx_memory_arena,
+                   "rerank_candidates": getattr(Settings(), "rerank_candidates", None)},
         "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
         "requests": sum(len(v) for v in tally.latencies_ms.values()) + len(tally.errors),
         "errors": len(tally.errors), "error_samples": tally.errors[:20],
@@ -323,46 +324,40 @@ KIB_PER_KEYFRAME = 2.2  # what the service holds in memory per keyframe (module 
 
 def plot_memory(runs: list[tuple[str, dict[str, Any]]], out: Path) -> Path:
     """Two panels: the server's RSS over each measured run (thin: every sample; dots: the per-minute lower
-    envelope), and the rise of the lower envelope above its first minute against the keyframes added, with
-    the line the data alone would draw (``KIB_PER_KEYFRAME``)."""
+    envelope), and the rise of that envelope above its first minute (solid) next to what the keyframes the
+    run added would occupy at ``KIB_PER_KEYFRAME`` (dashed, same colour)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_t, ax_k) = plt.subplots(1, 2, figsize=(13, 4.8))
-    most_added = 0
+    fig, (ax_t, ax_d) = plt.subplots(1, 2, figsize=(13, 4.8))
     for label, r in runs:
         rss = r["rss_mib"]
-        t = [s[0] / S_PER_MIN for s in rss["samples"]]
-        line, = ax_t.plot(t, [s[1] for s in rss["samples"]], lw=0.8, alpha=0.7, label=label)
+        line, = ax_t.plot([s[0] / S_PER_MIN for s in rss["samples"]], [s[1] for s in rss["samples"]],
+                          lw=0.7, alpha=0.6, label=label)
+        colour = line.get_color()
         env = rss["lower_envelope"]
-        ax_t.plot([(w + ENVELOPE_WINDOW_S / 2) / S_PER_MIN for w, _ in env], [m for _, m in env], "o-",
-                  color=line.get_color(), ms=3, lw=1.5)
+        mid = [(w + ENVELOPE_WINDOW_S / 2) / S_PER_MIN for w, _ in env]
+        ax_t.plot(mid, [m for _, m in env], "o-", color=colour, ms=3, lw=1.5)
+        ax_d.plot(mid, [m - env[0][1] for _, m in env], "o-", color=colour, ms=3, label=f"{label}: RSS")
         split = rss.get("split_samples") or []
         if split:
-            floors: dict[int, tuple[float, int]] = {}  # window -> (least RSS, keyframes at that sample)
-            for (ts, total), (_, _, _, _, n) in zip(rss["samples"], split, strict=True):
-                w = int(ts // ENVELOPE_WINDOW_S)
-                if w not in floors or total < floors[w][0]:
-                    floors[w] = (total, n)
-            pts = [floors[w] for w in sorted(floors)]
-            base_mib, base_n = pts[0]
-            ax_k.plot([n - base_n for _, n in pts], [m - base_mib for m, _ in pts], "o-",
-                      color=line.get_color(), ms=3, label=label)
-            most_added = max(most_added, pts[-1][1] - base_n)
+            first = split[0][4]
+            ax_d.plot([s[0] / S_PER_MIN for s in split],
+                      [(s[4] - first) * KIB_PER_KEYFRAME / KIB_PER_MIB for s in split], "--", color=colour,
+                      lw=1.2, label=f"{label}: keyframes added x {KIB_PER_KEYFRAME} KiB")
     ax_t.set_xlabel("minutes after the warm-up")
     ax_t.set_ylabel("server RSS (MiB)")
-    ax_t.set_title("RSS: samples every 5 s, dots = least sample per minute")
+    ax_t.set_title("server RSS: a sample every 5 s; dots: least sample of each minute")
     ax_t.legend(fontsize=8)
     ax_t.grid(alpha=0.3)
-    ax_k.plot([0, most_added], [0, most_added * KIB_PER_KEYFRAME / KIB_PER_MIB], "k--",
-              label=f"data alone ({KIB_PER_KEYFRAME} KiB per keyframe)")
-    ax_k.set_xlabel("keyframes added since the first minute")
-    ax_k.set_ylabel("lower envelope above its first minute (MiB)")
-    ax_k.set_title("growth against the map's growth")
-    ax_k.legend(fontsize=8)
-    ax_k.grid(alpha=0.3)
+    ax_d.axhline(0, color="k", lw=0.6)
+    ax_d.set_xlabel("minutes after the warm-up")
+    ax_d.set_ylabel("MiB above the first minute")
+    ax_d.set_title("lower envelope's rise vs the data the map gained")
+    ax_d.legend(fontsize=7)
+    ax_d.grid(alpha=0.3)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
