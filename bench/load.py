@@ -293,6 +293,8 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                    "insert_fraction": insert_fraction,
                    "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K,
                    "malloc_arena_max": os.environ.get(ARENA_ENV),
+                   "malloc_env": {k: v for k, v in sorted(os.environ.items())
+                                  if k.startswith("MALLOC_") or k == "GLIBC_TUNABLES"},
                    "encoder_backend": Settings().encoder_backend,
                    "onnx_memory_arena": Settings().onnx_memory_arena,
                    "rerank_candidates": getattr(Settings(), "rerank_candidates", None)},
