@@ -27,8 +27,8 @@ from model.yaw import estimate_yaw_batch
 # Ranges are correlated as metres; empty pixels (model.range_image.INVALID_RANGE, -1) count as 0 m.
 EMPTY_AS: float = 0.0
 # Images are averaged over blocks of ROW_POOL beams x COLUMN_POOL columns before the correlation (64 x 900 ->
-# 16 x 450). On val (50 candidates, overlap criterion) Recall@1 was 0.647 unpooled and 0.650 pooled while the
-# alignment took 8 instead of 179 ms per query (2 busy cores); blocks of 8 x 2 gave 0.634.
+# 16 x 450). On val (50 candidates, overlap criterion) Recall@1 was 0.647 unpooled and 0.650 pooled, and the
+# alignment took 28.6 instead of 75.7 ms per query (python -m bench.rerank, 2 busy cores); 8 x 2 gave 0.634.
 ROW_POOL: int = 4
 COLUMN_POOL: int = 2
 
