@@ -24,11 +24,15 @@ USER 10001
 
 # The checkpoint shipped in model/weights/ is installed as package data and loaded by default.
 # Two glibc heap arenas: under 16-client load this halved the RSS drift and lowered the level by ~150 MiB
-# (docs/reliability.md, runs H / I).
+# (docs/reliability.md, runs H / I). A fixed mmap threshold (glibc's initial 128 KiB, which it otherwise
+# raises up to 32 MiB as large blocks are freed): blocks from 128 KiB up are mapped on their own and go
+# back to the kernel when freed; 30 minutes at 16 clients kept the RSS floor at 520-596 MiB instead of
+# 802-1212 MiB after the first minute (docs/reliability.md, runs M / O).
 ENV CCTNET_HOST=0.0.0.0 \
     CCTNET_PORT=8000 \
     CCTNET_DATA_DIR=/data \
-    MALLOC_ARENA_MAX=2
+    MALLOC_ARENA_MAX=2 \
+    MALLOC_MMAP_THRESHOLD_=131072
 VOLUME ["/data"]
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \

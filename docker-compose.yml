@@ -10,6 +10,7 @@ services:
       CCTNET_HOST: 0.0.0.0
       CCTNET_DATA_DIR: /data
       MALLOC_ARENA_MAX: "2"
+      MALLOC_MMAP_THRESHOLD_: "131072"
     volumes:
       - cctnet-data:/data
     restart: unless-stopped
