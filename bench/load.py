@@ -342,13 +342,14 @@ def plot_memory(runs: list[tuple[str, dict[str, Any]]], out: Path) -> Path:
         env = rss["lower_envelope"]
         mid = [(w + ENVELOPE_WINDOW_S / 2) / S_PER_MIN for w, _ in env]
         ax_t.plot(mid, [m for _, m in env], "o-", color=colour, ms=3, lw=1.5)
-        ax_d.plot(mid, [m - env[0][1] for _, m in env], "o-", color=colour, ms=3, label=f"{label}: RSS")
+        short = label.split(":")[0]  # "M: what it ran" -> "M" in this panel's legend
+        ax_d.plot(mid, [m - env[0][1] for _, m in env], "o-", color=colour, ms=3, label=f"{short}: RSS")
         split = rss.get("split_samples") or []
         if split:
             first = split[0][4]
             ax_d.plot([s[0] / S_PER_MIN for s in split],
                       [(s[4] - first) * KIB_PER_KEYFRAME / KIB_PER_MIB for s in split], "--", color=colour,
-                      lw=1.2, label=f"{label}: keyframes added x {KIB_PER_KEYFRAME} KiB")
+                      lw=1.2, label=f"{short}: keyframes added x {KIB_PER_KEYFRAME} KiB")
     ax_t.set_xlabel("minutes after the warm-up")
     ax_t.set_ylabel("server RSS (MiB)")
     ax_t.set_title("server RSS: a sample every 5 s; dots: least sample of each minute")
