@@ -59,9 +59,12 @@ class OnnxEncoder:
             buffers of earlier runs for reuse and extends itself when a run needs more (the service's
             ``onnx_memory_arena`` setting). Off, every buffer goes back to the process allocator after a run;
             the outputs are the same.
+        memory_pattern: ``SessionOptions.enable_mem_pattern``: plan and keep one allocation pattern per input
+            shape seen (the service's ``onnx_memory_pattern`` setting); same outputs either way.
     """
 
-    def __init__(self, model: Any, threads: int = 1, memory_arena: bool = True) -> None:
+    def __init__(self, model: Any, threads: int = 1, memory_arena: bool = True,
+                 memory_pattern: bool = True) -> None:
         try:
             import onnxruntime as ort
         except ImportError as exc:  # pragma: no cover - depends on the installed extras
@@ -76,6 +79,7 @@ class OnnxEncoder:
         options.inter_op_num_threads = 1
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.enable_cpu_mem_arena = memory_arena
+        options.enable_mem_pattern = memory_pattern
         with tempfile.TemporaryDirectory(prefix="cctnet-onnx-") as tmp:
             path = export_onnx(model.net.cpu(), model.spec.beams, model.spec.width, Path(tmp) / "cctnet.onnx")
             self._session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])

@@ -58,7 +58,8 @@ def load_state(state: ServiceState) -> None:
     if settings.encoder_backend == "onnx":
         from model.onnx_encoder import OnnxEncoder
 
-        runner = OnnxEncoder(state.model, settings.torch_threads, memory_arena=settings.onnx_memory_arena)
+        runner = OnnxEncoder(state.model, settings.torch_threads, memory_arena=settings.onnx_memory_arena,
+                             memory_pattern=settings.onnx_memory_pattern)
     state.encoder = BatchEncoder(runner, settings.batch_max_size, settings.batch_max_wait_ms / 1000.0,
                                  on_batch=state.metrics.batch_size.observe, threads=settings.torch_threads)
     state.encoder.start()

@@ -56,6 +56,9 @@ class Settings(BaseSettings):
     # bench/load.py, 10 minutes at 16 clients (docs/reliability.md): with the arena the server's RSS rose
     # 1372 -> 1482 MiB (lower envelope) and was still rising; without it it stayed at 576-610 MiB. The cost:
     # 23.5 -> 16.3 req/s in the same pair of (contended) runs.
+    onnx_memory_pattern: bool = Field(
+        True, description="onnx backend: ONNX Runtime's memory patterns (enable_mem_pattern), one planned "
+        "allocation pattern kept per input shape (every micro-batch size is a new shape); same outputs")
     onnx_memory_arena: bool = Field(
         False, description="onnx backend: ONNX Runtime's CPU memory arena (enable_cpu_mem_arena), which "
         "keeps the buffers of earlier forward passes for reuse and grows when a batch does not fit what it "

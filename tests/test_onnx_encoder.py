@@ -40,13 +40,15 @@ def test_service_answers_the_same_with_either_backend(tmp_path):
     np.testing.assert_allclose(answers["onnx"], answers["torch"], atol=1e-4)
 
 
-def test_onnx_encoder_outputs_identical_with_the_memory_arena_on_and_off(tmp_path):
+@pytest.mark.parametrize(("arena", "pattern"), [(False, True), (True, False), (False, False)])
+def test_onnx_encoder_outputs_identical_whatever_the_memory_options(tmp_path, arena, pattern):
     from model.onnx_encoder import OnnxEncoder
 
     loaded = load_model(make_checkpoint(tmp_path / "m.pt"))
-    with_arena, without = OnnxEncoder(loaded, memory_arena=True), OnnxEncoder(loaded, memory_arena=False)
-    assert with_arena._session.get_session_options().enable_cpu_mem_arena
-    assert not without._session.get_session_options().enable_cpu_mem_arena
+    with_arena = OnnxEncoder(loaded, memory_arena=True, memory_pattern=True)
+    without = OnnxEncoder(loaded, memory_arena=arena, memory_pattern=pattern)
+    options = without._session.get_session_options()
+    assert options.enable_cpu_mem_arena is arena and options.enable_mem_pattern is pattern
     rng = np.random.default_rng(1)
     for batch in (1, 4, 2, 4, 3):  # new and repeated batch shapes, as the service's micro-batches come
         images = rng.uniform(-1, 40, (batch, *loaded.spec.shape)).astype(np.float32)
