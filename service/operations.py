@@ -267,36 +267,38 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     candidates = state.settings.rerank_candidates if rerank and record.keep_range_images else 0
     ranked = await run_in_threadpool(index.search, query.descriptor, max(k, candidates), excluded,
                                      filters.min_similarity)
-    frames = await run_in_threadpool(state.store.get_keyframes, record.id, [kid for kid, _ in ranked])
-    # keyframes deleted between the search and the lookup are dropped
-    ranked = [(kid, sim) for kid, sim in ranked if kid in frames]
     similarity = dict(ranked)
 
-    def hit(kid: int, yaw: float, score: float) -> Hit:
-        kf = frames[kid]
-        sim = similarity[kid]
-        return Hit(keyframe_id=kid, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
+    async def records(ids: list[int]) -> dict[int, KeyframeRecord]:
+        # keyframes deleted between the search and this lookup are missing from the answer, and dropped
+        return await run_in_threadpool(state.store.get_keyframes, record.id, ids)
+
+    def hit(kf: KeyframeRecord, yaw: float, score: float) -> Hit:
+        sim = similarity[kf.id]
+        return Hit(keyframe_id=kf.id, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
                    yaw_deg=yaw, yaw_score=score, pose=PoseOut.from_matrix(kf.pose),
                    timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
                    metadata=kf.metadata)
 
-    if candidates and all(frames[kid].has_range_image for kid, _ in ranked):
+    if candidates:
         clock.lap("search")
         aligned = await run_in_threadpool(range_alignment, state, query.image, [kid for kid, _ in ranked])
         clock.lap("rerank")
         if aligned is not None:
-            return SearchResult([hit(a.keyframe_id, a.yaw_deg, a.score) for a in aligned[:k]],
-                                "range_alignment")
+            best = aligned[:k]
+            frames = await records([a.keyframe_id for a in best])
+            return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score) for a in best
+                                 if a.keyframe_id in frames], "range_alignment")
 
-    ranked = ranked[:k]
-    ids = [kid for kid, _ in ranked]
+    frames = await records([kid for kid, _ in ranked])
+    ids = [kid for kid, _ in ranked if kid in frames][:k]
     features = await hit_features(state, ids)
     present = [kid for kid in ids if kid in features]
     if not present:
         return SearchResult([], "descriptor")
     yaws, scores = await run_in_threadpool(
         estimate_yaw_batch, query.features, np.stack([features[kid] for kid in present]))
-    return SearchResult([hit(kid, float(yaw), float(score))
+    return SearchResult([hit(frames[kid], float(yaw), float(score))
                          for kid, yaw, score in zip(present, yaws, scores, strict=True)], "descriptor")
 
 
