@@ -30,9 +30,9 @@ CRITERIA = ("overlap", "distance")
 ENCODE_BATCH: int = 32
 BASELINES = ("scan_context", "fast_histogram", "m2dp", "map_closures")
 SCAN_CONTEXT_CANDIDATES: int = 25
+"""Scan Context re-ranks this many ring-key nearest neighbours with its full distance (its paper uses 10)."""
 # Re-ranked candidates score this plus their alignment peak (in [-1, 1]); descriptor scores lie in [0, 1].
 RERANK_OFFSET: float = 3.0
-"""Scan Context re-ranks this many ring-key nearest neighbours with its full distance (its paper uses 10)."""
 
 
 @dataclass(frozen=True)

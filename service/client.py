@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import httpx
 import numpy as np
@@ -191,7 +191,7 @@ class QueryResult:
         kf = d.get("keyframe")
         # a service from before re-ranking sends no ranking: its hits are in descriptor order
         ranking = d.get("ranking", "descriptor")
-        if ranking not in ("descriptor", "range_alignment"):
+        if ranking not in get_args(Ranking):
             raise ValueError(f"unknown ranking {ranking!r}")
         return cls([Hit.parse(h) for h in d["hits"]], dict(d["timings"]), Keyframe.parse(kf) if kf else None,
                    ranking)
