@@ -15,6 +15,7 @@ POSITIVE_OVERLAP: float = 0.3  # OverlapTransformer: a pair with overlap > 0.3 i
 MARGIN_TRIPLET: float = 0.5
 MARGIN_QUADRUPLET: float = 0.3
 REDUCTIONS = ("sum", "mean")
+LISTWISE_TEMPERATURE: float = 0.1  # cosine / temperature are the logits of the listwise term
 
 
 def similarity(dq: torch.Tensor, dr: torch.Tensor) -> torch.Tensor:
@@ -54,6 +55,45 @@ def overlap_cosine_loss(
     """
     cos = 2.0 * similarity(dq, dr) - 1.0
     return _l1(cos.clamp(min=0.0), dq, dr, overlap, reduction)
+
+
+def overlap_listwise_loss(
+    dq: torch.Tensor, dr: torch.Tensor, overlap: torch.Tensor,
+    temperature: float = LISTWISE_TEMPERATURE, exclude_diagonal: bool = False,
+) -> torch.Tensor:
+    """Ranking term (beyond the paper): each query's softmax over its references should follow the overlaps.
+
+    For query i, ``p_ij = Over(i, j) / sum_j Over(i, j)`` is the target distribution over the references
+    and ``q_ij = softmax_j(cos(dq_i, dr_j) / temperature)`` the predicted one; the loss is the mean over
+    queries of the cross-entropy ``-sum_j p_ij log q_ij``. Unlike Eq. (9), which scores every pair on its
+    own, this compares each query's references with each other, so a far look-alike that scores above a
+    true neighbour is penalised however many easy far pairs are already right. Queries whose references
+    all have overlap 0 carry no target and are skipped.
+
+    Args:
+        exclude_diagonal: drop j = i (when ``dq`` and ``dr`` are the same images, a scan is not its own
+            reference).
+    """
+    _check_overlap(dq, dr, overlap)
+    if temperature <= 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    cos = 2.0 * similarity(dq, dr) - 1.0
+    target = overlap.to(dq.dtype).clamp(min=0.0)
+    logits = cos / temperature
+    if exclude_diagonal:
+        if dq.shape[0] != dr.shape[0]:
+            raise ValueError("exclude_diagonal needs as many queries as references")
+        eye = torch.eye(dq.shape[0], dtype=torch.bool, device=dq.device)
+        target = target.masked_fill(eye, 0.0)
+        logits = logits.masked_fill(eye, float("-inf"))
+    mass = target.sum(dim=1)
+    rows = mass > 0
+    if not rows.any():
+        return dq.sum() * 0.0
+    log_q = torch.log_softmax(logits[rows], dim=1)
+    p = target[rows] / mass[rows, None]
+    # p is 0 wherever log_q is -inf (the diagonal), so the product is taken only where p > 0.
+    return -(torch.where(p > 0, p * log_q, torch.zeros_like(p))).sum(dim=1).mean()
 
 
 def _l1(pred: torch.Tensor, dq: torch.Tensor, dr: torch.Tensor, overlap: torch.Tensor,

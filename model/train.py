@@ -33,7 +33,7 @@ from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
 from model.range_image import LidarSpec, get_preset
 from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wait_until_complete
 
-LOSSES = ("overlap", "overlap_cosine", "triplet")
+LOSSES = ("overlap", "overlap_cosine", "overlap_listwise", "triplet")
 PAIRS = ("query_reference", "all")
 LR_SCHEDULES = ("constant", "cosine")
 HIGH_OVERLAP: float = 0.5
@@ -54,7 +54,10 @@ class TrainConfig:
         val: validation dataset root (model selection); empty = no validation.
         lidar: LidarSpec preset name of the range images, or a dict of LidarSpec fields.
         model: CCTNetConfig overrides (arch, circular, rtm, ccm_channels, d_model, ...).
-        loss: "overlap" (Eq. 9) or "triplet" (lazy triplet, OverlapTransformer's baseline loss).
+        loss: "overlap" (Eq. 9), "overlap_cosine" (Eq. 9 on max(cos, 0)), "overlap_listwise" (overlap_cosine
+            plus ``listwise_weight`` x the listwise ranking term of ``model.losses.overlap_listwise_loss``,
+            beyond the paper) or "triplet" (lazy triplet, OverlapTransformer's baseline loss).
+        listwise_weight, listwise_temperature: the listwise term's weight and softmax temperature.
         steps, batch, lr: optimisation (batch = queries = references per step, 6 in the paper).
         mix: shares of high (>= 0.5), mid (0.1-0.5) and zero-overlap references for the batch's queries.
         revisit_share: share of high/mid references taken from revisits when the query has any.
@@ -96,6 +99,8 @@ class TrainConfig:
     model: dict[str, Any] = field(default_factory=dict)
     loss: str = "overlap"
     loss_reduction: str = "mean"
+    listwise_weight: float = 1.0
+    listwise_temperature: float = 0.1
     steps: int = 1000
     batch: int = 6
     lr: float = 1e-3
@@ -409,7 +414,12 @@ def train(config: TrainConfig) -> TrainResult:
 
     from model.cctnet import CCTNetConfig, build_model, count_parameters, prepare_input
     from model.checkpoint import save_checkpoint
-    from model.losses import lazy_quadruplet_loss, overlap_cosine_loss, overlap_regression_loss
+    from model.losses import (
+        lazy_quadruplet_loss,
+        overlap_cosine_loss,
+        overlap_listwise_loss,
+        overlap_regression_loss,
+    )
 
     if config.threads > 0:
         torch.set_num_threads(config.threads)
@@ -520,6 +530,10 @@ def train(config: TrainConfig) -> TrainResult:
                 loss = overlap_regression_loss(dq, dr, target, reduction=config.loss_reduction)
             elif config.loss == "overlap_cosine":
                 loss = overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction)
+            elif config.loss == "overlap_listwise":
+                loss = overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction) + (
+                    config.listwise_weight * overlap_listwise_loss(
+                        dq, dr, target, config.listwise_temperature, exclude_diagonal=dq is dr))
             else:
                 loss = lazy_quadruplet_loss(dq, dr, target)
             if config.hard_share > 0:

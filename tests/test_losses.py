@@ -103,3 +103,55 @@ def test_overlap_cosine_loss_leaves_orthogonal_or_opposite_negatives_alone():
     dr = torch.tensor([[-1.0, 0.1]])  # cos < 0 and overlap 0: already where the loss wants it
     overlap_cosine_loss(dq, dr, torch.zeros(1, 1)).backward()
     assert torch.count_nonzero(dq.grad) == 0
+
+
+def test_overlap_listwise_loss_hand_worked():
+    from model.losses import overlap_listwise_loss
+
+    dq = torch.tensor([[1.0, 0.0]])
+    dr = torch.tensor([[1.0, 0.0], [0.0, 1.0]])  # cos 1 and 0
+    overlap = torch.tensor([[0.6, 0.2]])  # target distribution 0.75 / 0.25
+    t = 0.5
+    log_q = torch.log_softmax(torch.tensor([1.0 / t, 0.0]), dim=0)
+    expected = -(0.75 * log_q[0] + 0.25 * log_q[1])
+    assert float(overlap_listwise_loss(dq, dr, overlap, temperature=t)) == pytest.approx(float(expected))
+
+
+def test_overlap_listwise_loss_prefers_the_order_of_the_overlaps():
+    from model.losses import overlap_listwise_loss
+
+    dq = torch.tensor([[1.0, 0.0]])
+    right = torch.tensor([[1.0, 0.1], [0.0, 1.0]])  # the high-overlap reference is the more similar one
+    wrong = right.flip(0)
+    overlap = torch.tensor([[0.7, 0.0]])
+    assert overlap_listwise_loss(dq, right, overlap) < overlap_listwise_loss(dq, wrong, overlap)
+
+
+def test_overlap_listwise_loss_skips_queries_without_overlap_and_excludes_the_diagonal():
+    from model.losses import overlap_listwise_loss
+
+    d = torch.tensor([[1.0, 0.0], [0.9, 0.1], [0.0, 1.0]], requires_grad=True)
+    overlap = torch.tensor([[1.0, 0.5, 0.0], [0.5, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    loss = overlap_listwise_loss(d, d, overlap, exclude_diagonal=True)
+    # rows 0 and 1 each have one partner with overlap (each other): only row 2 has none and is skipped
+    cos01 = float(torch.nn.functional.cosine_similarity(d[0].detach(), d[1].detach(), dim=0))
+    cos02, cos12 = 0.0, float(torch.nn.functional.cosine_similarity(d[1].detach(), d[2].detach(), dim=0))
+    t = 0.1
+    row0 = -torch.log_softmax(torch.tensor([cos01 / t, cos02 / t]), dim=0)[0]
+    row1 = -torch.log_softmax(torch.tensor([cos01 / t, cos12 / t]), dim=0)[0]
+    assert float(loss) == pytest.approx(float((row0 + row1) / 2), rel=1e-5)
+    loss.backward()
+    assert torch.isfinite(d.grad).all() and d.grad.abs().sum() > 0
+    zero = torch.zeros(3, 3)
+    assert float(overlap_listwise_loss(d, d, zero, exclude_diagonal=True)) == 0.0
+
+
+def test_overlap_listwise_loss_errors():
+    from model.losses import overlap_listwise_loss
+
+    with pytest.raises(ValueError, match="temperature"):
+        overlap_listwise_loss(DQ, DR, torch.zeros(2, 3), temperature=0.0)
+    with pytest.raises(ValueError, match="exclude_diagonal"):
+        overlap_listwise_loss(DQ, DR, torch.zeros(2, 3), exclude_diagonal=True)
+    with pytest.raises(ValueError, match="overlap must be"):
+        overlap_listwise_loss(DQ, DR, torch.zeros(3, 3))

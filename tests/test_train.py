@@ -85,6 +85,41 @@ def test_all_pairs_cosine_run_lowers_the_loss(tiny_data: Path, tmp_path: Path) -
     assert np.mean(losses[-10:]) < 0.8 * np.mean(losses[:10])
 
 
+def test_listwise_run_trains(tiny_data: Path, tmp_path: Path) -> None:
+    result = train(config(tiny_data, tmp_path, steps=10, loss="overlap_listwise", pairs="all"))
+    assert len(read_losses(result.run_dir)) == 10 and all(np.isfinite(read_losses(result.run_dir)))
+
+
+def test_listwise_loss_fits_one_batch(tiny_data: Path, tmp_path: Path) -> None:
+    """On one fixed batch the listwise term's gradient steps lower it (its floor is the target's entropy,
+    which changes from batch to batch, so a run's logged loss is too noisy to show this in a few steps)."""
+    import torch
+
+    from model.cctnet import CCTNetConfig, build_model, prepare_input
+    from model.losses import overlap_listwise_loss
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import BatchSampler, prepare_sequence, resolve_spec
+
+    cfg = config(tiny_data, tmp_path, loss="overlap_listwise", pairs="all")
+    spec = resolve_spec(cfg.lidar)
+    seq = cache_sequence(find_sequences(str(tiny_data))[0], spec, Path(cfg.cache_dir), progress=False)
+    sampler = BatchSampler([prepare_sequence(seq, cfg, False)], cfg, np.random.default_rng(0))
+    q, r, _, full = sampler.sample()
+    torch.manual_seed(0)
+    net = build_model(CCTNetConfig(height=spec.beams, width=spec.width, **TINY_MODEL))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    x, target = prepare_input(np.concatenate([q, r])), torch.from_numpy(full)
+    losses = []
+    for _ in range(30):
+        d = net(x)
+        loss = overlap_listwise_loss(d, d, target, exclude_diagonal=True)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.9 * losses[0]
+
+
 def test_config_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown training config keys"):
         TrainConfig.from_dict({"stepz": 3})
