@@ -116,7 +116,7 @@ def test_listwise_loss_fits_one_batch(tiny_data: Path, tmp_path: Path) -> None:
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     assert losses[-1] < 0.9 * losses[0]
 
 
