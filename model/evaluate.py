@@ -134,15 +134,24 @@ class RerankScorer:
     (model/rerank.py): they score ``RERANK_OFFSET`` + the alignment peak, the rest keep their descriptor
     score, so every re-ranked candidate stays above every other frame. The yaw comes from the alignment."""
 
-    def __init__(self, base: NetworkScorer, candidates: int) -> None:
+    def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         self.base = base
         self.candidates = candidates
-        self.name = f"{base.name} + align@{candidates}"
+        self.name = f"{base.name} + align{'+ring key' if ring_key else ''}@{candidates}"
         self.seq = base.seq
         self.shifts = base.shifts
         self.encode_ms = base.encode_ms
+        self.ring_keys: np.ndarray | None = None
+        if ring_key:  # ``rerank.fused_score``: the keys of every frame, queries rolled as they are scored
+            from model.baselines.scan_context import ScanContext
+
+            method = ScanContext(self.seq.spec)
+            ids = np.arange(len(self.seq))
+            self.ring_keys = np.concatenate([method.ring_keys(_rolled(self.seq.ranges, self.shifts,
+                                                                      ids[lo:lo + ENCODE_BATCH]))
+                                             for lo in range(0, len(ids), ENCODE_BATCH)])
 
     def _query_image(self, query: int) -> np.ndarray:
         return _rolled(self.seq.ranges, self.shifts, np.array([query]))[0]
@@ -156,6 +165,11 @@ class RerankScorer:
             return scores
         top = np.argpartition(-scores, k - 1)[:k]
         _, alignment = align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
+        if self.ring_keys is not None:
+            from model.rerank import fused_score
+
+            distance = np.linalg.norm(self.ring_keys[database[top]] - self.ring_keys[query], axis=1)
+            alignment = fused_score(alignment, distance)
         scores[top] = RERANK_OFFSET + alignment
         return scores
 
@@ -660,11 +674,12 @@ def check_baselines(baselines: list[str]) -> None:
 
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                   baselines: list[str], device: str = "cpu", progress: bool = True,
-                  backend: str = "torch", rerank: int = 0) -> list[Any]:
+                  backend: str = "torch", rerank: int = 0, ring_key: bool = False) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
-    re-ordered by range-image alignment (``RerankScorer``, model/rerank.py).
+    re-ordered by range-image alignment (``RerankScorer``, model/rerank.py); ``ring_key`` adds one more
+    row per checkpoint whose alignment score is fused with the ring-key distance (``rerank.fused_score``).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -689,7 +704,10 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             raise ValueError(f"unknown backend {backend!r}; known: torch, onnx")
         scorers.append(NetworkScorer(model, seq, config, name=label, progress=progress))
         if rerank > 0:
-            scorers.append(RerankScorer(scorers[-1], rerank))
+            base = scorers[-1]
+            scorers.append(RerankScorer(base, rerank))
+            if ring_key:
+                scorers.append(RerankScorer(base, rerank, ring_key=True))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -709,11 +727,12 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
 def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                    baselines: list[str], out_dir: Path, cache_dir: Path | None, device: str = "cpu",
                    progress: bool = True, title: str | None = None,
-                   backend: str = "torch", rerank: int = 0) -> tuple[list[MethodResult], dict]:
+                   backend: str = "torch", rerank: int = 0,
+                   ring_key: bool = False) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
-                            backend=backend, rerank=rerank)
+                            backend=backend, rerank=rerank, ring_key=ring_key)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

@@ -31,6 +31,13 @@ EMPTY_AS: float = 0.0
 # alignment took 28.6 instead of 75.7 ms per query (python -m bench.rerank, 2 busy cores); 8 x 2 gave 0.634.
 ROW_POOL: int = 4
 COLUMN_POOL: int = 2
+# Optional ring-key term (session 4): fused score = alignment - RING_KEY_WEIGHT * d / RING_KEY_SCALE,
+# where d is the Euclidean distance of Scan Context ring keys (ScanContext.ring_keys, the mean over
+# azimuth of each 4 m ring's maximum height: order-free). RING_KEY_SCALE is the median d between val
+# queries and their 50 candidates (shipped model); the weight was picked on val from 0.25 / 0.5 / 1.0
+# (Recall@1 0.684 / 0.711 / 0.703, against 0.650 for the alignment alone; docs/evaluation.md, "Session 4").
+RING_KEY_WEIGHT: float = 0.5
+RING_KEY_SCALE: float = 1.15
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:
@@ -63,6 +70,12 @@ def align(query_range: np.ndarray, candidate_ranges: np.ndarray, row_pool: int =
         return np.zeros(0), np.zeros(0)
     return estimate_yaw_batch(alignment_input(query_range, row_pool, column_pool),
                               alignment_input(candidate_ranges, row_pool, column_pool))
+
+
+def fused_score(alignment: np.ndarray, ring_key_distance: np.ndarray,
+                weight: float = RING_KEY_WEIGHT, scale: float = RING_KEY_SCALE) -> np.ndarray:
+    """Alignment peak minus the scaled ring-key distance: higher is better, as for ``align``'s score."""
+    return np.asarray(alignment, dtype=np.float64) - weight * np.asarray(ring_key_distance) / scale
 
 
 def rerank_order(scores: np.ndarray) -> np.ndarray:

@@ -154,7 +154,10 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                                        "CCTNET_ENCODER_BACKEND)"),
              rerank: int = typer.Option(0, min=0, help="also score each checkpoint with its best N "
                                         "candidates re-ranked by range-image alignment (model/rerank.py; the "
-                                        "service's CCTNET_RERANK_CANDIDATES); 0 = off")) -> None:
+                                        "service's CCTNET_RERANK_CANDIDATES); 0 = off"),
+             ring_key: bool = typer.Option(False, "--ring-key", help="with --rerank, one more row per "
+                                           "checkpoint: the alignment fused with Scan Context's ring-key "
+                                           "distance (model.rerank.fused_score)")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -190,7 +193,7 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
-                                 backend=backend, rerank=rerank)
+                                 backend=backend, rerank=rerank, ring_key=ring_key)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

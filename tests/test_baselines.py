@@ -64,6 +64,22 @@ def test_scan_context_from_range_images():
     assert sc.distance(query, ref) < sc.distance(other, ref)
 
 
+def test_batch_ring_keys_equal_the_point_cloud_path_and_ignore_yaw():
+    sc = ScanContext(SPEC)
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(3)]
+                      + [project(rotate_z(scene_points(SPEC), 90.0), SPEC).range])
+    expected = np.stack([sc.ring_key(sc.describe(img)) for img in images])
+    got = sc.ring_keys(images)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+    assert got.shape == (4, sc.rings) and got[0].sum() > 0
+    # a whole-sector yaw only permutes a ring's cells, so its mean is unchanged
+    sectors_cols = SPEC.width // sc.sectors
+    rolled = sc.ring_keys(np.roll(images[:1], 5 * sectors_cols, axis=2))
+    np.testing.assert_allclose(rolled, got[:1], atol=1e-9)
+    with pytest.raises(ValueError, match="expected range images"):
+        sc.ring_keys(images[0])
+
+
 def test_fast_histogram_known_distance_and_invariance():
     spec = LidarSpec("t", beams=4, width=10, fov_up_deg=5.0, fov_down_deg=5.0, max_range=80.0)
     fh = FastHistogram(spec)  # 80 bins of 1 m

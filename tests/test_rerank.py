@@ -101,3 +101,31 @@ def test_rerank_scorer_reorders_only_the_best_candidates() -> None:
     assert _angle_error(scorer.yaw_many(np.array([[5, 1]]))[0], -40 * 0.4) < 1e-6
     with pytest.raises(ValueError, match="candidates"):
         RerankScorer(base, candidates=0)
+
+
+def test_fused_score_subtracts_the_scaled_ring_key_distance() -> None:
+    from model.rerank import fused_score
+
+    got = fused_score(np.array([0.9, 0.8]), np.array([2.0, 0.0]), weight=0.5, scale=1.0)
+    np.testing.assert_allclose(got, [-0.1, 0.8])
+    assert rerank_order(got).tolist() == [1, 0]  # a far better ring key overturns a small alignment lead
+
+
+def test_ring_key_rerank_scorer_uses_the_ring_keys_of_the_same_frames() -> None:
+    from model.baselines.scan_context import ScanContext
+    from model.rerank import fused_score
+
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(5)]
+                      + [project(rotate_z(scene_points(SPEC, seed=1), 30.0), SPEC).range])
+    descriptors = np.tile(np.array([[1.0, 0.0]], dtype=np.float32), (6, 1))
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 6), SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    scorer = RerankScorer(base, candidates=5, ring_key=True)
+    assert "ring key" in scorer.name
+    database = np.arange(5)
+    scores = scorer.scores(5, database)
+    keys = ScanContext(SPEC).ring_keys(np.asarray(seq.ranges, dtype=np.float32))
+    _, alignment = align(np.asarray(seq.ranges[5]), np.asarray(seq.ranges[database]))
+    expected = fused_score(alignment, np.linalg.norm(keys[database] - keys[5], axis=1))
+    np.testing.assert_allclose(scores, RERANK_OFFSET + expected, atol=1e-9)
+    assert int(np.argmax(scores)) == 1  # the same scene turned by 30 deg

@@ -63,6 +63,32 @@ class ScanContext:
         """Rotation-invariant ``[rings]`` summary: the mean of each ring."""
         return np.asarray(grid).mean(axis=1)
 
+    def ring_keys(self, range_images: np.ndarray) -> np.ndarray:
+        """``ring_key(describe(image))`` for a batch ``[N, H, W]`` at once -> ``[N, rings]`` (float64).
+
+        Same grid as ``describe``, computed per pixel from the beam elevation and column azimuth instead of
+        through an explicit point cloud, with one scatter-max over the whole batch (about 10x faster).
+        """
+        import torch
+
+        images = np.asarray(range_images, dtype=np.float64)
+        if images.ndim != 3 or images.shape[1:] != self.spec.shape:
+            raise ValueError(f"expected range images [N, {self.spec.beams}, {self.spec.width}], "
+                             f"got {images.shape}")
+        pitch = np.radians(self.spec.beam_elevations_deg())[None, :, None]
+        azimuth = self.spec.column_azimuths_rad()
+        azimuth = np.arctan2(np.sin(azimuth), np.cos(azimuth)) + math.pi  # as describe_points: [0, 2 pi]
+        sector = np.minimum((azimuth / (2 * math.pi) * self.sectors).astype(np.int64), self.sectors - 1)
+        radius = images * np.cos(pitch)
+        height = np.maximum(images * np.sin(pitch) + self.sensor_height, 0.0)
+        valid = (images > 0) & (radius < self.max_radius)
+        ring = np.minimum((radius / self.max_radius * self.rings).astype(np.int64), self.rings - 1)
+        cells = self.rings * self.sectors
+        cell = ring * self.sectors + sector[None, None, :] + (np.arange(len(images)) * cells)[:, None, None]
+        grid = torch.zeros(len(images) * cells, dtype=torch.float64)
+        grid.scatter_reduce_(0, torch.from_numpy(cell[valid]), torch.from_numpy(height[valid]), "amax")
+        return grid.view(len(images), self.rings, self.sectors).mean(dim=2).numpy()
+
     def _shift_distances(self, query: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """Mean column cosine distance between ``query`` and ``roll(ref, n)`` for every shift n."""
         q = np.asarray(query, dtype=np.float64)
