@@ -70,6 +70,14 @@ class Settings(BaseSettings):
     rerank_candidates: int = Field(
         50, ge=0, description="0 = off; how many descriptor candidates are re-ranked by range-image "
         "alignment (model/rerank.py) before the k best are returned; needs maps that keep their range images")
+    # docs/evaluation.md "Session 4" (val split, shipped model, 50 candidates): fusing the alignment with the
+    # Scan Context ring-key distance (model.rerank.fused_score) lifted Recall@1 0.650 -> 0.711.
+    rerank_ring_key_weight: float = Field(
+        0.5, ge=0.0, description="weight of the ring-key term in the re-ranking score (alignment peak - "
+        "weight * ring-key distance / 1.15; model/rerank.py); 0 = order by the alignment alone")
+    ring_key_cache_entries: int = Field(
+        1_000_000, gt=0, description="ring keys kept in memory for re-ranking candidates (160 bytes each), "
+        "least recently used dropped first")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

@@ -15,7 +15,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from model.range_image import LidarSpec
-from model.rerank import align, rerank_order
+from model.rerank import align, fused_score, rerank_order
 from service import codec
 from service.app import ServiceState
 from service.decode import RawScan, decode_scan, to_range_image
@@ -215,11 +215,15 @@ class Aligned:
     score: float
 
 
-def range_alignment(state: ServiceState, query_image: np.ndarray, ids: list[int]) -> list[Aligned] | None:
-    """The candidates ``ids`` (descriptor order) aligned with the query's range image, best alignment first
-    (ties keep the descriptor's order); None when one of them has no stored range image of the query's
-    shape. Candidates deleted since the search are left out. One store read, then numpy: run it in a
-    thread."""
+def range_alignment(state: ServiceState, spec: LidarSpec, query_image: np.ndarray,
+                    ids: list[int]) -> list[Aligned] | None:
+    """The candidates ``ids`` (descriptor order) aligned with the query's range image, best first (ties keep
+    the descriptor's order); None when one of them has no stored range image of the query's shape.
+    Candidates deleted since the search are left out. One store read, then numpy: run it in a thread.
+
+    "Best" is the alignment peak, minus the scaled ring-key distance when ``rerank_ring_key_weight`` > 0
+    (``model.rerank.fused_score``; the candidates' keys come from ``state.ring_keys``). Each result's
+    ``score`` is the alignment peak either way (the hit's ``yaw_score``)."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
     if any(blobs[kid] is None for kid in present):
@@ -230,7 +234,15 @@ def range_alignment(state: ServiceState, query_image: np.ndarray, ids: list[int]
     if any(img.shape != query_image.shape for img in images):
         return None
     yaws, scores = align(query_image, np.stack(images))
-    return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(scores)]
+    order_by = scores
+    weight = state.settings.rerank_ring_key_weight
+    if weight > 0:
+        from service.ring_keys import query_ring_key
+
+        keys = state.ring_keys.keys_for(present, images, spec)
+        distance = np.linalg.norm(keys - query_ring_key(query_image, spec), axis=1)
+        order_by = fused_score(scores, distance, weight=weight)
+    return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(order_by)]
 
 
 async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
@@ -240,7 +252,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best
     ``max(k, settings.rerank_candidates)`` candidates, the query's range image is aligned with each of
-    theirs (``model.rerank.align``, one store read), and the k best aligned are returned; each hit's yaw and
+    theirs (``model.rerank.align``, one store read; ordered with the ring-key term unless
+    ``rerank_ring_key_weight`` is 0, see ``range_alignment``), and the k best are returned; each hit's yaw and
     yaw_score come from that alignment, its similarity is still the descriptor's Eq. 11 value. The time of
     that stage goes to the clock's ``rerank`` stage.
 
@@ -282,7 +295,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     if candidates:
         clock.lap("search")
-        aligned = await run_in_threadpool(range_alignment, state, query.image, [kid for kid, _ in ranked])
+        aligned = await run_in_threadpool(range_alignment, state, spec_of(record), query.image,
+                                          [kid for kid, _ in ranked])
         clock.lap("rerank")
         if aligned is not None:
             best = aligned[:k]

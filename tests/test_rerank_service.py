@@ -14,7 +14,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from model.range_image import range_image
-from model.rerank import align
+from model.baselines.scan_context import ScanContext
+from model.rerank import align, fused_score
 from service import codec
 from service.app import create_app
 from service.config import Settings
@@ -70,6 +71,29 @@ def _query(c, points, name="town", **meta) -> dict:
     return r.json()
 
 
+def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_keys_are_cached(tmp_path, checkpoint):
+    query = rotate_z(synthetic_scan(5), -20.0)
+    q_img = range_image(query, TINY_SPEC)
+    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
+                                                                                     TINY_SPEC)))
+                       for s in range(N_PLACES)])
+    _, scores = align(q_img, stored)
+    with _client(tmp_path, checkpoint, rerank_ring_key_weight=0.0) as c:
+        _map(c)
+        ids = _places(c)
+        body = _query(c, query, k=N_PLACES)
+        assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in np.argsort(-scores, kind="stable")]
+        assert len(c.app.state.service.ring_keys) == 0  # weight 0: no key is ever computed
+    with _client(tmp_path / "other", checkpoint) as c:
+        _map(c)
+        _places(c)
+        _query(c, query, k=N_PLACES)
+        cache = c.app.state.service.ring_keys
+        assert len(cache) == N_PLACES and cache.computed == N_PLACES
+        _query(c, query, k=N_PLACES)
+        assert cache.computed == N_PLACES  # the second query reuses every candidate's key
+
+
 def _descriptor_sorted(body: dict) -> bool:
     sims = [h["similarity"] for h in body["hits"]]
     return sims == sorted(sims, reverse=True)
@@ -93,7 +117,9 @@ def test_rotated_scan_comes_back_first_with_the_alignment_yaw(client):
                                                                                      TINY_SPEC)))
                        for s in range(N_PLACES)])
     yaws, scores = align(q_img, stored)
-    want = np.argsort(-scores, kind="stable")
+    keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
+    fused = fused_score(scores, np.linalg.norm(keys[1:] - keys[0], axis=1))  # the default weight, 0.5
+    want = np.argsort(-fused, kind="stable")
     assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
     assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
     assert [h["yaw_deg"] for h in body["hits"]] == pytest.approx(yaws[want], abs=1e-6)
