@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from model.range_image import range_image
 from model.baselines.scan_context import ScanContext
+from model.range_image import range_image
 from model.rerank import align, fused_score
 from service import codec
 from service.app import create_app
@@ -82,7 +82,8 @@ def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_keys_are_cached(
         _map(c)
         ids = _places(c)
         body = _query(c, query, k=N_PLACES)
-        assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in np.argsort(-scores, kind="stable")]
+        want = np.argsort(-scores, kind="stable")
+        assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
         assert len(c.app.state.service.ring_keys) == 0  # weight 0: no key is ever computed
     with _client(tmp_path / "other", checkpoint) as c:
         _map(c)
