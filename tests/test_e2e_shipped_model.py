@@ -17,9 +17,10 @@ from service.demo import DEFAULT_MODEL_PATH, run_demo
 
 pytestmark = pytest.mark.e2e
 
-# Measured (`cctnet demo`, seed 0, shipped model): with re-ranking (the default) 193 of 268 revisits found
-# the right place first (72%), median yaw error 0.4 deg; descriptor order alone: 30 of 268 (11%).
-MIN_CORRECT_FIRST = 0.5
+# Measured (`cctnet demo`, seed 0, shipped model): with re-ranking by alignment + ring key (the default,
+# session 4) 211 of 268 revisits found the right place first (78.7%), median yaw error 0.50 deg; by the
+# alignment alone 193 (72.0%); descriptor order alone 30 of 268 (11%). 0.75 fails without the ring key.
+MIN_CORRECT_FIRST = 0.75
 MAX_MEDIAN_YAW_ERROR_DEG = 5.0
 
 
