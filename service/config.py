@@ -76,8 +76,9 @@ class Settings(BaseSettings):
         0.5, ge=0.0, description="weight of the ring-key term in the re-ranking score (alignment peak - "
         "weight * ring-key distance / 1.15; model/rerank.py); 0 = order by the alignment alone")
     ring_key_cache_entries: int = Field(
-        1_000_000, gt=0, description="ring keys kept in memory for re-ranking candidates (160 bytes each), "
-        "least recently used dropped first")
+        200_000, gt=0, description="ring keys kept in memory for re-ranking candidates (about 400 bytes "
+        "each with their bookkeeping, so 80 MB when full), least recently used dropped first; an evicted "
+        "key is computed again (about 1.5 ms) when its keyframe is next a candidate")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

@@ -32,7 +32,8 @@ class RingKeyCache:
         return len(self._keys)
 
     def keys_for(self, ids: list[int], images: list[np.ndarray], spec: LidarSpec) -> np.ndarray:
-        """Ring keys ``[len(ids), rings]`` of the keyframes ``ids`` whose range images are ``images``."""
+        """Ring keys ``[len(ids), rings]`` (float32) of the keyframes ``ids`` whose range images are
+        ``images``."""
         from model.baselines.scan_context import ScanContext
 
         with self._lock:
@@ -43,7 +44,8 @@ class RingKeyCache:
         if missing:
             fresh = ScanContext(spec).ring_keys(np.stack([images[i] for i in missing]))
             with self._lock:
-                for i, key in zip(missing, fresh, strict=True):
+                for i, key in zip(missing, fresh.astype(np.float32), strict=True):
+                    key = key.copy()  # its own buffer, so evicting it frees it (~400 bytes per entry)
                     known[ids[i]] = key
                     self._keys[ids[i]] = key
                     self.computed += 1
