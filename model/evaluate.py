@@ -143,15 +143,19 @@ class RerankScorer:
         self.seq = base.seq
         self.shifts = base.shifts
         self.encode_ms = base.encode_ms
-        self.ring_keys: np.ndarray | None = None
-        if ring_key:  # ``rerank.fused_score``: the keys of every frame, queries rolled as they are scored
-            from model.baselines.scan_context import ScanContext
+        self.ring_keys: np.ndarray | None = None  # database frames as stored
+        self.query_ring_keys: np.ndarray | None = None  # queries as scored (rolled with --rotate-queries)
+        if ring_key:  # ``rerank.fused_score``
+            self.ring_keys = self._ring_keys(None)
+            self.query_ring_keys = self.ring_keys if self.shifts is None else self._ring_keys(self.shifts)
 
-            method = ScanContext(self.seq.spec)
-            ids = np.arange(len(self.seq))
-            self.ring_keys = np.concatenate([method.ring_keys(_rolled(self.seq.ranges, self.shifts,
-                                                                      ids[lo:lo + ENCODE_BATCH]))
-                                             for lo in range(0, len(ids), ENCODE_BATCH)])
+    def _ring_keys(self, shifts: np.ndarray | None) -> np.ndarray:
+        from model.baselines.scan_context import ScanContext
+
+        method = ScanContext(self.seq.spec)
+        ids = np.arange(len(self.seq))
+        return np.concatenate([method.ring_keys(_rolled(self.seq.ranges, shifts, ids[lo:lo + ENCODE_BATCH]))
+                               for lo in range(0, len(ids), ENCODE_BATCH)])
 
     def _query_image(self, query: int) -> np.ndarray:
         return _rolled(self.seq.ranges, self.shifts, np.array([query]))[0]
@@ -165,10 +169,10 @@ class RerankScorer:
             return scores
         top = np.argpartition(-scores, k - 1)[:k]
         _, alignment = align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
-        if self.ring_keys is not None:
+        if self.ring_keys is not None and self.query_ring_keys is not None:
             from model.rerank import fused_score
 
-            distance = np.linalg.norm(self.ring_keys[database[top]] - self.ring_keys[query], axis=1)
+            distance = np.linalg.norm(self.ring_keys[database[top]] - self.query_ring_keys[query], axis=1)
             alignment = fused_score(alignment, distance)
         scores[top] = RERANK_OFFSET + alignment
         return scores

@@ -129,3 +129,24 @@ def test_ring_key_rerank_scorer_uses_the_ring_keys_of_the_same_frames() -> None:
     expected = fused_score(alignment, np.linalg.norm(keys[database] - keys[5], axis=1))
     np.testing.assert_allclose(scores, RERANK_OFFSET + expected, atol=1e-9)
     assert int(np.argmax(scores)) == 1  # the same scene turned by 30 deg
+
+
+def test_ring_key_scorer_rolls_only_the_queries_under_rotate_queries() -> None:
+    from types import SimpleNamespace
+
+    from model.baselines.scan_context import ScanContext
+    from model.evaluate import query_shifts
+
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(4)])
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 4), SPEC)
+    config = EvalConfig(exclusion=0, rotate_queries=True, seed=1)
+    shifts = query_shifts(seq, config)
+    # only what RerankScorer reads from its base: the ring keys do not depend on the descriptors
+    base = SimpleNamespace(name="toy", seq=seq, shifts=shifts, encode_ms=0.0)
+    scorer = RerankScorer(base, candidates=3, ring_key=True)
+    method = ScanContext(SPEC)
+    stored = np.asarray(seq.ranges, dtype=np.float32)
+    assert shifts is not None and (shifts % (SPEC.width // method.sectors) != 0).any()
+    rolled = np.stack([np.roll(img, int(s), axis=1) for img, s in zip(stored, shifts, strict=True)])
+    np.testing.assert_allclose(scorer.ring_keys, method.ring_keys(stored))
+    np.testing.assert_allclose(scorer.query_ring_keys, method.ring_keys(rolled))

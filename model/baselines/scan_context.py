@@ -67,7 +67,8 @@ class ScanContext:
         """``ring_key(describe(image))`` for a batch ``[N, H, W]`` at once -> ``[N, rings]`` (float64).
 
         Same grid as ``describe``, computed per pixel from the beam elevation and column azimuth instead of
-        through an explicit point cloud, with one scatter-max over the whole batch (about 10x faster).
+        through an explicit point cloud, with one scatter-max over the whole batch (2.4x faster than 50
+        ``describe`` calls in one measurement on a loaded 2-core machine).
         """
         import torch
 
