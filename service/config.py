@@ -9,6 +9,8 @@ from typing import Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from model.rerank import RING_KEY_WEIGHT
+
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / "model" / "weights" / "cctnet.pt"
 LOOPBACK_NAMES = ("localhost",)
 
@@ -73,8 +75,9 @@ class Settings(BaseSettings):
     # docs/evaluation.md "Session 4" (val split, shipped model, 50 candidates): fusing the alignment with the
     # Scan Context ring-key distance (model.rerank.fused_score) lifted Recall@1 0.650 -> 0.711.
     rerank_ring_key_weight: float = Field(
-        0.5, ge=0.0, description="weight of the ring-key term in the re-ranking score (alignment peak - "
-        "weight * ring-key distance / 1.15; model/rerank.py); 0 = order by the alignment alone")
+        RING_KEY_WEIGHT, ge=0.0, description="weight of the ring-key term in the re-ranking score (alignment "
+        "peak - weight * ring-key distance / RING_KEY_SCALE; model/rerank.py); 0 = order by the alignment "
+        "alone")
     ring_key_cache_entries: int = Field(
         200_000, gt=0, description="ring keys kept in memory for re-ranking candidates (about 400 bytes "
         "each with their bookkeeping, so 80 MB when full), least recently used dropped first; an evicted "

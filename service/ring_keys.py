@@ -1,10 +1,11 @@
 """Scan Context ring keys of stored keyframes, for the re-ranking stage's ring-key term (model/rerank.py).
 
-A ring key is 20 numbers computed from a keyframe's range image (``ScanContext.ring_keys``, about 3 ms a
-scan). The store keeps the images, not the keys, so the keys are computed the first time a keyframe is a
-re-ranking candidate and kept here, by keyframe id, for the life of the process. Keyframe ids are never
-reused (SQLite AUTOINCREMENT) and a keyframe's image never changes, so an entry cannot go stale; the cache
-is bounded (least recently used out first) so that it cannot grow without limit on a huge map.
+A ring key is 20 numbers computed from a keyframe's range image (``ScanContext.ring_keys``, about 1.5 ms
+a scan: 73 ms for 50 in ``python -m bench.rerank``). The store keeps the images, not the keys, so the keys
+are computed the first time a keyframe is a re-ranking candidate and kept here, by keyframe id, for the
+life of the process. Keyframe ids are never reused (SQLite AUTOINCREMENT) and a keyframe's image never
+changes, so an entry cannot go stale; the cache is bounded (least recently used out first) so that it
+cannot grow without limit on a huge map.
 """
 
 from __future__ import annotations
