@@ -148,3 +148,31 @@ def lazy_quadruplet_loss(
     if not usable.any():
         return dq.sum() * 0.0
     return loss[usable].mean()
+
+
+def batch_all_triplet_loss(
+    dq: torch.Tensor,
+    dr: torch.Tensor,
+    overlap: torch.Tensor,
+    pos_threshold: float = POSITIVE_OVERLAP,
+    margin: float = MARGIN_TRIPLET,
+) -> torch.Tensor:
+    """Triplet loss over every (query, positive, negative) triplet of the batch ("batch all").
+
+    ``L = mean over active triplets of [m + d(q, p) - d(q, n)]_+`` with squared descriptor distances,
+    where a triplet is active when its hinge is above zero (Hermans et al., "In defense of the triplet
+    loss"). Why it exists: at initialisation this network's descriptors are nearly identical (mean
+    pairwise cosine about 0.998 on a val batch), so the lazy (hardest-negative) form starts at the margin
+    and stays there or collapses; averaging over all active triplets gives a gradient from every
+    informative triplet instead of one per query. Positives and negatives as in ``lazy_quadruplet_loss``.
+    Returns 0 with a gradient path when no triplet is active.
+    """
+    _check_overlap(dq, dr, overlap)
+    positive = overlap > pos_threshold
+    dist = torch.cdist(dq, dr).pow(2)  # [Nq, Nr]
+    hinge = (margin + dist[:, :, None] - dist[:, None, :]).clamp(min=0)  # [Nq, positive, negative]
+    valid = positive[:, :, None] & ~positive[:, None, :]
+    active = valid & (hinge > 0)
+    if not active.any():
+        return dq.sum() * 0.0
+    return hinge[active].mean()

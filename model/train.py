@@ -33,7 +33,8 @@ from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
 from model.range_image import LidarSpec, get_preset
 from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wait_until_complete
 
-LOSSES = ("overlap", "overlap_cosine", "overlap_listwise", "triplet")
+LOSSES = ("overlap", "overlap_cosine", "overlap_listwise", "triplet", "triplet_all")
+TRIPLET_LOSSES = ("triplet", "triplet_all")
 PAIRS = ("query_reference", "all")
 LR_SCHEDULES = ("constant", "cosine")
 HIGH_OVERLAP: float = 0.5
@@ -56,7 +57,9 @@ class TrainConfig:
         model: CCTNetConfig overrides (arch, circular, rtm, ccm_channels, d_model, ...).
         loss: "overlap" (Eq. 9), "overlap_cosine" (Eq. 9 on max(cos, 0)), "overlap_listwise" (overlap_cosine
             plus ``listwise_weight`` x the listwise ranking term of ``model.losses.overlap_listwise_loss``,
-            beyond the paper) or "triplet" (lazy triplet, OverlapTransformer's baseline loss).
+            beyond the paper), "triplet" (lazy triplet, OverlapTransformer's baseline loss) or
+            "triplet_all" (the mean over every active triplet of the batch; see
+            ``model.losses.batch_all_triplet_loss``). Triplet losses use only the query-reference pairs.
         listwise_weight, listwise_temperature: the listwise term's weight and softmax temperature.
         steps, batch, lr: optimisation (batch = queries = references per step, 6 in the paper).
         mix: shares of high (>= 0.5), mid (0.1-0.5) and zero-overlap references for the batch's queries.
@@ -415,6 +418,7 @@ def train(config: TrainConfig) -> TrainResult:
     from model.cctnet import CCTNetConfig, build_model, count_parameters, prepare_input
     from model.checkpoint import save_checkpoint
     from model.losses import (
+        batch_all_triplet_loss,
         lazy_quadruplet_loss,
         overlap_cosine_loss,
         overlap_listwise_loss,
@@ -521,7 +525,7 @@ def train(config: TrainConfig) -> TrainResult:
             q_img, r_img, overlap, full_overlap = sampler.sample()
             x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
             desc = net(x)
-            if config.pairs == "all" and config.loss != "triplet":
+            if config.pairs == "all" and config.loss not in TRIPLET_LOSSES:
                 dq, dr, target = desc, desc, torch.from_numpy(full_overlap).to(device)
             else:
                 dq, dr = desc[: config.batch], desc[config.batch:]
@@ -534,6 +538,8 @@ def train(config: TrainConfig) -> TrainResult:
                 loss = overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction) + (
                     config.listwise_weight * overlap_listwise_loss(
                         dq, dr, target, config.listwise_temperature, exclude_diagonal=dq is dr))
+            elif config.loss == "triplet_all":
+                loss = batch_all_triplet_loss(dq, dr, target)
             else:
                 loss = lazy_quadruplet_loss(dq, dr, target)
             if config.hard_share > 0:

@@ -79,6 +79,28 @@ def test_queries_without_positives_or_negatives_are_skipped():
     assert none.item() == 0.0 and dq.grad is not None
 
 
+def test_batch_all_triplet_known_value():
+    from model.losses import batch_all_triplet_loss
+
+    # triplets (p, n) with d = squared distance: (r0 d=0, r1 d=2), (r0, r2 d=0.8), (r3 d=2, r1), (r3, r2)
+    # hinges at m = 1: [1 + 0 - 2]_+ = 0, 1 - 0.8 = 0.2, 1 + 2 - 2 = 1, 1 + 2 - 0.8 = 2.2; the mean over the
+    # three active ones is 3.4 / 3 (the lazy form keeps only the closest positive: 0.2)
+    assert batch_all_triplet_loss(Q, R, OVERLAP, margin=1.0).item() == pytest.approx(3.4 / 3, abs=1e-5)
+    # at m = 0.5 only (r3, r1) = 0.5 and (r3, r2) = 1.7 stay active
+    assert batch_all_triplet_loss(Q, R, OVERLAP, margin=0.5).item() == pytest.approx(1.1, abs=1e-5)
+
+
+def test_batch_all_triplet_without_active_triplets_is_zero_with_gradient():
+    from model.losses import batch_all_triplet_loss
+
+    dq = Q.clone().requires_grad_(True)
+    loss = batch_all_triplet_loss(dq, R, torch.zeros(1, 4))  # no positive at all
+    loss.backward()
+    assert loss.item() == 0.0 and dq.grad is not None
+    with pytest.raises(ValueError):
+        batch_all_triplet_loss(Q, R, torch.zeros(1, 3))
+
+
 def test_triplet_shape_errors():
     with pytest.raises(ValueError):
         lazy_quadruplet_loss(Q, R, torch.zeros(1, 3))

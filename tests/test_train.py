@@ -79,6 +79,11 @@ def test_triplet_loss_runs(tiny_data: Path, tmp_path: Path) -> None:
     assert all(np.isfinite(read_losses(result.run_dir)))
 
 
+def test_batch_all_triplet_run_trains(tiny_data: Path, tmp_path: Path) -> None:
+    result = train(config(tiny_data, tmp_path, steps=5, loss="triplet_all", pairs="all"))
+    assert len(read_losses(result.run_dir)) == 5 and all(np.isfinite(read_losses(result.run_dir)))
+
+
 def test_all_pairs_cosine_run_lowers_the_loss(tiny_data: Path, tmp_path: Path) -> None:
     result = train(config(tiny_data, tmp_path, steps=40, loss="overlap_cosine", pairs="all"))
     losses = read_losses(result.run_dir)
