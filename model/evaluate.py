@@ -23,6 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from model import metrics
+from model.files import writer_tmp
 from model.overlap import DEFAULT_DELTA
 from model.scan_cache import CachedSequence
 
@@ -450,7 +451,7 @@ class OverlapGroundTruth:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         keys = np.array(list(self.memo), dtype=np.int64).reshape(-1, 2)
         values = np.array(list(self.memo.values()), dtype=np.float32)
-        tmp = self.path.with_suffix(".tmp.npz")
+        tmp = writer_tmp(self.path)
         np.savez(tmp, pairs=keys, values=values)
         tmp.replace(self.path)
 

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from model.files import writer_tmp
 from model.range_image import INVALID_RANGE, LidarSpec, project, unproject
 
 if TYPE_CHECKING:
@@ -278,7 +279,7 @@ def cached_overlap_table(ranges: np.ndarray, poses: np.ndarray, pairs: np.ndarra
     table = OverlapTable(pairs, values, len(ranges))
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
+        tmp = writer_tmp(path)
         np.savez(tmp, pairs=pairs, values=values, num_frames=np.int64(len(ranges)))
         tmp.replace(path)
     return table

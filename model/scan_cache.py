@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from model.files import writer_tmp
 from model.range_image import LidarSpec, project
 
 CACHE_FORMAT_VERSION: int = 1
@@ -114,18 +115,25 @@ def cache_sequence(seq_dir: str | Path, spec: LidarSpec, cache_root: str | Path,
     sequence = KittiSequence(seq_dir)
     n = len(sequence)
     target.mkdir(parents=True, exist_ok=True)
-    ranges = np.lib.format.open_memmap(target / (RANGES_FILE + ".tmp"), mode="w+", dtype=np.float16,
-                                       shape=(n, *spec.shape))
+    # Per-writer temporary files renamed into place (model.files.writer_tmp); the info file goes last
+    # because its presence marks the cache complete.
+    ranges_tmp = writer_tmp(target / RANGES_FILE)
+    ranges = np.lib.format.open_memmap(ranges_tmp, mode="w+", dtype=np.float16, shape=(n, *spec.shape))
     for i in tqdm(range(n), desc=f"project {seq_dir.name}", unit="scan", disable=not progress):
         ranges[i] = project(sequence[i].points, spec).range
     ranges.flush()
     del ranges
-    (target / (RANGES_FILE + ".tmp")).replace(target / RANGES_FILE)
+    ranges_tmp.replace(target / RANGES_FILE)
     poses = np.asarray(sequence.poses, dtype=np.float64)
-    np.save(target / POSES_FILE, poses)
+    poses_tmp = writer_tmp(target / POSES_FILE)
+    with poses_tmp.open("wb") as f:
+        np.save(f, poses)
+    poses_tmp.replace(target / POSES_FILE)
     name = f"{seq_dir.parent.parent.name}/{seq_dir.name}"
-    info_path.write_text(json.dumps({"name": name, "spec": spec.to_dict(), "frames": n,
-                                     "source": str(seq_dir.resolve())}, indent=2))
+    info_tmp = writer_tmp(info_path)
+    info_tmp.write_text(json.dumps({"name": name, "spec": spec.to_dict(), "frames": n,
+                                    "source": str(seq_dir.resolve())}, indent=2))
+    info_tmp.replace(info_path)
     return CachedSequence(name, np.load(target / RANGES_FILE, mmap_mode="r"), poses, spec,
                           load_sim_meta(seq_dir))
 
