@@ -19,6 +19,8 @@ def shipped():
 def _scans(spec, n: int) -> np.ndarray:
     rng = np.random.default_rng(0)
     images = rng.uniform(2.0, 60.0, (n, *spec.shape)).astype(np.float32)
+    if n > 1:  # the second scan is a different kind of scene: an open field, each row at one range
+        images[1] = np.linspace(60.0, 2.0, spec.beams, dtype=np.float32)[:, None]
     images[:, :4] = -1.0  # a few empty rows, as a real scan has
     return images
 
@@ -39,7 +41,9 @@ def test_shipped_descriptors_are_unit_and_yaw_invariant(shipped) -> None:
     rolled, _ = shipped.encode(np.roll(images, 217, axis=2))
     assert float((desc * rolled).sum(1).min()) > 1.0 - 1e-4
     assert features.shape == (2, shipped.config.d_model, shipped.spec.width)
-    assert float(desc[0] @ desc[1]) < 1.0 - 1e-4  # different scans, different descriptors
+    # different scenes, different descriptors (two noise images are one "place" to a trained net:
+    # the session-5 model gives them cosine 0.99993)
+    assert float(desc[0] @ desc[1]) < 1.0 - 1e-4
 
 
 def test_onnx_backend_matches_the_shipped_model(shipped) -> None:
