@@ -17,10 +17,11 @@ from service.demo import DEFAULT_MODEL_PATH, run_demo
 
 pytestmark = pytest.mark.e2e
 
-# Measured (`cctnet demo`, seed 0, shipped model): with re-ranking by alignment + ring key (the default,
-# session 4) 211 of 268 revisits found the right place first (78.7%), median yaw error 0.50 deg; by the
-# alignment alone 193 (72.0%); descriptor order alone 30 of 268 (11%). 0.75 fails without the ring key.
-MIN_CORRECT_FIRST = 0.75
+# Measured (`cctnet demo`, seed 0, default re-ranking by alignment + ring key): the session-5 model (12 towns)
+# found the right place first for 241 of 268 revisits (89.9%), median yaw error 0.50 deg; the session-2 file
+# it replaced 211 (78.7%), 193 (72.0%) with the alignment alone, 30 (11%) in descriptor order. 0.85 fails
+# if the shipped file falls back to the previous model.
+MIN_CORRECT_FIRST = 0.85
 MAX_MEDIAN_YAW_ERROR_DEG = 5.0
 
 
