@@ -5,7 +5,7 @@ sensor configuration and a seed offset, so ``--seed`` changes every random draw 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from sim.movables import MovablesConfig
 from sim.sensor import SensorConfig
@@ -16,6 +16,10 @@ from sim.world import TownConfig
 # REVISIT_EXCLUDE_M metres before (so the frames just behind the car do not count).
 REVISIT_RADIUS: float = 5.0
 REVISIT_EXCLUDE_M: float = 50.0
+# The train_sparse preset: one frame in SPARSE_FRAME_STEP of the train split's rate, in other towns.
+SPARSE_FRAME_STEP: int = 3
+SPARSE_TOWN_OFFSET: int = 400
+SPARSE_SEED_OFFSET: int = 30
 
 
 @dataclass(frozen=True)
@@ -35,25 +39,38 @@ CITY = TownConfig()
 VAL_TOWN = TownConfig(block_size=80.0)
 
 
+def _scaled(pair: tuple[float, float], k: float) -> tuple[float, float]:
+    return (pair[0] * k, pair[1] * k)
+
+
 def _preset_table() -> dict[str, list[SequenceConfig]]:
     tiny_route = RouteConfig(legs=("loop", "loop_rev"), loop_blocks=(1, 1), speed=(12.0, 14.0),
                              speed_period=40.0)
     demo_route = RouteConfig(legs=("loop", "loop_rev", "loop"), loop_blocks=(1, 1), speed=(1.8, 2.2))
     # The demo uses the benchmark splits' HDL-64E laser layout, on which the shipped model was trained.
     bench = SensorConfig(beam_layout="hdl64e")
+    # Benchmark splits: each sequence in its own town (train towns 100-102, val 200, test 300).
+    train = [
+        SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev")), sensor=bench, town_seed=100,
+                       seed_offset=0),
+        SequenceConfig("01", CITY, RouteConfig(legs=("loop", "loop")),
+                       movables=MovablesConfig(density=1.5), sensor=bench, town_seed=101, seed_offset=1),
+        SequenceConfig("02", CITY, RouteConfig(legs=("excursion", "loop_rev"), excursion_length=300.0),
+                       movables=MovablesConfig(density=0.6), sensor=bench, town_seed=102, seed_offset=2),
+    ]
     return {
         "tiny": [SequenceConfig("00", SMALL_TOWN, tiny_route, sensor=SensorConfig(columns=900), town_seed=1)],
         "demo": [SequenceConfig("00", TownConfig(blocks_x=4, blocks_y=4, block_size=70.0), demo_route,
                                 sensor=SensorConfig(beam_layout="hdl64e", columns=1200), town_seed=2)],
-        # Benchmark splits: each sequence in its own town (train towns 100-102, val 200, test 300).
-        "train": [
-            SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev")), sensor=bench, town_seed=100,
-                           seed_offset=0),
-            SequenceConfig("01", CITY, RouteConfig(legs=("loop", "loop")),
-                           movables=MovablesConfig(density=1.5), sensor=bench, town_seed=101, seed_offset=1),
-            SequenceConfig("02", CITY, RouteConfig(legs=("excursion", "loop_rev"), excursion_length=300.0),
-                           movables=MovablesConfig(density=0.6), sensor=bench, town_seed=102, seed_offset=2),
-        ],
+        "train": train,
+        # The train split's three sequence kinds at a third of the frame rate (3.3 Hz, the same speeds in
+        # m/s), in towns of their own (500-502): a town costs a third of the frames. Training reads every
+        # 3rd frame of the 10 Hz split anyway, so this buys three times the towns per CPU hour.
+        "train_sparse": [replace(c, route=replace(c.route, speed=_scaled(c.route.speed, SPARSE_FRAME_STEP),
+                                                  frame_dt=c.route.frame_dt * SPARSE_FRAME_STEP),
+                                 town_seed=c.town_seed + SPARSE_TOWN_OFFSET,
+                                 seed_offset=c.seed_offset + SPARSE_SEED_OFFSET)
+                         for c in train],
         "val": [SequenceConfig("00", VAL_TOWN, RouteConfig(legs=("loop", "loop_rev")), sensor=bench,
                                town_seed=200, seed_offset=10)],
         "test": [SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev", "loop")),
@@ -62,7 +79,7 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
     }
 
 
-PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "val", "test")
+PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "train_sparse", "val", "test")
 
 
 def get_sim_preset(name: str) -> list[SequenceConfig]:

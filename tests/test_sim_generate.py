@@ -77,6 +77,24 @@ def test_demo_has_revisits_in_both_directions():
     assert 1.2 < np.median(steps) < 2.6
 
 
+def test_sparse_train_preset_is_the_train_split_at_a_third_of_the_rate():
+    """Same physical speeds (m/s), frames three times further apart, and towns of its own."""
+    dense, sparse = get_sim_preset("train"), get_sim_preset("train_sparse")
+    assert [c.name for c in sparse] == [c.name for c in dense]
+    d_plan, s_plan = plan_sequence(dense[0], 0), plan_sequence(sparse[0], 0)
+    assert s_plan.traj.frame_dt == pytest.approx(3 * d_plan.traj.frame_dt)
+    d_step = np.median(np.linalg.norm(np.diff(d_plan.traj.xy, axis=0), axis=1))
+    s_step = np.median(np.linalg.norm(np.diff(s_plan.traj.xy, axis=0), axis=1))
+    low, high = dense[0].route.speed  # metres per frame at 10 Hz
+    assert low <= d_step <= high
+    assert 3 * low <= s_step <= 3 * high
+    # Different towns from every benchmark split (and from each other), whatever the seed.
+    seeds = {c.town_seed for p in ("train", "val", "test") for c in get_sim_preset(p)}
+    assert not seeds & {c.town_seed for c in sparse}
+    assert len({c.town_seed for c in sparse}) == len(sparse)
+    assert not np.array_equal(s_plan.town.scene.ground.gx, d_plan.town.scene.ground.gx)
+
+
 def test_excursion_route_and_unknown_leg(tiny_cfg):
     town = generate_town(tiny_cfg.town, 1)
     traj = drive(town, RouteConfig(legs=("excursion",), excursion_length=150.0), 0)
