@@ -39,8 +39,15 @@ CITY = TownConfig()
 VAL_TOWN = TownConfig(block_size=80.0)
 
 
-def _scaled(pair: tuple[float, float], k: float) -> tuple[float, float]:
-    return (pair[0] * k, pair[1] * k)
+def _sparse(c: SequenceConfig) -> SequenceConfig:
+    """``c`` at one frame in SPARSE_FRAME_STEP: speeds per frame and the frame interval scaled up, and the
+    per-frame agent rates too, so that traffic per metre and per second stays that of ``c``."""
+    k = SPARSE_FRAME_STEP
+    speed = (c.route.speed[0] * k, c.route.speed[1] * k)
+    route = replace(c.route, speed=speed, frame_dt=c.route.frame_dt * k)
+    rates = tuple(r * k for r in c.movables.agents_per_100_frames)
+    return replace(c, route=route, movables=replace(c.movables, agents_per_100_frames=rates),
+                   town_seed=c.town_seed + SPARSE_TOWN_OFFSET, seed_offset=c.seed_offset + SPARSE_SEED_OFFSET)
 
 
 def _preset_table() -> dict[str, list[SequenceConfig]]:
@@ -66,11 +73,7 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
         # The train split's three sequence kinds at a third of the frame rate (3.3 Hz, the same speeds in
         # m/s), in towns of their own (500-502): a town costs a third of the frames. Training reads every
         # 3rd frame of the 10 Hz split anyway, so this buys three times the towns per CPU hour.
-        "train_sparse": [replace(c, route=replace(c.route, speed=_scaled(c.route.speed, SPARSE_FRAME_STEP),
-                                                  frame_dt=c.route.frame_dt * SPARSE_FRAME_STEP),
-                                 town_seed=c.town_seed + SPARSE_TOWN_OFFSET,
-                                 seed_offset=c.seed_offset + SPARSE_SEED_OFFSET)
-                         for c in train],
+        "train_sparse": [_sparse(c) for c in train],
         "val": [SequenceConfig("00", VAL_TOWN, RouteConfig(legs=("loop", "loop_rev")), sensor=bench,
                                town_seed=200, seed_offset=10)],
         "test": [SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev", "loop")),

@@ -78,7 +78,7 @@ def test_demo_has_revisits_in_both_directions():
 
 
 def test_sparse_train_preset_is_the_train_split_at_a_third_of_the_rate():
-    """Same physical speeds (m/s), frames three times further apart, and towns of its own."""
+    """Same speeds and traffic per second, frames three times further apart, and towns of its own."""
     dense, sparse = get_sim_preset("train"), get_sim_preset("train_sparse")
     assert [c.name for c in sparse] == [c.name for c in dense]
     d_plan, s_plan = plan_sequence(dense[0], 0), plan_sequence(sparse[0], 0)
@@ -88,6 +88,11 @@ def test_sparse_train_preset_is_the_train_split_at_a_third_of_the_rate():
     low, high = dense[0].route.speed  # metres per frame at 10 Hz
     assert low <= d_step <= high
     assert 3 * low <= s_step <= 3 * high
+    # Traffic per second (and per metre) stays the train split's.
+    for d, sp in zip(dense, sparse, strict=True):
+        assert np.allclose(np.array(sp.movables.agents_per_100_frames) / sp.route.frame_dt,
+                           np.array(d.movables.agents_per_100_frames) / d.route.frame_dt)
+        assert sp.movables.density == d.movables.density
     # Different towns from every benchmark split (and from each other), whatever the seed.
     seeds = {c.town_seed for p in ("train", "val", "test") for c in get_sim_preset(p)}
     assert not seeds & {c.town_seed for c in sparse}
