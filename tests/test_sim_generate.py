@@ -11,7 +11,7 @@ from model.datasets import KittiSequence
 from model.range_image import project
 from sim.generate import plan_sequence, scan_frame
 from sim.movables import MovablesConfig
-from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS, SequenceConfig, get_sim_preset
+from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS, SPARSE_FRAME_STEP, SequenceConfig, get_sim_preset
 from sim.sensor import Lidar
 from sim.trajectory import RouteConfig, drive, revisits
 from sim.world import generate_town
@@ -82,21 +82,23 @@ def test_sparse_train_preset_is_the_train_split_at_a_third_of_the_rate():
     dense, sparse = get_sim_preset("train"), get_sim_preset("train_sparse")
     assert [c.name for c in sparse] == [c.name for c in dense]
     d_plan, s_plan = plan_sequence(dense[0], 0), plan_sequence(sparse[0], 0)
-    assert s_plan.traj.frame_dt == pytest.approx(3 * d_plan.traj.frame_dt)
+    k = SPARSE_FRAME_STEP
+    assert s_plan.traj.frame_dt == pytest.approx(k * d_plan.traj.frame_dt)
     d_step = np.median(np.linalg.norm(np.diff(d_plan.traj.xy, axis=0), axis=1))
     s_step = np.median(np.linalg.norm(np.diff(s_plan.traj.xy, axis=0), axis=1))
     low, high = dense[0].route.speed  # metres per frame at 10 Hz
     assert low <= d_step <= high
-    assert 3 * low <= s_step <= 3 * high
+    assert k * low <= s_step <= k * high
     # Traffic per second (and per metre) stays the train split's.
     for d, sp in zip(dense, sparse, strict=True):
         assert np.allclose(np.array(sp.movables.agents_per_100_frames) / sp.route.frame_dt,
                            np.array(d.movables.agents_per_100_frames) / d.route.frame_dt)
         assert sp.movables.density == d.movables.density
-    # Different towns from every benchmark split (and from each other), whatever the seed.
-    seeds = {c.town_seed for p in ("train", "val", "test") for c in get_sim_preset(p)}
-    assert not seeds & {c.town_seed for c in sparse}
-    assert len({c.town_seed for c in sparse}) == len(sparse)
+    # Different towns from every benchmark split (and from each other), whatever the seed: a town's seed
+    # is town_seed + 1000 * seed (sim.generate.plan_sequence), so town_seed mod 1000 must differ.
+    seeds = {c.town_seed % 1000 for p in ("train", "val", "test") for c in get_sim_preset(p)}
+    assert not seeds & {c.town_seed % 1000 for c in sparse}
+    assert len({c.town_seed % 1000 for c in sparse}) == len(sparse)
     assert not np.array_equal(s_plan.town.scene.ground.gx, d_plan.town.scene.ground.gx)
 
 
