@@ -23,9 +23,8 @@ WEIGHTS = (0.0, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0)
 def main() -> None:
     from tqdm import tqdm
 
-    from model.baselines.scan_context import ScanContext
     from model.checkpoint import load_model
-    from model.evaluate import EvalConfig, NetworkScorer, ground_truth
+    from model.evaluate import EvalConfig, NetworkScorer, RerankScorer, ground_truth
     from model.rerank import align, fused_score
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -41,7 +40,7 @@ def main() -> None:
     seq = cache_sequence(find_sequences(args.split)[0], spec, args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
     base = NetworkScorer(load_model(args.checkpoint), seq, config, progress=False)
-    keys = ScanContext(spec).ring_keys(np.asarray(seq.ranges, dtype=np.float32))
+    keys = RerankScorer(base, CANDIDATES, ring_key=True).ring_keys  # the eval's own ring keys
     hits = {w: 0 for w in WEIGHTS}
     counted = 0
     for q in tqdm(range(config.exclusion + 1, len(seq)), desc="queries", unit="query"):
