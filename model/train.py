@@ -16,6 +16,7 @@ validation Recall@1, in the shipped checkpoint format) and ``val.json``.
 
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -93,6 +94,10 @@ class TrainConfig:
             hard negatives are mined from (the batch's own descriptors update it after every step too).
         init_from: a checkpoint (shipped format) whose weights start a fresh run (fine-tuning, lr drops);
             its ``model`` config must match.
+        ema_decay: 0 = off; otherwise keep an exponential moving average of the weights (beyond the paper),
+            ``ema = d * ema + (1 - d) * weights`` after every step, and validate and save ``best.pt`` from
+            it. Fine-tunes swing by several points of val Recall@1 between checkpoints; the average is the
+            usual remedy. It starts from the run's initial weights and is resumed with ``last.pt``.
     """
 
     name: str = "cctnet"
@@ -123,6 +128,7 @@ class TrainConfig:
     threads: int = 0
     device: str = "auto"
     init_from: str = ""
+    ema_decay: float = 0.0
     group_size: int = 1
     pairs: str = "query_reference"
     lr_schedule: str = "constant"
@@ -148,6 +154,8 @@ class TrainConfig:
         if self.lr_schedule not in LR_SCHEDULES or (self.lr_schedule == "cosine"
                                                      and not 0 <= self.lr_min <= self.lr):
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES} and 0 <= lr_min <= lr")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
@@ -324,6 +332,19 @@ class NetEncoder:
         return desc.float().cpu().numpy(), features.float().cpu().numpy()
 
 
+def update_ema(ema: Any, net: Any, decay: float) -> None:
+    """``ema <- decay * ema + (1 - decay) * net`` for every floating tensor of the module state (weights and
+    BatchNorm running statistics); integer buffers (BatchNorm's batch counters) are copied."""
+    import torch
+
+    with torch.no_grad():
+        for mine, theirs in zip(ema.state_dict().values(), net.state_dict().values(), strict=True):
+            if mine.is_floating_point():
+                mine.mul_(decay).add_(theirs, alpha=1.0 - decay)
+            else:
+                mine.copy_(theirs)
+
+
 def learning_rate(config: TrainConfig, step: int) -> float:
     """The learning rate of step ``step`` (0-based) under the configured schedule."""
     if config.lr_schedule == "constant":
@@ -462,12 +483,20 @@ def train(config: TrainConfig) -> TrainResult:
         if start_model.config != model_cfg:
             raise ValueError(f"init_from {config.init_from}: model config differs from the run's")
         net.load_state_dict(start_model.net.state_dict())
+    # The averaged weights are what validation scores and best.pt holds; without EMA, the weights themselves.
+    ema_net = copy.deepcopy(net).eval() if config.ema_decay > 0 else None
+    selected_net = ema_net if ema_net is not None else net
+    val_encoder = NetEncoder(selected_net, spec, device, config.name)
     start_step, wall_before, best = 0, 0.0, {"val_recall_at_1": -1.0}
     if state_path.exists():
         state = torch.load(state_path, map_location=device, weights_only=False)
         if state.get("format") != STATE_FORMAT:
             raise ValueError(f"{state_path} is not a training state file")
         net.load_state_dict(state["net"])
+        if ema_net is not None:
+            if state.get("ema") is None:
+                raise ValueError(f"{state_path} was written without ema_decay; resume it without EMA")
+            ema_net.load_state_dict(state["ema"])
         optimiser.load_state_dict(state["optimiser"])
         start_step, wall_before, best = state["step"], state["wall_seconds"], state["best"]
         sampler.rng = np.random.default_rng()
@@ -494,19 +523,20 @@ def train(config: TrainConfig) -> TrainResult:
         torch.save({"format": STATE_FORMAT, "net": net.state_dict(), "optimiser": optimiser.state_dict(),
                     "step": step, "wall_seconds": wall, "best": best, "rng": sampler.rng.bit_generator.state,
                     "torch_rng": torch.get_rng_state(),
+                    "ema": ema_net.state_dict() if ema_net is not None else None,
                     "banks": [ts.bank for ts in prepared] if config.hard_share > 0 else None}, tmp)
         tmp.replace(state_path)
 
     def run_validation(step: int, wall: float) -> dict[str, Any]:
         nonlocal best
         if not load_val():
-            save_checkpoint(best_path, net, spec, meta(step, wall, {}))
+            save_checkpoint(best_path, selected_net, spec, meta(step, wall, {}))
             return {}
-        scores = validate(encoder, val_seqs, config)
+        scores = validate(val_encoder, val_seqs, config)
         key = (scores["val_recall_at_1"], scores["val_recall_at_1pct"])
         if not math.isnan(key[0]) and key > (best["val_recall_at_1"], best.get("val_recall_at_1pct", -1.0)):
             best = {**scores, "step": step}
-            save_checkpoint(best_path, net, spec, meta(step, wall, scores))
+            save_checkpoint(best_path, selected_net, spec, meta(step, wall, scores))
             (run_dir / "val.json").write_text(json.dumps(best, indent=2))
         return scores
 
@@ -547,6 +577,8 @@ def train(config: TrainConfig) -> TrainResult:
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
+            if ema_net is not None:
+                update_ema(ema_net, net, config.ema_decay)
             step += 1
             value = float(loss.detach())
             losses.append(value)

@@ -249,3 +249,42 @@ def test_cosine_schedule_runs_from_lr_to_lr_min() -> None:
     with pytest.raises(ValueError, match="lr_min"):
         TrainConfig(lr=1e-4, lr_schedule="cosine", lr_min=1e-3)
     assert TrainConfig(lr=1e-6).lr_min > 1e-6  # a constant schedule ignores lr_min
+
+
+def test_update_ema_is_the_exact_running_average() -> None:
+    from model.train import update_ema
+
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    ema = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    net(torch.randn(8, 3))  # moves the running statistics and the batch counter
+    before = {k: v.clone() for k, v in ema.state_dict().items()}
+    update_ema(ema, net, 0.75)
+    for key, value in ema.state_dict().items():
+        theirs = net.state_dict()[key]
+        if value.is_floating_point():
+            torch.testing.assert_close(value, 0.75 * before[key] + 0.25 * theirs, rtol=0, atol=1e-7)
+        else:
+            assert torch.equal(value, theirs), key
+    assert not torch.equal(ema.state_dict()["0.weight"], net.state_dict()["0.weight"])
+
+
+def test_ema_run_ships_the_average_and_resumes_exactly(tiny_data: Path, tmp_path: Path) -> None:
+    ema = {"ema_decay": 0.8, "checkpoint_every": 5}
+    straight = train(config(tiny_data, tmp_path / "a", steps=16, **ema))
+    train(config(tiny_data, tmp_path / "b", steps=10, **ema))
+    resumed = train(config(tiny_data, tmp_path / "b", steps=16, **ema))
+    assert read_losses(resumed.run_dir) == pytest.approx(read_losses(straight.run_dir), rel=1e-4)
+    state = torch.load(straight.run_dir / "last.pt", weights_only=False)
+    resumed_state = torch.load(resumed.run_dir / "last.pt", weights_only=False)
+    shipped = torch.load(straight.run_dir / "best.pt", weights_only=True)["state_dict"]
+    key = next(k for k, v in state["net"].items() if v.is_floating_point() and "running" not in k)
+    for name, value in state["ema"].items():
+        torch.testing.assert_close(resumed_state["ema"][name], value, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(shipped[name].float(), value.float(), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(state["ema"][key], state["net"][key])
+    train(config(tiny_data, tmp_path / "c", steps=4))
+    with pytest.raises(ValueError, match="without ema_decay"):
+        train(config(tiny_data, tmp_path / "c", steps=8, ema_decay=0.8))
+    with pytest.raises(ValueError, match="ema_decay"):
+        config(tiny_data, tmp_path, ema_decay=1.0)
