@@ -1,6 +1,7 @@
 """Named simulator presets: ``tiny`` (unit tests), ``demo`` (under a minute), benchmark splits
-``train`` / ``val`` / ``test``. A preset is a list of sequences; each names its town, route, movables and
-sensor configuration and a seed offset, so ``--seed`` changes every random draw of a preset at once.
+``train`` (and ``train_sparse``) / ``val`` (and ``val_city``) / ``test``. A preset is a list of sequences;
+each names its town, route, movables and sensor configuration and a seed offset, so ``--seed`` changes every
+random draw of a preset at once.
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ REVISIT_EXCLUDE_M: float = 50.0
 SPARSE_FRAME_STEP: int = 3
 SPARSE_TOWN_OFFSET: int = 400
 SPARSE_SEED_OFFSET: int = 30
+# The val_city preset: the test split's sequence in towns 250 (+ 1000 per seed).
+VAL_CITY_TOWN: int = 250
+VAL_CITY_SEED_OFFSET: int = 25
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,8 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
         SequenceConfig("02", CITY, RouteConfig(legs=("excursion", "loop_rev"), excursion_length=300.0),
                        movables=MovablesConfig(density=0.6), sensor=bench, town_seed=102, seed_offset=2),
     ]
+    test = SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev", "loop")),
+                          movables=MovablesConfig(density=1.2), sensor=bench, town_seed=300, seed_offset=20)
     return {
         "tiny": [SequenceConfig("00", SMALL_TOWN, tiny_route, sensor=SensorConfig(columns=900), town_seed=1)],
         "demo": [SequenceConfig("00", TownConfig(blocks_x=4, blocks_y=4, block_size=70.0), demo_route,
@@ -76,13 +82,14 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
         "train_sparse": [_sparse(c) for c in train],
         "val": [SequenceConfig("00", VAL_TOWN, RouteConfig(legs=("loop", "loop_rev")), sensor=bench,
                                town_seed=200, seed_offset=10)],
-        "test": [SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev", "loop")),
-                                movables=MovablesConfig(density=1.2), sensor=bench, town_seed=300,
-                                seed_offset=20)],
+        "test": [test],
+        # Validation drawn like the test split (the town kind, route and traffic of ``test``) in towns of
+        # its own (250, plus 1000 per seed). ``val``'s smaller-block towns did not predict test well.
+        "val_city": [replace(test, town_seed=VAL_CITY_TOWN, seed_offset=VAL_CITY_SEED_OFFSET)],
     }
 
 
-PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "train_sparse", "val", "test")
+PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "train_sparse", "val", "val_city", "test")
 
 
 def get_sim_preset(name: str) -> list[SequenceConfig]:

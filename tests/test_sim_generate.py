@@ -1,6 +1,7 @@
 """The simulator end to end: determinism, revisits, movables between visits, KITTI round trip, CLI."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,14 @@ from model.datasets import KittiSequence
 from model.range_image import project
 from sim.generate import plan_sequence, scan_frame
 from sim.movables import MovablesConfig
-from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS, SPARSE_FRAME_STEP, SequenceConfig, get_sim_preset
+from sim.presets import (
+    PRESET_NAMES,
+    REVISIT_EXCLUDE_M,
+    REVISIT_RADIUS,
+    SPARSE_FRAME_STEP,
+    SequenceConfig,
+    get_sim_preset,
+)
 from sim.sensor import Lidar
 from sim.trajectory import RouteConfig, drive, revisits
 from sim.world import generate_town
@@ -100,6 +108,18 @@ def test_sparse_train_preset_is_the_train_split_at_a_third_of_the_rate():
     assert not seeds & {c.town_seed % 1000 for c in sparse}
     assert len({c.town_seed % 1000 for c in sparse}) == len(sparse)
     assert not np.array_equal(s_plan.town.scene.ground.gx, d_plan.town.scene.ground.gx)
+
+
+def test_val_city_preset_is_the_test_sequence_in_other_towns():
+    """Validation drawn like the test split: same town kind, route, traffic and sensor; its own towns."""
+    (test,), (val,) = get_sim_preset("test"), get_sim_preset("val_city")
+    assert replace(val, town_seed=test.town_seed, seed_offset=test.seed_offset) == test
+    others = {c.town_seed % 1000 for p in PRESET_NAMES if p != "val_city" for c in get_sim_preset(p)}
+    assert val.town_seed % 1000 not in others
+    offsets = {c.seed_offset for p in PRESET_NAMES if p != "val_city" for c in get_sim_preset(p)}
+    assert val.seed_offset not in offsets
+    t_plan, v_plan = plan_sequence(test, 0), plan_sequence(val, 0)
+    assert not np.array_equal(t_plan.town.scene.ground.gx, v_plan.town.scene.ground.gx)
 
 
 def test_excursion_route_and_unknown_leg(tiny_cfg):
