@@ -10,7 +10,8 @@ Everything slow happens once, before the loop: range images are projected and ca
 (model/scan_cache.py) and the overlap tables computed and cached (model/overlap.py).
 
 A run directory ``runs/<name>/`` holds: ``config.json`` (the resolved config), ``log.csv``, ``loss.png``,
-``last.pt`` (training state: weights, optimiser, step, RNG; resumable), ``best.pt`` (the model selected by
+``last.pt`` (training state: weights, optimiser, step, RNG, the weight average when ``ema_decay`` is on;
+resumable with the same ``ema_decay``), ``best.pt`` (the model selected by
 validation Recall@1, in the shipped checkpoint format) and ``val.json``.
 """
 
@@ -404,6 +405,26 @@ def validate(encoder: NetEncoder, val: list[CachedSequence], config: TrainConfig
     return {"val_recall_at_1": r1 / count, "val_recall_at_1pct": r1p / count, "val_queries": count}
 
 
+def load_training_state(state_path: Path, config: TrainConfig, device: str) -> dict[str, Any] | None:
+    """The resumable state in ``last.pt`` (None for a fresh run), refused when it cannot continue this config.
+
+    A run resumed with another ``ema_decay`` would compare validation scores of two kinds of model (the
+    average and the raw weights) when choosing ``best.pt``, so any change of it is an error."""
+    import torch
+
+    if not state_path.exists():
+        return None
+    state = torch.load(state_path, map_location=device, weights_only=False)
+    if state.get("format") != STATE_FORMAT:
+        raise ValueError(f"{state_path} is not a training state file")
+    # State files from before ema_decay was saved: the average's presence tells whether it was on.
+    saved_decay = state.get("ema_decay", config.ema_decay if state.get("ema") is not None else 0.0)
+    if saved_decay != config.ema_decay:
+        raise ValueError(f"{state_path} was written with ema_decay {saved_decay}; this config has "
+                         f"{config.ema_decay}. Resume it with the same ema_decay")
+    return state
+
+
 def _seed_everything(seed: int) -> np.random.Generator:
     import torch
 
@@ -453,6 +474,8 @@ def train(config: TrainConfig) -> TrainResult:
     spec = resolve_spec(config.lidar)
     run_dir = config.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
+    state_path, best_path, log_path = run_dir / "last.pt", run_dir / "best.pt", run_dir / "log.csv"
+    state = load_training_state(state_path, config, device)  # checked before anything is written
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
     cache_dir = Path(config.cache_dir)
 
@@ -475,8 +498,7 @@ def train(config: TrainConfig) -> TrainResult:
     sampler = BatchSampler(prepared, config, rng)
     encoder = NetEncoder(net, spec, device, config.name)
 
-    state_path, best_path, log_path = run_dir / "last.pt", run_dir / "best.pt", run_dir / "log.csv"
-    if config.init_from and not state_path.exists():
+    if config.init_from and state is None:
         from model.checkpoint import load_model
 
         start_model = load_model(config.init_from, device=device)
@@ -488,14 +510,9 @@ def train(config: TrainConfig) -> TrainResult:
     selected_net = ema_net if ema_net is not None else net
     val_encoder = NetEncoder(selected_net, spec, device, config.name)
     start_step, wall_before, best = 0, 0.0, {"val_recall_at_1": -1.0}
-    if state_path.exists():
-        state = torch.load(state_path, map_location=device, weights_only=False)
-        if state.get("format") != STATE_FORMAT:
-            raise ValueError(f"{state_path} is not a training state file")
+    if state is not None:
         net.load_state_dict(state["net"])
         if ema_net is not None:
-            if state.get("ema") is None:
-                raise ValueError(f"{state_path} was written without ema_decay; resume it without EMA")
             ema_net.load_state_dict(state["ema"])
         optimiser.load_state_dict(state["optimiser"])
         start_step, wall_before, best = state["step"], state["wall_seconds"], state["best"]
@@ -522,7 +539,7 @@ def train(config: TrainConfig) -> TrainResult:
         tmp = state_path.with_suffix(".tmp")
         torch.save({"format": STATE_FORMAT, "net": net.state_dict(), "optimiser": optimiser.state_dict(),
                     "step": step, "wall_seconds": wall, "best": best, "rng": sampler.rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(),
+                    "torch_rng": torch.get_rng_state(), "ema_decay": config.ema_decay,
                     "ema": ema_net.state_dict() if ema_net is not None else None,
                     "banks": [ts.bank for ts in prepared] if config.hard_share > 0 else None}, tmp)
         tmp.replace(state_path)

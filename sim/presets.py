@@ -60,7 +60,8 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
     demo_route = RouteConfig(legs=("loop", "loop_rev", "loop"), loop_blocks=(1, 1), speed=(1.8, 2.2))
     # The demo uses the benchmark splits' HDL-64E laser layout, on which the shipped model was trained.
     bench = SensorConfig(beam_layout="hdl64e")
-    # Benchmark splits: each sequence in its own town (train towns 100-102, val 200, test 300).
+    # Benchmark splits: each sequence in its own town (train towns 100-102, val 200, val_city 250,
+    # test 300; train_sparse in towns 500-502).
     train = [
         SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev")), sensor=bench, town_seed=100,
                        seed_offset=0),

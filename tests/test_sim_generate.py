@@ -271,3 +271,14 @@ def test_plots_write_pngs(tiny_cfg, tmp_path):
     for path in (world, frame):
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert path.stat().st_size > 10_000
+
+
+def test_cli_sim_help_names_every_preset() -> None:
+    """The CLI keeps its own copy of the preset names (so that ``--help`` does not import the simulator)."""
+    import inspect
+    import re
+
+    from service.cli import sim
+
+    help_text = inspect.signature(sim).parameters["preset"].default.help
+    assert set(re.split(r", | or ", help_text)) == set(PRESET_NAMES)

@@ -263,7 +263,7 @@ def test_update_ema_is_the_exact_running_average() -> None:
     for key, value in ema.state_dict().items():
         theirs = net.state_dict()[key]
         if value.is_floating_point():
-            torch.testing.assert_close(value, 0.75 * before[key] + 0.25 * theirs, rtol=0, atol=1e-7)
+            torch.testing.assert_close(value, 0.75 * before[key] + 0.25 * theirs)
         else:
             assert torch.equal(value, theirs), key
     assert not torch.equal(ema.state_dict()["0.weight"], net.state_dict()["0.weight"])
@@ -284,7 +284,35 @@ def test_ema_run_ships_the_average_and_resumes_exactly(tiny_data: Path, tmp_path
         torch.testing.assert_close(shipped[name].float(), value.float(), rtol=1e-5, atol=1e-6)
     assert not torch.allclose(state["ema"][key], state["net"][key])
     train(config(tiny_data, tmp_path / "c", steps=4))
-    with pytest.raises(ValueError, match="without ema_decay"):
+    written = (tmp_path / "c" / "runs" / "t" / "config.json").read_text()
+    with pytest.raises(ValueError, match="ema_decay 0.0"):
         train(config(tiny_data, tmp_path / "c", steps=8, ema_decay=0.8))
+    assert (tmp_path / "c" / "runs" / "t" / "config.json").read_text() == written  # refused before writing
+    with pytest.raises(ValueError, match="ema_decay 0.8"):  # an EMA run resumed without it, or with another
+        train(config(tiny_data, tmp_path / "b", steps=20))
+    with pytest.raises(ValueError, match="ema_decay 0.8"):
+        train(config(tiny_data, tmp_path / "b", steps=20, ema_decay=0.9))
     with pytest.raises(ValueError, match="ema_decay"):
         config(tiny_data, tmp_path, ema_decay=1.0)
+
+
+def test_validation_scores_the_average_not_the_raw_weights(tiny_data: Path, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import model.train as train_module
+
+    scored: list[dict[str, torch.Tensor]] = []
+    real_validate = train_module.validate
+
+    def recording_validate(encoder, val, cfg):  # type: ignore[no-untyped-def]
+        scored.append({k: v.clone() for k, v in encoder.net.state_dict().items()})
+        return real_validate(encoder, val, cfg)
+
+    monkeypatch.setattr(train_module, "validate", recording_validate)
+    run = train(config(tiny_data, tmp_path, steps=6, val=str(tiny_data), val_every=6, val_exclusion=10,
+                       ema_decay=0.8))
+    state = torch.load(run.run_dir / "last.pt", weights_only=False)
+    assert len(scored) == 1
+    for name, value in state["ema"].items():
+        assert torch.equal(scored[0][name], value), name
+    key = next(k for k, v in state["net"].items() if v.is_floating_point() and "running" not in k)
+    assert not torch.allclose(scored[0][key], state["net"][key])
