@@ -1,6 +1,7 @@
 """The diagnostic scripts' pure parts."""
 
 import numpy as np
+import pytest
 
 from scripts.overlap_vs_distance import without_ground
 
@@ -13,3 +14,18 @@ def test_without_ground_removes_exactly_the_low_pixels() -> None:
     expected = np.array([[5.0, -1.0], [5.0, 5.0], [5.0, -1.0], [2.0, -1.0]], dtype=np.float32)
     np.testing.assert_array_equal(out, expected)
     np.testing.assert_array_equal(ranges[2], [5.0, 12.0])  # the input is not modified
+
+
+def test_yaw_flip_study_correlation_peaks_at_the_roll() -> None:
+    from model.rerank import COLUMN_POOL
+    from scripts.yaw_flip_study import best_near, circular_correlation
+
+    rng = np.random.default_rng(3)
+    image = rng.uniform(2.0, 60.0, size=(64, 900)).astype(np.float32)
+    shift = 7
+    curve = circular_correlation(np.roll(image, COLUMN_POOL * shift, axis=1), image)
+    assert int(np.argmax(curve)) == shift
+    assert curve[shift] == pytest.approx(1.0, abs=1e-5)
+    assert best_near(curve, shift + 2, 2) == curve.max()  # the window includes its ends
+    assert best_near(curve, len(curve) - 1, shift + 1) == curve.max()  # and wraps around
+    assert best_near(curve, len(curve) // 2, 2) < 0.99
