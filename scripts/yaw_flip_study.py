@@ -71,6 +71,8 @@ def main() -> None:
     reverse = np.abs(true) > 180.0 - REVERSE_DEG
     flipped = reverse & (error > FLIP_DEG)
     print(f"  reverse revisits: {int(reverse.sum())}, of which flipped by a half turn: {int(flipped.sum())}")
+    print(f"  other matches: {int((~reverse).sum())}, of which within 20 deg: "
+          f"{int((~reverse & (error < 20.0)).sum())}")
     half_width = max(1, round(WINDOW_DEG / (seq.spec.column_deg * COLUMN_POOL)))
     for label, mask in (("flipped", flipped), ("reverse, right", reverse & ~flipped)):
         peaks = []
