@@ -417,11 +417,12 @@ def load_training_state(state_path: Path, config: TrainConfig, device: str) -> d
     state = torch.load(state_path, map_location=device, weights_only=False)
     if state.get("format") != STATE_FORMAT:
         raise ValueError(f"{state_path} is not a training state file")
-    # State files from before ema_decay was saved: the average's presence tells whether it was on.
-    saved_decay = state.get("ema_decay", config.ema_decay if state.get("ema") is not None else 0.0)
-    if saved_decay != config.ema_decay:
-        raise ValueError(f"{state_path} was written with ema_decay {saved_decay}; this config has "
-                         f"{config.ema_decay}. Resume it with the same ema_decay")
+    had_average = state.get("ema") is not None
+    saved_decay = state.get("ema_decay", "unrecorded")  # older files: only the average's presence tells
+    if had_average != (config.ema_decay > 0) or saved_decay not in ("unrecorded", config.ema_decay):
+        raise ValueError(f"{state_path} was written with ema_decay {saved_decay} (average "
+                         f"{'kept' if had_average else 'off'}); this config has {config.ema_decay}. "
+                         "Resume it with the same ema_decay")
     return state
 
 

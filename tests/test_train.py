@@ -292,6 +292,11 @@ def test_ema_run_ships_the_average_and_resumes_exactly(tiny_data: Path, tmp_path
         train(config(tiny_data, tmp_path / "b", steps=20))
     with pytest.raises(ValueError, match="ema_decay 0.8"):
         train(config(tiny_data, tmp_path / "b", steps=20, ema_decay=0.9))
+    old_format = torch.load(resumed.run_dir / "last.pt", weights_only=False)
+    del old_format["ema_decay"]  # state files written before the value was recorded
+    torch.save(old_format, resumed.run_dir / "last.pt")
+    with pytest.raises(ValueError, match="unrecorded"):
+        train(config(tiny_data, tmp_path / "b", steps=20))
     with pytest.raises(ValueError, match="ema_decay"):
         config(tiny_data, tmp_path, ema_decay=1.0)
 
