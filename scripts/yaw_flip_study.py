@@ -24,15 +24,14 @@ WINDOW_DEG = 5.0
 ERROR_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 90.0), (90.0, FLIP_DEG), (FLIP_DEG, 180.1))
 
 
-def circular_correlation(query: np.ndarray, candidate: np.ndarray) -> np.ndarray:
-    """Normalised correlation of the two pooled range images for every column shift (FFT over columns)."""
+def correlation_curve(query: np.ndarray, candidate: np.ndarray) -> np.ndarray:
+    """The alignment's own correlation (``model.yaw.circular_correlation`` of the pooled range images that
+    ``model.rerank.align`` compares) at every column shift, not only at its peak."""
     from model.rerank import COLUMN_POOL, ROW_POOL, alignment_input
+    from model.yaw import circular_correlation
 
-    a = alignment_input(query, ROW_POOL, COLUMN_POOL)
-    b = alignment_input(candidate, ROW_POOL, COLUMN_POOL)
-    width = a.shape[-1]
-    cc = np.fft.irfft(np.fft.rfft(a, axis=-1) * np.conj(np.fft.rfft(b, axis=-1)), n=width, axis=-1).sum(0)
-    return cc / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-12)
+    return circular_correlation(alignment_input(query, ROW_POOL, COLUMN_POOL),
+                                alignment_input(candidate, ROW_POOL, COLUMN_POOL))
 
 
 def best_near(curve: np.ndarray, centre: int, half_width: int) -> float:
@@ -77,7 +76,7 @@ def main() -> None:
     for label, mask in (("flipped", flipped), ("reverse, right", reverse & ~flipped)):
         peaks = []
         for q, c in good[mask]:
-            curve = circular_correlation(np.asarray(seq.ranges[q], np.float32),
+            curve = correlation_curve(np.asarray(seq.ranges[q], np.float32),
                                          np.asarray(seq.ranges[c], np.float32))
             peaks.append((best_near(curve, 0, half_width), best_near(curve, len(curve) // 2, half_width)))
         if peaks:

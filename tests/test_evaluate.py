@@ -140,13 +140,15 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     assert "R@1%" in result.output
 
 
-def test_cli_eval_onnx_backend_reproduces_torch_recall(tiny_data: Path, tmp_path: Path) -> None:
+def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_path: Path) -> None:
     pytest.importorskip("onnxruntime", reason="the onnx backend is optional")
     import torch
     from typer.testing import CliRunner
 
     from model.cctnet import CCTNetConfig, build_model
     from model.checkpoint import save_checkpoint
+    from model.evaluate import build_scorers
+    from model.scan_cache import cache_sequence, find_sequences
     from service.cli import app
 
     torch.manual_seed(1)
@@ -154,7 +156,7 @@ def test_cli_eval_onnx_backend_reproduces_torch_recall(tiny_data: Path, tmp_path
                                    heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
     ckpt = tmp_path / "tiny.pt"
     save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
-    recalls = {}
+    counted = {}
     for backend in ("torch", "onnx"):
         out = tmp_path / backend
         args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
@@ -163,12 +165,21 @@ def test_cli_eval_onnx_backend_reproduces_torch_recall(tiny_data: Path, tmp_path
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 0, result.output
         (method,) = json.loads((out / "00" / "results.json").read_text())["methods"]
-        recalls[backend] = (method["queries_with_match"], method["recall_at_1"])
-    # A random tiny net puts many scans at near-equal similarity, so float-level differences between the
-    # runtimes may swap tied candidates: allow one query either way (the shipped model gives identical
-    # tables on the test split, docs/benchmarks.md).
-    (n_torch, r1_torch), (n_onnx, r1_onnx) = recalls["torch"], recalls["onnx"]
-    assert n_onnx == n_torch > 0 and abs(r1_onnx - r1_torch) <= 1.0 / n_torch + 1e-9
+        counted[backend] = method["queries_with_match"]
+    assert counted["onnx"] == counted["torch"] > 0
+    # A random tiny net gives nearly equal descriptors to all scans (similarities ~1 - 1e-4), so Recall@1
+    # itself turns on float-level ties and is no test of the backend. The encodings and each query's best
+    # similarity are: they must agree to float precision (the shipped model gives identical tables on the
+    # test split, docs/benchmarks.md).
+    seq = cache_sequence(find_sequences(tiny_data)[0], SPEC, tmp_path / "cache", progress=False)
+    config = EvalConfig(exclusion=10)
+    by_backend = {b: build_scorers(seq, config, [("Tiny", ckpt)], [], progress=False, backend=b)[0]
+                  for b in ("torch", "onnx")}
+    np.testing.assert_allclose(by_backend["onnx"].db, by_backend["torch"].db, atol=1e-5)
+    for query in range(config.exclusion + 1, len(seq)):
+        db = np.arange(query - config.exclusion)
+        best = [float(np.max(by_backend[b].scores(query, db))) for b in ("torch", "onnx")]
+        assert best[1] == pytest.approx(best[0], abs=1e-6)
     result = CliRunner().invoke(app, ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}",
                                       "--out", str(tmp_path / "x"), "--cache", str(tmp_path / "cache"),
                                       "--baselines", "none", "--backend", "tpu"])

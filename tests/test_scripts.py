@@ -18,14 +18,15 @@ def test_without_ground_removes_exactly_the_low_pixels() -> None:
 
 def test_yaw_flip_study_correlation_peaks_at_the_roll() -> None:
     from model.rerank import COLUMN_POOL
-    from scripts.yaw_flip_study import best_near, circular_correlation
+    from scripts.yaw_flip_study import best_near, correlation_curve
 
     rng = np.random.default_rng(3)
     image = rng.uniform(2.0, 60.0, size=(64, 900)).astype(np.float32)
     shift = 7
-    curve = circular_correlation(np.roll(image, COLUMN_POOL * shift, axis=1), image)
-    assert int(np.argmax(curve)) == shift
-    assert curve[shift] == pytest.approx(1.0, abs=1e-5)
-    assert best_near(curve, shift + 2, 2) == curve.max()  # the window includes its ends
-    assert best_near(curve, len(curve) - 1, shift + 1) == curve.max()  # and wraps around
-    assert best_near(curve, len(curve) // 2, 2) < 0.99
+    curve = correlation_curve(np.roll(image, COLUMN_POOL * shift, axis=1), image)
+    peak = (-shift) % len(curve)  # model.yaw's convention: c[s] = <q[u], r[u + s]>
+    assert int(np.argmax(curve)) == peak
+    assert curve[peak] == pytest.approx(1.0, abs=1e-5)
+    assert best_near(curve, peak + 2, 2) == curve.max()  # the window includes its ends
+    assert best_near(curve, 0, shift) == curve.max()  # and wraps around
+    assert best_near(curve, len(curve) // 2, 2) < 0.5
