@@ -5,9 +5,9 @@
 Runs the service's order (descriptor, then the 50 best candidates re-ranked by range-image alignment fused
 with the ring-key distance) on one split, keeps the correct top-1 matches, and splits their yaw errors
 into bands. For the reverse revisits (true relative yaw within ``REVERSE_DEG`` of a half turn) it also
-prints the circular correlation of the two range images near a zero shift and near a half-turn shift,
-each the best within ``WINDOW_DEG``. When both are about equally high, the scene looks alike under a half
-turn, and the alignment can pick the wrong one.
+prints the alignment's own correlation of the two range images near a zero shift and near a half-turn
+shift, each the best within ``WINDOW_DEG``, for the flipped pairs and for those that come out right: which
+of the two peaks the range images favour.
 """
 
 from __future__ import annotations
