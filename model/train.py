@@ -27,13 +27,16 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
 from model.range_image import LidarSpec, get_preset
 from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wait_until_complete
+
+if TYPE_CHECKING:  # torch is imported lazily at run time
+    import torch
 
 LOSSES = ("overlap", "overlap_cosine", "overlap_listwise", "triplet", "triplet_all")
 TRIPLET_LOSSES = ("triplet", "triplet_all")
@@ -333,7 +336,7 @@ class NetEncoder:
         return desc.float().cpu().numpy(), features.float().cpu().numpy()
 
 
-def update_ema(ema: Any, net: Any, decay: float) -> None:
+def update_ema(ema: torch.nn.Module, net: torch.nn.Module, decay: float) -> None:
     """``ema <- decay * ema + (1 - decay) * net`` for every floating tensor of the module state (weights and
     BatchNorm running statistics); integer buffers (BatchNorm's batch counters) are copied."""
     import torch

@@ -21,6 +21,7 @@ CANDIDATES = 50
 REVERSE_DEG = 30.0  # |true yaw| > 180 - this counts as a reverse revisit
 FLIP_DEG = 170.0  # an error above this is a half-turn flip
 WINDOW_DEG = 5.0
+NEAR_DEG = 20.0  # the other matches: how many come out within this
 ERROR_BANDS = ((0.0, 5.0), (5.0, 20.0), (20.0, 90.0), (90.0, FLIP_DEG), (FLIP_DEG, 180.1))
 
 
@@ -40,8 +41,7 @@ def best_near(curve: np.ndarray, centre: int, half_width: int) -> float:
 
 def main() -> None:
     from model import metrics
-    from model.checkpoint import load_model
-    from model.evaluate import EvalConfig, NetworkScorer, RerankScorer, evaluate_scorer, ground_truth
+    from model.evaluate import EvalConfig, build_scorers, evaluate_scorer, ground_truth
     from model.rerank import COLUMN_POOL
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -54,8 +54,9 @@ def main() -> None:
 
     config = EvalConfig()
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
-    scorer = RerankScorer(NetworkScorer(load_model(args.checkpoint), seq, config, progress=False), CANDIDATES,
-                          ring_key=True)
+    # The scorers of `cctnet eval --rerank CANDIDATES --ring-key`; the last one is the service's order.
+    scorer = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False, rerank=CANDIDATES,
+                           ring_key=True)[-1]
     result = evaluate_scorer(scorer, seq, ground_truth(seq, config, Path(args.cache), progress=False), config,
                              with_yaw=False)
     good = np.array([(r["query"], r["match"]) for r in result.top1 if r["correct"]], dtype=np.int64)
@@ -70,8 +71,8 @@ def main() -> None:
     reverse = np.abs(true) > 180.0 - REVERSE_DEG
     flipped = reverse & (error > FLIP_DEG)
     print(f"  reverse revisits: {int(reverse.sum())}, of which flipped by a half turn: {int(flipped.sum())}")
-    print(f"  other matches: {int((~reverse).sum())}, of which within 20 deg: "
-          f"{int((~reverse & (error < 20.0)).sum())}")
+    print(f"  other matches: {int((~reverse).sum())}, of which within {NEAR_DEG:g} deg: "
+          f"{int((~reverse & (error < NEAR_DEG)).sum())}")
     half_width = max(1, round(WINDOW_DEG / (seq.spec.column_deg * COLUMN_POOL)))
     for label, mask in (("flipped", flipped), ("reverse, right", reverse & ~flipped)):
         peaks = []
