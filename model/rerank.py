@@ -20,9 +20,14 @@ are in docs/evaluation.md ("Session 3").
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from model.yaw import estimate_yaw_batch
+
+if TYPE_CHECKING:
+    from model.range_image import LidarSpec
 
 # Ranges are correlated as metres; empty pixels (model.range_image.INVALID_RANGE, -1) count as 0 m.
 EMPTY_AS: float = 0.0
@@ -81,3 +86,76 @@ def fused_score(alignment: np.ndarray, ring_key_distance: np.ndarray,
 def rerank_order(scores: np.ndarray) -> np.ndarray:
     """Indices that sort alignment scores best first (stable: ties keep the descriptor's order)."""
     return np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
+
+
+# Lateral views (session 10). Two passes along one street in opposite directions run in opposite lanes, so
+# the scans are taken metres apart across the street, and a street looks nearly the same from either lane
+# at either heading: docs/evaluation.md ("Session 9") found the alignment choosing a 0 deg shift for reverse
+# revisits whose true yaw is 180 deg. The query is therefore also seen from sensor positions moved sideways
+# (``lateral_views``) and each candidate keeps its best alignment over those views, minus a penalty per
+# metre of shift so that a large shift has to earn its place. Empty pixels that the moved viewpoint opens
+# up between the reprojected points are filled from their neighbours (``fill_holes``).
+HOLE_FILL_PASSES: int = 2
+
+
+def fill_holes(image: np.ndarray, passes: int = HOLE_FILL_PASSES) -> np.ndarray:
+    """Range image ``[H, W]`` whose empty pixels (<= 0) next to a valid one (left, right: circular; up,
+    down: not) take the closest such neighbour's range, repeated ``passes`` times; wider gaps stay empty."""
+    out = np.asarray(image, dtype=np.float32).copy()
+    for _ in range(passes):
+        empty = out <= 0
+        if not empty.any():
+            break
+        valid_or_inf = np.where(empty, np.float32(np.inf), out)
+        nearest = np.minimum(np.roll(valid_or_inf, 1, axis=1), np.roll(valid_or_inf, -1, axis=1))
+        nearest[1:] = np.minimum(nearest[1:], valid_or_inf[:-1])
+        nearest[:-1] = np.minimum(nearest[:-1], valid_or_inf[1:])
+        fill = empty & np.isfinite(nearest)
+        out[fill] = nearest[fill]
+    return out
+
+
+def lateral_views(image: np.ndarray, spec: LidarSpec, offsets_m: tuple[float, ...]) -> np.ndarray:
+    """The scan of range image ``image`` ``[H, W]`` as a sensor moved ``offset`` metres along its own y axis
+    (+y = left) would see it, for each offset: ``[len(offsets_m), H, W]``. An offset of 0 returns the image
+    itself; the others reproject its points (``model.range_image.unproject`` / ``project``: the closest
+    point wins each pixel) and fill small holes (``fill_holes``)."""
+    from model.range_image import range_image, unproject
+
+    image = np.asarray(image, dtype=np.float32)
+    views = np.empty((len(offsets_m), *image.shape), dtype=np.float32)
+    if any(offset != 0 for offset in offsets_m):
+        points, _ = unproject(image, spec)
+    for k, offset in enumerate(offsets_m):
+        if offset == 0:
+            views[k] = image
+            continue
+        moved = points - np.array([0.0, offset, 0.0])
+        views[k] = fill_holes(range_image(moved, spec))
+    return views
+
+
+def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: LidarSpec,
+                  offsets_m: tuple[float, ...], penalty_per_m: float,
+                  row_pool: int = ROW_POOL, column_pool: int = COLUMN_POOL
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``align`` over the query's ``lateral_views``: for each candidate, the yaw and the score of the view
+    whose alignment peak minus ``penalty_per_m`` * |offset| is highest, and that offset (metres).
+    ``offsets_m`` = (0,) is exactly ``align``."""
+    if not offsets_m:
+        raise ValueError("offsets_m must hold at least one offset (0 for the scan as taken)")
+    candidate_ranges = np.asarray(candidate_ranges)
+    views = lateral_views(query_range, spec, offsets_m)
+    pooled_candidates = alignment_input(candidate_ranges, row_pool, column_pool)
+    yaws = np.empty((len(offsets_m), len(candidate_ranges)))
+    scores = np.empty_like(yaws)
+    for k, view in enumerate(views):
+        if view.shape != candidate_ranges.shape[1:]:
+            raise ValueError(f"expected candidates [N, {view.shape[0]}, {view.shape[1]}], got "
+                             f"{candidate_ranges.shape}")
+        pooled_view = alignment_input(view, row_pool, column_pool)
+        yaws[k], scores[k] = estimate_yaw_batch(pooled_view, pooled_candidates)
+    offsets = np.asarray(offsets_m, dtype=np.float64)
+    best = np.argmax(scores - penalty_per_m * np.abs(offsets)[:, None], axis=0)
+    columns = np.arange(len(candidate_ranges))
+    return yaws[best, columns], scores[best, columns], offsets[best]

@@ -150,3 +150,52 @@ def test_ring_key_scorer_rolls_only_the_queries_under_rotate_queries() -> None:
     rolled = np.stack([np.roll(img, int(s), axis=1) for img, s in zip(stored, shifts, strict=True)])
     np.testing.assert_allclose(scorer.ring_keys, method.ring_keys(stored))
     np.testing.assert_allclose(scorer.query_ring_keys, method.ring_keys(rolled))
+
+
+def test_fill_holes_takes_the_closest_neighbour_and_leaves_wide_gaps() -> None:
+    from model.rerank import fill_holes
+
+    image = np.array([[5.0, -1.0, 9.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, 4.0],
+                      [-1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0]], dtype=np.float32)
+    filled = fill_holes(image, passes=1)
+    # row 0: the gap between 5 and 9 takes 5; next to 9 takes 9; column 8 takes 4 and column 0's left
+    # neighbour wraps round to column 9; row 1 takes the pixel above it
+    assert filled[0].tolist() == [5.0, 5.0, 9.0, 9.0, -1.0, -1.0, -1.0, -1.0, 4.0, 4.0]
+    assert filled[1].tolist() == [5.0, -1.0, 9.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, 4.0]
+    assert fill_holes(image, passes=0).tolist() == image.tolist()
+    assert (fill_holes(image, passes=2)[0, 4:8] == [9.0, -1.0, -1.0, 4.0]).all()
+
+
+def test_lateral_view_matches_the_scan_taken_from_the_moved_position() -> None:
+    from model.rerank import lateral_views
+
+    points = scene_points(SPEC)
+    image = project(points, SPEC).range
+    views = lateral_views(image, SPEC, (0.0, 2.0))
+    assert np.array_equal(views[0], image)
+    truth = project(points - np.array([0.0, 2.0, 0.0]), SPEC).range
+    both = (views[1] > 0) & (truth > 0)
+    assert both.mean() > 0.5
+    assert np.median(np.abs(views[1][both] - truth[both])) < 0.2  # metres; pixel-centre reprojection
+    assert np.median(np.abs(image[both] - truth[both])) > 0.5  # while the unmoved scan is off
+
+
+def test_align_lateral_finds_a_reverse_pass_from_the_other_lane() -> None:
+    from model.rerank import align_lateral
+
+    points = scene_points(SPEC)
+    query = project(points, SPEC).range
+    # the candidate's sensor stood 3 m to the query's left, turned by a half turn
+    candidate = project(rotate_z(points - np.array([0.0, 3.0, 0.0]), 180.0), SPEC).range[None]
+    yaw0, score0 = align(query, candidate)
+    yaw, score, offset = align_lateral(query, candidate, SPEC, (0.0, -3.0, 3.0), penalty_per_m=0.0)
+    assert offset[0] == 3.0
+    assert _angle_error(yaw[0], 180.0) < 1.0
+    assert score[0] > score0[0] + 0.05
+    # with only the unmoved view it is exactly ``align``
+    same = align_lateral(query, candidate, SPEC, (0.0,), penalty_per_m=0.0)
+    assert same[0][0] == yaw0[0] and same[1][0] == score0[0] and same[2][0] == 0.0
+    # a penalty larger than the gain keeps the unmoved view
+    assert align_lateral(query, candidate, SPEC, (0.0, 3.0), penalty_per_m=1.0)[2][0] == 0.0
+    with pytest.raises(ValueError, match="offset"):
+        align_lateral(query, candidate, SPEC, (), penalty_per_m=0.0)

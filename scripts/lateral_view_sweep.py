@@ -1,0 +1,115 @@
+"""Re-ranking with lateral views of the query: which offsets and which penalty (model/rerank.py).
+
+    python scripts/lateral_view_sweep.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt
+
+Runs the service's order (descriptor, its 50 best candidates re-ranked by the range-image alignment fused
+with the ring-key distance) with the query also seen from sensor positions moved sideways
+(``model.rerank.lateral_views``): each candidate keeps its best alignment over the views, minus
+``penalty`` per metre of offset. The alignments over the widest offset grid are computed once; every
+variant (a subset of the offsets, a penalty) is then scored by ``model.evaluate.evaluate_scorer``, the
+eval's own protocol. Prints Recall@1, Recall@1%, and for the correct top-1 matches the yaw error median,
+mean and the count of half-turn flips, one line a variant; the first line is the shipped order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+CANDIDATES = 50
+GRID_M = (0.0, -1.8, 1.8, -3.6, 3.6, -5.4, 5.4)
+VARIANTS_M = ((0.0,), (0.0, -1.8, 1.8), (0.0, -3.6, 3.6), (0.0, -1.8, 1.8, -3.6, 3.6), GRID_M)
+PENALTIES = (0.0, 0.005, 0.01, 0.02)
+FLIP_DEG = 170.0
+
+
+class PrecomputedScorer:
+    """Scores built from stored per-query alignments, in ``RerankScorer``'s form (candidates above the
+    rest by ``RERANK_OFFSET``)."""
+
+    def __init__(self, name: str, descriptor: dict, ordered: dict, yaws: dict) -> None:
+        self.name, self.descriptor, self.ordered, self.yaws = name, descriptor, ordered, yaws
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        from model.evaluate import RERANK_OFFSET
+
+        top, fused = self.ordered[query]
+        scores = self.descriptor[query].copy()
+        scores[top] = RERANK_OFFSET + fused
+        return scores
+
+
+def main() -> None:
+    from tqdm import tqdm
+
+    from model import metrics
+    from model.evaluate import EvalConfig, build_scorers, evaluate_scorer, ground_truth
+    from model.rerank import RING_KEY_SCALE, RING_KEY_WEIGHT, align_lateral
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import resolve_spec
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", required=True, help="dataset root")
+    ap.add_argument("--checkpoint", type=Path, required=True)
+    ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--out", type=Path, help="write the table as JSON here")
+    args = ap.parse_args()
+
+    config = EvalConfig()
+    seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
+    gt = ground_truth(seq, config, Path(args.cache), progress=False)
+    base, _, service = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False,
+                                     rerank=CANDIDATES, ring_key=True)
+    descriptor, top_ids, peaks, yaws, distance = {}, {}, {}, {}, {}
+    for query in tqdm(range(config.exclusion + 1, len(seq)), desc="lateral views", unit="query"):
+        database = np.arange(0, query - config.exclusion)
+        scores = np.asarray(base.scores(query, database), dtype=np.float64)
+        k = min(CANDIDATES, len(database))
+        top = np.argpartition(-scores, k - 1)[:k]
+        candidates = np.asarray(seq.ranges[database[top]])
+        image = np.asarray(seq.ranges[query], dtype=np.float32)
+        per_view = [align_lateral(image, candidates, seq.spec, (offset,), 0.0)[:2] for offset in GRID_M]
+        descriptor[query], top_ids[query] = scores, top
+        yaws[query] = np.array([y for y, _ in per_view])
+        peaks[query] = np.array([p for _, p in per_view])
+        distance[query] = np.linalg.norm(service.ring_keys[database[top]] - service.ring_keys[query], axis=1)
+
+    rows = []
+    for offsets in VARIANTS_M:
+        for penalty in PENALTIES if len(offsets) > 1 else (0.0,):
+            views = [GRID_M.index(o) for o in offsets]
+            ordered, chosen_yaw = {}, {}
+            for query in descriptor:
+                adjusted = peaks[query][views] - penalty * np.abs(np.array(offsets))[:, None]
+                best = adjusted.argmax(axis=0)
+                columns = np.arange(adjusted.shape[1])
+                fused = adjusted[best, columns] - RING_KEY_WEIGHT * distance[query] / RING_KEY_SCALE
+                ordered[query] = (top_ids[query], fused)
+                chosen_yaw[query] = dict(zip(top_ids[query].tolist(), yaws[query][views][best, columns]))
+            name = f"offsets {offsets} penalty {penalty:g}"
+            result = evaluate_scorer(PrecomputedScorer(name, descriptor, ordered, chosen_yaw), seq, gt, config,
+                                     with_yaw=False)
+            good = [(r["query"], r["match"]) for r in result.top1 if r["correct"]]
+            estimated = np.array([chosen_yaw[q][m] for q, m in good])
+            pairs = np.array(good, dtype=np.int64)
+            true = metrics.relative_yaw_deg(seq.poses[pairs[:, 0]], seq.poses[pairs[:, 1]])
+            error = metrics.yaw_errors(estimated, true)
+            row = {"offsets_m": list(offsets), "penalty_per_m": penalty, "recall_at_1": result.recall_at_1,
+                   "recall_at_1pct": result.recall_at_1pct, "correct": len(good),
+                   "yaw_median_deg": float(np.median(error)), "yaw_mean_deg": float(error.mean()),
+                   "flips": int((error > FLIP_DEG).sum())}
+            rows.append(row)
+            print(f"{name:60s} R@1 {row['recall_at_1']:.4f}  R@1% {row['recall_at_1pct']:.4f}  yaw median "
+                  f"{row['yaw_median_deg']:.2f} mean {row['yaw_mean_deg']:.2f} deg  flips {row['flips']}/"
+                  f"{row['correct']}", flush=True)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"split": args.split, "checkpoint": str(args.checkpoint),
+                                        "rows": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
