@@ -135,12 +135,16 @@ class RerankScorer:
     (model/rerank.py): they score ``RERANK_OFFSET`` + the alignment peak, the rest keep their descriptor
     score, so every re-ranked candidate stays above every other frame. The yaw comes from the alignment."""
 
-    def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False) -> None:
+    def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False,
+                 lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0) -> None:
         if candidates < 1:
             raise ValueError(f"candidates must be >= 1, got {candidates}")
         self.base = base
         self.candidates = candidates
-        self.name = f"{base.name} + align{'+ring key' if ring_key else ''}@{candidates}"
+        self.lateral_offsets_m = tuple(lateral_offsets_m)  # ``rerank.align_lateral``; (0,) = ``align``
+        self.lateral_penalty = lateral_penalty
+        lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
+        self.name = f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}@{candidates}"
         self.seq = base.seq
         self.shifts = base.shifts
         self.encode_ms = base.encode_ms
@@ -161,15 +165,21 @@ class RerankScorer:
     def _query_image(self, query: int) -> np.ndarray:
         return _rolled(self.seq.ranges, self.shifts, np.array([query]))[0]
 
-    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
-        from model.rerank import align
+    def _align(self, query_image: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Yaws and ordering scores (the alignment peak, less the lateral penalty) of the candidates."""
+        from model.rerank import align_lateral
 
+        yaw, peak, offset = align_lateral(query_image, candidates, self.seq.spec, self.lateral_offsets_m,
+                                          self.lateral_penalty)
+        return yaw, peak - self.lateral_penalty * np.abs(offset)
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
         scores = np.asarray(self.base.scores(query, database), dtype=np.float64).copy()
         k = min(self.candidates, len(database))
         if k == 0:
             return scores
         top = np.argpartition(-scores, k - 1)[:k]
-        _, alignment = align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
+        _, alignment = self._align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
         if self.ring_keys is not None and self.query_ring_keys is not None:
             from model.rerank import fused_score
 
@@ -179,9 +189,7 @@ class RerankScorer:
         return scores
 
     def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
-        from model.rerank import align
-
-        return np.array([align(self._query_image(int(q)), np.asarray(self.seq.ranges[[int(r)]]))[0][0]
+        return np.array([self._align(self._query_image(int(q)), np.asarray(self.seq.ranges[[int(r)]]))[0][0]
                          for q, r in pairs])
 
 
@@ -679,12 +687,15 @@ def check_baselines(baselines: list[str]) -> None:
 
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                   baselines: list[str], device: str = "cpu", progress: bool = True,
-                  backend: str = "torch", rerank: int = 0, ring_key: bool = False) -> list[Any]:
+                  backend: str = "torch", rerank: int = 0, ring_key: bool = False,
+                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
     re-ordered by range-image alignment (``RerankScorer``, model/rerank.py); ``ring_key`` adds one more
     row per checkpoint whose alignment score is fused with the ring-key distance (``rerank.fused_score``).
+    ``lateral_offsets_m`` other than (0,) adds one more: the last row again with the query also aligned as
+    seen from those sideways offsets (``rerank.align_lateral``, less ``lateral_penalty`` per metre).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -713,6 +724,10 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             scorers.append(RerankScorer(base, rerank))
             if ring_key:
                 scorers.append(RerankScorer(base, rerank, ring_key=True))
+            if tuple(lateral_offsets_m) != (0.0,):
+                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
+                                            lateral_offsets_m=lateral_offsets_m,
+                                            lateral_penalty=lateral_penalty))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -733,11 +748,13 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    baselines: list[str], out_dir: Path, cache_dir: Path | None, device: str = "cpu",
                    progress: bool = True, title: str | None = None,
                    backend: str = "torch", rerank: int = 0,
-                   ring_key: bool = False) -> tuple[list[MethodResult], dict]:
+                   ring_key: bool = False, lateral_offsets_m: tuple[float, ...] = (0.0,),
+                   lateral_penalty: float = 0.0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
-                            backend=backend, rerank=rerank, ring_key=ring_key)
+                            backend=backend, rerank=rerank, ring_key=ring_key,
+                            lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

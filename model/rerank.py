@@ -96,6 +96,9 @@ def rerank_order(scores: np.ndarray) -> np.ndarray:
 # metre of shift so that a large shift has to earn its place. Empty pixels that the moved viewpoint opens
 # up between the reprojected points are filled from their neighbours (``fill_holes``).
 HOLE_FILL_PASSES: int = 2
+# The service's defaults (service/config.py); chosen as docs/evaluation.md "Session 10" says.
+LATERAL_OFFSETS_M: tuple[float, ...] = (0.0,)
+LATERAL_PENALTY_PER_M: float = 0.0
 
 
 def fill_holes(image: np.ndarray, passes: int = HOLE_FILL_PASSES) -> np.ndarray:
@@ -135,6 +138,24 @@ def lateral_views(image: np.ndarray, spec: LidarSpec, offsets_m: tuple[float, ..
     return views
 
 
+def check_lateral_offsets(offsets_m: tuple[float, ...]) -> tuple[float, ...]:
+    """``offsets_m`` as floats, refused (ValueError) unless they are finite, distinct and include 0 (the
+    scan as taken, so that a lateral search can only add views to ``align``'s)."""
+    offsets = tuple(float(o) for o in offsets_m)
+    if not all(np.isfinite(offsets)) or len(set(offsets)) != len(offsets) or 0.0 not in offsets:
+        raise ValueError(f"lateral offsets must be distinct finite metres including 0, got {offsets_m}")
+    return offsets
+
+
+def parse_lateral_offsets(text: str) -> tuple[float, ...]:
+    """``"0,-3.6,3.6"`` -> (0.0, -3.6, 3.6), checked by ``check_lateral_offsets``."""
+    try:
+        offsets = tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError as exc:
+        raise ValueError(f"lateral offsets must be a comma list of metres, got {text!r}") from exc
+    return check_lateral_offsets(offsets)
+
+
 def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: LidarSpec,
                   offsets_m: tuple[float, ...], penalty_per_m: float,
                   row_pool: int = ROW_POOL, column_pool: int = COLUMN_POOL
@@ -142,8 +163,7 @@ def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: L
     """``align`` over the query's ``lateral_views``: for each candidate, the yaw and the score of the view
     whose alignment peak minus ``penalty_per_m`` * |offset| is highest, and that offset (metres).
     ``offsets_m`` = (0,) is exactly ``align``."""
-    if not offsets_m:
-        raise ValueError("offsets_m must hold at least one offset (0 for the scan as taken)")
+    offsets_m = check_lateral_offsets(offsets_m)
     candidate_ranges = np.asarray(candidate_ranges)
     views = lateral_views(query_range, spec, offsets_m)
     pooled_candidates = alignment_input(candidate_ranges, row_pool, column_pool)

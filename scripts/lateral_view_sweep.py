@@ -88,10 +88,11 @@ def main() -> None:
                 columns = np.arange(adjusted.shape[1])
                 fused = adjusted[best, columns] - RING_KEY_WEIGHT * distance[query] / RING_KEY_SCALE
                 ordered[query] = (top_ids[query], fused)
-                chosen_yaw[query] = dict(zip(top_ids[query].tolist(), yaws[query][views][best, columns]))
+                chosen_yaw[query] = dict(zip(top_ids[query].tolist(), yaws[query][views][best, columns],
+                                             strict=True))
             name = f"offsets {offsets} penalty {penalty:g}"
-            result = evaluate_scorer(PrecomputedScorer(name, descriptor, ordered, chosen_yaw), seq, gt, config,
-                                     with_yaw=False)
+            scorer = PrecomputedScorer(name, descriptor, ordered, chosen_yaw)
+            result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
             good = [(r["query"], r["match"]) for r in result.top1 if r["correct"]]
             estimated = np.array([chosen_yaw[q][m] for q, m in good])
             pairs = np.array(good, dtype=np.int64)

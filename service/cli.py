@@ -157,7 +157,14 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                         "service's CCTNET_RERANK_CANDIDATES); 0 = off"),
              ring_key: bool = typer.Option(False, "--ring-key", help="with --rerank, one more row per "
                                            "checkpoint: the alignment fused with Scan Context's ring-key "
-                                           "distance (model.rerank.fused_score)")) -> None:
+                                           "distance (model.rerank.fused_score)"),
+             lateral_offsets: str = typer.Option("0", help="with --rerank, one more row per checkpoint when "
+                                                 "this lists more than 0: the last row with the query "
+                                                 "also aligned as seen from these sideways offsets, comma-"
+                                                 "separated metres (model.rerank.align_lateral; the "
+                                                 "service's CCTNET_RERANK_LATERAL_OFFSETS_M)"),
+             lateral_penalty: float = typer.Option(0.0, min=0.0, help="alignment score taken off per metre "
+                                                   "of lateral offset")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -180,6 +187,12 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         spec = load_model(pairs[0][1]).spec
     else:
         spec = get_preset(lidar or "HDL-64E")
+    from model.rerank import parse_lateral_offsets
+
+    try:
+        offsets = parse_lateral_offsets(lateral_offsets)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--lateral-offsets") from exc
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
     from model.evaluate import check_baselines
 
@@ -193,7 +206,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
-                                 backend=backend, rerank=rerank, ring_key=ring_key)
+                                 backend=backend, rerank=rerank, ring_key=ring_key,
+                                 lateral_offsets_m=offsets, lateral_penalty=lateral_penalty)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

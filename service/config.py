@@ -6,10 +6,15 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from model.rerank import RING_KEY_WEIGHT
+from model.rerank import (
+    LATERAL_OFFSETS_M,
+    LATERAL_PENALTY_PER_M,
+    RING_KEY_WEIGHT,
+    check_lateral_offsets,
+)
 
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / "model" / "weights" / "cctnet.pt"
 LOOPBACK_NAMES = ("localhost",)
@@ -78,6 +83,13 @@ class Settings(BaseSettings):
         RING_KEY_WEIGHT, ge=0.0, description="weight of the ring-key term in the re-ranking score (alignment "
         "peak - weight * ring-key distance / RING_KEY_SCALE; model/rerank.py); 0 = order by the alignment "
         "alone")
+    rerank_lateral_offsets_m: tuple[float, ...] = Field(
+        LATERAL_OFFSETS_M, description="sideways sensor offsets (metres, +left; must include 0) from which "
+        "the query is also aligned with each candidate (model.rerank.align_lateral), as a JSON list, e.g. "
+        "CCTNET_RERANK_LATERAL_OFFSETS_M='[0, -3.6, 3.6]'; [0] = the scan as taken only")
+    rerank_lateral_penalty_per_m: float = Field(
+        LATERAL_PENALTY_PER_M, ge=0.0, description="alignment score taken off per metre of lateral offset "
+        "before the candidates are ordered")
     ring_key_cache_entries: int = Field(
         200_000, gt=0, description="ring keys kept in memory for re-ranking candidates (about 400 bytes "
         "each with their bookkeeping, so 80 MB when full), least recently used dropped first; an evicted "
@@ -86,6 +98,11 @@ class Settings(BaseSettings):
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.
     hnsw_ef_search: int = Field(256, gt=0, description="HNSW search breadth (efSearch)")
+
+    @field_validator("rerank_lateral_offsets_m")
+    @classmethod
+    def _offsets_include_zero(cls, offsets: tuple[float, ...]) -> tuple[float, ...]:
+        return check_lateral_offsets(offsets)
 
     @property
     def db_path(self) -> Path:

@@ -15,7 +15,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from model.range_image import LidarSpec
-from model.rerank import align, fused_score, rerank_order
+from model.rerank import align_lateral, fused_score, rerank_order
 from service import codec
 from service.app import ServiceState
 from service.decode import RawScan, decode_scan, to_range_image
@@ -221,9 +221,11 @@ def range_alignment(state: ServiceState, spec: LidarSpec, query_image: np.ndarra
     the descriptor's order); None when one of them has no stored range image of the query's shape.
     Candidates deleted since the search are left out. One store read, then numpy: run it in a thread.
 
-    "Best" is the alignment peak, minus the scaled ring-key distance when ``rerank_ring_key_weight`` > 0
+    "Best" is the alignment peak over the query's lateral views (``model.rerank.align_lateral`` with
+    ``rerank_lateral_offsets_m``, less ``rerank_lateral_penalty_per_m`` per metre of the chosen view's
+    offset), minus the scaled ring-key distance when ``rerank_ring_key_weight`` > 0
     (``model.rerank.fused_score``; the candidates' keys come from ``state.ring_keys``). Each result's
-    ``score`` is the alignment peak either way (the hit's ``yaw_score``)."""
+    ``score`` is the alignment peak of the chosen view (the hit's ``yaw_score``)."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
     if any(blobs[kid] is None for kid in present):
@@ -233,15 +235,18 @@ def range_alignment(state: ServiceState, spec: LidarSpec, query_image: np.ndarra
     images = [codec.decode_range_image(blobs[kid]) for kid in present]
     if any(img.shape != query_image.shape for img in images):
         return None
-    yaws, scores = align(query_image, np.stack(images))
-    order_by = scores
-    weight = state.settings.rerank_ring_key_weight
+    settings = state.settings
+    penalty = settings.rerank_lateral_penalty_per_m
+    yaws, scores, offsets = align_lateral(query_image, np.stack(images), spec,
+                                          settings.rerank_lateral_offsets_m, penalty)
+    order_by = scores - penalty * np.abs(offsets)
+    weight = settings.rerank_ring_key_weight
     if weight > 0:
         from service.ring_keys import query_ring_key
 
         keys = state.ring_keys.keys_for(present, images, spec)
         distance = np.linalg.norm(keys - query_ring_key(query_image, spec), axis=1)
-        order_by = fused_score(scores, distance, weight=weight)
+        order_by = fused_score(order_by, distance, weight=weight)
     return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(order_by)]
 
 
@@ -252,7 +257,7 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best
     ``max(k, settings.rerank_candidates)`` candidates, the query's range image is aligned with each of
-    theirs (``model.rerank.align``, one store read; ordered with the ring-key term unless
+    theirs (``model.rerank.align_lateral``, one store read; ordered with the ring-key term unless
     ``rerank_ring_key_weight`` is 0, see ``range_alignment``), and the k best are returned; each hit's yaw and
     yaw_score come from that alignment, its similarity is still the descriptor's Eq. 11 value. The time of
     that stage goes to the clock's ``rerank`` stage.

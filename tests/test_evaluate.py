@@ -120,12 +120,14 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
     out = tmp_path / "eval"
     args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
-            "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--rerank", "5"]
+            "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--rerank", "5", "--ring-key",
+            "--lateral-offsets", "0,-1.5,1.5", "--lateral-penalty", "0.01"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     table = json.loads((out / "00" / "results.json").read_text())
     names = [m["name"] for m in table["methods"]]
-    assert names == ["Tiny", "Tiny + align@5", "Scan Context", "Fast Histogram"]
+    assert names == ["Tiny", "Tiny + align@5", "Tiny + align+ring key@5", "Tiny + align+ring key+lateral@5",
+                     "Scan Context", "Fast Histogram"]
     for m in table["methods"]:
         assert m["queries_with_match"] > 0
         assert 0.0 <= m["recall_at_1"] <= m["recall_at_1pct"] <= 1.0 or math.isclose(
@@ -138,6 +140,17 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     for png in ("pr_curves.png", "recall_at_n.png", "trajectory.png", "recall_vs_movables.png"):
         assert (out / "00" / png).stat().st_size > 1000
     assert "R@1%" in result.output
+
+
+def test_cli_eval_refuses_lateral_offsets_without_zero(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    result = CliRunner().invoke(app, ["eval", "--split", str(tmp_path), "--rerank", "5",
+                                      "--lateral-offsets", "3.6"])
+    assert result.exit_code == 2
+    assert "lateral offsets must be" in result.output
 
 
 def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_path: Path) -> None:

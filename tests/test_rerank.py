@@ -197,5 +197,37 @@ def test_align_lateral_finds_a_reverse_pass_from_the_other_lane() -> None:
     assert same[0][0] == yaw0[0] and same[1][0] == score0[0] and same[2][0] == 0.0
     # a penalty larger than the gain keeps the unmoved view
     assert align_lateral(query, candidate, SPEC, (0.0, 3.0), penalty_per_m=1.0)[2][0] == 0.0
-    with pytest.raises(ValueError, match="offset"):
-        align_lateral(query, candidate, SPEC, (), penalty_per_m=0.0)
+    for bad in ((), (3.0,), (0.0, 3.0, 3.0), (0.0, float("nan"))):
+        with pytest.raises(ValueError, match="lateral offsets"):
+            align_lateral(query, candidate, SPEC, bad, penalty_per_m=0.0)
+
+
+def test_lateral_offsets_parse_from_a_comma_list() -> None:
+    from model.rerank import parse_lateral_offsets
+
+    assert parse_lateral_offsets("0, -3.6,3.6") == (0.0, -3.6, 3.6)
+    for bad in ("", "3.6", "0,x", "0,0"):
+        with pytest.raises(ValueError, match="lateral offsets"):
+            parse_lateral_offsets(bad)
+
+
+def test_lateral_rerank_scorer_takes_the_best_view_less_the_penalty() -> None:
+    from model.rerank import align_lateral
+
+    points = scene_points(SPEC, seed=2)
+    others = [project(scene_points(SPEC, seed=s), SPEC).range for s in (3, 4)]
+    reverse = project(rotate_z(points - np.array([0.0, 3.0, 0.0]), 180.0), SPEC).range
+    images = np.stack([*others, reverse, project(points, SPEC).range])  # frame 3 is the query
+    descriptors = np.tile(np.array([[1.0, 0.0]], dtype=np.float32), (4, 1))
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 4), SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    offsets, penalty = (0.0, -3.0, 3.0), 0.01
+    scorer = RerankScorer(base, candidates=3, lateral_offsets_m=offsets, lateral_penalty=penalty)
+    assert scorer.name == "fixed + align+lateral@3"
+    database = np.arange(3)
+    scores = scorer.scores(3, database)
+    _, peak, offset = align_lateral(np.asarray(seq.ranges[3]), np.asarray(seq.ranges[database]), SPEC,
+                                    offsets, penalty)
+    np.testing.assert_allclose(scores, RERANK_OFFSET + peak - penalty * np.abs(offset), atol=1e-9)
+    assert offset[2] == 3.0 and int(np.argmax(scores)) == 2
+    assert _angle_error(scorer.yaw_many(np.array([[3, 2]]))[0], 180.0) < 1.0

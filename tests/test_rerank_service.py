@@ -263,3 +263,43 @@ def test_only_the_descriptors_best_candidates_are_reranked(tmp_path, checkpoint)
         three = _query(c, query, k=3)["hits"]
         assert {h["keyframe_id"] for h in three} == set(first3)
         assert _query(c, query, k=1)["hits"][0]["keyframe_id"] == three[0]["keyframe_id"]
+
+
+def test_lateral_views_order_the_hits_as_align_lateral_does(tmp_path, checkpoint):
+    from model.rerank import align_lateral
+
+    offsets, penalty = (0.0, -2.0, 2.0), 0.01
+    query = rotate_z(synthetic_scan(4), 150.0)
+    query[:, 1] -= 1.5  # taken 1.5 m to the right of where keyframe 4 was (in the query's frame)
+    q_img = range_image(query, TINY_SPEC)
+    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
+                                                                                     TINY_SPEC)))
+                       for s in range(N_PLACES)])
+    yaws, scores, chosen = align_lateral(q_img, stored, TINY_SPEC, offsets, penalty)
+    keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
+    fused = fused_score(scores - penalty * np.abs(chosen), np.linalg.norm(keys[1:] - keys[0], axis=1))
+    want = np.argsort(-fused, kind="stable")
+    assert (chosen != 0).any()  # the moved views decide some candidates, so the check below is not vacuous
+    with _client(tmp_path, checkpoint, rerank_lateral_offsets_m=offsets,
+                 rerank_lateral_penalty_per_m=penalty) as c:
+        _map(c)
+        ids = _places(c)
+        body = _query(c, query, k=N_PLACES)
+    assert body["ranking"] == "range_alignment"
+    assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
+    assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
+    assert [h["yaw_deg"] for h in body["hits"]] == pytest.approx(yaws[want], abs=1e-6)
+
+
+def test_lateral_offsets_setting_is_checked_and_read_from_json(monkeypatch):
+    from pydantic import ValidationError
+
+    monkeypatch.setenv("CCTNET_RERANK_LATERAL_OFFSETS_M", "[0, -3.6, 3.6]")
+    assert Settings().rerank_lateral_offsets_m == (0.0, -3.6, 3.6)
+    for bad in ("[3.6]", "[0, 1, 1]", "[]"):
+        monkeypatch.setenv("CCTNET_RERANK_LATERAL_OFFSETS_M", bad)
+        with pytest.raises(ValidationError, match="lateral offsets"):
+            Settings()
+    monkeypatch.delenv("CCTNET_RERANK_LATERAL_OFFSETS_M")
+    with pytest.raises(ValidationError):
+        Settings(rerank_lateral_penalty_per_m=-0.1)
