@@ -2,7 +2,8 @@
 aligning the query with them (model/rerank.py), pooled (the default) against unpooled, same run; and the
 ring-key term: the query's key (every query) and the candidates' keys (only the first time a keyframe is a
 candidate: service/ring_keys.py caches them), so the stage costs ``stage_warm`` once the keys are cached
-and ``stage_cold`` when none is.
+and ``stage_cold`` when none is. The lateral views (``model.rerank.align_lateral`` with the service's
+default offsets, session 10) are timed beside the plain alignment: ``lateral_over_plain`` is their ratio.
 
 Usage::
 
@@ -31,7 +32,7 @@ DISTINCT_SCANS = 24  # candidates reuse these images; the cost does not depend o
 def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
     from model.baselines.scan_context import ScanContext
     from model.range_image import PRESETS, range_image
-    from model.rerank import align
+    from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align, align_lateral
     from service import codec
 
     spec = PRESETS["HDL-64E"]
@@ -46,16 +47,20 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
         decode = latency_stats(time_calls(lambda c=chosen: [codec.decode_range_image(b) for b in c], repeats))
         pooled = latency_stats(time_calls(lambda d=decoded: align(query, d), repeats))
         unpooled = latency_stats(time_calls(lambda d=decoded: align(query, d, 1, 1), repeats))
+        lateral = latency_stats(time_calls(lambda d=decoded: align_lateral(
+            query, d, spec, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M), repeats))
         keys = latency_stats(time_calls(lambda d=decoded: method.ring_keys(d), repeats))
         query_key = latency_stats(time_calls(lambda: method.ring_keys(query[None]), repeats))
         rows.append({"candidates": n, "decode_p50_ms": decode.p50_ms, "align_pooled_p50_ms": pooled.p50_ms,
                      "align_unpooled_p50_ms": unpooled.p50_ms,
                      "unpooled_over_pooled": unpooled.p50_ms / pooled.p50_ms,
-                     "stage_p50_ms": decode.p50_ms + pooled.p50_ms,
+                     "lateral_offsets_m": list(LATERAL_OFFSETS_M), "align_lateral_p50_ms": lateral.p50_ms,
+                     "lateral_over_plain": lateral.p50_ms / pooled.p50_ms,
+                     "stage_p50_ms": decode.p50_ms + lateral.p50_ms,
                      "query_ring_key_p50_ms": query_key.p50_ms, "ring_keys_p50_ms": keys.p50_ms,
-                     "stage_warm_p50_ms": decode.p50_ms + pooled.p50_ms + query_key.p50_ms,
-                     "stage_cold_p50_ms": decode.p50_ms + pooled.p50_ms + query_key.p50_ms + keys.p50_ms,
-                     "decode_share": decode.p50_ms / (decode.p50_ms + pooled.p50_ms),
+                     "stage_warm_p50_ms": decode.p50_ms + lateral.p50_ms + query_key.p50_ms,
+                     "stage_cold_p50_ms": decode.p50_ms + lateral.p50_ms + query_key.p50_ms + keys.p50_ms,
+                     "decode_share": decode.p50_ms / (decode.p50_ms + lateral.p50_ms),
                      "blob_kib": float(np.mean([len(b) for b in chosen]) / 1024)})
     return {"repeats": repeats, "rows": rows}
 

@@ -96,9 +96,13 @@ def rerank_order(scores: np.ndarray) -> np.ndarray:
 # metre of shift so that a large shift has to earn its place. Empty pixels that the moved viewpoint opens
 # up between the reprojected points are filled from their neighbours (``fill_holes``).
 HOLE_FILL_PASSES: int = 2
-# The service's defaults (service/config.py); chosen as docs/evaluation.md "Session 10" says.
-LATERAL_OFFSETS_M: tuple[float, ...] = (0.0,)
-LATERAL_PENALTY_PER_M: float = 0.0
+# The service's defaults (service/config.py), chosen on val_city seed 0 out of 17 variants (service-order
+# Recall@1 0.8167 -> 0.8410) and kept because they beat the order without them on the two deciding towns:
+# mean Recall@1 0.7911 -> 0.8326 (val_city_s1 0.757 -> 0.809, val_city_s2 0.825 -> 0.856), rule and
+# table in docs/evaluation.md "Session 10". 3.6 m is twice the simulator's lane offset, and about one
+# lane of a real road.
+LATERAL_OFFSETS_M: tuple[float, ...] = (0.0, -3.6, 3.6)
+LATERAL_PENALTY_PER_M: float = 0.005
 
 
 def fill_holes(image: np.ndarray, passes: int = HOLE_FILL_PASSES) -> np.ndarray:

@@ -64,7 +64,7 @@ def main() -> None:
 
     from model import metrics
     from model.evaluate import EvalConfig, build_scorers, evaluate_scorer, first_correct, ground_truth
-    from model.rerank import RING_KEY_SCALE, RING_KEY_WEIGHT, align_lateral, parse_lateral_offsets
+    from model.rerank import RING_KEY_SCALE, RING_KEY_WEIGHT, align, lateral_views, parse_lateral_offsets
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
 
@@ -103,7 +103,7 @@ def main() -> None:
         top = np.argpartition(-scores, k - 1)[:k]
         candidates = np.asarray(seq.ranges[database[top]])
         image = np.asarray(seq.ranges[query], dtype=np.float32)
-        per_view = [align_lateral(image, candidates, seq.spec, (offset,), 0.0)[:2] for offset in grid]
+        per_view = [align(view, candidates) for view in lateral_views(image, seq.spec, grid)]
         descriptor[query], top_ids[query] = scores, top
         yaws[query] = np.array([y for y, _ in per_view])
         peaks[query] = np.array([p for _, p in per_view])

@@ -296,7 +296,9 @@ def test_rerank_bench_tiny_run(tmp_path) -> None:
     doc = json.loads(out.read_text())
     assert [r["candidates"] for r in doc["rows"]] == [3, 6]
     for row in doc["rows"]:
-        assert row["stage_p50_ms"] == pytest.approx(row["decode_p50_ms"] + row["align_pooled_p50_ms"])
+        assert row["stage_p50_ms"] == pytest.approx(row["decode_p50_ms"] + row["align_lateral_p50_ms"])
+        ratio = row["align_lateral_p50_ms"] / row["align_pooled_p50_ms"]
+        assert row["lateral_over_plain"] == pytest.approx(ratio)
         assert 0.0 < row["decode_share"] < 1.0 and row["blob_kib"] > 0
         assert row["stage_cold_p50_ms"] == pytest.approx(row["stage_warm_p50_ms"] + row["ring_keys_p50_ms"])
         assert row["stage_warm_p50_ms"] > row["stage_p50_ms"]

@@ -1,7 +1,7 @@
 """Range-alignment re-ranking in the service (model/rerank.py behind POST .../query and .../localize).
 
 In-process (TestClient with the lifespan, real SQLite and FAISS) with the tiny random-weight model: the
-order and yaw of re-ranked hits are checked exactly against ``model.rerank.align`` on the same range
+order and yaw of re-ranked hits are checked exactly against ``model.rerank.align_lateral`` on the same range
 images, and every fallback to the descriptor's order is checked by name.
 """
 
@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient
 
 from model.baselines.scan_context import ScanContext
 from model.range_image import range_image
-from model.rerank import align, fused_score
+from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align_lateral, fused_score
 from service import codec
 from service.app import create_app
 from service.config import Settings
@@ -77,12 +77,12 @@ def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_keys_are_cached(
     stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
                                                                                      TINY_SPEC)))
                        for s in range(N_PLACES)])
-    _, scores = align(q_img, stored)
+    _, scores, offsets = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M)
     with _client(tmp_path, checkpoint, rerank_ring_key_weight=0.0) as c:
         _map(c)
         ids = _places(c)
         body = _query(c, query, k=N_PLACES)
-        want = np.argsort(-scores, kind="stable")
+        want = np.argsort(-(scores - LATERAL_PENALTY_PER_M * np.abs(offsets)), kind="stable")
         assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
         assert len(c.app.state.service.ring_keys) == 0  # weight 0: no key is ever computed
     with _client(tmp_path / "other", checkpoint) as c:
@@ -111,15 +111,18 @@ def test_rotated_scan_comes_back_first_with_the_alignment_yaw(client):
     assert top["keyframe_id"] == ids[3]
     assert abs(top["yaw_deg"] - truth) <= 1.5 * COLUMN_DEG
     assert body["timings"]["rerank_ms"] > 0
-    # Exactly model.rerank.align on the same images: the query projected as the service does, the stored
-    # ones through the store's centimetre codec. Every keyframe is a candidate (8 < 50).
+    # Exactly model.rerank.align_lateral with the default offsets and penalty on the same images: the query
+    # projected as the service does, the stored ones through the store's centimetre codec. Every keyframe is
+    # a candidate (8 < 50).
     q_img = range_image(query, TINY_SPEC)
     stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
                                                                                      TINY_SPEC)))
                        for s in range(N_PLACES)])
-    yaws, scores = align(q_img, stored)
+    penalty = LATERAL_PENALTY_PER_M
+    yaws, scores, offsets = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, penalty)
     keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
-    fused = fused_score(scores, np.linalg.norm(keys[1:] - keys[0], axis=1))  # the default weight, 0.5
+    fused = fused_score(scores - penalty * np.abs(offsets),  # the default ring-key weight, 0.5
+                        np.linalg.norm(keys[1:] - keys[0], axis=1))
     want = np.argsort(-fused, kind="stable")
     assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
     assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
@@ -227,7 +230,9 @@ def test_a_candidate_without_a_range_image_falls_back(client):
 
 
 def test_k_beyond_the_candidates_and_filters_under_reranking(tmp_path, checkpoint):
-    with _client(tmp_path, checkpoint, rerank_candidates=3) as c:
+    # without the ring-key term and the lateral penalty the hits come in yaw_score order
+    with _client(tmp_path, checkpoint, rerank_candidates=3, rerank_ring_key_weight=0.0,
+                 rerank_lateral_penalty_per_m=0.0) as c:
         _map(c)
         ids = _places(c)
         query = rotate_z(synthetic_scan(6), 60.0)
@@ -266,8 +271,6 @@ def test_only_the_descriptors_best_candidates_are_reranked(tmp_path, checkpoint)
 
 
 def test_lateral_views_order_the_hits_as_align_lateral_does(tmp_path, checkpoint):
-    from model.rerank import align_lateral
-
     offsets, penalty = (0.0, -2.0, 2.0), 0.01
     query = rotate_z(synthetic_scan(4), 150.0)
     query[:, 1] -= 1.5  # taken 1.5 m to the right of where keyframe 4 was (in the query's frame)
