@@ -12,7 +12,8 @@ mean and the count of half-turn flips, one line a variant; the first line is the
 
 ``--descriptor-views 0,-3.6,3.6`` also moves the first stage: the query's views are encoded by the network
 and each frame is scored by its best similarity over them, before the 50 candidates are taken.
-``--variant 0,-3.6,3.6@0.005`` scores only that variant (after the shipped order's line).
+``--variant 0,-3.6,3.6@0.005`` scores only that variant (after the order without lateral views), and
+``--ring-key-weights 0.25,0.5`` scores each variant at each ring-key weight.
 """
 
 from __future__ import annotations
@@ -77,6 +78,8 @@ def main() -> None:
                     "views of the query are also encoded; the first stage then scores each frame by its best "
                     "similarity over those views [0: the query as taken, the service's first stage]")
     ap.add_argument("--variant", help="OFFSETS@PENALTY: score only this variant, e.g. 0,-3.6,3.6@0.005")
+    ap.add_argument("--ring-key-weights", default=None, help="comma list: score every variant at each of "
+                    "these ring-key weights [the shipped RING_KEY_WEIGHT]")
     args = ap.parse_args()
     descriptor_offsets = parse_lateral_offsets(args.descriptor_views)
     variants = [(offsets, penalty) for offsets in VARIANTS_M
@@ -85,6 +88,8 @@ def main() -> None:
         offsets_text, _, penalty_text = args.variant.partition("@")
         variants = [((0.0,), 0.0), (parse_lateral_offsets(offsets_text), float(penalty_text or 0.0))]
     grid = tuple(dict.fromkeys(o for offsets, _ in variants for o in offsets))  # the views to align
+    weights = ([float(w) for w in args.ring_key_weights.split(",")] if args.ring_key_weights
+               else [RING_KEY_WEIGHT])
 
     config = EvalConfig()
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
@@ -114,18 +119,18 @@ def main() -> None:
           f"{np.mean(in_top):.4f} of {len(in_top)} queries with one")
 
     rows = []
-    for offsets, penalty in variants:
+    for (offsets, penalty), weight in ((v, w) for v in variants for w in weights):
         views = [grid.index(o) for o in offsets]
         ordered, chosen_yaw = {}, {}
         for query in descriptor:
             adjusted = peaks[query][views] - penalty * np.abs(np.array(offsets))[:, None]
             best = adjusted.argmax(axis=0)
             columns = np.arange(adjusted.shape[1])
-            fused = adjusted[best, columns] - RING_KEY_WEIGHT * distance[query] / RING_KEY_SCALE
+            fused = adjusted[best, columns] - weight * distance[query] / RING_KEY_SCALE
             ordered[query] = (top_ids[query], fused)
             chosen_yaw[query] = dict(zip(top_ids[query].tolist(), yaws[query][views][best, columns],
                                          strict=True))
-        name = f"offsets {offsets} penalty {penalty:g}"
+        name = f"offsets {offsets} penalty {penalty:g} ring key {weight:g}"
         scorer = PrecomputedScorer(name, descriptor, ordered)
         result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
         good = [(r["query"], r["match"]) for r in result.top1 if r["correct"]]
@@ -133,7 +138,8 @@ def main() -> None:
         pairs = np.array(good, dtype=np.int64)
         true = metrics.relative_yaw_deg(seq.poses[pairs[:, 0]], seq.poses[pairs[:, 1]])
         error = metrics.yaw_errors(estimated, true)
-        row = {"offsets_m": list(offsets), "penalty_per_m": penalty, "recall_at_1": result.recall_at_1,
+        row = {"offsets_m": list(offsets), "penalty_per_m": penalty, "ring_key_weight": weight,
+               "recall_at_1": result.recall_at_1,
                "recall_at_1pct": result.recall_at_1pct, "correct": len(good),
                "yaw_median_deg": float(np.median(error)), "yaw_mean_deg": float(error.mean()),
                "flips": int((error > FLIP_DEG).sum())}
