@@ -3,11 +3,12 @@
     python scripts/yaw_flip_study.py --split datasets/val_city_s1 --checkpoint runs/v6_shipped/cctnet.pt
 
 Runs the service's order (descriptor, then the 50 best candidates re-ranked by range-image alignment fused
-with the ring-key distance) on one split, keeps the correct top-1 matches, and splits their yaw errors
-into bands. For the reverse revisits (true relative yaw within ``REVERSE_DEG`` of a half turn) it also
-prints the alignment's own correlation of the two range images near a zero shift and near a half-turn
-shift, each the best within ``WINDOW_DEG``, for the flipped pairs and for those that come out right: which
-of the two peaks the range images favour.
+with the ring-key distance, over the query's lateral views: ``--lateral-offsets``, the service's default
+unless told; ``--lateral-offsets 0`` is session 9's order) on one split, keeps the correct top-1 matches,
+and splits their yaw errors into bands. For the reverse revisits (true relative yaw within
+``REVERSE_DEG`` of a half turn) it also prints the alignment's own correlation of the two range images as
+taken near a zero shift and near a half-turn shift, each the best within ``WINDOW_DEG``, for the flipped
+pairs and for those that come out right: which of the two peaks the range images favour.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def best_near(curve: np.ndarray, centre: int, half_width: int) -> float:
 def main() -> None:
     from model import metrics
     from model.evaluate import EvalConfig, build_scorers, evaluate_scorer, ground_truth
-    from model.rerank import COLUMN_POOL
+    from model.rerank import COLUMN_POOL, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, parse_lateral_offsets
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
 
@@ -50,13 +51,18 @@ def main() -> None:
     ap.add_argument("--split", required=True, help="dataset root")
     ap.add_argument("--checkpoint", type=Path, required=True)
     ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--lateral-offsets", default=",".join(f"{o:g}" for o in LATERAL_OFFSETS_M),
+                    help="comma list of metres (model.rerank.align_lateral) [the service's default]")
     args = ap.parse_args()
+    offsets = parse_lateral_offsets(args.lateral_offsets)
 
     config = EvalConfig()
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
-    # The scorers of `cctnet eval --rerank CANDIDATES --ring-key`; the last one is the service's order.
+    # The scorers of `cctnet eval --rerank CANDIDATES --ring-key --lateral-offsets ...`; the last one is the
+    # service's order.
     scorer = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False, rerank=CANDIDATES,
-                           ring_key=True)[-1]
+                           ring_key=True, lateral_offsets_m=offsets,
+                           lateral_penalty=LATERAL_PENALTY_PER_M if offsets != (0.0,) else 0.0)[-1]
     result = evaluate_scorer(scorer, seq, ground_truth(seq, config, Path(args.cache), progress=False), config,
                              with_yaw=False)
     good = np.array([(r["query"], r["match"]) for r in result.top1 if r["correct"]], dtype=np.int64)

@@ -17,8 +17,9 @@ from service.demo import DEFAULT_MODEL_PATH, run_demo
 
 pytestmark = pytest.mark.e2e
 
-# Measured (`cctnet demo`, seed 0, default re-ranking by alignment + ring key): the session-6 model (18 towns)
-# found the right place first for 249 of 268 revisits (92.9%), median yaw error 0.45 deg; the session-5 model
+# Measured (`cctnet demo`, seed 0, default re-ranking): with the lateral views (session 10) the session-6
+# model found the right place first for 260 of 268 revisits (97.0%), median yaw error 0.20 deg; by
+# alignment + ring key alone it found 249 (92.9%), median yaw error 0.45 deg; the session-5 model
 # 241 (89.9%); the session-2 file 211 (78.7%), 193 (72.0%) with the alignment alone, 30 (11%) in
 # descriptor order. 0.85 fails if the shipped file falls back to the session-2 model.
 MIN_CORRECT_FIRST = 0.85
