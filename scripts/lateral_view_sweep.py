@@ -19,6 +19,7 @@ and each frame is scored by its best similarity over them, before the 50 candida
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from pathlib import Path
 
@@ -60,6 +61,18 @@ def encode_views(base, seq, offsets_m: tuple[float, ...]) -> np.ndarray:
     return out
 
 
+def scan_contexts(seq):
+    """Scan Context grids of every frame (``.grids``) and the method's own distance (``.distance``)."""
+    from tqdm import tqdm
+
+    from model.baselines.scan_context import ScanContext
+
+    method = ScanContext(seq.spec)
+    method.grids = [method.describe(np.asarray(seq.ranges[i], dtype=np.float32))
+                    for i in tqdm(range(len(seq)), desc="scan context", unit="scan")]
+    return method
+
+
 def main() -> None:
     from tqdm import tqdm
 
@@ -80,6 +93,10 @@ def main() -> None:
     ap.add_argument("--variant", help="OFFSETS@PENALTY: score only this variant, e.g. 0,-3.6,3.6@0.005")
     ap.add_argument("--ring-key-weights", default=None, help="comma list: score every variant at each of "
                     "these ring-key weights [the shipped RING_KEY_WEIGHT]")
+    ap.add_argument("--descriptor-weights", default="0", help="comma list: also add this weight times the "
+                    "candidate's descriptor similarity (Eq. 11) to the fused score [0]")
+    ap.add_argument("--scan-context-weights", default="0", help="comma list: also take off this weight times "
+                    "the Scan Context distance of query and candidate [0]")
     args = ap.parse_args()
     descriptor_offsets = parse_lateral_offsets(args.descriptor_views)
     variants = [(offsets, penalty) for offsets in VARIANTS_M
@@ -88,14 +105,19 @@ def main() -> None:
         offsets_text, _, penalty_text = args.variant.partition("@")
         variants = [((0.0,), 0.0), (parse_lateral_offsets(offsets_text), float(penalty_text or 0.0))]
     grid = tuple(dict.fromkeys(o for offsets, _ in variants for o in offsets))  # the views to align
-    weights = ([float(w) for w in args.ring_key_weights.split(",")] if args.ring_key_weights
-               else [RING_KEY_WEIGHT])
+    ring_key_weights = ([float(w) for w in args.ring_key_weights.split(",")] if args.ring_key_weights
+                        else [RING_KEY_WEIGHT])
+    descriptor_weights = [float(w) for w in args.descriptor_weights.split(",")]
+    scan_context_weights = [float(w) for w in args.scan_context_weights.split(",")]
+    weights = [(r, d, c) for r in ring_key_weights for d in descriptor_weights for c in scan_context_weights]
 
     config = EvalConfig()
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
     base, _, service = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False,
                                      rerank=CANDIDATES, ring_key=True)
+    contexts = scan_contexts(seq) if any(c for c in scan_context_weights) else None
+    sc_distance = {}
     view_descriptors = encode_views(base, seq, descriptor_offsets) if descriptor_offsets != (0.0,) else None
     descriptor, top_ids, peaks, yaws, distance, in_top = {}, {}, {}, {}, {}, []
     for query in tqdm(range(config.exclusion + 1, len(seq)), desc="lateral views", unit="query"):
@@ -113,13 +135,16 @@ def main() -> None:
         yaws[query] = np.array([y for y, _ in per_view])
         peaks[query] = np.array([p for _, p in per_view])
         distance[query] = np.linalg.norm(service.ring_keys[database[top]] - service.ring_keys[query], axis=1)
+        if contexts is not None:
+            sc_distance[query] = np.array([contexts.distance(contexts.grids[query], contexts.grids[c])
+                                           for c in database[top]])
         if gt.has_match(query, database):
             in_top.append(first_correct(gt, query, database[top]) >= 0)
     print(f"first stage ({args.descriptor_views}): a true match among the {CANDIDATES} candidates for "
           f"{np.mean(in_top):.4f} of {len(in_top)} queries with one")
 
     rows = []
-    for (offsets, penalty), weight in ((v, w) for v in variants for w in weights):
+    for (offsets, penalty), (weight, descriptor_weight, sc_weight) in itertools.product(variants, weights):
         views = [grid.index(o) for o in offsets]
         ordered, chosen_yaw = {}, {}
         for query in descriptor:
@@ -127,10 +152,16 @@ def main() -> None:
             best = adjusted.argmax(axis=0)
             columns = np.arange(adjusted.shape[1])
             fused = adjusted[best, columns] - weight * distance[query] / RING_KEY_SCALE
+            if descriptor_weight:
+                fused = fused + descriptor_weight * descriptor[query][top_ids[query]]
+            if sc_weight:
+                fused = fused - sc_weight * sc_distance[query]
             ordered[query] = (top_ids[query], fused)
             chosen_yaw[query] = dict(zip(top_ids[query].tolist(), yaws[query][views][best, columns],
                                          strict=True))
         name = f"offsets {offsets} penalty {penalty:g} ring key {weight:g}"
+        if descriptor_weight or sc_weight:
+            name += f" descriptor {descriptor_weight:g} scan context {sc_weight:g}"
         scorer = PrecomputedScorer(name, descriptor, ordered)
         result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
         good = [(r["query"], r["match"]) for r in result.top1 if r["correct"]]
@@ -139,6 +170,7 @@ def main() -> None:
         true = metrics.relative_yaw_deg(seq.poses[pairs[:, 0]], seq.poses[pairs[:, 1]])
         error = metrics.yaw_errors(estimated, true)
         row = {"offsets_m": list(offsets), "penalty_per_m": penalty, "ring_key_weight": weight,
+               "descriptor_weight": descriptor_weight, "scan_context_weight": sc_weight,
                "recall_at_1": result.recall_at_1,
                "recall_at_1pct": result.recall_at_1pct, "correct": len(good),
                "yaw_median_deg": float(np.median(error)), "yaw_mean_deg": float(error.mean()),
