@@ -30,3 +30,13 @@ def test_yaw_flip_study_correlation_peaks_at_the_roll() -> None:
     assert best_near(curve, peak + 2, 2) == curve.max()  # the window includes its ends
     assert best_near(curve, 0, shift) == curve.max()  # and wraps around
     assert best_near(curve, len(curve) // 2, 2) < 0.5
+
+
+def test_rerank_misses_heading_is_the_yaw_of_the_pose() -> None:
+    from scripts.rerank_misses import heading_deg
+
+    poses = np.stack([np.eye(4)] * 3)
+    for k, yaw in enumerate((0.0, 90.0, -135.0)):
+        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+        poses[k, :2, :2] = [[c, -s], [s, c]]
+    np.testing.assert_allclose(heading_deg(poses), [0.0, 90.0, -135.0], atol=1e-9)
