@@ -13,7 +13,8 @@ mean and the count of half-turn flips, one line a variant; the first line is the
 ``--descriptor-views 0,-3.6,3.6`` also moves the first stage: the query's views are encoded by the network
 and each frame is scored by its best similarity over them, before the 50 candidates are taken.
 ``--variant 0,-3.6,3.6@0.005`` scores only that variant (after the order without lateral views), and
-``--ring-key-weights 0.25,0.5`` scores each variant at each ring-key weight.
+``--ring-key-weights 0.25,0.5`` scores each variant at each ring-key weight. ``--candidates`` sets the
+descriptor's candidate count, and ``--ring-key-candidates R`` adds the R frames nearest by ring key.
 """
 
 from __future__ import annotations
@@ -97,6 +98,9 @@ def main() -> None:
                     "candidate's descriptor similarity (Eq. 11) to the fused score [0]")
     ap.add_argument("--scan-context-weights", default="0", help="comma list: also take off this weight times "
                     "the Scan Context distance of query and candidate [0]")
+    ap.add_argument("--candidates", type=int, default=CANDIDATES, help="descriptor candidates [50]")
+    ap.add_argument("--ring-key-candidates", type=int, default=0, help="also re-rank this many frames "
+                    "nearest by ring key (Scan Context's candidate stage) that are not candidates yet [0]")
     args = ap.parse_args()
     descriptor_offsets = parse_lateral_offsets(args.descriptor_views)
     variants = [(offsets, penalty) for offsets in VARIANTS_M
@@ -126,8 +130,13 @@ def main() -> None:
             scores = np.asarray(base.scores(query, database), dtype=np.float64)
         else:  # Eq. 11 of the best view
             scores = 0.5 * ((base.db[database] @ view_descriptors[query].T).max(axis=1) + 1.0)
-        k = min(CANDIDATES, len(database))
+        k = min(args.candidates, len(database))
         top = np.argpartition(-scores, k - 1)[:k]
+        if args.ring_key_candidates > 0:
+            key_distance = np.linalg.norm(service.ring_keys[database] - service.ring_keys[query], axis=1)
+            r = min(args.ring_key_candidates, len(database))
+            by_key = np.argpartition(key_distance, r - 1)[:r]
+            top = np.concatenate([top, np.setdiff1d(by_key, top)])
         candidates = np.asarray(seq.ranges[database[top]])
         image = np.asarray(seq.ranges[query], dtype=np.float32)
         per_view = [align(view, candidates) for view in lateral_views(image, seq.spec, grid)]
@@ -140,8 +149,9 @@ def main() -> None:
                                            for c in database[top]])
         if gt.has_match(query, database):
             in_top.append(first_correct(gt, query, database[top]) >= 0)
-    print(f"first stage ({args.descriptor_views}): a true match among the {CANDIDATES} candidates for "
-          f"{np.mean(in_top):.4f} of {len(in_top)} queries with one")
+    print(f"first stage ({args.descriptor_views}; {args.candidates} + {args.ring_key_candidates} by ring "
+          f"key): a true match among the candidates for {np.mean(in_top):.4f} of {len(in_top)} queries "
+          "with one")
 
     rows = []
     for (offsets, penalty), (weight, descriptor_weight, sc_weight) in itertools.product(variants, weights):
@@ -184,6 +194,8 @@ def main() -> None:
         args.out.write_text(json.dumps({"split": args.split, "checkpoint": str(args.checkpoint),
                                         "descriptor_views_m": list(descriptor_offsets),
                                         "true_match_in_candidates": float(np.mean(in_top)),
+                                        "candidates": args.candidates,
+                                        "ring_key_candidates": args.ring_key_candidates,
                                         "rows": rows}, indent=2))
 
 

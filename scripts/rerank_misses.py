@@ -5,7 +5,8 @@
 Runs the service's order (``cctnet eval --rerank 50 --ring-key`` with the service's default lateral views)
 on one split and, for each query with a true match whose top-1 is wrong, prints summary counts: the
 distance from the query to its wrong top-1, and, for the nearest earlier frame outside the exclusion
-window, its distance and the heading difference (same way, crossing, reverse).
+window, its distance and the heading difference (same way, crossing, reverse), and whether a true match
+was among the descriptor's candidates at all (if not, the re-ranking could not have found it).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def heading_deg(poses: np.ndarray) -> np.ndarray:
 
 
 def main() -> None:
-    from model.evaluate import EvalConfig, build_scorers, evaluate_scorer, ground_truth
+    from model.evaluate import EvalConfig, build_scorers, evaluate_scorer, first_correct, ground_truth
     from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -46,7 +47,7 @@ def main() -> None:
                            lateral_penalty=LATERAL_PENALTY_PER_M)[-1]
     result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
     xy, heading = seq.poses[:, :2, 3], heading_deg(seq.poses)
-    top1_m, nearest_m, turn_deg = [], [], []
+    top1_m, nearest_m, turn_deg, in_candidates = [], [], [], []
     for row in result.top1:
         if not row["has_match"] or row["correct"]:
             continue
@@ -57,7 +58,10 @@ def main() -> None:
         top1_m.append(float(np.linalg.norm(xy[row["match"]] - xy[query])))
         nearest_m.append(float(distance.min()))
         turn_deg.append(abs((heading[query] - heading[nearest] + 180.0) % 360.0 - 180.0))
-    top1_m, nearest_m, turn_deg = map(np.array, (top1_m, nearest_m, turn_deg))
+        descriptor = scorer.base.scores(query, database)
+        candidates = database[np.argsort(-descriptor, kind="stable")[:CANDIDATES]]
+        in_candidates.append(first_correct(gt, query, candidates) >= 0)
+    top1_m, nearest_m, turn_deg, in_candidates = map(np.array, (top1_m, nearest_m, turn_deg, in_candidates))
     print(f"{args.split}: {scorer.name} Recall@1 {result.recall_at_1:.4f}, {len(top1_m)} misses of "
           f"{result.queries_with_match} queries with a match")
     if not len(top1_m):
@@ -69,7 +73,8 @@ def main() -> None:
              ("reverse", turn_deg >= REVERSE_DEG))
     for label, mask in kinds:
         nearest = f"{np.median(nearest_m[mask]):.1f} m" if mask.any() else "-"
-        print(f"  {label:9s}: {int(mask.sum()):4d} misses, nearest earlier frame median {nearest}")
+        print(f"  {label:9s}: {int(mask.sum()):4d} misses, nearest earlier frame median {nearest}, a true "
+              f"match among the {CANDIDATES} candidates for {int(in_candidates[mask].sum())}")
 
 
 if __name__ == "__main__":
