@@ -136,21 +136,28 @@ class RerankScorer:
     score, so every re-ranked candidate stays above every other frame. The yaw comes from the alignment."""
 
     def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False,
-                 lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0) -> None:
-        if candidates < 1:
-            raise ValueError(f"candidates must be >= 1, got {candidates}")
+                 lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
+                 ring_key_candidates: int = 0) -> None:
+        if candidates < 1 or ring_key_candidates < 0:
+            raise ValueError(f"candidates must be >= 1 and ring_key_candidates >= 0, got {candidates}, "
+                             f"{ring_key_candidates}")
         self.base = base
         self.candidates = candidates
         self.lateral_offsets_m = tuple(lateral_offsets_m)  # ``rerank.align_lateral``; (0,) = ``align``
         self.lateral_penalty = lateral_penalty
+        # also re-rank the frames nearest by ring key (Scan Context's candidate stage) that the descriptor
+        # did not bring in
+        self.ring_key_candidates = ring_key_candidates
+        self.fuse_ring_key = ring_key
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
-        self.name = f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}@{candidates}"
+        by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
+        self.name = f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}@{candidates}{by_key}"
         self.seq = base.seq
         self.shifts = base.shifts
         self.encode_ms = base.encode_ms
         self.ring_keys: np.ndarray | None = None  # database frames as stored
         self.query_ring_keys: np.ndarray | None = None  # queries as scored (rolled with --rotate-queries)
-        if ring_key:  # ``rerank.fused_score``
+        if ring_key or ring_key_candidates:  # ``rerank.fused_score``, the ring-key candidates
             self.ring_keys = self._ring_keys(None)
             self.query_ring_keys = self.ring_keys if self.shifts is None else self._ring_keys(self.shifts)
 
@@ -179,8 +186,12 @@ class RerankScorer:
         if k == 0:
             return scores
         top = np.argpartition(-scores, k - 1)[:k]
+        if self.ring_key_candidates and self.ring_keys is not None and self.query_ring_keys is not None:
+            key_distance = np.linalg.norm(self.ring_keys[database] - self.query_ring_keys[query], axis=1)
+            r = min(self.ring_key_candidates, len(database))
+            top = np.concatenate([top, np.setdiff1d(np.argpartition(key_distance, r - 1)[:r], top)])
         _, alignment = self._align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
-        if self.ring_keys is not None and self.query_ring_keys is not None:
+        if self.fuse_ring_key and self.ring_keys is not None and self.query_ring_keys is not None:
             from model.rerank import fused_score
 
             distance = np.linalg.norm(self.ring_keys[database[top]] - self.query_ring_keys[query], axis=1)
@@ -688,7 +699,8 @@ def check_baselines(baselines: list[str]) -> None:
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                   baselines: list[str], device: str = "cpu", progress: bool = True,
                   backend: str = "torch", rerank: int = 0, ring_key: bool = False,
-                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0) -> list[Any]:
+                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
+                  ring_key_candidates: int = 0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -696,6 +708,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     row per checkpoint whose alignment score is fused with the ring-key distance (``rerank.fused_score``).
     ``lateral_offsets_m`` other than (0,) adds one more: the last row again with the query also aligned as
     seen from those sideways offsets (``rerank.align_lateral``, less ``lateral_penalty`` per metre).
+    ``ring_key_candidates`` > 0 adds one more: the last row again with that many frames nearest by ring key
+    re-ranked beside the descriptor's candidates.
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -728,6 +742,11 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                 scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
                                             lateral_offsets_m=lateral_offsets_m,
                                             lateral_penalty=lateral_penalty))
+            if ring_key_candidates:
+                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
+                                            lateral_offsets_m=lateral_offsets_m,
+                                            lateral_penalty=lateral_penalty,
+                                            ring_key_candidates=ring_key_candidates))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -749,12 +768,14 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    progress: bool = True, title: str | None = None,
                    backend: str = "torch", rerank: int = 0,
                    ring_key: bool = False, lateral_offsets_m: tuple[float, ...] = (0.0,),
-                   lateral_penalty: float = 0.0) -> tuple[list[MethodResult], dict]:
+                   lateral_penalty: float = 0.0,
+                   ring_key_candidates: int = 0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
                             backend=backend, rerank=rerank, ring_key=ring_key,
-                            lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty)
+                            lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty,
+                            ring_key_candidates=ring_key_candidates)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

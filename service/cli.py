@@ -164,7 +164,10 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                                  "separated metres (model.rerank.align_lateral; the "
                                                  "service's CCTNET_RERANK_LATERAL_OFFSETS_M)"),
              lateral_penalty: float = typer.Option(0.0, min=0.0, help="alignment score taken off per metre "
-                                                   "of lateral offset")) -> None:
+                                                   "of lateral offset"),
+             ring_key_candidates: int = typer.Option(
+                 0, min=0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
+                 "this many frames nearest by Scan Context ring key also re-ranked")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -207,7 +210,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         target = Path(out) / seq_dir.name
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
                                  backend=backend, rerank=rerank, ring_key=ring_key,
-                                 lateral_offsets_m=offsets, lateral_penalty=lateral_penalty)
+                                 lateral_offsets_m=offsets, lateral_penalty=lateral_penalty,
+                                 ring_key_candidates=ring_key_candidates)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

@@ -231,3 +231,22 @@ def test_lateral_rerank_scorer_takes_the_best_view_less_the_penalty() -> None:
     np.testing.assert_allclose(scores, RERANK_OFFSET + peak - penalty * np.abs(offset), atol=1e-9)
     assert offset[2] == 3.0 and int(np.argmax(scores)) == 2
     assert _angle_error(scorer.yaw_many(np.array([[3, 2]]))[0], 180.0) < 1.0
+
+
+def test_ring_key_candidates_bring_in_a_frame_the_descriptor_ranks_low() -> None:
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in (3, 4, 5)]
+                      + [project(rotate_z(scene_points(SPEC, seed=5), 30.0), SPEC).range])  # query = 2 turned
+    angles = np.radians([10.0, 20.0, 80.0, 0.0])  # by descriptor frame 2 comes last
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 4), SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database = np.arange(3)
+    plain = RerankScorer(base, candidates=1)
+    assert int(np.argmax(plain.scores(3, database))) == 0  # only the descriptor's best is aligned
+    widened = RerankScorer(base, candidates=1, ring_key_candidates=1)
+    assert widened.name == "fixed + align@1+1 by ring key"
+    scores = widened.scores(3, database)
+    assert int(np.argmax(scores)) == 2  # the same scene, nearest by ring key, aligned and ranked first
+    assert (scores[[0, 2]] >= RERANK_OFFSET - 1.0).all() and scores[1] < RERANK_OFFSET - 1.0
+    with pytest.raises(ValueError, match="ring_key_candidates"):
+        RerankScorer(base, candidates=1, ring_key_candidates=-1)
