@@ -90,6 +90,12 @@ class Settings(BaseSettings):
     rerank_lateral_penalty_per_m: float = Field(
         LATERAL_PENALTY_PER_M, ge=0.0, description="alignment score taken off per metre of lateral offset "
         "before the candidates are ordered")
+    # docs/evaluation.md "Session 10": on the two deciding val_city towns Recall@1 0.809 -> 0.828 and
+    # 0.856 -> 0.917 with 25 (chosen on val_city seed 0 from 0 / 10 / 25, and against 100 descriptor
+    # candidates).
+    rerank_ring_key_candidates: int = Field(
+        25, ge=0, description="re-rank also this many keyframes nearest to the query by Scan Context ring "
+        "key (beside the descriptor's rerank_candidates; the same filters apply); 0 = the descriptor's only")
     ring_key_cache_entries: int = Field(
         200_000, gt=0, description="ring keys kept in memory for re-ranking candidates (about 400 bytes "
         "each with their bookkeeping, so 80 MB when full), least recently used dropped first; an evicted "

@@ -26,6 +26,7 @@ class Entry:
     position: np.ndarray  # (3,)
     timestamp: float
     session_id: str
+    ring_key: np.ndarray | None = None  # None: this keyframe is never a ring-key candidate
 
 
 def cosine_to_similarity(cos: np.ndarray | float) -> np.ndarray | float:
@@ -49,6 +50,7 @@ class MapIndex:
         self._positions = np.zeros((0, 3), dtype=np.float64)
         self._times = np.zeros(0, dtype=np.float64)
         self._sessions: list[str] = []
+        self._ring_keys: np.ndarray | None = None  # [n, rings] float32, NaN rows where unknown
         self._faiss = self._new_faiss()
 
     def _new_faiss(self):  # noqa: ANN202 - faiss has no type stubs
@@ -89,6 +91,20 @@ class MapIndex:
         self._positions = np.concatenate([self._positions, np.stack([e.position for e in entries])])
         self._times = np.concatenate([self._times, [e.timestamp for e in entries]])
         self._sessions.extend(e.session_id for e in entries)
+        self._append_ring_keys(entries)
+
+    def _append_ring_keys(self, entries: list[Entry]) -> None:
+        known = [e.ring_key for e in entries if e.ring_key is not None]
+        if self._ring_keys is None and not known:
+            return
+        width = len(known[0]) if self._ring_keys is None else self._ring_keys.shape[1]
+        if self._ring_keys is None:  # every row before these had no key
+            self._ring_keys = np.full((len(self._ids) - len(entries), width), np.nan, dtype=np.float32)
+        rows = np.full((len(entries), width), np.nan, dtype=np.float32)
+        for i, e in enumerate(entries):
+            if e.ring_key is not None:
+                rows[i] = e.ring_key
+        self._ring_keys = np.concatenate([self._ring_keys, rows])
 
     def remove(self, keyframe_ids: Iterable[int]) -> int:
         drop = set(keyframe_ids)
@@ -102,6 +118,8 @@ class MapIndex:
             self._vectors = self._vectors[keep]
             self._positions = self._positions[keep]
             self._times = self._times[keep]
+            if self._ring_keys is not None:
+                self._ring_keys = self._ring_keys[keep]
             self._faiss = self._new_faiss()
             if len(self._ids):
                 self._faiss.add(np.ascontiguousarray(self._vectors))
@@ -116,6 +134,7 @@ class MapIndex:
             self._vectors = np.zeros((0, self.dim), dtype=np.float32)
             self._positions = np.zeros((0, 3), dtype=np.float64)
             self._times = np.zeros(0, dtype=np.float64)
+            self._ring_keys = None
             self._faiss = self._new_faiss()
             self._add_locked(entries)
 
@@ -171,6 +190,27 @@ class MapIndex:
                 if len(hits) >= k or want >= n or below_min:
                     return hits[:k]
                 want = min(n, want * 2)
+
+
+    def ring_key_neighbours(self, query_key: np.ndarray, query: np.ndarray, r: int, skip: set[int],
+                            excluded: Callable[[], np.ndarray] | None = None,
+                            min_similarity: float = 0.0) -> list[tuple[int, float]]:
+        """Up to ``r`` (keyframe id, Eq. 11 similarity) nearest to ``query_key`` by ring-key distance, nearest
+        first: Scan Context's candidate stage, beside the descriptor's. Skipped: ids in ``skip`` (already
+        candidates), rows the filters exclude, rows without a key, and rows whose descriptor similarity to
+        ``query`` is below ``min_similarity`` (so every filter of ``search`` holds here too)."""
+        q = np.asarray(query, dtype=np.float32).reshape(-1)
+        with self._lock:
+            if r <= 0 or self._ring_keys is None or len(self._ids) == 0:
+                return []
+            mask = excluded() if excluded is not None else np.zeros(len(self._ids), dtype=bool)
+            distance = np.linalg.norm(self._ring_keys - np.asarray(query_key, dtype=np.float32)[None], axis=1)
+            similarity = cosine_to_similarity(self._vectors @ q)
+            usable = ~mask & np.isfinite(distance) & (similarity >= min_similarity)
+            usable &= np.array([kid not in skip for kid in self._ids], dtype=bool)
+            rows = np.nonzero(usable)[0]
+            rows = rows[np.argsort(distance[rows], kind="stable")[:r]]
+            return [(self._ids[row], float(min(1.0, max(0.0, similarity[row])))) for row in rows]
 
 
 class IndexRegistry:

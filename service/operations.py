@@ -9,7 +9,7 @@ alignment (model/rerank.py, ``search``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from starlette.concurrency import run_in_threadpool
@@ -37,6 +37,7 @@ from service.store.base import Embedding, KeyframeRecord, MapGone, MapRecord, Ne
 
 MS = 1000.0
 REEMBED_CHUNK = 64
+RING_KEY_CHUNK = 256  # stored range images decoded at a time when ring keys are filled in
 
 
 @dataclass
@@ -96,14 +97,41 @@ def require_current(state: ServiceState, record: MapRecord) -> None:
 
 
 def entry_of(kf: KeyframeRecord) -> Entry:
-    return Entry(kf.id, kf.descriptor, kf.pose[:3, 3].copy(), kf.timestamp, kf.session_id)
+    return Entry(kf.id, kf.descriptor, kf.pose[:3, 3].copy(), kf.timestamp, kf.session_id, kf.ring_key)
+
+
+def with_ring_keys(state: ServiceState, record: MapRecord,
+                   frames: list[KeyframeRecord]) -> list[KeyframeRecord]:
+    """``frames`` with the ring key of every stored range image; keys missing from the store (keyframes
+    imported from a snapshot, or written before keys were kept) are computed from the images and stored."""
+    missing = [kf.id for kf in frames if kf.ring_key is None and kf.has_range_image]
+    if not missing:
+        return frames
+    spec = spec_of(record)
+    keys: dict[int, np.ndarray] = {}
+    for start in range(0, len(missing), RING_KEY_CHUNK):
+        blobs = state.store.get_range_images(missing[start:start + RING_KEY_CHUNK])
+        ids = [kid for kid, blob in blobs.items() if blob is not None]
+        if ids:
+            images = np.stack([codec.decode_range_image(blobs[kid]) for kid in ids])
+            keys.update(zip(ids, ring_keys_of(images, spec), strict=True))
+    state.store.set_ring_keys(keys)
+    return [replace(kf, ring_key=keys[kf.id]) if kf.id in keys else kf for kf in frames]
+
+
+def ring_keys_of(images: np.ndarray, spec: LidarSpec) -> np.ndarray:
+    """Scan Context ring keys ``[N, rings]`` (float32) of range images ``[N, H, W]``."""
+    from model.baselines.scan_context import ScanContext
+
+    return ScanContext(spec).ring_keys(images).astype(np.float32)
 
 
 def index_map(state: ServiceState, record: MapRecord) -> None:
     """(Re)build one map's index from the store. Maps of another model stay empty until re-embedded."""
     index = state.indexes.create(record.id, record.index_kind)
     if not needs_reembed(state, record):
-        index.add(entry_of(kf) for kf in state.store.iter_keyframes(record.id))
+        frames = list(state.store.iter_keyframes(record.id))
+        index.add(entry_of(kf) for kf in with_ring_keys(state, record, frames))
     state.metrics.keyframes.labels(record.name).set(state.store.map_stats(record.id)[0])
 
 
@@ -176,6 +204,10 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
                           range_image=codec.encode_range_image(e.image) if record.keep_range_images else None,
                           model_checksum=state.model.checksum)
               for m, e in zip(metas, embedded, strict=True)]
+    if record.keep_range_images and frames:  # the key of the image as stored (after the codec)
+        stored = np.stack([codec.decode_range_image(f.range_image) for f in frames if f.range_image])
+        keys = await run_in_threadpool(ring_keys_of, stored, spec_of(record))
+        frames = [replace(f, ring_key=key) for f, key in zip(frames, keys, strict=True)]
     try:
         added = await run_in_threadpool(state.store.add_keyframes, record.id, frames)
     except MapGone as exc:
@@ -285,6 +317,13 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     candidates = state.settings.rerank_candidates if rerank and record.keep_range_images else 0
     ranked = await run_in_threadpool(index.search, query.descriptor, max(k, candidates), excluded,
                                      filters.min_similarity)
+    if candidates and state.settings.rerank_ring_key_candidates > 0:
+        from service.ring_keys import query_ring_key
+
+        ranked += await run_in_threadpool(
+            index.ring_key_neighbours, query_ring_key(query.image, spec_of(record)), query.descriptor,
+            state.settings.rerank_ring_key_candidates, {kid for kid, _ in ranked}, excluded,
+            filters.min_similarity)
     similarity = dict(ranked)
 
     async def records(ids: list[int]) -> dict[int, KeyframeRecord]:

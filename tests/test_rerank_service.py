@@ -232,7 +232,7 @@ def test_a_candidate_without_a_range_image_falls_back(client):
 def test_k_beyond_the_candidates_and_filters_under_reranking(tmp_path, checkpoint):
     # without the ring-key term and the lateral penalty the hits come in yaw_score order
     with _client(tmp_path, checkpoint, rerank_candidates=3, rerank_ring_key_weight=0.0,
-                 rerank_lateral_penalty_per_m=0.0) as c:
+                 rerank_lateral_penalty_per_m=0.0, rerank_ring_key_candidates=0) as c:
         _map(c)
         ids = _places(c)
         query = rotate_z(synthetic_scan(6), 60.0)
@@ -260,7 +260,7 @@ def test_k_beyond_the_candidates_and_filters_under_reranking(tmp_path, checkpoin
 
 def test_only_the_descriptors_best_candidates_are_reranked(tmp_path, checkpoint):
     # rerank_candidates=3: with k=1 the top hit is the best-aligned of the descriptor's first three
-    with _client(tmp_path, checkpoint, rerank_candidates=3) as c:
+    with _client(tmp_path, checkpoint, rerank_candidates=3, rerank_ring_key_candidates=0) as c:
         _map(c)
         _places(c)
         query = rotate_z(synthetic_scan(2), 10.0)
@@ -306,3 +306,59 @@ def test_lateral_offsets_setting_is_checked_and_read_from_json(monkeypatch):
     monkeypatch.delenv("CCTNET_RERANK_LATERAL_OFFSETS_M")
     with pytest.raises(ValidationError):
         Settings(rerank_lateral_penalty_per_m=-0.1)
+
+
+def test_ring_key_candidates_join_the_descriptors_and_obey_the_filters(tmp_path, checkpoint):
+    query = rotate_z(synthetic_scan(6), 60.0)
+    with _client(tmp_path, checkpoint, rerank_candidates=1, rerank_ring_key_candidates=0) as c:
+        _map(c)
+        ids = _places(c)
+        alone = _query(c, query, k=1)  # max(k, rerank_candidates) = 1 candidate
+        first = _query(c, query, k=1, rerank=False)["hits"][0]["keyframe_id"]
+    assert alone["hits"][0]["keyframe_id"] == first  # one candidate, the descriptor's best
+    first_place = ids.index(first)
+    # With k=3 the descriptor gives 3 candidates and the ring key the other 5, so the order is exactly
+    # align_lateral + the ring-key fusion over all 8.
+    q_img = range_image(query, TINY_SPEC)
+    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
+                                                                                     TINY_SPEC)))
+                       for s in range(N_PLACES)])
+    _, scores, offsets = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M)
+    keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
+    fused = fused_score(scores - LATERAL_PENALTY_PER_M * np.abs(offsets),
+                        np.linalg.norm(keys[1:] - keys[0], axis=1))
+    order = np.argsort(-fused, kind="stable")
+    with _client(tmp_path / "b", checkpoint, rerank_candidates=1, rerank_ring_key_candidates=N_PLACES) as c:
+        _map(c)
+        ids = _places(c)
+        want = [ids[i] for i in order]
+        body = _query(c, query, k=3)
+        assert [h["keyframe_id"] for h in body["hits"]] == want[:3]
+        assert _query(c, query, k=1)["hits"][0]["keyframe_id"] == want[0]
+        assert order[0] != first_place  # the ring-key candidates changed the answer
+        plain = _query(c, query, k=N_PLACES, rerank=False)["hits"]
+        plain = {h["keyframe_id"]: h["similarity"] for h in plain}
+        assert {h["keyframe_id"]: h["similarity"] for h in body["hits"]} == pytest.approx(
+            {kid: plain[kid] for kid in want[:3]})
+        # a filtered-out keyframe never comes back, by descriptor or by ring key
+        body = _query(c, query, k=3, filters={"exclude_ids": [want[0]]})
+        assert [h["keyframe_id"] for h in body["hits"]] == want[1:4]
+
+
+def test_ring_keys_are_kept_and_filled_in_at_start_up(tmp_path, checkpoint):
+    import sqlite3
+
+    query = rotate_z(synthetic_scan(6), 60.0)
+    settings = {"rerank_candidates": 1, "rerank_ring_key_candidates": N_PLACES}
+    with _client(tmp_path, checkpoint, **settings) as c:
+        _map(c)
+        _places(c)
+        before = [h["keyframe_id"] for h in _query(c, query, k=3)["hits"]]
+    db = sqlite3.connect(tmp_path / "data" / "cctnet.sqlite3")
+    assert db.execute("SELECT COUNT(*) FROM keyframes WHERE ring_key IS NULL").fetchone()[0] == 0
+    db.execute("UPDATE keyframes SET ring_key = NULL")  # as a store written before keys were kept
+    db.commit()
+    with _client(tmp_path, checkpoint, **settings) as c:
+        assert [h["keyframe_id"] for h in _query(c, query, k=3)["hits"]] == before
+    assert db.execute("SELECT COUNT(*) FROM keyframes WHERE ring_key IS NULL").fetchone()[0] == 0
+    db.close()

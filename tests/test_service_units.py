@@ -266,3 +266,53 @@ def test_store_migrates_a_maps_table_without_store_column_features(tmp_path):
     new = store.create_map("new", {}, "flat", "", True, "m1", store_column_features=False)
     assert new.store_column_features is False
     store.close()
+
+
+def test_index_ring_key_neighbours_nearest_first_under_every_filter():
+    from dataclasses import replace
+
+    rng = np.random.default_rng(4)
+    vecs = _unit(rng, 6)
+    keys = [np.array([float(i), 0.0], dtype=np.float32) for i in range(6)]
+    entries = [replace(e, ring_key=None if i == 1 else keys[i]) for i, e in enumerate(_entries(vecs))]
+    index = MapIndex(8)
+    index.add(entries[:1])  # rows are added in two batches, the first without keys known yet
+    index.add([replace(entries[0], keyframe_id=999, ring_key=None)])
+    index.add(entries[1:])
+    query_key = np.array([0.2, 0.0], dtype=np.float32)
+    got = index.ring_key_neighbours(query_key, vecs[3], 3, skip=set())
+    assert [kid for kid, _ in got] == [100, 102, 103]  # 101 and 999 have no key
+    assert got[2][1] == pytest.approx(1.0, abs=1e-6)  # Eq. 11 similarity of the query's own descriptor
+    assert [kid for kid, _ in index.ring_key_neighbours(query_key, vecs[3], 2, skip={100})] == [102, 103]
+    mask = lambda: index.excluded_positions(None, None, None, None, [102], None, None)  # noqa: E731
+    assert [kid for kid, _ in index.ring_key_neighbours(query_key, vecs[3], 2, set(), mask)] == [100, 103]
+    sims = dict(index.ring_key_neighbours(query_key, vecs[3], 6, set()))
+    cut = sorted(sims.values())[2]
+    kept = index.ring_key_neighbours(query_key, vecs[3], 6, set(), None, min_similarity=cut)
+    assert {kid for kid, _ in kept} == {kid for kid, s in sims.items() if s >= cut}
+    assert index.remove([100]) == 1  # the keys stay aligned with the rows
+    assert [kid for kid, _ in index.ring_key_neighbours(query_key, vecs[3], 2, set())] == [102, 103]
+    assert index.ring_key_neighbours(query_key, vecs[3], 0, set()) == []
+    assert MapIndex(8).ring_key_neighbours(query_key, vecs[3], 3, set()) == []
+
+
+def test_store_adds_the_ring_key_column_to_an_older_keyframes_table(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "old.sqlite3"
+    store = SqliteMapStore(path)
+    m = store.create_map("m", {}, "flat", "", True, "m0")
+    store.close()
+    db = sqlite3.connect(path)  # an older build's table: no ring_key column
+    db.execute("ALTER TABLE keyframes DROP COLUMN ring_key")
+    db.commit()
+    db.close()
+    store = SqliteMapStore(path)
+    frame = NewKeyframe(pose=np.eye(4), timestamp=0.0, robot_id="r", session_id="s", tags=[], metadata={},
+                        descriptor=np.ones(4, dtype=np.float32), column_features=b"", range_image=None,
+                        model_checksum="m0")
+    (kf,) = store.add_keyframes(m.id, [frame])
+    assert kf.ring_key is None
+    store.set_ring_keys({kf.id: np.array([1.5, 2.5], dtype=np.float32), 12345: np.zeros(2)})
+    store.close()
+    assert SqliteMapStore(path).get_keyframe(m.id, kf.id).ring_key.tolist() == [1.5, 2.5]

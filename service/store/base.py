@@ -51,6 +51,7 @@ class NewKeyframe:
     column_features: bytes  # compressed (service/codec.py); b"" when the map recomputes them
     range_image: bytes | None  # compressed, or None when the map does not keep them
     model_checksum: str
+    ring_key: np.ndarray | None = None  # Scan Context ring key of the stored range image
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,7 @@ class KeyframeRecord:
     created_at: float
     has_range_image: bool
     model_checksum: str
+    ring_key: np.ndarray | None = None  # None: not computed yet (a store written before session 10)
 
 
 @dataclass(frozen=True)
@@ -151,6 +153,10 @@ class MapStore(ABC):
     @abstractmethod
     def iter_range_images(self, map_id: int) -> Iterator[tuple[int, bytes | None]]:
         """(keyframe id, compressed range image or None), id order."""
+
+    @abstractmethod
+    def set_ring_keys(self, keys: dict[int, np.ndarray]) -> None:
+        """Store the ring keys of existing keyframes (by id); ids that no longer exist are ignored."""
 
     @abstractmethod
     def update_embeddings(self, map_id: int, rows: list[Embedding], model_checksum: str) -> None:

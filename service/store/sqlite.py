@@ -60,7 +60,8 @@ CREATE TABLE IF NOT EXISTS keyframes (
     column_features BLOB NOT NULL,
     range_image BLOB,
     created_at REAL NOT NULL,
-    model_checksum TEXT NOT NULL
+    model_checksum TEXT NOT NULL,
+    ring_key BLOB
 );
 CREATE INDEX IF NOT EXISTS keyframes_map ON keyframes(map_id, id);
 CREATE TABLE IF NOT EXISTS api_keys (
@@ -75,7 +76,7 @@ CREATE TABLE IF NOT EXISTS api_keys (
 _MAP_COLS = ("id, name, geometry, index_kind, description, keep_range_images, created_at, model_checksum, "
              "store_column_features")
 _KF_COLS = ("id, map_id, pose, timestamp, robot_id, session_id, tags, metadata, descriptor, created_at, "
-            "range_image IS NOT NULL, model_checksum")
+            "range_image IS NOT NULL, model_checksum, ring_key")
 
 
 def _map(row: tuple[Any, ...]) -> MapRecord:
@@ -89,7 +90,8 @@ def _kf(row: tuple[Any, ...]) -> KeyframeRecord:
         id=row[0], map_id=row[1], pose=np.frombuffer(row[2], dtype="<f8").reshape(4, 4).copy(),
         timestamp=row[3], robot_id=row[4], session_id=row[5], tags=json.loads(row[6]),
         metadata=json.loads(row[7]), descriptor=np.frombuffer(row[8], dtype="<f4").copy(), created_at=row[9],
-        has_range_image=bool(row[10]), model_checksum=row[11])
+        has_range_image=bool(row[10]), model_checksum=row[11],
+        ring_key=None if row[12] is None else np.frombuffer(row[12], dtype="<f4").copy())
 
 
 def _key(row: tuple[Any, ...]) -> ApiKeyRecord:
@@ -116,6 +118,8 @@ class SqliteMapStore(MapStore):
         columns = {row[1] for row in self._db.execute("PRAGMA table_info(maps)")}
         if "store_column_features" not in columns:
             self._db.execute("ALTER TABLE maps ADD COLUMN store_column_features INTEGER NOT NULL DEFAULT 1")
+        if "ring_key" not in {row[1] for row in self._db.execute("PRAGMA table_info(keyframes)")}:
+            self._db.execute("ALTER TABLE keyframes ADD COLUMN ring_key BLOB")  # filled in at start-up
 
     # ------------------------------------------------------------------ plumbing
     def _tx(self) -> _Transaction:
@@ -189,11 +193,12 @@ class SqliteMapStore(MapStore):
         for f in frames:
             cur.execute(
                 "INSERT INTO keyframes(map_id, pose, timestamp, robot_id, session_id, tags, metadata,"
-                " descriptor, column_features, range_image, created_at, model_checksum)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                " descriptor, column_features, range_image, created_at, model_checksum, ring_key)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (map_id, np.asarray(f.pose, dtype="<f8").tobytes(), f.timestamp, f.robot_id, f.session_id,
                  json.dumps(f.tags), json.dumps(f.metadata), np.asarray(f.descriptor, dtype="<f4").tobytes(),
-                 f.column_features, f.range_image, now, f.model_checksum))
+                 f.column_features, f.range_image, now, f.model_checksum,
+                 None if f.ring_key is None else np.asarray(f.ring_key, dtype="<f4").tobytes()))
             ids.append(int(cur.lastrowid))
         return ids
 
@@ -262,6 +267,11 @@ class SqliteMapStore(MapStore):
             for kid, blob in rows:
                 yield int(kid), (bytes(blob) if blob is not None else None)
             last = int(rows[-1][0])
+
+    def set_ring_keys(self, keys: dict[int, np.ndarray]) -> None:
+        with self._tx() as cur:
+            cur.executemany("UPDATE keyframes SET ring_key = ? WHERE id = ?",
+                            [(np.asarray(key, dtype="<f4").tobytes(), int(kid)) for kid, key in keys.items()])
 
     def update_embeddings(self, map_id: int, rows: list[Embedding], model_checksum: str) -> None:
         with self._tx() as cur:
