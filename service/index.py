@@ -205,12 +205,18 @@ class MapIndex:
                 return []
             mask = excluded() if excluded is not None else np.zeros(len(self._ids), dtype=bool)
             distance = np.linalg.norm(self._ring_keys - np.asarray(query_key, dtype=np.float32)[None], axis=1)
-            similarity = cosine_to_similarity(self._vectors @ q)
-            usable = ~mask & np.isfinite(distance) & (similarity >= min_similarity)
-            usable &= np.array([kid not in skip for kid in self._ids], dtype=bool)
+            usable = ~mask & np.isfinite(distance)
+            if min_similarity > 0:  # every row's similarity is needed only to apply this filter
+                usable &= cosine_to_similarity(self._vectors @ q) >= min_similarity
             rows = np.nonzero(usable)[0]
-            rows = rows[np.argsort(distance[rows], kind="stable")[:r]]
-            return [(self._ids[row], float(min(1.0, max(0.0, similarity[row])))) for row in rows]
+            want = min(len(rows), r + len(skip))  # enough that r remain after dropping the skipped ids
+            if want < len(rows):
+                rows = rows[np.argpartition(distance[rows], want - 1)[:want]]
+            nearest = rows[np.argsort(distance[rows], kind="stable")]
+            chosen = [row for row in nearest if self._ids[row] not in skip][:r]
+            similarity = cosine_to_similarity(self._vectors[chosen] @ q) if chosen else np.zeros(0)
+            return [(self._ids[row], float(min(1.0, max(0.0, sim))))
+                    for row, sim in zip(chosen, similarity, strict=True)]
 
 
 class IndexRegistry:
