@@ -1,12 +1,12 @@
-"""Where the service's order still misses: how far the wrong top-1 is, and what kind of revisit was missed.
+"""Where the second stage still misses: how far the wrong top-1 is, and what kind of revisit was missed.
 
     python scripts/rerank_misses.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt
 
-Runs the service's order (``cctnet eval --rerank 50 --ring-key`` with the service's default lateral views)
-on one split and, for each query with a true match whose top-1 is wrong, prints summary counts: the
-distance from the query to its wrong top-1, and, for the nearest earlier frame outside the exclusion
-window, its distance and the heading difference (same way, crossing, reverse), and whether a true match
-was among the descriptor's candidates at all (if not, the re-ranking could not have found it).
+Runs the order of ``cctnet eval --rerank 50 --ring-key`` with the service's default lateral views (the
+service's order before its ring-key candidates) on one split. For each query with a true match whose
+top-1 is wrong it counts: the distance from the query to its wrong top-1; for the nearest earlier frame
+outside the exclusion window, its distance and the heading difference (same way, crossing, reverse); and
+whether a true match was among the descriptor's candidates at all (if not, re-ranking could not find it).
 """
 
 from __future__ import annotations
