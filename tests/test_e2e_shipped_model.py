@@ -17,8 +17,9 @@ from service.demo import DEFAULT_MODEL_PATH, run_demo
 
 pytestmark = pytest.mark.e2e
 
-# Measured (`cctnet demo`, seed 0, default re-ranking): with the lateral views (session 10) the session-6
-# model found the right place first for 260 of 268 revisits (97.0%), median yaw error 0.20 deg; by
+# Measured (`cctnet demo`, seed 0, default re-ranking): with the ring-key candidates and the lateral views
+# (session 10) the session-6 model found the right place first for 266 of 268 revisits (99.3%), median yaw
+# error 0.20 deg; with the lateral views alone 260 (97.0%); by
 # alignment + ring key alone it found 249 (92.9%), median yaw error 0.45 deg; the session-5 model
 # 241 (89.9%); the session-2 file 211 (78.7%), 193 (72.0%) with the alignment alone, 30 (11%) in
 # descriptor order. 0.85 fails if the shipped file falls back to the session-2 model.
