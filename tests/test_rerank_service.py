@@ -71,12 +71,27 @@ def _query(c, points, name="town", **meta) -> dict:
     return r.json()
 
 
+def _stored_places() -> np.ndarray:
+    """The places' range images as the store gives them back (through its centimetre codec)."""
+    return np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
+                                                                                   TINY_SPEC)))
+                     for s in range(N_PLACES)])
+
+
+def _fused_order(q_img: np.ndarray, stored: np.ndarray, offsets: tuple[float, ...] = LATERAL_OFFSETS_M,
+                 penalty: float = LATERAL_PENALTY_PER_M):
+    """What the service's re-ranking should compute: ``align_lateral``'s yaws, peaks and offsets, and the
+    order of the penalised peak fused with the ring-key distance at the default weight (0.5)."""
+    yaws, scores, chosen = align_lateral(q_img, stored, TINY_SPEC, offsets, penalty)
+    keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
+    fused = fused_score(scores - penalty * np.abs(chosen), np.linalg.norm(keys[1:] - keys[0], axis=1))
+    return yaws, scores, chosen, np.argsort(-fused, kind="stable")
+
+
 def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_keys_are_cached(tmp_path, checkpoint):
     query = rotate_z(synthetic_scan(5), -20.0)
     q_img = range_image(query, TINY_SPEC)
-    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
-                                                                                     TINY_SPEC)))
-                       for s in range(N_PLACES)])
+    stored = _stored_places()
     _, scores, offsets = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M)
     with _client(tmp_path, checkpoint, rerank_ring_key_weight=0.0) as c:
         _map(c)
@@ -115,15 +130,7 @@ def test_rotated_scan_comes_back_first_with_the_alignment_yaw(client):
     # projected as the service does, the stored ones through the store's centimetre codec. Every keyframe is
     # a candidate (8 < 50).
     q_img = range_image(query, TINY_SPEC)
-    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
-                                                                                     TINY_SPEC)))
-                       for s in range(N_PLACES)])
-    penalty = LATERAL_PENALTY_PER_M
-    yaws, scores, offsets = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, penalty)
-    keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
-    fused = fused_score(scores - penalty * np.abs(offsets),  # the default ring-key weight, 0.5
-                        np.linalg.norm(keys[1:] - keys[0], axis=1))
-    want = np.argsort(-fused, kind="stable")
+    yaws, scores, _, want = _fused_order(q_img, _stored_places())
     assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
     assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
     assert [h["yaw_deg"] for h in body["hits"]] == pytest.approx(yaws[want], abs=1e-6)
@@ -275,13 +282,7 @@ def test_lateral_views_order_the_hits_as_align_lateral_does(tmp_path, checkpoint
     query = rotate_z(synthetic_scan(4), 150.0)
     query[:, 1] -= 1.5  # taken 1.5 m to the right of where keyframe 4 was (in the query's frame)
     q_img = range_image(query, TINY_SPEC)
-    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
-                                                                                     TINY_SPEC)))
-                       for s in range(N_PLACES)])
-    yaws, scores, chosen = align_lateral(q_img, stored, TINY_SPEC, offsets, penalty)
-    keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
-    fused = fused_score(scores - penalty * np.abs(chosen), np.linalg.norm(keys[1:] - keys[0], axis=1))
-    want = np.argsort(-fused, kind="stable")
+    yaws, scores, chosen, want = _fused_order(q_img, _stored_places(), offsets, penalty)
     assert (chosen != 0).any()  # the moved views decide some candidates, so the check below is not vacuous
     with _client(tmp_path, checkpoint, rerank_lateral_offsets_m=offsets,
                  rerank_lateral_penalty_per_m=penalty) as c:
@@ -320,14 +321,7 @@ def test_ring_key_candidates_join_the_descriptors_and_obey_the_filters(tmp_path,
     # With k=3 the descriptor gives 3 candidates and the ring key the other 5, so the order is exactly
     # align_lateral + the ring-key fusion over all 8.
     q_img = range_image(query, TINY_SPEC)
-    stored = np.stack([codec.decode_range_image(codec.encode_range_image(range_image(synthetic_scan(s),
-                                                                                     TINY_SPEC)))
-                       for s in range(N_PLACES)])
-    _, scores, offsets = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M)
-    keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
-    fused = fused_score(scores - LATERAL_PENALTY_PER_M * np.abs(offsets),
-                        np.linalg.norm(keys[1:] - keys[0], axis=1))
-    order = np.argsort(-fused, kind="stable")
+    order = _fused_order(q_img, _stored_places())[3]
     with _client(tmp_path / "b", checkpoint, rerank_candidates=1, rerank_ring_key_candidates=N_PLACES) as c:
         _map(c)
         ids = _places(c)
