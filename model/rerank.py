@@ -169,6 +169,8 @@ def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: L
     ``offsets_m`` = (0,) is exactly ``align``."""
     offsets_m = check_lateral_offsets(offsets_m)
     candidate_ranges = np.asarray(candidate_ranges)
+    if len(candidate_ranges) == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
     views = lateral_views(query_range, spec, offsets_m)
     pooled_candidates = alignment_input(candidate_ranges, row_pool, column_pool)
     yaws = np.empty((len(offsets_m), len(candidate_ranges)))

@@ -85,6 +85,11 @@ class MapIndex:
         vecs = np.stack([np.asarray(e.descriptor, dtype=np.float32) for e in entries])
         if vecs.shape[1] != self.dim:
             raise ValueError(f"descriptor dim {vecs.shape[1]} != index dim {self.dim}")
+        widths = {len(e.ring_key) for e in entries if e.ring_key is not None}
+        if self._ring_keys is not None:
+            widths.add(self._ring_keys.shape[1])
+        if len(widths) > 1:  # checked before anything changes, so a refused batch leaves the index as it was
+            raise ValueError(f"ring keys of different lengths {sorted(widths)}")
         self._faiss.add(np.ascontiguousarray(vecs))
         self._ids.extend(e.keyframe_id for e in entries)
         self._vectors = np.concatenate([self._vectors, vecs])

@@ -205,7 +205,7 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
                           model_checksum=state.model.checksum)
               for m, e in zip(metas, embedded, strict=True)]
     if record.keep_range_images and frames:  # the key of the image as stored (after the codec)
-        stored = np.stack([codec.decode_range_image(f.range_image) for f in frames if f.range_image])
+        stored = np.stack([codec.decode_range_image(f.range_image) for f in frames])
         keys = await run_in_threadpool(ring_keys_of, stored, spec_of(record))
         frames = [replace(f, ring_key=key) for f, key in zip(frames, keys, strict=True)]
     try:
@@ -320,10 +320,10 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     if candidates and state.settings.rerank_ring_key_candidates > 0:
         from service.ring_keys import query_ring_key
 
-        ranked += await run_in_threadpool(
-            index.ring_key_neighbours, query_ring_key(query.image, spec_of(record)), query.descriptor,
-            state.settings.rerank_ring_key_candidates, {kid for kid, _ in ranked}, excluded,
-            filters.min_similarity)
+        spec, skip = spec_of(record), {kid for kid, _ in ranked}
+        ranked += await run_in_threadpool(lambda: index.ring_key_neighbours(
+            query_ring_key(query.image, spec), query.descriptor, state.settings.rerank_ring_key_candidates,
+            skip, excluded, filters.min_similarity))
     similarity = dict(ranked)
 
     async def records(ids: list[int]) -> dict[int, KeyframeRecord]:
@@ -394,5 +394,6 @@ async def reembed(state: ServiceState, record: MapRecord) -> int:
     if pending:
         await flush()
     await run_in_threadpool(state.store.update_embeddings, record.id, rows, state.model.checksum)
-    get_index(state, record).replace_all(entry_of(kf) for kf in state.store.iter_keyframes(record.id))
+    frames = with_ring_keys(state, record, list(state.store.iter_keyframes(record.id)))
+    get_index(state, record).replace_all(entry_of(kf) for kf in frames)
     return len(rows)

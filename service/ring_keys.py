@@ -1,11 +1,13 @@
 """Scan Context ring keys of stored keyframes, for the re-ranking stage's ring-key term (model/rerank.py).
 
 A ring key is 20 numbers computed from a keyframe's range image (``ScanContext.ring_keys``, about 1.5 ms
-a scan: 73 ms for 50 in ``python -m bench.rerank``). The store keeps the images, not the keys, so the keys
-are computed the first time a keyframe is a re-ranking candidate and kept here, by keyframe id, for the
-life of the process. Keyframe ids are never reused (SQLite AUTOINCREMENT) and a keyframe's image never
-changes, so an entry cannot go stale; the cache is bounded (least recently used out first) so that it
-cannot grow without limit on a huge map.
+a scan: 73 ms for 50 in ``python -m bench.rerank``). Here the keys are computed from the candidates' images
+the first time a keyframe is a re-ranking candidate and kept, by keyframe id, for the life of the process.
+(Since session 10 the store and the map index also hold every keyframe's key, for the ring-key candidates;
+taking the fusion's keys from there instead would make this cache unnecessary. Not done yet.) Keyframe
+ids are never reused (SQLite AUTOINCREMENT) and a keyframe's image never changes, so an entry cannot go
+stale; the cache is bounded (least recently used out first) so that it cannot grow without limit on a
+huge map.
 """
 
 from __future__ import annotations

@@ -354,5 +354,15 @@ def test_ring_keys_are_kept_and_filled_in_at_start_up(tmp_path, checkpoint):
     db.commit()
     with _client(tmp_path, checkpoint, **settings) as c:
         assert [h["keyframe_id"] for h in _query(c, query, k=3)["hits"]] == before
+        assert db.execute("SELECT COUNT(*) FROM keyframes WHERE ring_key IS NULL").fetchone()[0] == 0
+        # a re-embed rebuilds the index with the keys; an imported snapshot gets its keys filled in
+        assert c.post("/v1/maps/town/reembed").status_code == 200
+        assert [h["keyframe_id"] for h in _query(c, query, k=3)["hits"]] == before
+        archive = c.get("/v1/maps/town/snapshot")
+        assert archive.status_code == 200
+        r = c.post("/v1/maps/import", params={"name": "copy"}, content=archive.content)
+        assert r.status_code == 201, r.text
+        copy = [h["pose"] for h in _query(c, query, name="copy", k=3)["hits"]]
+        assert copy == [h["pose"] for h in _query(c, query, k=3)["hits"]]
     assert db.execute("SELECT COUNT(*) FROM keyframes WHERE ring_key IS NULL").fetchone()[0] == 0
     db.close()

@@ -70,5 +70,6 @@ async def import_map(request: Request, state: State, _: AdminAccess,
                                          imported.keyframes)
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {target!r} exists; pass ?name=") from exc
-    ops.index_new_map(state, record)
+    # off the event loop: indexing an imported map computes its keyframes' ring keys from their images
+    await run_in_threadpool(ops.index_new_map, state, record)
     return ops.map_public(state, record)
