@@ -174,11 +174,11 @@ class RerankScorer:
 
     def _align(self, query_image: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Yaws and ordering scores (the alignment peak, less the lateral penalty) of the candidates."""
-        from model.rerank import align_lateral
+        from model.rerank import align_lateral, penalised
 
         yaw, peak, offset = align_lateral(query_image, candidates, self.seq.spec, self.lateral_offsets_m,
                                           self.lateral_penalty)
-        return yaw, peak - self.lateral_penalty * np.abs(offset)
+        return yaw, penalised(peak, offset, self.lateral_penalty)
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
         scores = np.asarray(self.base.scores(query, database), dtype=np.float64).copy()

@@ -160,6 +160,11 @@ def parse_lateral_offsets(text: str) -> tuple[float, ...]:
     return check_lateral_offsets(offsets)
 
 
+def penalised(peak: np.ndarray, offset_m: np.ndarray, penalty_per_m: float) -> np.ndarray:
+    """What a lateral view is ranked by: its alignment peak less ``penalty_per_m`` per metre of offset."""
+    return np.asarray(peak, dtype=np.float64) - penalty_per_m * np.abs(np.asarray(offset_m, dtype=np.float64))
+
+
 def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: LidarSpec,
                   offsets_m: tuple[float, ...], penalty_per_m: float,
                   row_pool: int = ROW_POOL, column_pool: int = COLUMN_POOL
@@ -182,6 +187,6 @@ def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: L
         pooled_view = alignment_input(view, row_pool, column_pool)
         yaws[k], scores[k] = estimate_yaw_batch(pooled_view, pooled_candidates)
     offsets = np.asarray(offsets_m, dtype=np.float64)
-    best = np.argmax(scores - penalty_per_m * np.abs(offsets)[:, None], axis=0)
+    best = np.argmax(penalised(scores, offsets[:, None], penalty_per_m), axis=0)
     columns = np.arange(len(candidate_ranges))
     return yaws[best, columns], scores[best, columns], offsets[best]

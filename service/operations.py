@@ -15,7 +15,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from model.range_image import LidarSpec
-from model.rerank import align_lateral, fused_score, rerank_order
+from model.rerank import align_lateral, fused_score, penalised, rerank_order
 from service import codec
 from service.app import ServiceState
 from service.decode import RawScan, decode_scan, to_range_image
@@ -271,7 +271,7 @@ def range_alignment(state: ServiceState, spec: LidarSpec, query_image: np.ndarra
     penalty = settings.rerank_lateral_penalty_per_m
     yaws, scores, offsets = align_lateral(query_image, np.stack(images), spec,
                                           settings.rerank_lateral_offsets_m, penalty)
-    order_by = scores - penalty * np.abs(offsets)
+    order_by = penalised(scores, offsets, penalty)
     weight = settings.rerank_ring_key_weight
     if weight > 0:
         from service.ring_keys import query_ring_key
