@@ -180,16 +180,26 @@ class RerankScorer:
                                           self.lateral_penalty)
         return yaw, penalised(peak, offset, self.lateral_penalty)
 
-    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
-        scores = np.asarray(self.base.scores(query, database), dtype=np.float64).copy()
-        k = min(self.candidates, len(database))
+    def candidate_positions(self, query: int, database: np.ndarray,
+                            descriptor_scores: np.ndarray) -> np.ndarray:
+        """Positions in ``database`` (scored ``descriptor_scores``) of the frames that are re-ranked: the
+        descriptor's best ``candidates``, then the ``ring_key_candidates`` nearest by ring key that are not
+        among them."""
+        k = min(self.candidates, len(descriptor_scores))
         if k == 0:
-            return scores
-        top = np.argpartition(-scores, k - 1)[:k]
+            return np.zeros(0, dtype=np.int64)
+        top = np.argpartition(-descriptor_scores, k - 1)[:k]
         if self.ring_key_candidates and self.ring_keys is not None and self.query_ring_keys is not None:
             key_distance = np.linalg.norm(self.ring_keys[database] - self.query_ring_keys[query], axis=1)
             r = min(self.ring_key_candidates, len(database))
             top = np.concatenate([top, np.setdiff1d(np.argpartition(key_distance, r - 1)[:r], top)])
+        return top
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        scores = np.asarray(self.base.scores(query, database), dtype=np.float64).copy()
+        top = self.candidate_positions(query, database, scores)
+        if len(top) == 0:
+            return scores
         _, alignment = self._align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
         if self.fuse_ring_key and self.ring_keys is not None and self.query_ring_keys is not None:
             from model.rerank import fused_score
@@ -200,8 +210,14 @@ class RerankScorer:
         return scores
 
     def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
-        return np.array([self._align(self._query_image(int(q)), np.asarray(self.seq.ranges[[int(r)]]))[0][0]
-                         for q, r in pairs])
+        """Yaw of each (query, reference) pair; each query's views are built once for all its references."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        out = np.zeros(len(pairs))
+        for query in np.unique(pairs[:, 0]):
+            rows = np.nonzero(pairs[:, 0] == query)[0]
+            references = np.asarray(self.seq.ranges[pairs[rows, 1]])
+            out[rows] = self._align(self._query_image(int(query)), references)[0]
+        return out
 
 
 class FastHistogramScorer:

@@ -309,6 +309,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     index = get_index(state, record)
     prior = filters.pose_prior.to_matrix()[:3, 3] if filters.pose_prior is not None else None
 
+    # A callable, run under the lock of each index call that needs it: keyframes can be added between the
+    # descriptor search and the ring-key search, so each builds the mask for the rows the index then has.
     def excluded() -> np.ndarray:
         return index.excluded_positions(session_id, timestamp, filters.exclude_session_within_s,
                                         filters.exclude_session_last_n, filters.exclude_ids, prior,

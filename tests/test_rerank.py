@@ -231,6 +231,11 @@ def test_lateral_rerank_scorer_takes_the_best_view_less_the_penalty() -> None:
     np.testing.assert_allclose(scores, RERANK_OFFSET + peak - penalty * np.abs(offset), atol=1e-9)
     assert offset[2] == 3.0 and int(np.argmax(scores)) == 2
     assert _angle_error(scorer.yaw_many(np.array([[3, 2]]))[0], 180.0) < 1.0
+    # many pairs, queries interleaved: each yaw is that pair's own, in the pairs' order
+    pairs = np.array([[3, 2], [2, 3], [3, 0], [2, 1], [3, 1]])
+    one_by_one = [scorer.yaw_many(pair[None])[0] for pair in pairs]
+    np.testing.assert_allclose(scorer.yaw_many(pairs), one_by_one, atol=1e-9)
+    assert scorer.yaw_many(np.zeros((0, 2), dtype=np.int64)).shape == (0,)
 
 
 def test_ring_key_candidates_bring_in_a_frame_the_descriptor_ranks_low() -> None:
@@ -248,5 +253,8 @@ def test_ring_key_candidates_bring_in_a_frame_the_descriptor_ranks_low() -> None
     scores = widened.scores(3, database)
     assert int(np.argmax(scores)) == 2  # the same scene, nearest by ring key, aligned and ranked first
     assert (scores[[0, 2]] >= RERANK_OFFSET - 1.0).all() and scores[1] < RERANK_OFFSET - 1.0
+    descriptor = base.scores(3, database)
+    assert widened.candidate_positions(3, database, descriptor).tolist() == [0, 2]
+    assert plain.candidate_positions(3, database, descriptor).tolist() == [0]
     with pytest.raises(ValueError, match="ring_key_candidates"):
         RerankScorer(base, candidates=1, ring_key_candidates=-1)

@@ -40,3 +40,13 @@ def test_rerank_misses_heading_is_the_yaw_of_the_pose() -> None:
         c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
         poses[k, :2, :2] = [[c, -s], [s, c]]
     np.testing.assert_allclose(heading_deg(poses), [0.0, 90.0, -135.0], atol=1e-9)
+
+
+def test_rerank_misses_in_query_frame_is_ahead_and_left() -> None:
+    from scripts.rerank_misses import in_query_frame
+
+    pose = np.eye(4)
+    pose[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]  # heading +y (90 deg)
+    pose[:2, 3] = [10.0, 5.0]
+    np.testing.assert_allclose(in_query_frame(pose, np.array([10.0, 8.0])), [3.0, 0.0], atol=1e-12)  # ahead
+    np.testing.assert_allclose(in_query_frame(pose, np.array([8.0, 5.0])), [0.0, 2.0], atol=1e-12)  # left
