@@ -1,9 +1,10 @@
 """Cost of the service's re-ranking stage per query: decoding the candidates' stored range images and
 aligning the query with them (model/rerank.py), pooled (the default) against unpooled, same run; and the
-ring-key term: the query's key (every query) and the candidates' keys (only the first time a keyframe is a
-candidate: service/ring_keys.py caches them), so the stage costs ``stage_warm`` once the keys are cached
-and ``stage_cold`` when none is. The lateral views (``model.rerank.align_lateral`` with the service's
-default offsets, session 10) are timed beside the plain alignment: ``lateral_over_plain`` is their ratio.
+ring-key term: the query's key (every query) and the candidates' keys (computed once per keyframe, at
+insert; the map's index holds them since session 11), so a query's stage costs ``stage_warm``;
+``stage_cold`` is what it would cost to compute every candidate's key as well. The lateral views
+(``model.rerank.align_lateral`` with the service's default offsets, session 10) are timed beside the plain
+alignment: ``lateral_over_plain`` is their ratio.
 
 Usage::
 

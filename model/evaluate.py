@@ -137,10 +137,10 @@ class RerankScorer:
 
     def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False,
                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
-                 ring_key_candidates: int = 0) -> None:
-        if candidates < 1 or ring_key_candidates < 0:
-            raise ValueError(f"candidates must be >= 1 and ring_key_candidates >= 0, got {candidates}, "
-                             f"{ring_key_candidates}")
+                 ring_key_candidates: int = 0, descriptor_weight: float = 0.0) -> None:
+        if candidates < 1 or ring_key_candidates < 0 or descriptor_weight < 0:
+            raise ValueError(f"candidates must be >= 1, ring_key_candidates and descriptor_weight >= 0, got "
+                             f"{candidates}, {ring_key_candidates}, {descriptor_weight}")
         self.base = base
         self.candidates = candidates
         self.lateral_offsets_m = tuple(lateral_offsets_m)  # ``rerank.align_lateral``; (0,) = ``align``
@@ -149,9 +149,12 @@ class RerankScorer:
         # did not bring in
         self.ring_key_candidates = ring_key_candidates
         self.fuse_ring_key = ring_key
+        self.descriptor_weight = descriptor_weight  # ``rerank.with_descriptor``
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
-        self.name = f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}@{candidates}{by_key}"
+        descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
+        self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}@{candidates}"
+                     f"{by_key}")
         self.seq = base.seq
         self.shifts = base.shifts
         self.encode_ms = base.encode_ms
@@ -206,6 +209,10 @@ class RerankScorer:
 
             distance = np.linalg.norm(self.ring_keys[database[top]] - self.query_ring_keys[query], axis=1)
             alignment = fused_score(alignment, distance)
+        if self.descriptor_weight:
+            from model.rerank import with_descriptor
+
+            alignment = with_descriptor(alignment, scores[top], self.descriptor_weight)
         scores[top] = RERANK_OFFSET + alignment
         return scores
 
@@ -716,7 +723,7 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                   baselines: list[str], device: str = "cpu", progress: bool = True,
                   backend: str = "torch", rerank: int = 0, ring_key: bool = False,
                   lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
-                  ring_key_candidates: int = 0) -> list[Any]:
+                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -725,7 +732,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     ``lateral_offsets_m`` other than (0,) adds one more: the last row again with the query also aligned as
     seen from those sideways offsets (``rerank.align_lateral``, less ``lateral_penalty`` per metre).
     ``ring_key_candidates`` > 0 adds one more: the last row again with that many frames nearest by ring key
-    re-ranked beside the descriptor's candidates.
+    re-ranked beside the descriptor's candidates. ``descriptor_weight`` > 0 adds one more: the last row again
+    with that weight times the descriptor similarity added to the fused score (``rerank.with_descriptor``).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -763,6 +771,12 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                                             lateral_offsets_m=lateral_offsets_m,
                                             lateral_penalty=lateral_penalty,
                                             ring_key_candidates=ring_key_candidates))
+            if descriptor_weight:
+                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
+                                            lateral_offsets_m=lateral_offsets_m,
+                                            lateral_penalty=lateral_penalty,
+                                            ring_key_candidates=ring_key_candidates,
+                                            descriptor_weight=descriptor_weight))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -784,14 +798,14 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    progress: bool = True, title: str | None = None,
                    backend: str = "torch", rerank: int = 0,
                    ring_key: bool = False, lateral_offsets_m: tuple[float, ...] = (0.0,),
-                   lateral_penalty: float = 0.0,
-                   ring_key_candidates: int = 0) -> tuple[list[MethodResult], dict]:
+                   lateral_penalty: float = 0.0, ring_key_candidates: int = 0,
+                   descriptor_weight: float = 0.0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
                             backend=backend, rerank=rerank, ring_key=ring_key,
                             lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty,
-                            ring_key_candidates=ring_key_candidates)
+                            ring_key_candidates=ring_key_candidates, descriptor_weight=descriptor_weight)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

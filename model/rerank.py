@@ -43,6 +43,13 @@ COLUMN_POOL: int = 2
 # (Recall@1 0.684 / 0.711 / 0.703, against 0.650 for the alignment alone; docs/evaluation.md, "Session 4").
 RING_KEY_WEIGHT: float = 0.5
 RING_KEY_SCALE: float = 1.15
+# Descriptor term (session 11): the fused score gains DESCRIPTOR_WEIGHT * s, s the candidate's descriptor
+# similarity (Eq. 11). The ring-key candidates bring in frames that align well but that the network finds
+# unlike the query; on val_city seed 0 many of the remaining reverse misses were such a frame beating a true
+# match of similarity 0.8-0.97 by a few hundredths of alignment. Chosen there from 0 / 0.05 / ... / 0.5 at
+# ring-key weights 0.25 / 0.5 / 0.75 (Recall@1 0.8821 -> 0.8923), and kept because it won on the two
+# deciding towns (docs/evaluation.md, "Session 11").
+DESCRIPTOR_WEIGHT: float = 0.3
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:
@@ -81,6 +88,12 @@ def fused_score(alignment: np.ndarray, ring_key_distance: np.ndarray,
                 weight: float = RING_KEY_WEIGHT, scale: float = RING_KEY_SCALE) -> np.ndarray:
     """Alignment peak minus the scaled ring-key distance: higher is better, as for ``align``'s score."""
     return np.asarray(alignment, dtype=np.float64) - weight * np.asarray(ring_key_distance) / scale
+
+
+def with_descriptor(score: np.ndarray, similarity: np.ndarray,
+                    weight: float = DESCRIPTOR_WEIGHT) -> np.ndarray:
+    """A re-ranking score plus ``weight`` times the candidate's descriptor similarity (Eq. 11, in [0, 1])."""
+    return np.asarray(score, dtype=np.float64) + weight * np.asarray(similarity, dtype=np.float64)
 
 
 def rerank_order(scores: np.ndarray) -> np.ndarray:

@@ -8,7 +8,9 @@ with the ring-key distance) with the query also seen from sensor positions moved
 ``penalty`` per metre of offset. The alignments over every offset in use are computed once; every
 variant (a subset of the offsets, a penalty) is then scored by ``model.evaluate.evaluate_scorer``, the
 eval's own protocol. Prints Recall@1, Recall@1%, and for the correct top-1 matches the yaw error median,
-mean and the count of half-turn flips, one line a variant; the first line is the shipped order.
+mean and the count of half-turn flips, one line a variant; the first line is the order without lateral
+views. The descriptor term (``--descriptor-weights``; the service's default 0.3 since session 11) is off
+unless given.
 
 ``--descriptor-views 0,-3.6,3.6`` also moves the first stage: the query's views are encoded by the network
 and each frame is scored by its best similarity over them, before the 50 candidates are taken.

@@ -2,14 +2,14 @@
 
     python scripts/yaw_flip_study.py --split datasets/val_city_s1 --checkpoint runs/v6_shipped/cctnet.pt
 
-Runs the service's order (descriptor, then the 50 best candidates re-ranked by range-image alignment fused
-with the ring-key distance, over the query's lateral views: ``--lateral-offsets``, the service's default
-unless told; ``--lateral-offsets 0`` is session 9's order; without the service's ring-key candidates) on
-one split, keeps the correct top-1 matches, and splits their yaw errors into bands. For the reverse
-revisits (true relative yaw within ``REVERSE_DEG`` of a half turn) it also prints the alignment's own
-correlation of the two range images as taken near a zero shift and near a half-turn shift, each the best
-within ``WINDOW_DEG``, for the flipped pairs and for those that come out right: which of the two peaks the
-range images favour.
+Runs the service's order (descriptor, then the 50 best candidates re-ranked by range-image alignment
+fused with the ring-key distance, over the query's lateral views: ``--lateral-offsets``, the service's
+default unless told; ``--lateral-offsets 0`` is session 9's order; without the service's ring-key
+candidates and descriptor term) on one split, keeps the correct top-1 matches, and splits their yaw
+errors into bands. For the reverse revisits (true relative yaw within ``REVERSE_DEG`` of a half turn) it
+also prints the alignment's own correlation of the two range images as taken near a zero shift and near a
+half-turn shift, each the best within ``WINDOW_DEG``, for the flipped pairs and for those that come out
+right: which of the two peaks the range images favour.
 """
 
 from __future__ import annotations

@@ -37,7 +37,6 @@ class ServiceState:
     model: Any = None  # model.checkpoint.LoadedModel
     encoder: Any = None  # service.encoder.BatchEncoder
     indexes: Any = None  # service.index.IndexRegistry
-    ring_keys: Any = None  # service.ring_keys.RingKeyCache
     ready: bool = False
 
 
@@ -47,7 +46,6 @@ def load_state(state: ServiceState) -> None:
     from service.encoder import BatchEncoder
     from service.index import IndexRegistry
     from service.operations import index_map
-    from service.ring_keys import RingKeyCache
     from service.store.sqlite import SqliteMapStore
 
     settings = state.settings
@@ -56,7 +54,6 @@ def load_state(state: ServiceState) -> None:
                                "(set CCTNET_MODEL_PATH or pass --model)")
     state.model = load_model(settings.model_path)
     state.store = SqliteMapStore(settings.db_path)
-    state.ring_keys = RingKeyCache(settings.ring_key_cache_entries)
     runner: Any = state.model
     if settings.encoder_backend == "onnx":
         from model.onnx_encoder import OnnxEncoder

@@ -167,7 +167,11 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                                    "of lateral offset"),
              ring_key_candidates: int = typer.Option(
                  0, min=0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
-                 "this many frames nearest by Scan Context ring key also re-ranked")) -> None:
+                 "this many frames nearest by Scan Context ring key also re-ranked"),
+             descriptor_weight: float = typer.Option(
+                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
+                 "this weight times the descriptor similarity added to the fused score "
+                 "(model.rerank.with_descriptor; the service's CCTNET_RERANK_DESCRIPTOR_WEIGHT)")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -211,7 +215,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
                                  backend=backend, rerank=rerank, ring_key=ring_key,
                                  lateral_offsets_m=offsets, lateral_penalty=lateral_penalty,
-                                 ring_key_candidates=ring_key_candidates)
+                                 ring_key_candidates=ring_key_candidates,
+                                 descriptor_weight=descriptor_weight)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

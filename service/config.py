@@ -10,6 +10,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.rerank import (
+    DESCRIPTOR_WEIGHT,
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
     RING_KEY_WEIGHT,
@@ -83,6 +84,11 @@ class Settings(BaseSettings):
         RING_KEY_WEIGHT, ge=0.0, description="weight of the ring-key term in the re-ranking score (alignment "
         "peak - weight * ring-key distance / RING_KEY_SCALE; model/rerank.py); 0 = order by the alignment "
         "alone")
+    # docs/evaluation.md "Session 11": chosen on val_city seed 0 (Recall@1 0.8821 -> 0.8923) and kept on the
+    # two deciding towns.
+    rerank_descriptor_weight: float = Field(
+        DESCRIPTOR_WEIGHT, ge=0.0, description="weight of the descriptor similarity (Eq. 11) added to the "
+        "re-ranking score (model.rerank.with_descriptor); 0 = the descriptor only chooses the candidates")
     rerank_lateral_offsets_m: tuple[float, ...] = Field(
         LATERAL_OFFSETS_M, description="sideways sensor offsets (metres, +left; must include 0) from which "
         "the query is also aligned with each candidate (model.rerank.align_lateral), as a JSON list, e.g. "
@@ -96,10 +102,6 @@ class Settings(BaseSettings):
     rerank_ring_key_candidates: int = Field(
         25, ge=0, description="re-rank also this many keyframes nearest to the query by Scan Context ring "
         "key (beside the descriptor's rerank_candidates; the same filters apply); 0 = the descriptor's only")
-    ring_key_cache_entries: int = Field(
-        200_000, gt=0, description="ring keys kept in memory for re-ranking candidates (about 400 bytes "
-        "each with their bookkeeping, so 80 MB when full), least recently used dropped first; an evicted "
-        "key is computed again (about 1.5 ms) when its keyframe is next a candidate")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

@@ -51,6 +51,7 @@ class MapIndex:
         self._times = np.zeros(0, dtype=np.float64)
         self._sessions: list[str] = []
         self._ring_keys: np.ndarray | None = None  # [n, rings] float32, NaN rows where unknown
+        self._row_of: dict[int, int] = {}  # keyframe id -> row
         self._faiss = self._new_faiss()
 
     def _new_faiss(self):  # noqa: ANN202 - faiss has no type stubs
@@ -73,10 +74,10 @@ class MapIndex:
             self._add_locked(entries)
 
     def _add_locked(self, entries: list[Entry]) -> None:
-        present = set(self._ids)  # O(n) per insert, like remove(); fine for maps of ~1e5 keyframes
+        present: set[int] = set()  # ids of this batch; those already indexed are in self._row_of
         fresh = []
         for e in entries:
-            if e.keyframe_id not in present:
+            if e.keyframe_id not in self._row_of and e.keyframe_id not in present:
                 present.add(e.keyframe_id)
                 fresh.append(e)
         entries = fresh
@@ -91,6 +92,7 @@ class MapIndex:
         if len(widths) > 1:  # checked before anything changes, so a refused batch leaves the index as it was
             raise ValueError(f"ring keys of different lengths {sorted(widths)}")
         self._faiss.add(np.ascontiguousarray(vecs))
+        self._row_of.update((e.keyframe_id, len(self._ids) + i) for i, e in enumerate(entries))
         self._ids.extend(e.keyframe_id for e in entries)
         self._vectors = np.concatenate([self._vectors, vecs])
         self._positions = np.concatenate([self._positions, np.stack([e.position for e in entries])])
@@ -119,6 +121,7 @@ class MapIndex:
             if removed == 0:
                 return 0
             self._ids = [i for i, k in zip(self._ids, keep, strict=True) if k]
+            self._row_of = {kid: row for row, kid in enumerate(self._ids)}
             self._sessions = [s for s, k in zip(self._sessions, keep, strict=True) if k]
             self._vectors = self._vectors[keep]
             self._positions = self._positions[keep]
@@ -140,8 +143,22 @@ class MapIndex:
             self._positions = np.zeros((0, 3), dtype=np.float64)
             self._times = np.zeros(0, dtype=np.float64)
             self._ring_keys = None
+            self._row_of = {}
             self._faiss = self._new_faiss()
             self._add_locked(entries)
+
+    def ring_keys_of(self, keyframe_ids: list[int]) -> np.ndarray | None:
+        """The stored ring keys ``[len(keyframe_ids), rings]`` of those keyframes, a NaN row for one that has
+        none or is not indexed; None when no keyframe of the map has a key."""
+        with self._lock:
+            if self._ring_keys is None:
+                return None
+            out = np.full((len(keyframe_ids), self._ring_keys.shape[1]), np.nan, dtype=np.float32)
+            for i, kid in enumerate(keyframe_ids):
+                row = self._row_of.get(kid)
+                if row is not None:
+                    out[i] = self._ring_keys[row]
+            return out
 
     def excluded_positions(self, session_id: str | None, timestamp: float | None, within_s: float | None,
                            last_n: int | None, exclude_ids: Iterable[int], prior_xyz: np.ndarray | None,

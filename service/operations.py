@@ -15,7 +15,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from model.range_image import LidarSpec
-from model.rerank import align_lateral, fused_score, penalised, rerank_order
+from model.rerank import align_lateral, fused_score, penalised, rerank_order, with_descriptor
 from service import codec
 from service.app import ServiceState
 from service.decode import RawScan, decode_scan, to_range_image
@@ -124,6 +124,19 @@ def ring_keys_of(images: np.ndarray, spec: LidarSpec) -> np.ndarray:
     from model.baselines.scan_context import ScanContext
 
     return ScanContext(spec).ring_keys(images).astype(np.float32)
+
+
+def candidate_ring_keys(index: MapIndex, ids: list[int], images: list[np.ndarray],
+                        spec: LidarSpec) -> np.ndarray:
+    """Ring keys ``[len(ids), rings]`` of the keyframes ``ids`` (range images ``images``): the index's, and
+    for a keyframe it holds none of, computed from the image."""
+    keys = index.ring_keys_of(ids)
+    if keys is None:
+        return ring_keys_of(np.stack(images), spec)
+    missing = np.nonzero(np.isnan(keys).any(axis=1))[0]
+    if len(missing):
+        keys[missing] = ring_keys_of(np.stack([images[i] for i in missing]), spec)
+    return keys
 
 
 def index_map(state: ServiceState, record: MapRecord) -> None:
@@ -247,8 +260,8 @@ class Aligned:
     score: float
 
 
-def range_alignment(state: ServiceState, spec: LidarSpec, query_image: np.ndarray,
-                    ids: list[int]) -> list[Aligned] | None:
+def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query_image: np.ndarray,
+                    ids: list[int], similarity: dict[int, float]) -> list[Aligned] | None:
     """The candidates ``ids`` (descriptor order) aligned with the query's range image, best first (ties keep
     the descriptor's order); None when one of them has no stored range image of the query's shape.
     Candidates deleted since the search are left out. One store read, then numpy: run it in a thread.
@@ -256,8 +269,11 @@ def range_alignment(state: ServiceState, spec: LidarSpec, query_image: np.ndarra
     "Best" is the alignment peak over the query's lateral views (``model.rerank.align_lateral`` with
     ``rerank_lateral_offsets_m``, less ``rerank_lateral_penalty_per_m`` per metre of the chosen view's
     offset), minus the scaled ring-key distance when ``rerank_ring_key_weight`` > 0
-    (``model.rerank.fused_score``; the candidates' keys come from ``state.ring_keys``). Each result's
-    ``score`` is the alignment peak of the chosen view (the hit's ``yaw_score``)."""
+    (``model.rerank.fused_score``; the candidates' keys are the ones the map's index holds, and one that it
+    lacks is computed from the candidate's image), plus
+    ``rerank_descriptor_weight`` times the candidate's descriptor ``similarity`` (Eq. 11;
+    ``model.rerank.with_descriptor``). Each result's ``score`` is the alignment peak of the chosen view (the
+    hit's ``yaw_score``)."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
     if any(blobs[kid] is None for kid in present):
@@ -276,9 +292,12 @@ def range_alignment(state: ServiceState, spec: LidarSpec, query_image: np.ndarra
     if weight > 0:
         from service.ring_keys import query_ring_key
 
-        keys = state.ring_keys.keys_for(present, images, spec)
+        keys = candidate_ring_keys(index, present, images, spec)
         distance = np.linalg.norm(keys - query_ring_key(query_image, spec), axis=1)
         order_by = fused_score(order_by, distance, weight=weight)
+    if settings.rerank_descriptor_weight > 0:
+        order_by = with_descriptor(order_by, np.array([similarity[kid] for kid in present]),
+                                   settings.rerank_descriptor_weight)
     return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(order_by)]
 
 
@@ -289,8 +308,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best
     ``max(k, settings.rerank_candidates)`` candidates, the query's range image is aligned with each of
-    theirs (``model.rerank.align_lateral``, one store read; ordered with the ring-key term unless
-    ``rerank_ring_key_weight`` is 0, see ``range_alignment``), and the k best are returned; each hit's yaw and
+    theirs (``model.rerank.align_lateral``, one store read; ordered with the ring-key and descriptor terms
+    unless their weights are 0, see ``range_alignment``), and the k best are returned; each hit's yaw and
     yaw_score come from that alignment, its similarity is still the descriptor's Eq. 11 value. The time of
     that stage goes to the clock's ``rerank`` stage.
 
@@ -341,8 +360,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     if candidates:
         clock.lap("search")
-        aligned = await run_in_threadpool(range_alignment, state, spec_of(record), query.image,
-                                          [kid for kid, _ in ranked])
+        aligned = await run_in_threadpool(range_alignment, state, index, spec_of(record), query.image,
+                                          [kid for kid, _ in ranked], similarity)
         clock.lap("rerank")
         if aligned is not None:
             best = aligned[:k]

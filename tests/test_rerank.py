@@ -131,6 +131,34 @@ def test_ring_key_rerank_scorer_uses_the_ring_keys_of_the_same_frames() -> None:
     assert int(np.argmax(scores)) == 1  # the same scene turned by 30 deg
 
 
+def test_descriptor_term_adds_the_weighted_similarity_to_the_fused_score() -> None:
+    from model.baselines.scan_context import ScanContext
+    from model.rerank import fused_score, with_descriptor
+
+    np.testing.assert_allclose(with_descriptor(np.array([0.5, 0.6]), np.array([0.9, 0.2]), 0.3), [0.77, 0.66])
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(5)]
+                      + [project(rotate_z(scene_points(SPEC, seed=1), 30.0), SPEC).range])
+    angles = np.radians([0.0, 120.0, 60.0, 90.0, 100.0, 0.0])  # frame 1 (the same scene): far from alike
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 6), SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database = np.arange(5)
+    keys = ScanContext(SPEC).ring_keys(np.asarray(seq.ranges, dtype=np.float32))
+    _, alignment = align(np.asarray(seq.ranges[5]), np.asarray(seq.ranges[database]))
+    fused = fused_score(alignment, np.linalg.norm(keys[database] - keys[5], axis=1))
+    similarity = base.scores(5, database)
+    for weight in (0.3, 5.0):
+        scorer = RerankScorer(base, candidates=5, ring_key=True, descriptor_weight=weight)
+        assert scorer.name == f"fixed + align+ring key+descriptor {weight:g}@5"
+        scores = scorer.scores(5, database)
+        np.testing.assert_allclose(scores, RERANK_OFFSET + fused + weight * similarity, atol=1e-9)
+    light = RerankScorer(base, 5, ring_key=True, descriptor_weight=0.3)
+    assert int(np.argmax(light.scores(5, database))) == 1  # a small weight keeps the aligned scene first
+    assert int(np.argmax(scores)) == 0  # at weight 5 the descriptor's best overturns the alignment
+    with pytest.raises(ValueError, match="descriptor_weight"):
+        RerankScorer(base, candidates=5, descriptor_weight=-0.1)
+
+
 def test_ring_key_scorer_rolls_only_the_queries_under_rotate_queries() -> None:
     from types import SimpleNamespace
 

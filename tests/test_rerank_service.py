@@ -15,7 +15,14 @@ from fastapi.testclient import TestClient
 
 from model.baselines.scan_context import ScanContext
 from model.range_image import range_image
-from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align_lateral, fused_score
+from model.rerank import (
+    DESCRIPTOR_WEIGHT,
+    LATERAL_OFFSETS_M,
+    LATERAL_PENALTY_PER_M,
+    align_lateral,
+    fused_score,
+    with_descriptor,
+)
 from service import codec
 from service.app import create_app
 from service.config import Settings
@@ -78,17 +85,27 @@ def _stored_places() -> np.ndarray:
                      for s in range(N_PLACES)])
 
 
-def _fused_order(q_img: np.ndarray, stored: np.ndarray, offsets: tuple[float, ...] = LATERAL_OFFSETS_M,
-                 penalty: float = LATERAL_PENALTY_PER_M):
+def _similarities(c, points, ids: list[int]) -> np.ndarray:
+    """Each place's descriptor similarity (Eq. 11) to the query, in place order, from the descriptor order."""
+    plain = {h["keyframe_id"]: h["similarity"] for h in _query(c, points, k=len(ids), rerank=False)["hits"]}
+    return np.array([plain[kid] for kid in ids])
+
+
+def _fused_order(q_img: np.ndarray, stored: np.ndarray, similarity: np.ndarray,
+                 offsets: tuple[float, ...] = LATERAL_OFFSETS_M, penalty: float = LATERAL_PENALTY_PER_M,
+                 descriptor_weight: float = DESCRIPTOR_WEIGHT):
     """What the service's re-ranking should compute: ``align_lateral``'s yaws, peaks and offsets, and the
-    order of the penalised peak fused with the ring-key distance at the default weight (0.5)."""
+    order of the penalised peak fused with the ring-key distance at the default weight (0.5) plus the
+    descriptor term."""
     yaws, scores, chosen = align_lateral(q_img, stored, TINY_SPEC, offsets, penalty)
     keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
     fused = fused_score(scores - penalty * np.abs(chosen), np.linalg.norm(keys[1:] - keys[0], axis=1))
+    fused = with_descriptor(fused, similarity, descriptor_weight)
     return yaws, scores, chosen, np.argsort(-fused, kind="stable")
 
 
-def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_keys_are_cached(tmp_path, checkpoint):
+def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_the_index_holds_the_keys(tmp_path,
+                                                                                         checkpoint):
     query = rotate_z(synthetic_scan(5), -20.0)
     q_img = range_image(query, TINY_SPEC)
     stored = _stored_places()
@@ -97,17 +114,15 @@ def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_keys_are_cached(
         _map(c)
         ids = _places(c)
         body = _query(c, query, k=N_PLACES)
-        want = np.argsort(-(scores - LATERAL_PENALTY_PER_M * np.abs(offsets)), kind="stable")
+        similarity = _similarities(c, query, ids)
+        want = np.argsort(-with_descriptor(scores - LATERAL_PENALTY_PER_M * np.abs(offsets), similarity),
+                          kind="stable")
         assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
-        assert len(c.app.state.service.ring_keys) == 0  # weight 0: no key is ever computed
-    with _client(tmp_path / "other", checkpoint) as c:
-        _map(c)
-        _places(c)
-        _query(c, query, k=N_PLACES)
-        cache = c.app.state.service.ring_keys
-        assert len(cache) == N_PLACES and cache.computed == N_PLACES
-        _query(c, query, k=N_PLACES)
-        assert cache.computed == N_PLACES  # the second query reuses every candidate's key
+        # every keyframe's key is in the map's index, computed at insert from the stored image
+        state = c.app.state.service
+        index = state.indexes.get(state.store.get_map("town").id)
+        keys = ScanContext(TINY_SPEC).ring_keys(_stored_places())
+        np.testing.assert_allclose(index.ring_keys_of(ids), keys, rtol=1e-6)
 
 
 def _descriptor_sorted(body: dict) -> bool:
@@ -130,7 +145,7 @@ def test_rotated_scan_comes_back_first_with_the_alignment_yaw(client):
     # projected as the service does, the stored ones through the store's centimetre codec. Every keyframe is
     # a candidate (8 < 50).
     q_img = range_image(query, TINY_SPEC)
-    yaws, scores, _, want = _fused_order(q_img, _stored_places())
+    yaws, scores, _, want = _fused_order(q_img, _stored_places(), _similarities(client, query, ids))
     assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
     assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
     assert [h["yaw_deg"] for h in body["hits"]] == pytest.approx(yaws[want], abs=1e-6)
@@ -282,17 +297,35 @@ def test_lateral_views_order_the_hits_as_align_lateral_does(tmp_path, checkpoint
     query = rotate_z(synthetic_scan(4), 150.0)
     query[:, 1] -= 1.5  # taken 1.5 m to the right of where keyframe 4 was (in the query's frame)
     q_img = range_image(query, TINY_SPEC)
-    yaws, scores, chosen, want = _fused_order(q_img, _stored_places(), offsets, penalty)
-    assert (chosen != 0).any()  # the moved views decide some candidates, so the check below is not vacuous
     with _client(tmp_path, checkpoint, rerank_lateral_offsets_m=offsets,
                  rerank_lateral_penalty_per_m=penalty) as c:
         _map(c)
         ids = _places(c)
         body = _query(c, query, k=N_PLACES)
+        similarity = _similarities(c, query, ids)
+    yaws, scores, chosen, want = _fused_order(q_img, _stored_places(), similarity, offsets, penalty)
+    assert (chosen != 0).any()  # the moved views decide some candidates, so the check below is not vacuous
     assert body["ranking"] == "range_alignment"
     assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
     assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
     assert [h["yaw_deg"] for h in body["hits"]] == pytest.approx(yaws[want], abs=1e-6)
+
+
+def test_descriptor_weight_adds_the_similarity_to_the_fused_score(tmp_path, checkpoint):
+    query = rotate_z(synthetic_scan(2), 70.0)
+    q_img = range_image(query, TINY_SPEC)
+    orders = {}
+    for weight in (0.0, 20.0):  # 20: the descriptor's spread outweighs the alignment's on these places
+        with _client(tmp_path / str(weight), checkpoint, rerank_descriptor_weight=weight) as c:
+            _map(c)
+            ids = _places(c)
+            body = _query(c, query, k=N_PLACES)
+            similarity = _similarities(c, query, ids)
+        want = _fused_order(q_img, _stored_places(), similarity, descriptor_weight=weight)[3]
+        assert body["ranking"] == "range_alignment"
+        orders[weight] = [h["keyframe_id"] for h in body["hits"]]
+        assert orders[weight] == [ids[i] for i in want]
+    assert orders[0.0] != orders[20.0]  # the term changed the order, so the checks above are not vacuous
 
 
 def test_lateral_offsets_setting_is_checked_and_read_from_json(monkeypatch):
@@ -321,10 +354,10 @@ def test_ring_key_candidates_join_the_descriptors_and_obey_the_filters(tmp_path,
     # With k=3 the descriptor gives 3 candidates and the ring key the other 5, so the order is exactly
     # align_lateral + the ring-key fusion over all 8.
     q_img = range_image(query, TINY_SPEC)
-    order = _fused_order(q_img, _stored_places())[3]
     with _client(tmp_path / "b", checkpoint, rerank_candidates=1, rerank_ring_key_candidates=N_PLACES) as c:
         _map(c)
         ids = _places(c)
+        order = _fused_order(q_img, _stored_places(), _similarities(c, query, ids))[3]
         want = [ids[i] for i in order]
         body = _query(c, query, k=3)
         assert [h["keyframe_id"] for h in body["hits"]] == want[:3]

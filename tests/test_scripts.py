@@ -50,3 +50,21 @@ def test_rerank_misses_in_query_frame_is_ahead_and_left() -> None:
     pose[:2, 3] = [10.0, 5.0]
     np.testing.assert_allclose(in_query_frame(pose, np.array([10.0, 8.0])), [3.0, 0.0], atol=1e-12)  # ahead
     np.testing.assert_allclose(in_query_frame(pose, np.array([8.0, 5.0])), [0.0, 2.0], atol=1e-12)  # left
+
+
+def test_rerank_misses_moved_view_of_zero_is_the_scan_and_a_move_matches_the_moved_scan() -> None:
+    from model.range_image import LidarSpec, project
+    from scripts.rerank_misses import moved_views
+
+    spec = LidarSpec("toy", beams=16, width=180, fov_up_deg=2.0, fov_down_deg=24.0, max_range=80.0)
+    angles = np.linspace(0.0, 2 * np.pi, 20000, endpoint=False)
+    heights = np.tile(np.linspace(-2.0, 3.0, 20), 1000)
+    wall = np.stack([20 * np.cos(angles), 20 * np.sin(angles), heights], axis=1)  # a round wall, 20 m
+    image = project(wall, spec).range
+    views = moved_views(image, spec, (0.0, 5.0))
+    np.testing.assert_array_equal(views[0], image)
+    direct = project(wall - np.array([5.0, 0.0, 0.0]), spec).range  # the wall seen from 5 m ahead
+    both = (views[1] > 0) & (direct > 0)
+    assert both.sum() > 200
+    assert np.median(np.abs(views[1][both] - direct[both])) < 0.5
+    assert np.median(np.abs(image[both] - direct[both])) > 2.0  # the move changed the ranges

@@ -296,6 +296,50 @@ def test_index_ring_key_neighbours_nearest_first_under_every_filter():
     assert MapIndex(8).ring_key_neighbours(query_key, vecs[3], 3, set()) == []
 
 
+def test_index_ring_keys_of_follows_the_rows_through_adds_removes_and_rebuilds():
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    vecs = _unit(rng, 4)
+    keys = [np.array([float(i), 1.0], dtype=np.float32) for i in range(4)]
+    entries = [replace(e, ring_key=None if i == 1 else keys[i]) for i, e in enumerate(_entries(vecs))]
+    index = MapIndex(8)
+    assert index.ring_keys_of([100]) is None  # no key known at all
+    index.add(entries[:2])
+    index.add(entries[1:])  # 101 again: skipped, not indexed twice
+    assert len(index) == 4
+    got = index.ring_keys_of([103, 101, 100, 555])
+    np.testing.assert_array_equal(got[[0, 2]], [keys[3], keys[0]])
+    assert np.isnan(got[1]).all() and np.isnan(got[3]).all()  # no key; not indexed
+    index.remove([100, 102])
+    np.testing.assert_array_equal(index.ring_keys_of([103]), [keys[3]])  # rows moved, the key followed
+    assert np.isnan(index.ring_keys_of([100])).all()
+    index.replace_all(entries[2:])
+    np.testing.assert_array_equal(index.ring_keys_of([102, 103]), [keys[2], keys[3]])
+    assert np.isnan(index.ring_keys_of([101])).all()
+
+
+def test_candidate_ring_keys_come_from_the_index_and_missing_ones_from_the_image():
+    from dataclasses import replace
+
+    from model.range_image import PRESETS, project
+    from service.operations import candidate_ring_keys, ring_keys_of
+    from tests.scenes import scene_points
+
+    spec = PRESETS["VLP-16"]
+    images = [project(scene_points(spec, seed=s), spec).range for s in range(3)]
+    true_keys = ring_keys_of(np.stack(images), spec)
+    rng = np.random.default_rng(6)
+    entries = _entries(_unit(rng, 3))
+    index = MapIndex(8)
+    np.testing.assert_allclose(candidate_ring_keys(index, [100, 101], images[:2], spec), true_keys[:2])
+    stored = np.full_like(true_keys[0], 7.0)  # what the index holds wins over the image
+    index.add([replace(entries[0], ring_key=stored), entries[1], replace(entries[2], ring_key=true_keys[2])])
+    got = candidate_ring_keys(index, [100, 101, 102], images, spec)
+    np.testing.assert_array_equal(got[0], stored)
+    np.testing.assert_allclose(got[1:], true_keys[1:], rtol=1e-6)
+
+
 def test_store_adds_the_ring_key_column_to_an_older_keyframes_table(tmp_path):
     import sqlite3
 
