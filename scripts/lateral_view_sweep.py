@@ -80,7 +80,14 @@ def main() -> None:
     from tqdm import tqdm
 
     from model import metrics
-    from model.evaluate import EvalConfig, build_scorers, evaluate_scorer, first_correct, ground_truth
+    from model.evaluate import (
+        EvalConfig,
+        RerankScorer,
+        build_scorers,
+        evaluate_scorer,
+        first_correct,
+        ground_truth,
+    )
     from model.rerank import RING_KEY_SCALE, RING_KEY_WEIGHT, align, lateral_views, parse_lateral_offsets
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -120,8 +127,9 @@ def main() -> None:
     config = EvalConfig()
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
-    base, _, service = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False,
-                                     rerank=CANDIDATES, ring_key=True)
+    base = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False)[0]
+    # the re-ranked set, chosen as the eval chooses it (RerankScorer.candidate_positions)
+    chooser = RerankScorer(base, args.candidates, ring_key=True, ring_key_candidates=args.ring_key_candidates)
     contexts = scan_contexts(seq) if any(c for c in scan_context_weights) else None
     sc_distance = {}
     view_descriptors = encode_views(base, seq, descriptor_offsets) if descriptor_offsets != (0.0,) else None
@@ -132,20 +140,14 @@ def main() -> None:
             scores = np.asarray(base.scores(query, database), dtype=np.float64)
         else:  # Eq. 11 of the best view
             scores = 0.5 * ((base.db[database] @ view_descriptors[query].T).max(axis=1) + 1.0)
-        k = min(args.candidates, len(database))
-        top = np.argpartition(-scores, k - 1)[:k]
-        if args.ring_key_candidates > 0:
-            key_distance = np.linalg.norm(service.ring_keys[database] - service.ring_keys[query], axis=1)
-            r = min(args.ring_key_candidates, len(database))
-            by_key = np.argpartition(key_distance, r - 1)[:r]
-            top = np.concatenate([top, np.setdiff1d(by_key, top)])
+        top = chooser.candidate_positions(query, database, scores)
         candidates = np.asarray(seq.ranges[database[top]])
         image = np.asarray(seq.ranges[query], dtype=np.float32)
         per_view = [align(view, candidates) for view in lateral_views(image, seq.spec, grid)]
         descriptor[query], top_ids[query] = scores, top
         yaws[query] = np.array([y for y, _ in per_view])
         peaks[query] = np.array([p for _, p in per_view])
-        distance[query] = np.linalg.norm(service.ring_keys[database[top]] - service.ring_keys[query], axis=1)
+        distance[query] = np.linalg.norm(chooser.ring_keys[database[top]] - chooser.ring_keys[query], axis=1)
         if contexts is not None:
             sc_distance[query] = np.array([contexts.distance(contexts.grids[query], contexts.grids[c])
                                            for c in database[top]])

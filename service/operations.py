@@ -261,7 +261,8 @@ class Aligned:
 
 
 def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query_image: np.ndarray,
-                    ids: list[int], similarity: dict[int, float]) -> list[Aligned] | None:
+                    ids: list[int], similarity: dict[int, float],
+                    query_key: np.ndarray | None = None) -> list[Aligned] | None:
     """The candidates ``ids`` (descriptor order) aligned with the query's range image, best first (ties keep
     the descriptor's order); None when one of them has no stored range image of the query's shape.
     Candidates deleted since the search are left out. One store read, then numpy: run it in a thread.
@@ -273,7 +274,7 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     lacks is computed from the candidate's image), plus
     ``rerank_descriptor_weight`` times the candidate's descriptor ``similarity`` (Eq. 11;
     ``model.rerank.with_descriptor``). Each result's ``score`` is the alignment peak of the chosen view (the
-    hit's ``yaw_score``)."""
+    hit's ``yaw_score``). ``query_key`` is the query's ring key when the caller has it already."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
     if any(blobs[kid] is None for kid in present):
@@ -292,8 +293,10 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     if weight > 0:
         from service.ring_keys import query_ring_key
 
+        if query_key is None:
+            query_key = query_ring_key(query_image, spec)
         keys = candidate_ring_keys(index, present, images, spec)
-        distance = np.linalg.norm(keys - query_ring_key(query_image, spec), axis=1)
+        distance = np.linalg.norm(keys - query_key, axis=1)
         order_by = fused_score(order_by, distance, weight=weight)
     if settings.rerank_descriptor_weight > 0:
         order_by = with_descriptor(order_by, np.array([similarity[kid] for kid in present]),
@@ -338,13 +341,15 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     candidates = state.settings.rerank_candidates if rerank and record.keep_range_images else 0
     ranked = await run_in_threadpool(index.search, query.descriptor, max(k, candidates), excluded,
                                      filters.min_similarity)
+    query_key = None  # the query's ring key, computed once for the ring-key candidates and the fusion
     if candidates and state.settings.rerank_ring_key_candidates > 0:
         from service.ring_keys import query_ring_key
 
-        spec, skip = spec_of(record), {kid for kid, _ in ranked}
+        skip = {kid for kid, _ in ranked}
+        query_key = await run_in_threadpool(query_ring_key, query.image, spec_of(record))
         ranked += await run_in_threadpool(lambda: index.ring_key_neighbours(
-            query_ring_key(query.image, spec), query.descriptor, state.settings.rerank_ring_key_candidates,
-            skip, excluded, filters.min_similarity))
+            query_key, query.descriptor, state.settings.rerank_ring_key_candidates, skip, excluded,
+            filters.min_similarity))
     similarity = dict(ranked)
 
     async def records(ids: list[int]) -> dict[int, KeyframeRecord]:
@@ -361,7 +366,7 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     if candidates:
         clock.lap("search")
         aligned = await run_in_threadpool(range_alignment, state, index, spec_of(record), query.image,
-                                          [kid for kid, _ in ranked], similarity)
+                                          [kid for kid, _ in ranked], similarity, query_key)
         clock.lap("rerank")
         if aligned is not None:
             best = aligned[:k]
