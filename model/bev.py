@@ -1,0 +1,146 @@
+"""Bird's-eye-view registration of two scans over yaw and translation (beyond the paper; session 12).
+
+The range-image alignment of ``model.rerank`` compares what two scans see from one point. It cannot tell
+that a scan 20 m before a junction and a scan taken on the junction by a pass across it see the same
+buildings: the near facades differ, and a longitudinal move of the viewpoint did not help (docs/evaluation.md,
+"Session 11"). From above the buildings are the same after a rotation and a shift. So each scan becomes a
+top-down occupancy grid of its raised points (walls, poles, trees, cars; the ground is left out), and a
+candidate is scored by the best normalised cross-correlation of the query's grid with the candidate's
+over a set of yaw angles (the query's points rotated) and all shifts up to ``max_shift_m`` (the FFT). The
+peak gives the score in [0, 1] and the relative pose (yaw, x, y) that achieves it.
+
+Grids are built from range images (``model.range_image.unproject``), so the service, the eval and real
+KITTI-layout data share this code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.range_image import LidarSpec, unproject
+
+# Cells of CELL_M metres over a square of +-RADIUS_M around the sensor.
+CELL_M: float = 1.0
+RADIUS_M: float = 40.0
+# Shifts beyond MAX_SHIFT_M are not searched (and the FFT size keeps them free of wrap-around).
+MAX_SHIFT_M: float = 30.0
+# Yaw angles tried, evenly over the full turn.
+YAW_STEPS: int = 36
+# A point is raised when it stands RAISED_M above the scan's ground level, taken as the GROUND_PERCENTILE-th
+# percentile of the heights of the points within GROUND_RADIUS_M (a spinning LiDAR sees mostly road there).
+RAISED_M: float = 0.5
+GROUND_PERCENTILE: float = 10.0
+GROUND_RADIUS_M: float = 20.0
+_TINY: float = 1e-12
+
+
+@dataclass(frozen=True)
+class BevConfig:
+    """Geometry of the grids and of the search."""
+
+    cell_m: float = CELL_M
+    radius_m: float = RADIUS_M
+    max_shift_m: float = MAX_SHIFT_M
+    yaw_steps: int = YAW_STEPS
+    raised_m: float = RAISED_M
+
+    def __post_init__(self) -> None:
+        if self.cell_m <= 0 or self.radius_m <= self.cell_m or self.max_shift_m < 0 or self.yaw_steps < 1:
+            raise ValueError(f"invalid BEV config {self}")
+
+    @property
+    def cells(self) -> int:
+        """Grid side, cells."""
+        return int(np.ceil(2 * self.radius_m / self.cell_m))
+
+    @property
+    def fft_size(self) -> int:
+        """Padded side: a shift up to ``max_shift_m`` never wraps content onto content."""
+        need = self.cells + int(np.ceil(self.max_shift_m / self.cell_m))
+        return int(2 ** np.ceil(np.log2(need)))
+
+    @property
+    def yaws_rad(self) -> np.ndarray:
+        return np.arange(self.yaw_steps) * (2 * np.pi / self.yaw_steps)
+
+
+def raised_points(image: np.ndarray, spec: LidarSpec, raised_m: float = RAISED_M) -> np.ndarray:
+    """The ``[M, 2]`` x, y of the range image's points that stand ``raised_m`` above its ground level."""
+    xyz, _ = unproject(np.asarray(image), spec)
+    if len(xyz) == 0:
+        return np.zeros((0, 2))
+    near = np.hypot(xyz[:, 0], xyz[:, 1]) < GROUND_RADIUS_M
+    ground = np.percentile(xyz[near, 2] if near.any() else xyz[:, 2], GROUND_PERCENTILE)
+    return xyz[xyz[:, 2] > ground + raised_m, :2]
+
+
+def occupancy(xy: np.ndarray, config: BevConfig) -> np.ndarray:
+    """``[cells, cells]`` float32 grid, 1 where a point falls (row = x, column = y, origin at the centre)."""
+    n = config.cells
+    cell = np.floor((np.asarray(xy) + config.radius_m) / config.cell_m).astype(np.int64)
+    inside = np.all((cell >= 0) & (cell < n), axis=1)
+    grid = np.zeros((n, n), dtype=np.float32)
+    grid[cell[inside, 0], cell[inside, 1]] = 1.0
+    return grid
+
+
+def rotated(xy: np.ndarray, yaw_rad: float) -> np.ndarray:
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.asarray(xy) @ np.array([[c, s], [-s, c]])
+
+
+def _spectra(grids: np.ndarray, config: BevConfig):
+    """Unit-norm grids ``[N, cells, cells]`` -> their padded 2-D real FFTs (torch, complex64)."""
+    import torch
+
+    grids = torch.as_tensor(np.asarray(grids, dtype=np.float32))
+    norm = torch.linalg.vector_norm(grids, dim=(-2, -1), keepdim=True).clamp_min(_TINY)
+    size = config.fft_size
+    return torch.fft.rfft2(grids / norm, s=(size, size))
+
+
+@dataclass(frozen=True)
+class BevMatch:
+    """Per candidate: the correlation peak in [0, 1], and the query -> candidate yaw (deg) and shift (m)."""
+
+    score: np.ndarray
+    yaw_deg: np.ndarray
+    shift_m: np.ndarray  # [N, 2]
+
+
+def _shift_mask(config: BevConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices of the shifts searched, and their (dx, dy) in cells."""
+    size = config.fft_size
+    lags = np.fft.fftfreq(size, 1.0 / size).astype(np.int64)
+    dx, dy = np.meshgrid(lags, lags, indexing="ij")
+    keep = np.hypot(dx, dy) * config.cell_m <= config.max_shift_m
+    return np.nonzero(keep.reshape(-1))[0], np.stack([dx.reshape(-1)[keep.reshape(-1)],
+                                                       dy.reshape(-1)[keep.reshape(-1)]], 1)
+
+
+def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> BevMatch:
+    """Best yaw and shift of the query's raised points ``[M, 2]`` onto each candidate grid."""
+    import torch
+
+    candidate_grids = np.asarray(candidate_grids)
+    count = len(candidate_grids)
+    if count == 0:
+        return BevMatch(np.zeros(0), np.zeros(0), np.zeros((0, 2)))
+    spectra = _spectra(candidate_grids, config)
+    flat, shifts = _shift_mask(config)
+    flat_t = torch.as_tensor(flat)
+    size = config.fft_size
+    queries = np.stack([occupancy(rotated(query_xy, yaw), config) for yaw in config.yaws_rad])
+    query_spectra = torch.conj(_spectra(queries, config))
+    values = torch.empty(len(queries), count)
+    peaks = torch.empty(len(queries), count, dtype=torch.int64)
+    for k in range(len(queries)):
+        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)
+        values[k], peaks[k] = corr[:, flat_t].max(dim=1)
+    best_k = values.argmax(dim=0).numpy()
+    columns = np.arange(count)
+    score = values.numpy()[best_k, columns].astype(np.float64)
+    shift = shifts[peaks.numpy()[best_k, columns]] * config.cell_m
+    return BevMatch(np.maximum(score, 0.0), np.degrees(config.yaws_rad[best_k]), shift)
