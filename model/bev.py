@@ -16,13 +16,15 @@ KITTI-layout data share this code.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
-from model.range_image import LidarSpec, unproject
+from model.range_image import LidarSpec
 
-# Cells of CELL_M metres over a square of +-RADIUS_M around the sensor.
-CELL_M: float = 1.0
+# Cells of CELL_M metres over a square of +-RADIUS_M around the sensor. 2 m keeps the FFT at 64 x 64 (about
+# 60 ms for 36 yaws x 75 candidates on one core, against 0.9 s at 1 m); session 12's rule was run with it.
+CELL_M: float = 2.0
 RADIUS_M: float = 40.0
 # Shifts beyond MAX_SHIFT_M are not searched (and the FFT size keeps them free of wrap-around).
 MAX_SHIFT_M: float = 30.0
@@ -66,14 +68,31 @@ class BevConfig:
         return np.arange(self.yaw_steps) * (2 * np.pi / self.yaw_steps)
 
 
+@lru_cache(maxsize=8)
+def _directions(spec: LidarSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit x, y and z of every pixel's ray, each ``[H, W]`` float32 (the pixel centres of ``unproject``)."""
+    pitch = np.radians(spec.beam_elevations_deg())[:, None]
+    yaw = spec.column_azimuths_rad()[None, :]
+    return tuple(np.ascontiguousarray(np.broadcast_to(a, spec.shape), dtype=np.float32)
+                 for a in (np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)))
+
+
 def raised_points(image: np.ndarray, spec: LidarSpec, raised_m: float = RAISED_M) -> np.ndarray:
     """The ``[M, 2]`` x, y of the range image's points that stand ``raised_m`` above its ground level."""
-    xyz, _ = unproject(np.asarray(image), spec)
-    if len(xyz) == 0:
-        return np.zeros((0, 2))
-    near = np.hypot(xyz[:, 0], xyz[:, 1]) < GROUND_RADIUS_M
-    ground = np.percentile(xyz[near, 2] if near.any() else xyz[:, 2], GROUND_PERCENTILE)
-    return xyz[xyz[:, 2] > ground + raised_m, :2]
+    image = np.asarray(image, dtype=np.float32)
+    if image.shape != spec.shape:
+        raise ValueError(f"range image shape {image.shape} does not match the spec {spec.shape}")
+    ux, uy, uz = _directions(spec)
+    valid = image > 0
+    x, y, z = image * ux, image * uy, image * uz
+    near = valid & (x * x + y * y < GROUND_RADIUS_M ** 2)
+    heights = z[near] if near.any() else z[valid]
+    if len(heights) == 0:
+        return np.zeros((0, 2), dtype=np.float32)
+    rank = int(GROUND_PERCENTILE / 100.0 * (len(heights) - 1))
+    ground = np.partition(heights, rank)[rank]
+    raised = valid & (z > ground + raised_m)
+    return np.stack([x[raised], y[raised]], axis=1)
 
 
 def occupancy(xy: np.ndarray, config: BevConfig) -> np.ndarray:
@@ -81,9 +100,9 @@ def occupancy(xy: np.ndarray, config: BevConfig) -> np.ndarray:
     n = config.cells
     cell = np.floor((np.asarray(xy) + config.radius_m) / config.cell_m).astype(np.int64)
     inside = np.all((cell >= 0) & (cell < n), axis=1)
-    grid = np.zeros((n, n), dtype=np.float32)
-    grid[cell[inside, 0], cell[inside, 1]] = 1.0
-    return grid
+    grid = np.zeros(n * n, dtype=np.float32)
+    grid[cell[inside, 0] * n + cell[inside, 1]] = 1.0
+    return grid.reshape(n, n)
 
 
 def rotated(xy: np.ndarray, yaw_rad: float) -> np.ndarray:

@@ -137,10 +137,12 @@ class RerankScorer:
 
     def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False,
                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
-                 ring_key_candidates: int = 0, descriptor_weight: float = 0.0) -> None:
-        if candidates < 1 or ring_key_candidates < 0 or descriptor_weight < 0:
-            raise ValueError(f"candidates must be >= 1, ring_key_candidates and descriptor_weight >= 0, got "
-                             f"{candidates}, {ring_key_candidates}, {descriptor_weight}")
+                 ring_key_candidates: int = 0, descriptor_weight: float = 0.0, bev_weight: float = 0.0,
+                 bev_config: Any = None) -> None:
+        if candidates < 1 or ring_key_candidates < 0 or descriptor_weight < 0 or bev_weight < 0:
+            raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight and "
+                             f"bev_weight >= 0, got {candidates}, {ring_key_candidates}, "
+                             f"{descriptor_weight}, {bev_weight}")
         self.base = base
         self.candidates = candidates
         self.lateral_offsets_m = tuple(lateral_offsets_m)  # ``rerank.align_lateral``; (0,) = ``align``
@@ -150,11 +152,15 @@ class RerankScorer:
         self.ring_key_candidates = ring_key_candidates
         self.fuse_ring_key = ring_key
         self.descriptor_weight = descriptor_weight  # ``rerank.with_descriptor``
+        self.bev_weight = bev_weight  # ``rerank.with_bev``: + weight * the BEV score (model/bev.py)
+        self.bev_config = bev_config
+        self._bev_grids: dict[int, np.ndarray] = {}  # database frames' grids, built when first needed
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
         descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
-        self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}@{candidates}"
-                     f"{by_key}")
+        bev = f"+bev {bev_weight:g}" if bev_weight else ""
+        self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}{bev}"
+                     f"@{candidates}{by_key}")
         self.seq = base.seq
         self.shifts = base.shifts
         self.encode_ms = base.encode_ms
@@ -213,8 +219,26 @@ class RerankScorer:
             from model.rerank import with_descriptor
 
             alignment = with_descriptor(alignment, scores[top], self.descriptor_weight)
+        if self.bev_weight:
+            from model.rerank import with_bev
+
+            alignment = with_bev(alignment, self.bev_scores(query, database[top]), self.bev_weight)
         scores[top] = RERANK_OFFSET + alignment
         return scores
+
+    def bev_scores(self, query: int, frames: np.ndarray) -> np.ndarray:
+        """BEV registration score (``model.bev.register``) of the query as scored against each frame."""
+        from model.bev import BevConfig, occupancy, raised_points, register
+
+        config = self.bev_config or BevConfig()
+        for frame in frames:
+            if int(frame) not in self._bev_grids:
+                image = np.asarray(self.seq.ranges[int(frame)])
+                self._bev_grids[int(frame)] = occupancy(raised_points(image, self.seq.spec, config.raised_m),
+                                                        config)
+        grids = np.stack([self._bev_grids[int(f)] for f in frames]) if len(frames) else np.zeros((0, 1, 1))
+        query_points = raised_points(self._query_image(query), self.seq.spec, config.raised_m)
+        return register(query_points, grids, config).score
 
     def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
         """Yaw of each (query, reference) pair; each query's views are built once for all its references."""
@@ -723,7 +747,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                   baselines: list[str], device: str = "cpu", progress: bool = True,
                   backend: str = "torch", rerank: int = 0, ring_key: bool = False,
                   lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
-                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0) -> list[Any]:
+                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0,
+                  bev_weight: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -734,6 +759,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     ``ring_key_candidates`` > 0 adds one more: the last row again with that many frames nearest by ring key
     re-ranked beside the descriptor's candidates. ``descriptor_weight`` > 0 adds one more: the last row again
     with that weight times the descriptor similarity added to the fused score (``rerank.with_descriptor``).
+    ``bev_weight`` > 0 adds one more: the last row again with that weight times the bird's-eye-view
+    registration score added (``rerank.with_bev``, model/bev.py).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -777,6 +804,12 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                                             lateral_penalty=lateral_penalty,
                                             ring_key_candidates=ring_key_candidates,
                                             descriptor_weight=descriptor_weight))
+            if bev_weight:
+                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
+                                            lateral_offsets_m=lateral_offsets_m,
+                                            lateral_penalty=lateral_penalty,
+                                            ring_key_candidates=ring_key_candidates,
+                                            descriptor_weight=descriptor_weight, bev_weight=bev_weight))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -799,13 +832,15 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    backend: str = "torch", rerank: int = 0,
                    ring_key: bool = False, lateral_offsets_m: tuple[float, ...] = (0.0,),
                    lateral_penalty: float = 0.0, ring_key_candidates: int = 0,
-                   descriptor_weight: float = 0.0) -> tuple[list[MethodResult], dict]:
+                   descriptor_weight: float = 0.0, bev_weight: float = 0.0
+                   ) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
                             backend=backend, rerank=rerank, ring_key=ring_key,
                             lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty,
-                            ring_key_candidates=ring_key_candidates, descriptor_weight=descriptor_weight)
+                            ring_key_candidates=ring_key_candidates, descriptor_weight=descriptor_weight,
+                            bev_weight=bev_weight)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

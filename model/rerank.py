@@ -50,6 +50,10 @@ RING_KEY_SCALE: float = 1.15
 # ring-key weights 0.25 / 0.5 / 0.75 (Recall@1 0.8821 -> 0.8923), and kept because it won on the two
 # deciding towns (docs/evaluation.md, "Session 11").
 DESCRIPTOR_WEIGHT: float = 0.3
+# BEV term (session 12): the fused score gains BEV_WEIGHT * b, b the bird's-eye-view registration score of
+# query and candidate (model/bev.py, in [0, 1]). The weight is 0 until session 12's rule decides
+# (docs/evaluation.md, "Session 12").
+BEV_WEIGHT: float = 0.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:
@@ -94,6 +98,11 @@ def with_descriptor(score: np.ndarray, similarity: np.ndarray,
                     weight: float = DESCRIPTOR_WEIGHT) -> np.ndarray:
     """A re-ranking score plus ``weight`` times the candidate's descriptor similarity (Eq. 11, in [0, 1])."""
     return np.asarray(score, dtype=np.float64) + weight * np.asarray(similarity, dtype=np.float64)
+
+
+def with_bev(score: np.ndarray, bev_score: np.ndarray, weight: float = BEV_WEIGHT) -> np.ndarray:
+    """A re-ranking score plus ``weight`` times the candidate's BEV registration score (model/bev.py)."""
+    return np.asarray(score, dtype=np.float64) + weight * np.asarray(bev_score, dtype=np.float64)
 
 
 def rerank_order(scores: np.ndarray) -> np.ndarray:

@@ -171,7 +171,11 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              descriptor_weight: float = typer.Option(
                  0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
                  "this weight times the descriptor similarity added to the fused score "
-                 "(model.rerank.with_descriptor; the service's CCTNET_RERANK_DESCRIPTOR_WEIGHT)")) -> None:
+                 "(model.rerank.with_descriptor; the service's CCTNET_RERANK_DESCRIPTOR_WEIGHT)"),
+             bev_weight: float = typer.Option(
+                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
+                 "this weight times the bird's-eye-view registration score added (model/bev.py; the "
+                 "service's CCTNET_RERANK_BEV_WEIGHT)")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -216,7 +220,7 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                  backend=backend, rerank=rerank, ring_key=ring_key,
                                  lateral_offsets_m=offsets, lateral_penalty=lateral_penalty,
                                  ring_key_candidates=ring_key_candidates,
-                                 descriptor_weight=descriptor_weight)
+                                 descriptor_weight=descriptor_weight, bev_weight=bev_weight)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

@@ -10,6 +10,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.rerank import (
+    BEV_WEIGHT,
     DESCRIPTOR_WEIGHT,
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
@@ -89,6 +90,10 @@ class Settings(BaseSettings):
     rerank_descriptor_weight: float = Field(
         DESCRIPTOR_WEIGHT, ge=0.0, description="weight of the descriptor similarity (Eq. 11) added to the "
         "re-ranking score (model.rerank.with_descriptor); 0 = the descriptor only chooses the candidates")
+    # docs/evaluation.md "Session 12": the bird's-eye-view registration term (model/bev.py).
+    rerank_bev_weight: float = Field(
+        BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "
+        "[0, 1]) added to the re-ranking score (model.rerank.with_bev); 0 = off")
     rerank_lateral_offsets_m: tuple[float, ...] = Field(
         LATERAL_OFFSETS_M, description="sideways sensor offsets (metres, +left; must include 0) from which "
         "the query is also aligned with each candidate (model.rerank.align_lateral), as a JSON list, e.g. "

@@ -15,7 +15,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from model.range_image import LidarSpec
-from model.rerank import align_lateral, fused_score, penalised, rerank_order, with_descriptor
+from model.rerank import align_lateral, fused_score, penalised, rerank_order, with_bev, with_descriptor
 from service import codec
 from service.app import ServiceState
 from service.decode import RawScan, decode_scan, to_range_image
@@ -258,6 +258,7 @@ class Aligned:
     keyframe_id: int
     yaw_deg: float
     score: float
+    bev_score: float | None = None  # model/bev.py, when rerank_bev_weight > 0
 
 
 def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query_image: np.ndarray,
@@ -273,7 +274,9 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     (``model.rerank.fused_score``; the candidates' keys are the ones the map's index holds, and one that it
     lacks is computed from the candidate's image), plus
     ``rerank_descriptor_weight`` times the candidate's descriptor ``similarity`` (Eq. 11;
-    ``model.rerank.with_descriptor``). Each result's ``score`` is the alignment peak of the chosen view (the
+    ``model.rerank.with_descriptor``), plus ``rerank_bev_weight`` times the bird's-eye-view registration score
+    of query and candidate (``model.bev.register`` on grids built from the same images;
+    ``model.rerank.with_bev``). Each result's ``score`` is the alignment peak of the chosen view (the
     hit's ``yaw_score``). ``query_key`` is the query's ring key when the caller has it already."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
@@ -301,7 +304,21 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     if settings.rerank_descriptor_weight > 0:
         order_by = with_descriptor(order_by, np.array([similarity[kid] for kid in present]),
                                    settings.rerank_descriptor_weight)
-    return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(order_by)]
+    bev: np.ndarray | None = None
+    if settings.rerank_bev_weight > 0:
+        bev = bev_scores(query_image, images, spec)
+        order_by = with_bev(order_by, bev, settings.rerank_bev_weight)
+    return [Aligned(present[i], float(yaws[i]), float(scores[i]), None if bev is None else float(bev[i]))
+            for i in rerank_order(order_by)]
+
+
+def bev_scores(query_image: np.ndarray, images: list[np.ndarray], spec: LidarSpec) -> np.ndarray:
+    """BEV registration score (model/bev.py, in [0, 1]) of the query against each candidate image."""
+    from model.bev import BevConfig, occupancy, raised_points, register
+
+    config = BevConfig()
+    grids = np.stack([occupancy(raised_points(image, spec, config.raised_m), config) for image in images])
+    return register(raised_points(query_image, spec, config.raised_m), grids, config).score
 
 
 async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
@@ -356,10 +373,10 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         # keyframes deleted between the search and this lookup are missing from the answer, and dropped
         return await run_in_threadpool(state.store.get_keyframes, record.id, ids)
 
-    def hit(kf: KeyframeRecord, yaw: float, score: float) -> Hit:
+    def hit(kf: KeyframeRecord, yaw: float, score: float, bev_score: float | None = None) -> Hit:
         sim = similarity[kf.id]
         return Hit(keyframe_id=kf.id, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
-                   yaw_deg=yaw, yaw_score=score, pose=PoseOut.from_matrix(kf.pose),
+                   yaw_deg=yaw, yaw_score=score, bev_score=bev_score, pose=PoseOut.from_matrix(kf.pose),
                    timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
                    metadata=kf.metadata)
 
@@ -371,7 +388,7 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         if aligned is not None:
             best = aligned[:k]
             frames = await records([a.keyframe_id for a in best])
-            return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score) for a in best
+            return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score) for a in best
                                  if a.keyframe_id in frames], "range_alignment")
 
     frames = await records([kid for kid, _ in ranked])

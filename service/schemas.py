@@ -289,6 +289,11 @@ class Hit(BaseModel):
         description="peak of the normalised circular cross-correlation that gave yaw_deg, in [-1, 1]: of the "
                     "two range images when the ranking is 'range_alignment' (the score the hits are sorted "
                     "by), of the column features when it is 'descriptor' (a confidence of the yaw only)")
+    bev_score: float | None = Field(
+        None, description="bird's-eye-view registration score of query and keyframe in [0, 1] (model/bev.py: "
+                          "the best normalised correlation of their top-down occupancy grids over yaw and "
+                          "shift), part of the re-ranking score when CCTNET_RERANK_BEV_WEIGHT > 0; null when "
+                          "it was not computed")
     pose: PoseOut
     timestamp: float
     robot_id: str

@@ -302,3 +302,5 @@ def test_rerank_bench_tiny_run(tmp_path) -> None:
         assert 0.0 < row["decode_share"] < 1.0 and row["blob_kib"] > 0
         assert row["stage_cold_p50_ms"] == pytest.approx(row["stage_warm_p50_ms"] + row["ring_keys_p50_ms"])
         assert row["stage_warm_p50_ms"] > row["stage_p50_ms"]
+        assert row["stage_bev_p50_ms"] == pytest.approx(row["stage_warm_p50_ms"] + row["bev_p50_ms"])
+        assert row["bev_over_lateral"] == pytest.approx(row["bev_p50_ms"] / row["align_lateral_p50_ms"])

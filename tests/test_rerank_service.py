@@ -328,6 +328,47 @@ def test_descriptor_weight_adds_the_similarity_to_the_fused_score(tmp_path, chec
     assert orders[0.0] != orders[20.0]  # the term changed the order, so the checks above are not vacuous
 
 
+def _bev(q_img: np.ndarray, stored: np.ndarray) -> np.ndarray:
+    """The BEV registration score (model/bev.py) of the query against each stored place."""
+    from model.bev import BevConfig, occupancy, raised_points, register
+
+    config = BevConfig()
+    grids = np.stack([occupancy(raised_points(image, TINY_SPEC), config) for image in stored])
+    return register(raised_points(q_img, TINY_SPEC), grids, config).score
+
+
+def test_bev_weight_adds_the_registration_score_and_reports_it(tmp_path, checkpoint):
+    from model.rerank import with_bev
+
+    query = rotate_z(synthetic_scan(3), 40.0)
+    query[:, 0] += 6.0  # and 6 m from where keyframe 3 was taken
+    q_img = range_image(query, TINY_SPEC)
+    stored = _stored_places()
+    bev = _bev(q_img, stored)
+    orders = {}
+    for weight in (0.0, 100.0):
+        with _client(tmp_path / str(weight), checkpoint, rerank_bev_weight=weight) as c:
+            _map(c)
+            ids = _places(c)
+            body = _query(c, query, k=N_PLACES)
+            similarity = _similarities(c, query, ids)
+        _, scores, chosen = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M)
+        keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
+        fused = fused_score(scores - LATERAL_PENALTY_PER_M * np.abs(chosen),
+                            np.linalg.norm(keys[1:] - keys[0], axis=1))
+        fused = with_bev(with_descriptor(fused, similarity, DESCRIPTOR_WEIGHT), bev, weight)
+        want = np.argsort(-fused, kind="stable")
+        assert body["ranking"] == "range_alignment"
+        orders[weight] = [h["keyframe_id"] for h in body["hits"]]
+        assert orders[weight] == [ids[i] for i in want]
+        got_bev = [h["bev_score"] for h in body["hits"]]
+        if weight:
+            assert got_bev == pytest.approx(bev[want], abs=1e-6)
+        else:
+            assert got_bev == [None] * N_PLACES  # not computed when the term is off
+    assert orders[0.0] != orders[100.0]  # the term changed the order, so the checks above are not vacuous
+
+
 def test_lateral_offsets_setting_is_checked_and_read_from_json(monkeypatch):
     from pydantic import ValidationError
 

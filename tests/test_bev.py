@@ -1,0 +1,126 @@
+"""Bird's-eye-view registration (model/bev.py) and its term in the eval's re-ranking (RerankScorer)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.bev import BevConfig, occupancy, raised_points, register, rotated
+from model.range_image import PRESETS, project, unproject
+from tests.scenes import SENSOR_HEIGHT_M, rotate_z, scene_points
+
+SPEC = PRESETS["HDL-64E"]
+
+
+def _image(points: np.ndarray) -> np.ndarray:
+    return project(points, SPEC).range
+
+
+def _moved(points: np.ndarray, yaw_deg: float, shift_xy: tuple[float, float]) -> np.ndarray:
+    """The points in the frame of a sensor for which the scene looks turned by yaw_deg and shifted."""
+    return rotate_z(points, yaw_deg) + np.array([shift_xy[0], shift_xy[1], 0.0])
+
+
+def test_raised_points_leave_out_the_ground_and_keep_walls_and_pillars() -> None:
+    image = _image(scene_points(SPEC))
+    xyz, _ = unproject(image, SPEC)
+    got = raised_points(image, SPEC, raised_m=0.5)
+    expected = xyz[xyz[:, 2] > -SENSOR_HEIGHT_M + 0.5, :2]
+    assert len(got) == len(expected) > 1000
+    np.testing.assert_allclose(np.sort(got, axis=0), np.sort(expected, axis=0), atol=1e-3)
+    with pytest.raises(ValueError, match="shape"):
+        raised_points(image[:, :10], SPEC)
+    assert raised_points(np.full(SPEC.shape, -1.0, dtype=np.float32), SPEC).shape == (0, 2)
+
+
+def test_occupancy_puts_points_in_their_cells_and_drops_the_outside() -> None:
+    config = BevConfig(cell_m=2.0, radius_m=10.0)
+    grid = occupancy(np.array([[0.5, 0.5], [-9.9, 9.9], [12.0, 0.0], [-3.0, 1.0]]), config)
+    assert grid.shape == (10, 10) and grid.sum() == 3
+    assert grid[5, 5] == grid[0, 9] == grid[3, 5] == 1.0
+
+
+@pytest.mark.parametrize(("yaw", "shift", "cell"), [(40.0, (6.0, -4.0), 1.0), (-120.0, (-14.0, 8.0), 2.0),
+                                                    (180.0, (0.0, 22.0), 2.0)])
+def test_register_recovers_a_known_turn_and_shift(yaw: float, shift: tuple[float, float],
+                                                  cell: float) -> None:
+    points = scene_points(SPEC)
+    config = BevConfig(cell_m=cell)
+    query = raised_points(_image(points), SPEC)
+    candidate = occupancy(raised_points(_image(_moved(points, yaw, shift)), SPEC), config)
+    match = register(query, candidate[None], config)
+    assert abs((match.yaw_deg[0] - yaw + 180.0) % 360.0 - 180.0) < 1e-6
+    np.testing.assert_allclose(match.shift_m[0], shift, atol=cell)
+    assert match.score[0] > 0.5
+
+
+def test_the_same_place_scores_above_other_places() -> None:
+    config = BevConfig(cell_m=2.0)
+    points = scene_points(SPEC, seed=0)
+    query = raised_points(_image(points), SPEC)
+    same = occupancy(raised_points(_image(_moved(points, 70.0, (9.0, 3.0))), SPEC), config)
+    others = [occupancy(raised_points(_image(_moved(scene_points(SPEC, seed=s), 70.0, (9.0, 3.0))), SPEC),
+                        config) for s in (1, 2, 3)]
+    scores = register(query, np.stack([same, *others]), config).score
+    assert int(np.argmax(scores)) == 0
+    assert scores[0] - scores[1:].max() > 0.05  # the other seeds share the yard's walls, not its pillars
+
+
+def test_shifts_beyond_the_limit_are_not_searched() -> None:
+    points = scene_points(SPEC)
+    query = raised_points(_image(points), SPEC)
+    wide, narrow = BevConfig(cell_m=1.0, max_shift_m=30.0), BevConfig(cell_m=1.0, max_shift_m=5.0)
+    image = _image(_moved(points, 0.0, (12.0, 0.0)))
+    far = register(query, occupancy(raised_points(image, SPEC), wide)[None], wide)
+    near = register(query, occupancy(raised_points(image, SPEC), narrow)[None], narrow)
+    np.testing.assert_allclose(far.shift_m[0], (12.0, 0.0), atol=1.0)
+    assert np.hypot(*near.shift_m[0]) <= 5.0
+    assert near.score[0] < far.score[0] - 0.1
+
+
+@pytest.mark.parametrize("config", [BevConfig(), BevConfig(cell_m=2.0), BevConfig(cell_m=0.5, radius_m=20.0,
+                                                                                  max_shift_m=15.0)])
+def test_the_fft_leaves_room_for_every_searched_shift(config: BevConfig) -> None:
+    assert config.fft_size >= config.cells + config.max_shift_m / config.cell_m
+
+
+def test_register_handles_no_candidates_and_an_empty_query() -> None:
+    config = BevConfig(cell_m=2.0)
+    match = register(np.zeros((0, 2)), np.zeros((0, config.cells, config.cells)), config)
+    assert match.score.shape == (0,) and match.shift_m.shape == (0, 2)
+    grid = occupancy(raised_points(_image(scene_points(SPEC)), SPEC), config)
+    assert register(np.zeros((0, 2)), grid[None], config).score.tolist() == [0.0]
+    with pytest.raises(ValueError, match="BEV config"):
+        BevConfig(yaw_steps=0)
+
+
+def test_rotated_turns_points_counter_clockwise() -> None:
+    np.testing.assert_allclose(rotated(np.array([[1.0, 0.0]]), np.pi / 2), [[0.0, 1.0]], atol=1e-12)
+
+
+def test_rerank_scorer_adds_the_weighted_bev_score_to_the_fused_score() -> None:
+    from model.evaluate import RERANK_OFFSET, EvalConfig, NetworkScorer, RerankScorer
+    from model.rerank import with_bev
+    from model.scan_cache import CachedSequence
+    from tests.test_rerank import FixedEncoder
+
+    np.testing.assert_allclose(with_bev(np.array([0.5, 0.6]), np.array([0.9, 0.2]), 2.0), [2.3, 1.0])
+    points = scene_points(SPEC, seed=0)
+    images = np.stack([_image(scene_points(SPEC, seed=s)) for s in (1, 2)] + [_image(_moved(points, 90.0,
+                      (15.0, 0.0))), _image(scene_points(SPEC, seed=3)), _image(points)])
+    descriptors = np.tile(np.array([[1.0, 0.0]], dtype=np.float32), (5, 1))
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 5), SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database = np.arange(4)
+    config = BevConfig(cell_m=2.0)
+    plain = RerankScorer(base, candidates=4).scores(4, database)
+    scorer = RerankScorer(base, candidates=4, bev_weight=100.0, bev_config=config)
+    assert scorer.name == "fixed + align+bev 100@4"
+    query = raised_points(np.asarray(seq.ranges[4]), SPEC)
+    grids = np.stack([occupancy(raised_points(np.asarray(seq.ranges[i]), SPEC), config) for i in database])
+    bev = register(query, grids, config).score
+    np.testing.assert_allclose(scorer.scores(4, database), plain + 100.0 * bev, atol=1e-9)
+    assert int(np.argmax(scorer.scores(4, database))) == 2  # the same yard, turned and 15 m away
+    assert (plain >= RERANK_OFFSET - 1.0).all()
+    with pytest.raises(ValueError, match="bev_weight"):
+        RerankScorer(base, candidates=4, bev_weight=-1.0)
