@@ -3,10 +3,11 @@
     python scripts/bev_rerank_study.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt
 
 Runs the service's order (``RerankScorer`` with the service's defaults: 50 + 25 by ring key, lateral views,
-ring-key fusion, descriptor term 0.3) and, for every query, the BEV score of each re-ranked candidate. Each
-weight ``w`` of ``--bev-weights`` then scores the order ``fused + w * bev`` with the eval's own protocol
-(``model.evaluate.evaluate_scorer``), one line per weight; ``w = 0`` is the service's order. With ``--save``
-the per-query arrays go to an .npz so that other weights can be tried without recomputing.
+ring-key fusion, descriptor term 0.3; ``--candidates`` and ``--ring-key-candidates`` change the counts)
+and, for every query, the BEV score of each re-ranked candidate. Each weight ``w`` of ``--bev-weights``
+then scores the order ``fused + w * bev`` with the eval's own protocol (``model.evaluate.evaluate_scorer``),
+one line per weight; ``w = 0`` is the order without the term. With ``--save`` the per-query arrays go to
+an .npz so that other weights can be tried without recomputing.
 """
 
 from __future__ import annotations
@@ -48,6 +49,8 @@ def main() -> None:
     ap.add_argument("--yaw-steps", type=int, default=36)
     ap.add_argument("--cell", type=float, default=1.0)
     ap.add_argument("--max-shift", type=float, default=30.0)
+    ap.add_argument("--candidates", type=int, default=50, help="descriptor candidates [50, the service's]")
+    ap.add_argument("--ring-key-candidates", type=int, default=25, help="ring-key candidates [25]")
     ap.add_argument("--save", type=Path)
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
@@ -57,9 +60,9 @@ def main() -> None:
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
     base = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False)[0]
-    service = RerankScorer(base, 50, ring_key=True, lateral_offsets_m=LATERAL_OFFSETS_M,
-                           lateral_penalty=LATERAL_PENALTY_PER_M, ring_key_candidates=25,
-                           descriptor_weight=DESCRIPTOR_WEIGHT)
+    service = RerankScorer(base, args.candidates, ring_key=True, lateral_offsets_m=LATERAL_OFFSETS_M,
+                           lateral_penalty=LATERAL_PENALTY_PER_M,
+                           ring_key_candidates=args.ring_key_candidates, descriptor_weight=DESCRIPTOR_WEIGHT)
     points = [raised_points(np.asarray(seq.ranges[i], dtype=np.float32), seq.spec, bev_config.raised_m)
               for i in tqdm(range(len(seq)), desc="raised points", unit="scan")]
     grids = np.stack([occupancy(p, bev_config) for p in points])
@@ -90,8 +93,9 @@ def main() -> None:
                             **{f"bev_{q}": stored_bev[q] for q in queries})
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"split": args.split, "bev": vars(bev_config) | {}, "rows": rows},
-                                       indent=1, default=str))
+        summary = {"split": args.split, "bev": vars(bev_config), "candidates": args.candidates,
+                   "ring_key_candidates": args.ring_key_candidates, "rows": rows}
+        args.out.write_text(json.dumps(summary, indent=1, default=str))
 
 
 if __name__ == "__main__":
