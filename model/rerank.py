@@ -51,9 +51,12 @@ RING_KEY_SCALE: float = 1.15
 # deciding towns (docs/evaluation.md, "Session 11").
 DESCRIPTOR_WEIGHT: float = 0.3
 # BEV term (session 12): the fused score gains BEV_WEIGHT * b, b the bird's-eye-view registration score of
-# query and candidate (model/bev.py, in [0, 1]). The weight is 0 until session 12's rule decides
-# (docs/evaluation.md, "Session 12").
-BEV_WEIGHT: float = 0.0
+# query and candidate (model/bev.py, in [0, 1]). It sees crossing revisits 20 m from the earlier pass, which
+# range-image alignment cannot; alone it confuses junctions of a grid town, which all look alike from above.
+# Chosen from 0.25 / 0.5 / 1 / 2 / 4 / 100 by the mean Recall@1 over val_city seeds 0-2 (0.8840 -> 0.9053)
+# and kept because it won on two fresh towns (seeds 3 and 4: mean 0.8787 -> 0.9138); docs/evaluation.md,
+# "Session 12".
+BEV_WEIGHT: float = 2.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:

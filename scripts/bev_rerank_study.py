@@ -8,6 +8,10 @@ and, for every query, the BEV score of each re-ranked candidate. Each weight ``w
 then scores the order ``fused + w * bev`` with the eval's own protocol (``model.evaluate.evaluate_scorer``),
 one line per weight; ``w = 0`` is the order without the term. With ``--save`` the per-query arrays go to
 an .npz so that other weights can be tried without recomputing.
+
+``--breakdown FILE.npz --breakdown-weight W`` reads such a file instead and says which queries the term at
+weight W breaks and which it fixes against ``w = 0``: how far the top-1 of each order stands from the query,
+its BEV score and its Over() with the query (session 12's look at val_city seed 2).
 """
 
 from __future__ import annotations
@@ -32,6 +36,33 @@ class PrecomputedScorer:
         return scores
 
 
+def breakdown(seq, gt, arrays, weight: float, exclusion: int) -> None:
+    """Print what the BEV term at ``weight`` changes against ``w = 0`` (see the module docstring)."""
+    broken, fixed = [], []
+    for query in arrays["queries"]:
+        database = np.arange(0, int(query) - exclusion)
+        if not gt.has_match(int(query), database):
+            continue
+        top, fused, bev = arrays[f"top_{query}"], arrays[f"fused_{query}"], arrays[f"bev_{query}"]
+        frames = database[top]
+        before, after = int(np.argmax(fused)), int(np.argmax(fused + weight * bev))
+        match = gt.is_match(int(query), frames[[before, after]])
+        if match[0] == match[1]:
+            continue
+        here = seq.poses[int(query)][:2, 3]
+        row = [np.linalg.norm(seq.poses[frames[k]][:2, 3] - here) for k in (before, after)]
+        row += [bev[before], bev[after], *gt.overlaps(int(query), frames[[before, after]])]
+        (broken if match[0] else fixed).append(row)
+    for label, rows in (("broken", broken), ("fixed", fixed)):
+        print(f"{label} by the term at weight {weight:g}: {len(rows)} queries")
+        if rows:
+            a = np.array(rows)
+            medians = np.median(a, axis=0)
+            print(f"  top-1 without / with the term, medians: distance {medians[0]:.1f} / {medians[1]:.1f} m,"
+                  f" BEV score {medians[2]:.3f} / {medians[3]:.3f}, Over() {medians[4]:.3f} / "
+                  f"{medians[5]:.3f} (range with the term {a[:, 5].min():.3f}-{a[:, 5].max():.3f})")
+
+
 def main() -> None:
     from tqdm import tqdm
 
@@ -53,12 +84,17 @@ def main() -> None:
     ap.add_argument("--ring-key-candidates", type=int, default=25, help="ring-key candidates [25]")
     ap.add_argument("--save", type=Path)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--breakdown", type=Path, help="an .npz of --save: report on it instead of running")
+    ap.add_argument("--breakdown-weight", type=float, default=100.0)
     args = ap.parse_args()
 
     config = EvalConfig()
     bev_config = BevConfig(cell_m=args.cell, max_shift_m=args.max_shift, yaw_steps=args.yaw_steps)
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
+    if args.breakdown:
+        breakdown(seq, gt, np.load(args.breakdown), args.breakdown_weight, config.exclusion)
+        return
     base = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False)[0]
     service = RerankScorer(base, args.candidates, ring_key=True, lateral_offsets_m=LATERAL_OFFSETS_M,
                            lateral_penalty=LATERAL_PENALTY_PER_M,

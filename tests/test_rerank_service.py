@@ -16,11 +16,13 @@ from fastapi.testclient import TestClient
 from model.baselines.scan_context import ScanContext
 from model.range_image import range_image
 from model.rerank import (
+    BEV_WEIGHT,
     DESCRIPTOR_WEIGHT,
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
     align_lateral,
     fused_score,
+    with_bev,
     with_descriptor,
 )
 from service import codec
@@ -93,14 +95,14 @@ def _similarities(c, points, ids: list[int]) -> np.ndarray:
 
 def _fused_order(q_img: np.ndarray, stored: np.ndarray, similarity: np.ndarray,
                  offsets: tuple[float, ...] = LATERAL_OFFSETS_M, penalty: float = LATERAL_PENALTY_PER_M,
-                 descriptor_weight: float = DESCRIPTOR_WEIGHT):
+                 descriptor_weight: float = DESCRIPTOR_WEIGHT, bev_weight: float = BEV_WEIGHT):
     """What the service's re-ranking should compute: ``align_lateral``'s yaws, peaks and offsets, and the
     order of the penalised peak fused with the ring-key distance at the default weight (0.5) plus the
-    descriptor term."""
+    descriptor and BEV terms."""
     yaws, scores, chosen = align_lateral(q_img, stored, TINY_SPEC, offsets, penalty)
     keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
     fused = fused_score(scores - penalty * np.abs(chosen), np.linalg.norm(keys[1:] - keys[0], axis=1))
-    fused = with_descriptor(fused, similarity, descriptor_weight)
+    fused = with_bev(with_descriptor(fused, similarity, descriptor_weight), _bev(q_img, stored), bev_weight)
     return yaws, scores, chosen, np.argsort(-fused, kind="stable")
 
 
@@ -115,8 +117,8 @@ def test_ring_key_weight_zero_orders_by_the_alignment_alone_and_the_index_holds_
         ids = _places(c)
         body = _query(c, query, k=N_PLACES)
         similarity = _similarities(c, query, ids)
-        want = np.argsort(-with_descriptor(scores - LATERAL_PENALTY_PER_M * np.abs(offsets), similarity),
-                          kind="stable")
+        fused = with_descriptor(scores - LATERAL_PENALTY_PER_M * np.abs(offsets), similarity)
+        want = np.argsort(-with_bev(fused, _bev(q_img, stored)), kind="stable")
         assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
         # every keyframe's key is in the map's index, computed at insert from the stored image
         state = c.app.state.service
@@ -252,9 +254,10 @@ def test_a_candidate_without_a_range_image_falls_back(client):
 
 
 def test_k_beyond_the_candidates_and_filters_under_reranking(tmp_path, checkpoint):
-    # without the ring-key term and the lateral penalty the hits come in yaw_score order
+    # without the ring-key, descriptor and BEV terms and the lateral penalty the hits come in yaw_score order
     with _client(tmp_path, checkpoint, rerank_candidates=3, rerank_ring_key_weight=0.0,
-                 rerank_lateral_penalty_per_m=0.0, rerank_ring_key_candidates=0) as c:
+                 rerank_lateral_penalty_per_m=0.0, rerank_ring_key_candidates=0,
+                 rerank_descriptor_weight=0.0, rerank_bev_weight=0.0) as c:
         _map(c)
         ids = _places(c)
         query = rotate_z(synthetic_scan(6), 60.0)
@@ -338,8 +341,6 @@ def _bev(q_img: np.ndarray, stored: np.ndarray) -> np.ndarray:
 
 
 def test_bev_weight_adds_the_registration_score_and_reports_it(tmp_path, checkpoint):
-    from model.rerank import with_bev
-
     query = rotate_z(synthetic_scan(3), 40.0)
     query[:, 0] += 6.0  # and 6 m from where keyframe 3 was taken
     q_img = range_image(query, TINY_SPEC)
