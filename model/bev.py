@@ -9,8 +9,8 @@ candidate is scored by the best normalised cross-correlation of the query's grid
 over a set of yaw angles (the query's points rotated) and all shifts up to ``max_shift_m`` (the FFT). The
 peak gives the score in [0, 1] and the relative pose (yaw, x, y) that achieves it.
 
-Grids are built from range images (``model.range_image.unproject``), so the service, the eval and real
-KITTI-layout data share this code.
+Grids are built from range images (the pixel rays of ``model.range_image.unproject``), so the service,
+the eval and real KITTI-layout data share this code.
 """
 
 from __future__ import annotations
@@ -106,6 +106,7 @@ def occupancy(xy: np.ndarray, config: BevConfig) -> np.ndarray:
 
 
 def rotated(xy: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """Points ``[M, 2]`` turned by ``yaw_rad`` about z (counter-clockwise seen from above)."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     return np.asarray(xy) @ np.array([[c, s], [-s, c]])
 
@@ -122,7 +123,9 @@ def _spectra(grids: np.ndarray, config: BevConfig):
 
 @dataclass(frozen=True)
 class BevMatch:
-    """Per candidate: the correlation peak in [0, 1], and the query -> candidate yaw (deg) and shift (m)."""
+    """Per candidate: the correlation peak in [0, 1], and the yaw (deg) and shift (m, x and y) at which it is
+    reached: the candidate's grid looks like the query's points turned by ``yaw_deg`` about z, then moved by
+    ``shift_m`` (tests/test_bev.py pins the convention)."""
 
     score: np.ndarray
     yaw_deg: np.ndarray
@@ -140,7 +143,9 @@ def _shift_mask(config: BevConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> BevMatch:
-    """Best yaw and shift of the query's raised points ``[M, 2]`` onto each candidate grid."""
+    """Best yaw and shift of the query's raised points ``[M, 2]`` onto each candidate grid ``[N, cells,
+    cells]`` (``occupancy``): for each of ``config.yaw_steps`` turns of the query, one FFT correlation with
+    all candidates at once, searched over the shifts within ``max_shift_m``. Ties keep the first yaw."""
     import torch
 
     candidate_grids = np.asarray(candidate_grids)

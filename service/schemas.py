@@ -276,7 +276,8 @@ class Hit(BaseModel):
     similarity: float = Field(
         description="Eq. 11: (cos(dq, dr) + 1) / 2 of the descriptors, in [0, 1]. Hits are sorted by it only "
                     "when the response's ranking is 'descriptor'; with 'range_alignment' they are sorted by "
-                    "yaw_score, so similarities need not decrease down the list")
+                    "the re-ranking score (see QueryOut.ranking), so similarities need not decrease down "
+                    "the list")
     overlap_estimate: float = Field(
         description="estimated scan overlap (Eq. 10) in [0, 1]. The model is trained so that the "
                     "similarity regresses the overlap (Eq. 9), so this is the similarity clipped to [0, 1]; "
@@ -287,8 +288,8 @@ class Hit(BaseModel):
                                        "'range_alignment', else from the column features")
     yaw_score: float = Field(
         description="peak of the normalised circular cross-correlation that gave yaw_deg, in [-1, 1]: of the "
-                    "two range images when the ranking is 'range_alignment' (the score the hits are sorted "
-                    "by), of the column features when it is 'descriptor' (a confidence of the yaw only)")
+                    "two range images when the ranking is 'range_alignment' (the main part of the re-ranking "
+                    "score), of the column features when it is 'descriptor' (a confidence of the yaw only)")
     bev_score: float | None = Field(
         None, description="bird's-eye-view registration score of query and keyframe in [0, 1] (model/bev.py: "
                           "the best normalised correlation of their top-down occupancy grids over yaw and "
@@ -316,8 +317,10 @@ class QueryOut(BaseModel):
     hits: list[Hit]
     ranking: Ranking = Field(
         description="'range_alignment': the descriptor's best max(k, CCTNET_RERANK_CANDIDATES) candidates "
-                    "(after the filters) were re-ordered by how well the query's range image aligns with "
-                    "theirs (yaw_score) and the first k kept; 'descriptor': hits in descriptor similarity "
+                    "(after the filters), and the CCTNET_RERANK_RING_KEY_CANDIDATES nearest by ring key, were "
+                    "re-ordered by the re-ranking score (how well the query's range image aligns with "
+                    "theirs, yaw_score, with the ring-key, descriptor and BEV terms of docs/api.md) and the "
+                    "first k kept; 'descriptor': hits in descriptor similarity "
                     "order (re-ranking off by setting or request, the map keeps no range images, or a "
                     "candidate has none)")
     timings: Timings
