@@ -710,8 +710,10 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
                                                          "ar": r.ar} for r in results}))
     paths["pr_png"] = plots.pr_curves(results, out_dir / "pr_curves.png", title)
     paths["recall_png"] = plots.recall_curves(results, out_dir / "recall_at_n.png", title)
-    paths["trajectory_png"] = plots.trajectory(seq.poses, results[0], out_dir / "trajectory.png",
-                                               f"{title} - {results[0].name} top-1")
+    # the method with the best Recall@1 (the first on ties): the one whose remaining mistakes are worth a look
+    shown = max(results, key=lambda r: -1.0 if np.isnan(r.recall_at_1) else r.recall_at_1)
+    paths["trajectory_png"] = plots.trajectory(seq.poses, shown, out_dir / "trajectory.png",
+                                               f"{title} - {shown.name} top-1")
     sweep = extra.get("movables")
     if sweep:
         centres = [0.5 * (a + b) for a, b in zip(sweep["edges_movable_share"][:-1],
