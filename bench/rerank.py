@@ -5,7 +5,7 @@ insert; the map's index holds them since session 11), so a query's stage costs `
 ``stage_cold`` is what it would cost to compute every candidate's key as well. The lateral views
 (``model.rerank.align_lateral`` with the service's default offsets, session 10) are timed beside the plain
 alignment: ``lateral_over_plain`` is their ratio. The bird's-eye-view term (session 12,
-``service.operations.bev_scores``: the candidates' grids built from their decoded images, then
+``service.operations.bev_match``: the candidates' grids built from their decoded images, then
 ``model.bev.register``) is timed too: ``bev_over_lateral`` is its cost against the lateral alignment's, and
 ``stage_bev_p50_ms`` the stage with it.
 
@@ -38,7 +38,7 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
     from model.range_image import PRESETS, range_image
     from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align, align_lateral
     from service import codec
-    from service.operations import bev_scores
+    from service.operations import bev_match
 
     spec = PRESETS["HDL-64E"]
     images = [range_image(scan[:, :3], spec) for scan in sim_scans(DISTINCT_SCANS, preset="train")]
@@ -56,7 +56,7 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
             query, d, spec, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M), repeats))
         keys = latency_stats(time_calls(lambda d=decoded: method.ring_keys(d), repeats))
         query_key = latency_stats(time_calls(lambda: method.ring_keys(query[None]), repeats))
-        bev = latency_stats(time_calls(lambda d=decoded: bev_scores(query, list(d), spec), repeats))
+        bev = latency_stats(time_calls(lambda d=decoded: bev_match(query, list(d), spec), repeats))
         rows.append({"candidates": n, "decode_p50_ms": decode.p50_ms, "align_pooled_p50_ms": pooled.p50_ms,
                      "align_unpooled_p50_ms": unpooled.p50_ms,
                      "unpooled_over_pooled": unpooled.p50_ms / pooled.p50_ms,

@@ -131,6 +131,13 @@ class BevMatch:
     yaw_deg: np.ndarray
     shift_m: np.ndarray  # [N, 2]
 
+    @property
+    def relative_yaw_deg(self) -> np.ndarray:
+        """``-yaw_deg`` in (-180, 180]: the yaw in the convention of ``model.yaw.estimate_yaw`` and of the
+        hits (the query is the candidate turned by this about z)."""
+        wrapped = np.mod(180.0 - np.asarray(self.yaw_deg, dtype=np.float64), 360.0) - 180.0
+        return np.where(wrapped == -180.0, 180.0, wrapped)
+
 
 def _shift_mask(config: BevConfig) -> tuple[np.ndarray, np.ndarray]:
     """Flat indices of the shifts searched, and their (dx, dy) in cells."""

@@ -138,7 +138,7 @@ class RerankScorer:
     def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False,
                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0, bev_weight: float = 0.0,
-                 bev_config: Any = None) -> None:
+                 bev_config: Any = None, yaw_switch_deg: float | None = None) -> None:
         if candidates < 1 or ring_key_candidates < 0 or descriptor_weight < 0 or bev_weight < 0:
             raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight and "
                              f"bev_weight >= 0, got {candidates}, {ring_key_candidates}, "
@@ -154,6 +154,11 @@ class RerankScorer:
         self.descriptor_weight = descriptor_weight  # ``rerank.with_descriptor``
         self.bev_weight = bev_weight  # ``rerank.with_bev``: + weight * the BEV score (model/bev.py)
         self.bev_config = bev_config
+        if yaw_switch_deg is None:
+            from model.rerank import YAW_SWITCH_DEG
+
+            yaw_switch_deg = YAW_SWITCH_DEG
+        self.yaw_switch_deg = yaw_switch_deg  # ``rerank.combined_yaw``, when bev_weight > 0
         self._bev_grids: dict[int, np.ndarray] = {}  # database frames' grids, built when first needed
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
@@ -222,12 +227,12 @@ class RerankScorer:
         if self.bev_weight:
             from model.rerank import with_bev
 
-            alignment = with_bev(alignment, self.bev_scores(query, database[top]), self.bev_weight)
+            alignment = with_bev(alignment, self.bev_match(query, database[top]).score, self.bev_weight)
         scores[top] = RERANK_OFFSET + alignment
         return scores
 
-    def bev_scores(self, query: int, frames: np.ndarray) -> np.ndarray:
-        """BEV registration score (``model.bev.register``) of the query as scored against each frame."""
+    def bev_match(self, query: int, frames: np.ndarray) -> Any:
+        """BEV registration (``model.bev.register``) of the query as scored against each frame."""
         from model.bev import BevConfig, occupancy, raised_points, register
 
         config = self.bev_config or BevConfig()
@@ -238,7 +243,7 @@ class RerankScorer:
                                                         config)
         grids = np.stack([self._bev_grids[int(f)] for f in frames]) if len(frames) else np.zeros((0, 1, 1))
         query_points = raised_points(self._query_image(query), self.seq.spec, config.raised_m)
-        return register(query_points, grids, config).score
+        return register(query_points, grids, config)
 
     def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
         """Yaw of each (query, reference) pair; each query's views are built once for all its references."""
@@ -248,6 +253,11 @@ class RerankScorer:
             rows = np.nonzero(pairs[:, 0] == query)[0]
             references = np.asarray(self.seq.ranges[pairs[rows, 1]])
             out[rows] = self._align(self._query_image(int(query)), references)[0]
+            if self.bev_weight:  # the service's yaw: BEV's where it disagrees with the alignment's
+                from model.rerank import combined_yaw
+
+                bev_yaw = self.bev_match(int(query), pairs[rows, 1]).relative_yaw_deg
+                out[rows] = combined_yaw(out[rows], bev_yaw, self.yaw_switch_deg)
         return out
 
 

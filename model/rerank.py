@@ -57,6 +57,11 @@ DESCRIPTOR_WEIGHT: float = 0.3
 # and kept because it won on two fresh towns (seeds 3 and 4: mean 0.8787 -> 0.9138); docs/evaluation.md,
 # "Session 12".
 BEV_WEIGHT: float = 2.0
+# Where the BEV term is computed, a hit's yaw is the alignment's unless BEV's own yaw (model/bev.py, 10 deg
+# steps) differs from it by more than YAW_SWITCH_DEG; then it is BEV's: on crossing revisits the range
+# images do not align and the alignment's yaw is noise. Chosen on val_city seeds 0-2 from 5 / 10 / 15 / 20 /
+# 30 / 45 / 90 (mean yaw error of correct matches 4.71 -> 0.97 deg); docs/evaluation.md, "Session 12".
+YAW_SWITCH_DEG: float = 5.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:
@@ -106,6 +111,16 @@ def with_descriptor(score: np.ndarray, similarity: np.ndarray,
 def with_bev(score: np.ndarray, bev_score: np.ndarray, weight: float = BEV_WEIGHT) -> np.ndarray:
     """A re-ranking score plus ``weight`` times the candidate's BEV registration score (model/bev.py)."""
     return np.asarray(score, dtype=np.float64) + weight * np.asarray(bev_score, dtype=np.float64)
+
+
+def combined_yaw(alignment_yaw_deg: np.ndarray, bev_yaw_deg: np.ndarray,
+                 switch_deg: float = YAW_SWITCH_DEG) -> np.ndarray:
+    """Per candidate, the alignment's yaw, or BEV's (``BevMatch.relative_yaw_deg``, the same convention)
+    where the two differ by more than ``switch_deg`` degrees (180 or more: the alignment's always)."""
+    alignment_yaw_deg = np.asarray(alignment_yaw_deg, dtype=np.float64)
+    bev_yaw_deg = np.asarray(bev_yaw_deg, dtype=np.float64)
+    apart = np.abs(np.mod(alignment_yaw_deg - bev_yaw_deg + 180.0, 360.0) - 180.0)
+    return np.where(apart > switch_deg, bev_yaw_deg, alignment_yaw_deg)
 
 
 def rerank_order(scores: np.ndarray) -> np.ndarray:

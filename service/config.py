@@ -15,6 +15,7 @@ from model.rerank import (
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
     RING_KEY_WEIGHT,
+    YAW_SWITCH_DEG,
     check_lateral_offsets,
 )
 
@@ -94,6 +95,10 @@ class Settings(BaseSettings):
     rerank_bev_weight: float = Field(
         BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "
         "[0, 1]) added to the re-ranking score (model.rerank.with_bev); 0 = off")
+    rerank_bev_yaw_switch_deg: float = Field(
+        YAW_SWITCH_DEG, ge=0.0, le=180.0, description="with the BEV term on, a hit's yaw is BEV's instead of "
+        "the range-image alignment's where the two differ by more than this many degrees "
+        "(model.rerank.combined_yaw); 180 = always the alignment's")
     rerank_lateral_offsets_m: tuple[float, ...] = Field(
         LATERAL_OFFSETS_M, description="sideways sensor offsets (metres, +left; must include 0) from which "
         "the query is also aligned with each candidate (model.rerank.align_lateral), as a JSON list, e.g. "

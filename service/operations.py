@@ -14,8 +14,17 @@ from dataclasses import dataclass, replace
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
+from model.bev import BevMatch
 from model.range_image import LidarSpec
-from model.rerank import align_lateral, fused_score, penalised, rerank_order, with_bev, with_descriptor
+from model.rerank import (
+    align_lateral,
+    combined_yaw,
+    fused_score,
+    penalised,
+    rerank_order,
+    with_bev,
+    with_descriptor,
+)
 from service import codec
 from service.app import ServiceState
 from service.decode import RawScan, decode_scan, to_range_image
@@ -277,7 +286,9 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     ``model.rerank.with_descriptor``), plus ``rerank_bev_weight`` times the bird's-eye-view registration score
     of query and candidate (``model.bev.register`` on grids built from the same images;
     ``model.rerank.with_bev``). Each result's ``score`` is the alignment peak of the chosen view (the
-    hit's ``yaw_score``). ``query_key`` is the query's ring key when the caller has it already."""
+    hit's ``yaw_score``); its yaw is that view's, or BEV's where the two differ by more than
+    ``rerank_bev_yaw_switch_deg`` (``model.rerank.combined_yaw``; only when the BEV term is on).
+    ``query_key`` is the query's ring key when the caller has it already."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
     if any(blobs[kid] is None for kid in present):
@@ -306,19 +317,21 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
                                    settings.rerank_descriptor_weight)
     bev: np.ndarray | None = None
     if settings.rerank_bev_weight > 0:
-        bev = bev_scores(query_image, images, spec)
+        match = bev_match(query_image, images, spec)
+        bev = match.score
         order_by = with_bev(order_by, bev, settings.rerank_bev_weight)
+        yaws = combined_yaw(yaws, match.relative_yaw_deg, settings.rerank_bev_yaw_switch_deg)
     return [Aligned(present[i], float(yaws[i]), float(scores[i]), None if bev is None else float(bev[i]))
             for i in rerank_order(order_by)]
 
 
-def bev_scores(query_image: np.ndarray, images: list[np.ndarray], spec: LidarSpec) -> np.ndarray:
-    """BEV registration score (model/bev.py, in [0, 1]) of the query against each candidate image."""
+def bev_match(query_image: np.ndarray, images: list[np.ndarray], spec: LidarSpec) -> BevMatch:
+    """BEV registration (model/bev.py: score in [0, 1], yaw, shift) of the query against each candidate."""
     from model.bev import BevConfig, occupancy, raised_points, register
 
     config = BevConfig()
     grids = np.stack([occupancy(raised_points(image, spec, config.raised_m), config) for image in images])
-    return register(raised_points(query_image, spec, config.raised_m), grids, config).score
+    return register(raised_points(query_image, spec, config.raised_m), grids, config)
 
 
 async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,

@@ -285,7 +285,9 @@ class Hit(BaseModel):
     yaw_deg: float = Field(description="relative yaw of the query against the keyframe, degrees in "
                                        "(-180, 180]: the query is the keyframe rotated by yaw_deg about z. "
                                        "From the range-image alignment when the ranking is "
-                                       "'range_alignment', else from the column features")
+                                       "'range_alignment' (or from the BEV registration where the two "
+                                       "differ by more than CCTNET_RERANK_BEV_YAW_SWITCH_DEG), else from "
+                                       "the column features")
     yaw_score: float = Field(
         description="peak of the normalised circular cross-correlation that gave yaw_deg, in [-1, 1]: of the "
                     "two range images when the ranking is 'range_alignment' (the main part of the re-ranking "

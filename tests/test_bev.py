@@ -94,6 +94,21 @@ def test_register_handles_no_candidates_and_an_empty_query() -> None:
         BevConfig(yaw_steps=0)
 
 
+def test_relative_yaw_is_the_alignment_convention_and_combined_yaw_switches_past_the_threshold() -> None:
+    from model.rerank import align, combined_yaw
+
+    points = scene_points(SPEC)
+    query, turned = _image(points), _image(rotate_z(points, 40.0))
+    config = BevConfig(cell_m=1.0)
+    match = register(raised_points(query, SPEC), occupancy(raised_points(turned, SPEC), config)[None], config)
+    alignment_yaw, _ = align(query, turned[None])
+    assert abs(match.relative_yaw_deg[0] - alignment_yaw[0]) < 1.5  # both -40: the query is the turned scan
+    assert abs(match.relative_yaw_deg[0] + 40.0) < 1e-6              # turned back by 40 deg
+    np.testing.assert_allclose(combined_yaw([10.0, 10.0, 179.0, -90.0], [14.0, 16.0, -178.0, 90.0], 5.0),
+                               [10.0, 16.0, 179.0, 90.0])  # 4 and 3 deg apart (across +-180) stay
+    assert combined_yaw([0.0], [180.0], 180.0).tolist() == [0.0]  # 180: the alignment's always
+
+
 def test_rotated_turns_points_counter_clockwise() -> None:
     np.testing.assert_allclose(rotated(np.array([[1.0, 0.0]]), np.pi / 2), [[0.0, 1.0]], atol=1e-12)
 
@@ -121,6 +136,16 @@ def test_rerank_scorer_adds_the_weighted_bev_score_to_the_fused_score() -> None:
     bev = register(query, grids, config).score
     np.testing.assert_allclose(scorer.scores(4, database), plain + 100.0 * bev, atol=1e-9)
     assert int(np.argmax(scorer.scores(4, database))) == 2  # the same yard, turned and 15 m away
+    # the yaw: the alignment's, or BEV's where they differ by more than the switch (0: wherever they differ)
+    from model.rerank import combined_yaw
+
+    pairs = np.array([[4, f] for f in database])
+    alignment_yaw = RerankScorer(base, candidates=4).yaw_many(pairs)
+    bev_yaw = register(query, grids, config).relative_yaw_deg
+    always = RerankScorer(base, candidates=4, bev_weight=1.0, bev_config=config, yaw_switch_deg=0.0)
+    np.testing.assert_allclose(always.yaw_many(pairs), combined_yaw(alignment_yaw, bev_yaw, 0.0))
+    np.testing.assert_allclose(scorer.yaw_many(pairs), combined_yaw(alignment_yaw, bev_yaw))
+    assert not np.allclose(always.yaw_many(pairs), alignment_yaw)  # BEV's yaw was taken somewhere
     assert (plain >= RERANK_OFFSET - 1.0).all()
     with pytest.raises(ValueError, match="bev_weight"):
         RerankScorer(base, candidates=4, bev_weight=-1.0)

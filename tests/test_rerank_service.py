@@ -150,6 +150,10 @@ def test_rotated_scan_comes_back_first_with_the_alignment_yaw(client):
     yaws, scores, _, want = _fused_order(q_img, _stored_places(), _similarities(client, query, ids))
     assert [h["keyframe_id"] for h in body["hits"]] == [ids[i] for i in want]
     assert [h["yaw_score"] for h in body["hits"]] == pytest.approx(scores[want], abs=1e-6)
+    # the yaw: the alignment's, or BEV's where the two disagree by more than the default switch
+    from model.rerank import combined_yaw
+
+    yaws = combined_yaw(yaws, _bev_match(q_img, _stored_places()).relative_yaw_deg)
     assert [h["yaw_deg"] for h in body["hits"]] == pytest.approx(yaws[want], abs=1e-6)
     # the similarity stays the descriptor's Eq. 11 value, whatever the order
     plain = _query(client, query, k=N_PLACES, rerank=False)["hits"]
@@ -300,8 +304,9 @@ def test_lateral_views_order_the_hits_as_align_lateral_does(tmp_path, checkpoint
     query = rotate_z(synthetic_scan(4), 150.0)
     query[:, 1] -= 1.5  # taken 1.5 m to the right of where keyframe 4 was (in the query's frame)
     q_img = range_image(query, TINY_SPEC)
+    # the yaw checked is the lateral view's: BEV's yaw never replaces it here (switch 180)
     with _client(tmp_path, checkpoint, rerank_lateral_offsets_m=offsets,
-                 rerank_lateral_penalty_per_m=penalty) as c:
+                 rerank_lateral_penalty_per_m=penalty, rerank_bev_yaw_switch_deg=180.0) as c:
         _map(c)
         ids = _places(c)
         body = _query(c, query, k=N_PLACES)
@@ -333,11 +338,15 @@ def test_descriptor_weight_adds_the_similarity_to_the_fused_score(tmp_path, chec
 
 def _bev(q_img: np.ndarray, stored: np.ndarray) -> np.ndarray:
     """The BEV registration score (model/bev.py) of the query against each stored place."""
+    return _bev_match(q_img, stored).score
+
+
+def _bev_match(q_img: np.ndarray, stored: np.ndarray):
     from model.bev import BevConfig, occupancy, raised_points, register
 
     config = BevConfig()
     grids = np.stack([occupancy(raised_points(image, TINY_SPEC), config) for image in stored])
-    return register(raised_points(q_img, TINY_SPEC), grids, config).score
+    return register(raised_points(q_img, TINY_SPEC), grids, config)
 
 
 def test_bev_weight_adds_the_registration_score_and_reports_it(tmp_path, checkpoint):
@@ -368,6 +377,28 @@ def test_bev_weight_adds_the_registration_score_and_reports_it(tmp_path, checkpo
         else:
             assert got_bev == [None] * N_PLACES  # not computed when the term is off
     assert orders[0.0] != orders[100.0]  # the term changed the order, so the checks above are not vacuous
+
+
+def test_hit_yaw_is_bevs_where_it_disagrees_with_the_alignment(tmp_path, checkpoint):
+    from model.rerank import combined_yaw
+
+    query = rotate_z(synthetic_scan(3), 40.0)
+    query[:, 0] += 6.0
+    q_img = range_image(query, TINY_SPEC)
+    stored = _stored_places()
+    align_yaw = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M)[0]
+    bev_yaw = _bev_match(q_img, stored).relative_yaw_deg
+    got = {}
+    for switch in (0.0, 5.0, 180.0):  # 0: BEV's wherever the two differ; 180: the alignment's always
+        with _client(tmp_path / str(switch), checkpoint, rerank_bev_yaw_switch_deg=switch) as c:
+            _map(c)
+            ids = _places(c)
+            body = _query(c, query, k=N_PLACES)
+        place = [ids.index(h["keyframe_id"]) for h in body["hits"]]
+        got[switch] = [h["yaw_deg"] for h in body["hits"]]
+        assert got[switch] == pytest.approx(combined_yaw(align_yaw, bev_yaw, switch)[place], abs=1e-6)
+    assert got[0.0] != got[180.0]  # the places' yaws differ somewhere, so the switch was exercised
+    assert got[180.0] == pytest.approx(align_yaw[place], abs=1e-6)
 
 
 def test_lateral_offsets_setting_is_checked_and_read_from_json(monkeypatch):
