@@ -135,8 +135,9 @@ class BevMatch:
     def relative_yaw_deg(self) -> np.ndarray:
         """``-yaw_deg`` in (-180, 180]: the yaw in the convention of ``model.yaw.estimate_yaw`` and of the
         hits (the query is the candidate turned by this about z)."""
-        wrapped = np.mod(180.0 - np.asarray(self.yaw_deg, dtype=np.float64), 360.0) - 180.0
-        return np.where(wrapped == -180.0, 180.0, wrapped)
+        from model.metrics import wrap_degrees
+
+        return wrap_degrees(-np.asarray(self.yaw_deg, dtype=np.float64))
 
 
 def _shift_mask(config: BevConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -117,10 +117,11 @@ def combined_yaw(alignment_yaw_deg: np.ndarray, bev_yaw_deg: np.ndarray,
                  switch_deg: float = YAW_SWITCH_DEG) -> np.ndarray:
     """Per candidate, the alignment's yaw, or BEV's (``BevMatch.relative_yaw_deg``, the same convention)
     where the two differ by more than ``switch_deg`` degrees (180 or more: the alignment's always)."""
+    from model.metrics import yaw_errors
+
     alignment_yaw_deg = np.asarray(alignment_yaw_deg, dtype=np.float64)
     bev_yaw_deg = np.asarray(bev_yaw_deg, dtype=np.float64)
-    apart = np.abs(np.mod(alignment_yaw_deg - bev_yaw_deg + 180.0, 360.0) - 180.0)
-    return np.where(apart > switch_deg, bev_yaw_deg, alignment_yaw_deg)
+    return np.where(yaw_errors(alignment_yaw_deg, bev_yaw_deg) > switch_deg, bev_yaw_deg, alignment_yaw_deg)
 
 
 def rerank_order(scores: np.ndarray) -> np.ndarray:
