@@ -34,6 +34,9 @@ SCAN_CONTEXT_CANDIDATES: int = 25
 """Scan Context re-ranks this many ring-key nearest neighbours with its full distance (its paper uses 10)."""
 # Re-ranked candidates score this plus their alignment peak (in [-1, 1]); descriptor scores lie in [0, 1].
 RERANK_OFFSET: float = 3.0
+# With a place separation, the re-ranked candidates kept as distinct places (model.rerank.distinct_kept) score
+# this much more than the suppressed ones, so they come first; far above any spread of the fused scores.
+DISTINCT_OFFSET: float = 1000.0
 
 
 @dataclass(frozen=True)
@@ -130,6 +133,18 @@ class NetworkScorer:
         return out
 
 
+def distinct_first(scores: np.ndarray, positions: np.ndarray, separation_m: float) -> np.ndarray:
+    """Re-ranking ``scores`` whose best-first order is ``rerank.distinct_places``' over those ``positions``:
+    the kept candidates gain ``DISTINCT_OFFSET``, so each keeps its score relative to the others of its kind
+    and the best stays best (a query's top-1 moves by the same constant as every other query's)."""
+    from model.rerank import distinct_kept, rerank_order
+
+    order = rerank_order(scores)
+    kept = np.zeros(len(scores), dtype=bool)
+    kept[order[distinct_kept(positions[order], separation_m)]] = True
+    return np.asarray(scores, dtype=np.float64) + np.where(kept, DISTINCT_OFFSET, 0.0)
+
+
 class RerankScorer:
     """A ``NetworkScorer`` whose best ``candidates`` frames are re-ordered by range-image alignment
     (model/rerank.py): they score ``RERANK_OFFSET`` + the alignment peak, the rest keep their descriptor
@@ -138,11 +153,12 @@ class RerankScorer:
     def __init__(self, base: NetworkScorer, candidates: int, ring_key: bool = False,
                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0, bev_weight: float = 0.0,
-                 bev_config: Any = None, yaw_switch_deg: float | None = None) -> None:
-        if candidates < 1 or ring_key_candidates < 0 or descriptor_weight < 0 or bev_weight < 0:
-            raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight and "
-                             f"bev_weight >= 0, got {candidates}, {ring_key_candidates}, "
-                             f"{descriptor_weight}, {bev_weight}")
+                 bev_config: Any = None, yaw_switch_deg: float | None = None,
+                 place_separation_m: float = 0.0) -> None:
+        if candidates < 1 or min(ring_key_candidates, descriptor_weight, bev_weight, place_separation_m) < 0:
+            raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight and "
+                             f"place_separation_m >= 0, got {candidates}, {ring_key_candidates}, "
+                             f"{descriptor_weight}, {bev_weight}, {place_separation_m}")
         self.base = base
         self.candidates = candidates
         self.lateral_offsets_m = tuple(lateral_offsets_m)  # ``rerank.align_lateral``; (0,) = ``align``
@@ -160,12 +176,16 @@ class RerankScorer:
             yaw_switch_deg = YAW_SWITCH_DEG
         self.yaw_switch_deg = yaw_switch_deg  # ``rerank.combined_yaw``, when bev_weight > 0
         self._bev_grids: dict[int, np.ndarray] = {}  # database frames' grids, built when first needed
+        # ``rerank.distinct_places``: candidates within this many metres (database poses) of a better one
+        # come after every kept one; 0 = off
+        self.place_separation_m = place_separation_m
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
         descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
         bev = f"+bev {bev_weight:g}" if bev_weight else ""
+        distinct = f"+places {place_separation_m:g} m" if place_separation_m else ""
         self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}{bev}"
-                     f"@{candidates}{by_key}")
+                     f"{distinct}@{candidates}{by_key}")
         self.seq = base.seq
         self.shifts = base.shifts
         self.encode_ms = base.encode_ms
@@ -228,6 +248,8 @@ class RerankScorer:
             from model.rerank import with_bev
 
             alignment = with_bev(alignment, self.bev_match(query, database[top]).score, self.bev_weight)
+        if self.place_separation_m:
+            alignment = distinct_first(alignment, self.seq.poses[database[top], :3, 3], self.place_separation_m)
         scores[top] = RERANK_OFFSET + alignment
         return scores
 
@@ -755,12 +777,31 @@ def check_baselines(baselines: list[str]) -> None:
             load_package()
 
 
+def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_penalty: float,
+                ring_key_candidates: int, descriptor_weight: float, bev_weight: float,
+                place_separation_m: float) -> list[dict[str, Any]]:
+    """``RerankScorer`` keyword sets of ``build_scorers``' re-ranking rows: the alignment alone, then one row
+    per option that is on, each adding it to the row before (in this order)."""
+    steps = [(ring_key, {"ring_key": True}),
+             (tuple(lateral_offsets_m) != (0.0,), {"lateral_offsets_m": tuple(lateral_offsets_m),
+                                                  "lateral_penalty": lateral_penalty}),
+             (ring_key_candidates > 0, {"ring_key_candidates": ring_key_candidates}),
+             (descriptor_weight > 0, {"descriptor_weight": descriptor_weight}),
+             (bev_weight > 0, {"bev_weight": bev_weight}),
+             (place_separation_m > 0, {"place_separation_m": place_separation_m})]
+    rows: list[dict[str, Any]] = [{}]
+    for on, options in steps:
+        if on:
+            rows.append({**rows[-1], **options})
+    return rows
+
+
 def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                   baselines: list[str], device: str = "cpu", progress: bool = True,
                   backend: str = "torch", rerank: int = 0, ring_key: bool = False,
                   lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                   ring_key_candidates: int = 0, descriptor_weight: float = 0.0,
-                  bev_weight: float = 0.0) -> list[Any]:
+                  bev_weight: float = 0.0, place_separation_m: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -772,7 +813,9 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     re-ranked beside the descriptor's candidates. ``descriptor_weight`` > 0 adds one more: the last row again
     with that weight times the descriptor similarity added to the fused score (``rerank.with_descriptor``).
     ``bev_weight`` > 0 adds one more: the last row again with that weight times the bird's-eye-view
-    registration score added (``rerank.with_bev``, model/bev.py).
+    registration score added (``rerank.with_bev``, model/bev.py). ``place_separation_m`` > 0 adds one more:
+    the last row again with candidates within that distance of a better one moved after the others
+    (``rerank.distinct_places``; ``distinct_first``).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -797,31 +840,9 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             raise ValueError(f"unknown backend {backend!r}; known: torch, onnx")
         scorers.append(NetworkScorer(model, seq, config, name=label, progress=progress))
         if rerank > 0:
-            base = scorers[-1]
-            scorers.append(RerankScorer(base, rerank))
-            if ring_key:
-                scorers.append(RerankScorer(base, rerank, ring_key=True))
-            if tuple(lateral_offsets_m) != (0.0,):
-                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
-                                            lateral_offsets_m=lateral_offsets_m,
-                                            lateral_penalty=lateral_penalty))
-            if ring_key_candidates:
-                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
-                                            lateral_offsets_m=lateral_offsets_m,
-                                            lateral_penalty=lateral_penalty,
-                                            ring_key_candidates=ring_key_candidates))
-            if descriptor_weight:
-                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
-                                            lateral_offsets_m=lateral_offsets_m,
-                                            lateral_penalty=lateral_penalty,
-                                            ring_key_candidates=ring_key_candidates,
-                                            descriptor_weight=descriptor_weight))
-            if bev_weight:
-                scorers.append(RerankScorer(base, rerank, ring_key=ring_key,
-                                            lateral_offsets_m=lateral_offsets_m,
-                                            lateral_penalty=lateral_penalty,
-                                            ring_key_candidates=ring_key_candidates,
-                                            descriptor_weight=descriptor_weight, bev_weight=bev_weight))
+            scorers.extend(RerankScorer(scorers[-1], rerank, **row) for row in rerank_rows(
+                ring_key, lateral_offsets_m, lateral_penalty, ring_key_candidates, descriptor_weight,
+                bev_weight, place_separation_m))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -844,15 +865,15 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    backend: str = "torch", rerank: int = 0,
                    ring_key: bool = False, lateral_offsets_m: tuple[float, ...] = (0.0,),
                    lateral_penalty: float = 0.0, ring_key_candidates: int = 0,
-                   descriptor_weight: float = 0.0, bev_weight: float = 0.0
-                   ) -> tuple[list[MethodResult], dict]:
+                   descriptor_weight: float = 0.0, bev_weight: float = 0.0,
+                   place_separation_m: float = 0.0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
                             backend=backend, rerank=rerank, ring_key=ring_key,
                             lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty,
                             ring_key_candidates=ring_key_candidates, descriptor_weight=descriptor_weight,
-                            bev_weight=bev_weight)
+                            bev_weight=bev_weight, place_separation_m=place_separation_m)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

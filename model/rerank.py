@@ -124,6 +124,34 @@ def combined_yaw(alignment_yaw_deg: np.ndarray, bev_yaw_deg: np.ndarray,
     return np.where(yaw_errors(alignment_yaw_deg, bev_yaw_deg) > switch_deg, bev_yaw_deg, alignment_yaw_deg)
 
 
+def distinct_kept(positions: np.ndarray, min_separation_m: float) -> np.ndarray:
+    """Which of n hits, best first at map ``positions`` (n, 2 or 3), stand for a place of their own.
+
+    Greedy non-maximum suppression over space: walking down the order, a hit is kept when it lies more than
+    ``min_separation_m`` from every hit kept before it. The best hit is always kept; a position with NaNs
+    (unknown) suppresses nothing and is kept. ``min_separation_m <= 0`` keeps all.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    kept = np.ones(len(positions), dtype=bool)
+    if min_separation_m <= 0:
+        return kept
+    for i in range(1, len(positions)):
+        earlier = positions[:i][kept[:i]]
+        distance = np.linalg.norm(earlier - positions[i], axis=1)
+        kept[i] = not np.any(distance <= min_separation_m)
+    return kept
+
+
+def distinct_places(positions: np.ndarray, min_separation_m: float) -> np.ndarray:
+    """A best-first order of hits with distinct places first: the indices of the hits that
+    ``distinct_kept`` keeps, in their order, then the suppressed ones in theirs. Nothing is dropped and the
+    best hit stays first. Why: the frames of one street lie a metre apart and score alike, so a top 10 made
+    of ten frames of one wrong street hides the right place behind them; the map's own poses say which hits
+    are one place."""
+    kept = distinct_kept(positions, min_separation_m)
+    return np.concatenate([np.flatnonzero(kept), np.flatnonzero(~kept)]).astype(np.int64)
+
+
 def rerank_order(scores: np.ndarray) -> np.ndarray:
     """Indices that sort alignment scores best first (stable: ties keep the descriptor's order)."""
     return np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")

@@ -175,7 +175,11 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              bev_weight: float = typer.Option(
                  0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
                  "this weight times the bird's-eye-view registration score added (model/bev.py; the "
-                 "service's CCTNET_RERANK_BEV_WEIGHT)")) -> None:
+                 "service's CCTNET_RERANK_BEV_WEIGHT)"),
+             place_separation: float = typer.Option(
+                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
+                 "candidates within this many metres of a better one (database poses) moved after the "
+                 "others (model.rerank.distinct_places; the service's CCTNET_MIN_SEPARATION_M)")) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -220,7 +224,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                  backend=backend, rerank=rerank, ring_key=ring_key,
                                  lateral_offsets_m=offsets, lateral_penalty=lateral_penalty,
                                  ring_key_candidates=ring_key_candidates,
-                                 descriptor_weight=descriptor_weight, bev_weight=bev_weight)
+                                 descriptor_weight=descriptor_weight, bev_weight=bev_weight,
+                                 place_separation_m=place_separation)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")
