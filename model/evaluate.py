@@ -136,9 +136,12 @@ class NetworkScorer:
 def distinct_first(scores: np.ndarray, positions: np.ndarray, separation_m: float) -> np.ndarray:
     """Re-ranking ``scores`` whose best-first order is ``rerank.distinct_places``' over those ``positions``:
     the kept candidates gain ``DISTINCT_OFFSET``, so each keeps its score relative to the others of its kind
-    and the best stays best (a query's top-1 moves by the same constant as every other query's)."""
+    and the best stays best (a query's top-1 moves by the same constant as every other query's). A
+    separation of 0 or less returns the scores unchanged."""
     from model.rerank import distinct_kept, rerank_order
 
+    if separation_m <= 0:
+        return np.asarray(scores, dtype=np.float64)
     order = rerank_order(scores)
     kept = np.zeros(len(scores), dtype=bool)
     kept[order[distinct_kept(positions[order], separation_m)]] = True
@@ -156,8 +159,8 @@ class RerankScorer:
                  bev_config: Any = None, yaw_switch_deg: float | None = None,
                  place_separation_m: float = 0.0) -> None:
         if candidates < 1 or min(ring_key_candidates, descriptor_weight, bev_weight, place_separation_m) < 0:
-            raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight and "
-                             f"place_separation_m >= 0, got {candidates}, {ring_key_candidates}, "
+            raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight "
+                             f"and place_separation_m >= 0, got {candidates}, {ring_key_candidates}, "
                              f"{descriptor_weight}, {bev_weight}, {place_separation_m}")
         self.base = base
         self.candidates = candidates
@@ -249,7 +252,8 @@ class RerankScorer:
 
             alignment = with_bev(alignment, self.bev_match(query, database[top]).score, self.bev_weight)
         if self.place_separation_m:
-            alignment = distinct_first(alignment, self.seq.poses[database[top], :3, 3], self.place_separation_m)
+            positions = self.seq.poses[database[top], :3, 3]
+            alignment = distinct_first(alignment, positions, self.place_separation_m)
         scores[top] = RERANK_OFFSET + alignment
         return scores
 
@@ -840,7 +844,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             raise ValueError(f"unknown backend {backend!r}; known: torch, onnx")
         scorers.append(NetworkScorer(model, seq, config, name=label, progress=progress))
         if rerank > 0:
-            scorers.extend(RerankScorer(scorers[-1], rerank, **row) for row in rerank_rows(
+            base = scorers[-1]
+            scorers.extend(RerankScorer(base, rerank, **row) for row in rerank_rows(
                 ring_key, lateral_offsets_m, lateral_penalty, ring_key_candidates, descriptor_weight,
                 bev_weight, place_separation_m))
     for name in baselines:

@@ -26,7 +26,8 @@ class SeparatedScorer:
     """Stored service-order scores, with ``distinct_first`` applied to each query's re-ranked candidates."""
 
     def __init__(self, name: str, scores: dict, tops: dict, poses: np.ndarray, separation_m: float) -> None:
-        self.name, self.stored, self.tops, self.poses, self.separation_m = name, scores, tops, poses, separation_m
+        self.name, self.stored, self.tops = name, scores, tops
+        self.poses, self.separation_m = poses, separation_m
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
         from model.evaluate import distinct_first
@@ -87,7 +88,8 @@ def main() -> None:
         rows.append({"separation_m": separation, "recall_at_1": result.recall_at_1,
                      "recall_at_1pct": result.recall_at_1pct, "ar_5": result.ar[4], "ar_10": result.ar[9],
                      "f1_max": result.f1_max})
-        print(f"separation {separation:4g} m: R@1 {result.recall_at_1:.4f}  R@1% {result.recall_at_1pct:.4f}  "
+        print(f"separation {separation:4g} m: R@1 {result.recall_at_1:.4f}  "
+              f"R@1% {result.recall_at_1pct:.4f}  "
               f"AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  F1max {result.f1_max:.4f}", flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

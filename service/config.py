@@ -91,6 +91,10 @@ class Settings(BaseSettings):
     rerank_descriptor_weight: float = Field(
         DESCRIPTOR_WEIGHT, ge=0.0, description="weight of the descriptor similarity (Eq. 11) added to the "
         "re-ranking score (model.rerank.with_descriptor); 0 = the descriptor only chooses the candidates")
+    # docs/evaluation.md "Session 13": distinct places first (model.rerank.distinct_places).
+    min_separation_m: float = Field(
+        0.0, ge=0.0, allow_inf_nan=False, description="default of a query's min_separation_m: hits within "
+        "this many metres (keyframe poses) of a better hit come after every hit that is not; 0 = off")
     # docs/evaluation.md "Session 12": the bird's-eye-view registration term (model/bev.py).
     rerank_bev_weight: float = Field(
         BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "

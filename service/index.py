@@ -160,6 +160,17 @@ class MapIndex:
                     out[i] = self._ring_keys[row]
             return out
 
+    def positions_of(self, keyframe_ids: list[int]) -> np.ndarray:
+        """The indexed map positions ``[len(keyframe_ids), 3]`` of those keyframes; a NaN row for one that
+        is not indexed (deleted meanwhile)."""
+        with self._lock:
+            out = np.full((len(keyframe_ids), 3), np.nan, dtype=np.float64)
+            for i, kid in enumerate(keyframe_ids):
+                row = self._row_of.get(kid)
+                if row is not None:
+                    out[i] = self._positions[row]
+            return out
+
     def excluded_positions(self, session_id: str | None, timestamp: float | None, within_s: float | None,
                            last_n: int | None, exclude_ids: Iterable[int], prior_xyz: np.ndarray | None,
                            radius_m: float | None) -> np.ndarray:

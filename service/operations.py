@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
+from typing import TypeVar
 
 import numpy as np
 from starlette.concurrency import run_in_threadpool
@@ -19,6 +20,7 @@ from model.range_image import LidarSpec
 from model.rerank import (
     align_lateral,
     combined_yaw,
+    distinct_places,
     fused_score,
     penalised,
     rerank_order,
@@ -43,6 +45,8 @@ from service.schemas import (
     Timings,
 )
 from service.store.base import Embedding, KeyframeRecord, MapGone, MapRecord, NewKeyframe
+
+T = TypeVar("T")
 
 MS = 1000.0
 REEMBED_CHUNK = 64
@@ -336,7 +340,7 @@ def bev_match(query_image: np.ndarray, images: list[np.ndarray], spec: LidarSpec
 
 async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int, filters: QueryFilters,
                  session_id: str | None, timestamp: float | None, clock: Clock,
-                 rerank: bool = True) -> SearchResult:
+                 rerank: bool = True, min_separation_m: float | None = None) -> SearchResult:
     """The k best keyframes for the query after the filters (and ``min_similarity``), best first.
 
     Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best
@@ -353,6 +357,10 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
       * some candidate has no stored range image (or one of another shape than the query's): then the
         descriptor's first k candidates are returned.
 
+    Distinct places (``min_separation_m`` > 0; None = ``settings.min_separation_m``): the ranked candidates
+    (the re-ranked ones, or the descriptor's best ``max(k, settings.rerank_candidates)``) are reordered by
+    ``model.rerank.distinct_places`` over their indexed positions before the k best are taken.
+
     Keyframes deleted between the search and the store reads are dropped, so fewer than k hits can come
     back.
     """
@@ -368,8 +376,10 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
                                         filters.exclude_session_last_n, filters.exclude_ids, prior,
                                         filters.radius_m)
 
+    separation = state.settings.min_separation_m if min_separation_m is None else min_separation_m
     candidates = state.settings.rerank_candidates if rerank and record.keep_range_images else 0
-    ranked = await run_in_threadpool(index.search, query.descriptor, max(k, candidates), excluded,
+    pool = candidates or (state.settings.rerank_candidates if separation > 0 else 0)
+    ranked = await run_in_threadpool(index.search, query.descriptor, max(k, pool), excluded,
                                      filters.min_similarity)
     query_key = None  # the query's ring key, computed once for the ring-key candidates and the fusion
     if candidates and state.settings.rerank_ring_key_candidates > 0:
@@ -399,13 +409,14 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
                                           [kid for kid, _ in ranked], similarity, query_key)
         clock.lap("rerank")
         if aligned is not None:
-            best = aligned[:k]
+            best = distinct_first(index, aligned, [a.keyframe_id for a in aligned], separation)[:k]
             frames = await records([a.keyframe_id for a in best])
             return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score) for a in best
                                  if a.keyframe_id in frames], "range_alignment")
 
     frames = await records([kid for kid, _ in ranked])
-    ids = [kid for kid, _ in ranked if kid in frames][:k]
+    found = [kid for kid, _ in ranked if kid in frames]
+    ids = distinct_first(index, found, found, separation)[:k]
     features = await hit_features(state, ids)
     present = [kid for kid in ids if kid in features]
     if not present:
@@ -414,6 +425,15 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         estimate_yaw_batch, query.features, np.stack([features[kid] for kid in present]))
     return SearchResult([hit(frames[kid], float(yaw), float(score))
                          for kid, yaw, score in zip(present, yaws, scores, strict=True)], "descriptor")
+
+
+def distinct_first(index: MapIndex, items: list[T], keyframe_ids: list[int], separation_m: float) -> list[T]:
+    """``items`` (ranked best first, one per keyframe id) with distinct places first
+    (``model.rerank.distinct_places`` over the keyframes' indexed positions); unchanged when the separation
+    is 0."""
+    if separation_m <= 0 or len(items) < 2:
+        return items
+    return [items[i] for i in distinct_places(index.positions_of(keyframe_ids), separation_m)]
 
 
 def check_k(state: ServiceState, k: int) -> None:

@@ -238,6 +238,12 @@ RERANK_DESCRIPTION = (
     "re-rank the descriptor's best CCTNET_RERANK_CANDIDATES (default 50) candidates by range-image "
     "alignment before the k best are returned (see QueryOut.ranking); false keeps the descriptor's order")
 Ranking = Literal["descriptor", "range_alignment"]
+SEPARATION_DESCRIPTION = (
+    "distinct places first: walking down the ranked candidates, one within this many metres (keyframe poses) "
+    "of a better hit already kept moves behind every kept one, so the k hits show k places where the "
+    "candidates hold them (model.rerank.distinct_places; nothing is dropped, the best hit stays first). "
+    "The candidates are the re-ranked ones, or with the descriptor's order its best "
+    "max(k, CCTNET_RERANK_CANDIDATES). 0 = off; null = the server's CCTNET_MIN_SEPARATION_M")
 
 
 class QueryIn(ScanFields):
@@ -247,6 +253,8 @@ class QueryIn(ScanFields):
                                     description="the query's time (for exclude_session_within_s)")
     filters: QueryFilters = Field(default_factory=QueryFilters)
     rerank: bool = Field(True, description=RERANK_DESCRIPTION)
+    min_separation_m: float | None = Field(None, ge=0, allow_inf_nan=False,
+                                           description=SEPARATION_DESCRIPTION)
 
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"k": 5, "session_id": "2026-12-12a", "timestamp": 300.0,
@@ -269,6 +277,8 @@ class LocalizeIn(KeyframeCreate):
     k: int = Field(5, gt=0)
     filters: QueryFilters = Field(default_factory=QueryFilters)
     rerank: bool = Field(True, description=RERANK_DESCRIPTION)
+    min_separation_m: float | None = Field(None, ge=0, allow_inf_nan=False,
+                                           description=SEPARATION_DESCRIPTION)
 
 
 class Hit(BaseModel):

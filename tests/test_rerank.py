@@ -286,3 +286,87 @@ def test_ring_key_candidates_bring_in_a_frame_the_descriptor_ranks_low() -> None
     assert plain.candidate_positions(3, database, descriptor).tolist() == [0]
     with pytest.raises(ValueError, match="ring_key_candidates"):
         RerankScorer(base, candidates=1, ring_key_candidates=-1)
+
+
+def _greedy_distinct(xs: list[float], r: float) -> list[int]:
+    """Distinct places first, written out for a line of positions: the specification, independently."""
+    kept: list[int] = []
+    rest: list[int] = []
+    for i, x in enumerate(xs):
+        (rest if any(abs(x - xs[j]) <= r for j in kept) else kept).append(i)
+    return kept + rest
+
+
+def test_distinct_places_puts_one_hit_per_place_first_and_drops_nothing() -> None:
+    from model.rerank import distinct_kept, distinct_places
+
+    # hits best first: two frames of street A (0, 1 m), street B (30 m), A again (2 m), B (31 m), C (80 m)
+    xs = [0.0, 1.0, 30.0, 2.0, 31.0, 80.0]
+    positions = np.array([[x, 5.0, 0.2] for x in xs])
+    order = distinct_places(positions, 5.0)
+    assert order.tolist() == [0, 2, 5, 1, 3, 4] == _greedy_distinct(xs, 5.0)
+    assert distinct_kept(positions, 5.0).tolist() == [True, False, True, False, False, True]
+    # a hit exactly at the separation is suppressed; one just beyond it is kept
+    assert distinct_places(np.array([[0.0, 0.0], [5.0, 0.0], [5.001, 0.0]]), 5.0).tolist() == [0, 2, 1]
+    # only kept hits suppress: at 1.5 m, the hit at 1 m is suppressed by the one at 0 m, and the hit at 1.8 m
+    # is kept (1.8 m from the kept one) although it lies 0.8 m from the suppressed one
+    assert distinct_places(np.array([[0.0, 0.0], [1.0, 0.0], [1.8, 0.0]]), 1.5).tolist() == [0, 2, 1]
+    assert distinct_places(positions, 0.0).tolist() == list(range(6))  # 0 = off
+    assert distinct_places(positions[:1], 5.0).tolist() == [0]
+    assert distinct_places(np.zeros((0, 3)), 5.0).tolist() == []
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        xs = rng.uniform(0, 60, size=int(rng.integers(2, 30))).tolist()
+        r = float(rng.uniform(0.5, 20))
+        order = distinct_places(np.array([[x, 0.0] for x in xs]), r)
+        assert order.tolist() == _greedy_distinct(xs, r)
+        assert sorted(order.tolist()) == list(range(len(xs))) and order[0] == 0
+
+
+def test_distinct_places_keeps_hits_of_unknown_position() -> None:
+    from model.rerank import distinct_places
+
+    positions = np.array([[0.0, 0.0], [np.nan, np.nan], [1.0, 0.0], [40.0, 0.0]])
+    assert distinct_places(positions, 5.0).tolist() == [0, 1, 3, 2]
+
+
+def test_rerank_scorer_with_place_separation_lists_distinct_places_first() -> None:
+    from model.evaluate import DISTINCT_OFFSET, distinct_first
+
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(6)]
+                      + [project(rotate_z(scene_points(SPEC, seed=1), 30.0), SPEC).range])
+    descriptors = np.tile(np.array([[1.0, 0.0]], dtype=np.float32), (7, 1))
+    poses = np.stack([np.eye(4)] * 7)
+    poses[:6, 0, 3] = [0.0, 1.0, 2.0, 40.0, 41.0, 90.0]  # frames 0-2 one place, 3-4 another, 5 a third
+    seq = CachedSequence("toy", images.astype(np.float16), poses, SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database = np.arange(6)
+    plain = RerankScorer(base, candidates=6).scores(6, database)
+    separated = RerankScorer(base, candidates=6, place_separation_m=5.0)
+    assert "places 5 m" in separated.name
+    scores = separated.scores(6, database)
+    order = np.argsort(-plain, kind="stable")
+    want = order[_greedy_distinct(poses[order, 0, 3].tolist(), 5.0)]
+    assert np.argsort(-scores, kind="stable").tolist() == want.tolist()
+    assert order.tolist() != want.tolist()  # the separation changed the order: the check is not vacuous
+    assert scores[want[0]] == pytest.approx(plain[want[0]] + DISTINCT_OFFSET)  # best first, shifted alike
+    kept = scores - plain == DISTINCT_OFFSET
+    assert kept.sum() == 3  # one per place
+    # a direct call gives the same, and 0 m leaves the scores as they are
+    direct = distinct_first(plain[database] - RERANK_OFFSET, poses[database, :3, 3], 5.0) + RERANK_OFFSET
+    np.testing.assert_allclose(direct, scores)
+    np.testing.assert_array_equal(distinct_first(plain, poses[:6, :3, 3], 0.0), plain)
+    with pytest.raises(ValueError, match="place_separation_m"):
+        RerankScorer(base, candidates=6, place_separation_m=-1.0)
+
+
+def test_rerank_rows_add_one_option_per_row_in_order() -> None:
+    from model.evaluate import rerank_rows
+
+    rows = rerank_rows(True, (0.0, -3.6, 3.6), 0.005, 25, 0.3, 2.0, 10.0)
+    assert len(rows) == 7 and rows[0] == {}
+    assert rows[-1] == {"ring_key": True, "lateral_offsets_m": (0.0, -3.6, 3.6), "lateral_penalty": 0.005,
+                        "ring_key_candidates": 25, "descriptor_weight": 0.3, "bev_weight": 2.0,
+                        "place_separation_m": 10.0}
+    assert all(rows[i].items() <= rows[i + 1].items() for i in range(6))  # cumulative
+    assert rerank_rows(False, (0.0,), 0.0, 0, 0.0, 2.0, 0.0) == [{}, {"bev_weight": 2.0}]

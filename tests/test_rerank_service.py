@@ -472,3 +472,50 @@ def test_ring_keys_are_kept_and_filled_in_at_start_up(tmp_path, checkpoint):
         assert copy == [h["pose"] for h in _query(c, query, k=3)["hits"]]
     assert db.execute("SELECT COUNT(*) FROM keyframes WHERE ring_key IS NULL").fetchone()[0] == 0
     db.close()
+
+
+def _greedy_distinct(xs: list[float], r: float) -> list[int]:
+    """Distinct places first over a line of positions, written out independently of model.rerank."""
+    kept: list[int] = []
+    rest: list[int] = []
+    for i, x in enumerate(xs):
+        (rest if any(abs(x - xs[j]) <= r for j in kept) else kept).append(i)
+    return kept + rest
+
+
+@pytest.mark.parametrize("rerank", [True, False])
+def test_min_separation_lists_distinct_places_first(client, rerank):
+    _map(client)
+    ids = _places(client)  # keyframe s at x = 10 s m
+    x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
+    query = rotate_z(synthetic_scan(4), 25.0)
+    plain = _query(client, query, k=N_PLACES, rerank=rerank, min_separation_m=0)
+    order = [h["keyframe_id"] for h in plain["hits"]]
+    want = [order[i] for i in _greedy_distinct([x_of[kid] for kid in order], 15.0)]
+    assert want != order  # the separation must move something, or this test proves nothing
+    body = _query(client, query, k=N_PLACES, rerank=rerank, min_separation_m=15.0)
+    assert body["ranking"] == plain["ranking"] == ("range_alignment" if rerank else "descriptor")
+    assert [h["keyframe_id"] for h in body["hits"]] == want
+    # the same hits, fields and all, only in another order
+    assert sorted(body["hits"], key=lambda h: h["keyframe_id"]) == sorted(plain["hits"],
+                                                                         key=lambda h: h["keyframe_id"])
+    # k smaller than the candidates: the first k of the separated order, each more than 15 m from the others
+    top3 = _query(client, query, k=3, rerank=rerank, min_separation_m=15.0)
+    xs = [x_of[h["keyframe_id"]] for h in top3["hits"]]
+    assert [h["keyframe_id"] for h in top3["hits"]] == want[:3]
+    assert min(abs(a - b) for i, a in enumerate(xs) for b in xs[i + 1:]) > 15.0
+
+
+def test_min_separation_default_comes_from_the_settings_and_a_request_overrides_it(tmp_path, checkpoint):
+    query = rotate_z(synthetic_scan(4), 25.0)
+    with _client(tmp_path, checkpoint, min_separation_m=15.0) as c:
+        _map(c)
+        ids = _places(c)
+        x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
+        off = [h["keyframe_id"] for h in _query(c, query, k=N_PLACES, min_separation_m=0)["hits"]]
+        default = [h["keyframe_id"] for h in _query(c, query, k=N_PLACES)["hits"]]
+        assert default == [off[i] for i in _greedy_distinct([x_of[kid] for kid in off], 15.0)] != off
+        for bad in (-1.0, "far"):
+            r = c.post("/v1/maps/town/query", files=scan_files(query), data=meta_form(min_separation_m=bad))
+            assert r.status_code == 422, r.text
+        assert c.get("/v1/maps/town").json()["stats"]["keyframes"] == N_PLACES  # bad requests lost nothing

@@ -38,7 +38,7 @@ async def _query_scan(map_name: str, request: Request, state: ServiceState,
     clock = ops.Clock()
     (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
     found = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp,
-                             clock, rerank=meta.rerank)
+                             clock, rerank=meta.rerank, min_separation_m=meta.min_separation_m)
     clock.lap("search")
     return record, meta, query, found, clock
 
