@@ -7,7 +7,9 @@ insert; the map's index holds them since session 11), so a query's stage costs `
 alignment: ``lateral_over_plain`` is their ratio. The bird's-eye-view term (session 12,
 ``service.operations.bev_match``: the candidates' grids built from their decoded images, then
 ``model.bev.register``) is timed too: ``bev_over_lateral`` is its cost against the lateral alignment's, and
-``stage_bev_p50_ms`` the stage with it.
+``stage_bev_p50_ms`` the stage with it. Since session 13 a map holds its keyframes' grids between queries
+(service/bev_cache.py): ``bev_p50_ms`` builds every grid (an empty cache, each query), ``bev_held_p50_ms``
+finds them all held, and ``bev_held_over_built`` is the ratio.
 
 Usage::
 
@@ -38,6 +40,7 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
     from model.range_image import PRESETS, range_image
     from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align, align_lateral
     from service import codec
+    from service.index import MapIndex
     from service.operations import bev_match
 
     spec = PRESETS["HDL-64E"]
@@ -56,7 +59,11 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
             query, d, spec, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M), repeats))
         keys = latency_stats(time_calls(lambda d=decoded: method.ring_keys(d), repeats))
         query_key = latency_stats(time_calls(lambda: method.ring_keys(query[None]), repeats))
-        bev = latency_stats(time_calls(lambda d=decoded: bev_match(query, list(d), spec), repeats))
+        ids, empty, held = list(range(n)), MapIndex(1, bev_grid_capacity=0), MapIndex(1, bev_grid_capacity=n)
+        bev_match(held, ids, query, list(decoded), spec)  # fills the cache
+        bev, bev_held = (latency_stats(time_calls(
+            lambda d=decoded, i=index, k=ids: bev_match(i, k, query, list(d), spec), repeats))
+            for index in (empty, held))
         rows.append({"candidates": n, "decode_p50_ms": decode.p50_ms, "align_pooled_p50_ms": pooled.p50_ms,
                      "align_unpooled_p50_ms": unpooled.p50_ms,
                      "unpooled_over_pooled": unpooled.p50_ms / pooled.p50_ms,
@@ -68,6 +75,7 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
                      "stage_cold_p50_ms": decode.p50_ms + lateral.p50_ms + query_key.p50_ms + keys.p50_ms,
                      "bev_p50_ms": bev.p50_ms, "bev_over_lateral": bev.p50_ms / lateral.p50_ms,
                      "stage_bev_p50_ms": decode.p50_ms + lateral.p50_ms + query_key.p50_ms + bev.p50_ms,
+                     "bev_held_p50_ms": bev_held.p50_ms, "bev_held_over_built": bev_held.p50_ms / bev.p50_ms,
                      "decode_share": decode.p50_ms / (decode.p50_ms + lateral.p50_ms),
                      "blob_kib": float(np.mean([len(b) for b in chosen]) / 1024)})
     return {"repeats": repeats, "rows": rows}

@@ -95,6 +95,9 @@ class Settings(BaseSettings):
     min_separation_m: float = Field(
         0.0, ge=0.0, allow_inf_nan=False, description="default of a query's min_separation_m: hits within "
         "this many metres (keyframe poses) of a better hit come after every hit that is not; 0 = off")
+    bev_grid_cache_per_map: int = Field(
+        20_000, ge=0, description="BEV grids of recently re-ranked keyframes held per map between queries "
+        "(service/bev_cache.py; 200 bytes each); 0 = build every candidate's grid on every query")
     # docs/evaluation.md "Session 12": the bird's-eye-view registration term (model/bev.py).
     rerank_bev_weight: float = Field(
         BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "

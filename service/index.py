@@ -15,6 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from model.bev import BevConfig
+from service.bev_cache import BevGridCache
+
 # First search asks for this many times k candidates, then doubles until k pass the filters or all were seen.
 OVERSAMPLE = 4
 
@@ -37,7 +40,8 @@ def cosine_to_similarity(cos: np.ndarray | float) -> np.ndarray | float:
 class MapIndex:
     """One map's vectors. Thread-safe: searches and writes take a lock."""
 
-    def __init__(self, dim: int, kind: str = "flat", hnsw_m: int = 32, hnsw_ef_search: int = 256) -> None:
+    def __init__(self, dim: int, kind: str = "flat", hnsw_m: int = 32, hnsw_ef_search: int = 256,
+                 bev_grid_capacity: int = 0) -> None:
         if kind not in ("flat", "hnsw"):
             raise ValueError(f"unknown index kind {kind!r}")
         self.dim = dim
@@ -53,6 +57,8 @@ class MapIndex:
         self._ring_keys: np.ndarray | None = None  # [n, rings] float32, NaN rows where unknown
         self._row_of: dict[int, int] = {}  # keyframe id -> row
         self._faiss = self._new_faiss()
+        # the BEV grids of recently re-ranked keyframes (service/bev_cache.py), dropped with their keyframes
+        self.bev_grids = BevGridCache(bev_grid_capacity, BevConfig().cells)
 
     def _new_faiss(self):  # noqa: ANN202 - faiss has no type stubs
         import faiss
@@ -131,6 +137,7 @@ class MapIndex:
             self._faiss = self._new_faiss()
             if len(self._ids):
                 self._faiss.add(np.ascontiguousarray(self._vectors))
+            self.bev_grids.discard(drop)
             return removed
 
     def replace_all(self, entries: Iterable[Entry]) -> None:
@@ -255,15 +262,16 @@ class MapIndex:
 class IndexRegistry:
     """Map id -> MapIndex."""
 
-    def __init__(self, dim: int, hnsw_m: int, hnsw_ef_search: int) -> None:
+    def __init__(self, dim: int, hnsw_m: int, hnsw_ef_search: int, bev_grid_capacity: int = 0) -> None:
         self.dim = dim
         self._hnsw_m = hnsw_m
         self._ef = hnsw_ef_search
+        self._bev_grid_capacity = bev_grid_capacity
         self._indexes: dict[int, MapIndex] = {}
         self._lock = threading.Lock()
 
     def create(self, map_id: int, kind: str) -> MapIndex:
-        index = MapIndex(self.dim, kind, self._hnsw_m, self._ef)
+        index = MapIndex(self.dim, kind, self._hnsw_m, self._ef, self._bev_grid_capacity)
         with self._lock:
             self._indexes[map_id] = index
         return index

@@ -288,10 +288,11 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     lacks is computed from the candidate's image), plus
     ``rerank_descriptor_weight`` times the candidate's descriptor ``similarity`` (Eq. 11;
     ``model.rerank.with_descriptor``), plus ``rerank_bev_weight`` times the bird's-eye-view registration score
-    of query and candidate (``model.bev.register`` on grids built from the same images;
-    ``model.rerank.with_bev``). Each result's ``score`` is the alignment peak of the chosen view (the
-    hit's ``yaw_score``); its yaw is that view's, or BEV's where the two differ by more than
-    ``rerank_bev_yaw_switch_deg`` (``model.rerank.combined_yaw``; only when the BEV term is on).
+    of query and candidate (``model.bev.register`` on grids built from the same images, or held from an
+    earlier query in the map's ``bev_grids`` cache; ``model.rerank.with_bev``). Each result's ``score`` is
+    the alignment peak of the chosen view (the hit's ``yaw_score``); its yaw is that view's, or BEV's where
+    the two differ by more than ``rerank_bev_yaw_switch_deg`` (``model.rerank.combined_yaw``; only when the
+    BEV term is on).
     ``query_key`` is the query's ring key when the caller has it already."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
@@ -321,7 +322,7 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
                                    settings.rerank_descriptor_weight)
     bev: np.ndarray | None = None
     if settings.rerank_bev_weight > 0:
-        match = bev_match(query_image, images, spec)
+        match = bev_match(index, present, query_image, images, spec)
         bev = match.score
         order_by = with_bev(order_by, bev, settings.rerank_bev_weight)
         yaws = combined_yaw(yaws, match.relative_yaw_deg, settings.rerank_bev_yaw_switch_deg)
@@ -329,12 +330,19 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
             for i in rerank_order(order_by)]
 
 
-def bev_match(query_image: np.ndarray, images: list[np.ndarray], spec: LidarSpec) -> BevMatch:
-    """BEV registration (model/bev.py: score in [0, 1], yaw, shift) of the query against each candidate."""
+def bev_match(index: MapIndex, ids: list[int], query_image: np.ndarray, images: list[np.ndarray],
+              spec: LidarSpec) -> BevMatch:
+    """BEV registration (model/bev.py: score in [0, 1], yaw, shift) of the query against each candidate
+    (keyframe ``ids[i]`` with range image ``images[i]``); candidates' grids come from the map's
+    ``bev_grids`` cache where it holds them, and the ones built here go into it."""
     from model.bev import BevConfig, occupancy, raised_points, register
 
     config = BevConfig()
-    grids = np.stack([occupancy(raised_points(image, spec, config.raised_m), config) for image in images])
+    held = index.bev_grids.get_many(ids)
+    built = {kid: occupancy(raised_points(image, spec, config.raised_m), config)
+             for kid, image in zip(ids, images, strict=True) if kid not in held}
+    index.bev_grids.put_many(built)
+    grids = np.stack([held[kid] if kid in held else built[kid] for kid in ids])
     return register(raised_points(query_image, spec, config.raised_m), grids, config)
 
 

@@ -304,3 +304,4 @@ def test_rerank_bench_tiny_run(tmp_path) -> None:
         assert row["stage_warm_p50_ms"] > row["stage_p50_ms"]
         assert row["stage_bev_p50_ms"] == pytest.approx(row["stage_warm_p50_ms"] + row["bev_p50_ms"])
         assert row["bev_over_lateral"] == pytest.approx(row["bev_p50_ms"] / row["align_lateral_p50_ms"])
+        assert row["bev_held_over_built"] == pytest.approx(row["bev_held_p50_ms"] / row["bev_p50_ms"])

@@ -519,3 +519,24 @@ def test_min_separation_default_comes_from_the_settings_and_a_request_overrides_
             r = c.post("/v1/maps/town/query", files=scan_files(query), data=meta_form(min_separation_m=bad))
             assert r.status_code == 422, r.text
         assert c.get("/v1/maps/town").json()["stats"]["keyframes"] == N_PLACES  # bad requests lost nothing
+
+
+def test_bev_grids_are_held_between_queries_and_give_the_same_scores(tmp_path, checkpoint):
+    query = rotate_z(synthetic_scan(3), 40.0)
+    query[:, 0] += 6.0
+    want = _bev(range_image(query, TINY_SPEC), _stored_places())
+    for capacity in (0, 100):
+        with _client(tmp_path / str(capacity), checkpoint, bev_grid_cache_per_map=capacity) as c:
+            _map(c)
+            ids = _places(c)
+            state = c.app.state.service
+            grids = state.indexes.get(state.store.get_map("town").id).bev_grids
+            assert len(grids) == 0
+            for _ in range(2):  # the second query reads the grids the first one built (when held)
+                body = _query(c, query, k=N_PLACES)
+                got = {h["keyframe_id"]: h["bev_score"] for h in body["hits"]}
+                assert [got[kid] for kid in ids] == pytest.approx(want, abs=1e-6)
+                assert len(grids) == (N_PLACES if capacity else 0)
+            r = c.delete(f"/v1/maps/town/keyframes/{ids[0]}")
+            assert r.status_code in (200, 204), r.text
+            assert len(grids) == (N_PLACES - 1 if capacity else 0)  # a deleted keyframe's grid goes too
