@@ -62,6 +62,11 @@ BEV_WEIGHT: float = 2.0
 # images do not align and the alignment's yaw is noise. Chosen on val_city seeds 0-2 from 5 / 10 / 15 / 20 /
 # 30 / 45 / 90 (mean yaw error of correct matches 4.71 -> 0.97 deg); docs/evaluation.md, "Session 12".
 YAW_SWITCH_DEG: float = 5.0
+# Distinct places first (session 13, ``distinct_places``): a hit within MIN_SEPARATION_M of a better kept hit
+# moves behind every kept one. Chosen from 2 / 5 / 10 / 15 / 20 / 30 / 50 (then 70 / 100) m by the mean
+# Recall@1% over val_city seeds 0-2 in the service order (0.9191 -> 0.9517) and kept because it won on the
+# fresh seeds 3 and 4 (0.9230 -> 0.9441, AR@5 0.9248 -> 0.9510); docs/evaluation.md, "Session 13".
+MIN_SEPARATION_M: float = 50.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:

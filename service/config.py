@@ -14,6 +14,7 @@ from model.rerank import (
     DESCRIPTOR_WEIGHT,
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
+    MIN_SEPARATION_M,
     RING_KEY_WEIGHT,
     YAW_SWITCH_DEG,
     check_lateral_offsets,
@@ -93,8 +94,9 @@ class Settings(BaseSettings):
         "re-ranking score (model.rerank.with_descriptor); 0 = the descriptor only chooses the candidates")
     # docs/evaluation.md "Session 13": distinct places first (model.rerank.distinct_places).
     min_separation_m: float = Field(
-        0.0, ge=0.0, allow_inf_nan=False, description="default of a query's min_separation_m: hits within "
-        "this many metres (keyframe poses) of a better hit come after every hit that is not; 0 = off")
+        MIN_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="default of a query's min_separation_m: "
+        "hits within this many metres (keyframe poses) of a better hit come after every hit that is not; "
+        "0 = off")
     bev_grid_cache_per_map: int = Field(
         20_000, ge=0, description="BEV grids of recently re-ranked keyframes held per map between queries "
         "(service/bev_cache.py; 200 bytes each); 0 = build every candidate's grid on every query")

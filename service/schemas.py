@@ -285,8 +285,9 @@ class Hit(BaseModel):
     keyframe_id: int
     similarity: float = Field(
         description="Eq. 11: (cos(dq, dr) + 1) / 2 of the descriptors, in [0, 1]. Hits are sorted by it only "
-                    "when the response's ranking is 'descriptor'; with 'range_alignment' they are sorted by "
-                    "the re-ranking score (see QueryOut.ranking), so similarities need not decrease down "
+                    "when the response's ranking is 'descriptor' and min_separation_m is 0; with "
+                    "'range_alignment' they are sorted by the re-ranking score (see QueryOut.ranking), and "
+                    "with a separation distinct places come first, so similarities need not decrease down "
                     "the list")
     overlap_estimate: float = Field(
         description="estimated scan overlap (Eq. 10) in [0, 1]. The model is trained so that the "
@@ -334,7 +335,8 @@ class QueryOut(BaseModel):
                     "theirs, yaw_score, with the ring-key, descriptor and BEV terms of docs/api.md) and the "
                     "first k kept; 'descriptor': hits in descriptor similarity "
                     "order (re-ranking off by setting or request, the map keeps no range images, or a "
-                    "candidate has none)")
+                    "candidate has none). Either order then lists distinct places first when the request's "
+                    "min_separation_m (default CCTNET_MIN_SEPARATION_M, 50) is above 0")
     timings: Timings
 
 

@@ -49,6 +49,9 @@ def checkpoint(tmp_path_factory):
 
 
 def _client(tmp_path, checkpoint, **kw) -> TestClient:
+    # The places lie 10 m apart, so the default separation (50 m) would reorder every list; the tests of the
+    # other terms check the fused order exactly, so it is off unless a test sets it (the separation tests).
+    kw.setdefault("min_separation_m", 0.0)
     return TestClient(create_app(Settings(data_dir=tmp_path / "data", model_path=checkpoint,
                                           auth_enabled=False, **kw)))
 

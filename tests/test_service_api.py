@@ -383,7 +383,7 @@ def test_query_returns_the_inserted_scan_first_with_yaw(client, stored_features)
     _map(client, store_column_features=stored_features)
     ids = [_add(client, s, x=10 * s)["id"] for s in range(8)]
     for s in (0, 3, 7):
-        r = _query(client, synthetic_scan(s), k=3, rerank=False)
+        r = _query(client, synthetic_scan(s), k=3, rerank=False, min_separation_m=0)  # similarity order
         assert r.status_code == 200
         body = r.json()
         assert body["ranking"] == "descriptor"
