@@ -157,11 +157,13 @@ class RerankScorer:
                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0, bev_weight: float = 0.0,
                  bev_config: Any = None, yaw_switch_deg: float | None = None,
-                 place_separation_m: float = 0.0) -> None:
-        if candidates < 1 or min(ring_key_candidates, descriptor_weight, bev_weight, place_separation_m) < 0:
-            raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight "
-                             f"and place_separation_m >= 0, got {candidates}, {ring_key_candidates}, "
-                             f"{descriptor_weight}, {bev_weight}, {place_separation_m}")
+                 place_separation_m: float = 0.0, candidate_separation_m: float = 0.0) -> None:
+        if candidates < 1 or min(ring_key_candidates, descriptor_weight, bev_weight, place_separation_m,
+                                 candidate_separation_m) < 0:
+            raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight, "
+                             f"place_separation_m and candidate_separation_m >= 0, got {candidates}, "
+                             f"{ring_key_candidates}, {descriptor_weight}, {bev_weight}, "
+                             f"{place_separation_m}, {candidate_separation_m}")
         self.base = base
         self.candidates = candidates
         self.lateral_offsets_m = tuple(lateral_offsets_m)  # ``rerank.align_lateral``; (0,) = ``align``
@@ -182,11 +184,15 @@ class RerankScorer:
         # ``rerank.distinct_places``: candidates within this many metres (database poses) of a better one
         # come after every kept one; 0 = off
         self.place_separation_m = place_separation_m
+        # the descriptor's candidates as distinct places too: ``rerank.distinct_places`` with this radius over
+        # its best CANDIDATE_POOL_FACTOR x candidates, the first ``candidates`` of that order; 0 = off
+        self.candidate_separation_m = candidate_separation_m
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
         descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
         bev = f"+bev {bev_weight:g}" if bev_weight else ""
         distinct = f"+places {place_separation_m:g} m" if place_separation_m else ""
+        distinct += f"+distinct candidates {candidate_separation_m:g} m" if candidate_separation_m else ""
         self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}{bev}"
                      f"{distinct}@{candidates}{by_key}")
         self.seq = base.seq
@@ -225,7 +231,16 @@ class RerankScorer:
         k = min(self.candidates, len(descriptor_scores))
         if k == 0:
             return np.zeros(0, dtype=np.int64)
-        top = np.argpartition(-descriptor_scores, k - 1)[:k]
+        if self.candidate_separation_m > 0:
+            from model.rerank import CANDIDATE_POOL_FACTOR, distinct_places
+
+            pool_size = min(len(descriptor_scores), k * CANDIDATE_POOL_FACTOR)
+            pool = np.argpartition(-descriptor_scores, pool_size - 1)[:pool_size]
+            pool = pool[np.argsort(-descriptor_scores[pool], kind="stable")]
+            positions = self.seq.poses[database[pool], :3, 3]
+            top = pool[distinct_places(positions, self.candidate_separation_m)[:k]]
+        else:
+            top = np.argpartition(-descriptor_scores, k - 1)[:k]
         if self.ring_key_candidates and self.ring_keys is not None and self.query_ring_keys is not None:
             key_distance = np.linalg.norm(self.ring_keys[database] - self.query_ring_keys[query], axis=1)
             r = min(self.ring_key_candidates, len(database))

@@ -67,6 +67,10 @@ YAW_SWITCH_DEG: float = 5.0
 # Recall@1% over val_city seeds 0-2 in the service order (0.9191 -> 0.9517) and kept because it won on the
 # fresh seeds 3 and 4 (0.9230 -> 0.9441, AR@5 0.9248 -> 0.9510); docs/evaluation.md, "Session 13".
 MIN_SEPARATION_M: float = 50.0
+# Distinct candidates (session 13): with a candidate separation, the descriptor's candidates are the first of
+# ``distinct_places`` over its best CANDIDATE_POOL_FACTOR times as many frames. 4 x 50 = 200 covers the
+# descriptor rank (59th-224th) of most true matches that its top 50 missed on val_city seed 0.
+CANDIDATE_POOL_FACTOR: int = 4
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:

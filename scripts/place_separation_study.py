@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--separations", default="0,2,5,10,15,20,30,50")
     ap.add_argument("--rotate-queries", action="store_true")
+    ap.add_argument("--candidate-separation", type=float, default=0.0,
+                    help="RerankScorer(candidate_separation_m=): distinct places among the candidates")
     ap.add_argument("--save", type=Path)
     ap.add_argument("--load", type=Path)
     ap.add_argument("--out", type=Path, help="a JSON summary")
@@ -70,7 +72,8 @@ def main() -> None:
         base = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False)[0]
         service = RerankScorer(base, 50, ring_key=True, lateral_offsets_m=LATERAL_OFFSETS_M,
                                lateral_penalty=LATERAL_PENALTY_PER_M, ring_key_candidates=25,
-                               descriptor_weight=DESCRIPTOR_WEIGHT, bev_weight=BEV_WEIGHT)
+                               descriptor_weight=DESCRIPTOR_WEIGHT, bev_weight=BEV_WEIGHT,
+                               candidate_separation_m=args.candidate_separation)
         stored, tops = {}, {}
         for query in tqdm(range(first, len(seq)), desc="service order", unit="query"):
             database = np.arange(0, query - config.exclusion)
@@ -94,7 +97,8 @@ def main() -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "rotate_queries": args.rotate_queries,
-                                        "rows": rows}, indent=1))
+                                        "candidate_separation_m": args.candidate_separation, "rows": rows},
+                                       indent=1))
 
 
 if __name__ == "__main__":

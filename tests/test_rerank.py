@@ -370,3 +370,31 @@ def test_rerank_rows_add_one_option_per_row_in_order() -> None:
                         "place_separation_m": 10.0}
     assert all(rows[i].items() <= rows[i + 1].items() for i in range(6))  # cumulative
     assert rerank_rows(False, (0.0,), 0.0, 0, 0.0, 2.0, 0.0) == [{}, {"bev_weight": 2.0}]
+
+
+def test_distinct_candidates_reach_past_near_copies_in_the_descriptor_order() -> None:
+    from model.rerank import CANDIDATE_POOL_FACTOR
+
+    n = 12
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(n)])
+    # descriptor order of the database (frames 0-10) against the query (frame 11): 0, 1, 2, ..., 10
+    angles = np.radians(np.r_[np.arange(n - 1) * 5.0, 0.0])
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    poses = np.stack([np.eye(4)] * n)
+    poses[:n - 1, 0, 3] = [0.0, 0.5, 1.0, 1.5, 2.0, 30.0, 30.5, 60.0, 90.0, 120.0, 150.0]
+    seq = CachedSequence("toy", images.astype(np.float16), poses, SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database = np.arange(n - 1)
+    descriptor = np.asarray(base.scores(n - 1, database), dtype=np.float64)
+    plain = RerankScorer(base, candidates=3)
+    assert sorted(plain.candidate_positions(n - 1, database, descriptor).tolist()) == [0, 1, 2]
+    distinct = RerankScorer(base, candidates=3, candidate_separation_m=5.0)
+    assert "distinct candidates 5 m" in distinct.name
+    # the pool is the descriptor's best 3 x CANDIDATE_POOL_FACTOR frames; one frame per place, best first
+    assert CANDIDATE_POOL_FACTOR * 3 >= 8
+    assert distinct.candidate_positions(n - 1, database, descriptor).tolist() == [0, 5, 7]
+    # fewer places than candidates in the pool: the suppressed frames fill up, in descriptor order
+    few = RerankScorer(base, candidates=8, candidate_separation_m=200.0)
+    assert few.candidate_positions(n - 1, database, descriptor).tolist() == [0, 1, 2, 3, 4, 5, 6, 7]
+    with pytest.raises(ValueError, match="candidate_separation_m"):
+        RerankScorer(base, candidates=3, candidate_separation_m=-1.0)
