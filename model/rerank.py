@@ -71,6 +71,10 @@ MIN_SEPARATION_M: float = 50.0
 # ``distinct_places`` over its best CANDIDATE_POOL_FACTOR times as many frames. 4 x 50 = 200 covers the
 # descriptor rank (59th-224th) of most true matches that its top 50 missed on val_city seed 0.
 CANDIDATE_POOL_FACTOR: int = 4
+# Chosen from 2 / 5 / 10 m at the 50 m final separation by the mean Recall@1% over val_city seeds 0-2
+# (0.9517 -> 0.9522, tied with 5 m) and kept because it won on seeds 3 and 4 (0.9441 -> 0.9573, mean Recall@1
+# 0.9138 -> 0.9161); docs/evaluation.md, "Session 13".
+CANDIDATE_SEPARATION_M: float = 2.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:

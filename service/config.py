@@ -11,6 +11,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.rerank import (
     BEV_WEIGHT,
+    CANDIDATE_SEPARATION_M,
     DESCRIPTOR_WEIGHT,
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
@@ -100,6 +101,10 @@ class Settings(BaseSettings):
     bev_grid_cache_per_map: int = Field(
         20_000, ge=0, description="BEV grids of recently re-ranked keyframes held per map between queries "
         "(service/bev_cache.py; 200 bytes each); 0 = build every candidate's grid on every query")
+    rerank_candidate_separation_m: float = Field(
+        CANDIDATE_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the descriptor's re-ranked "
+        "candidates as distinct places: the first rerank_candidates of model.rerank.distinct_places with "
+        "this radius over its best CANDIDATE_POOL_FACTOR (4) x as many; 0 = its best rerank_candidates")
     # docs/evaluation.md "Session 12": the bird's-eye-view registration term (model/bev.py).
     rerank_bev_weight: float = Field(
         BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "

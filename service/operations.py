@@ -18,6 +18,7 @@ from starlette.concurrency import run_in_threadpool
 from model.bev import BevMatch
 from model.range_image import LidarSpec
 from model.rerank import (
+    CANDIDATE_POOL_FACTOR,
     align_lateral,
     combined_yaw,
     distinct_places,
@@ -351,12 +352,14 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
                  rerank: bool = True, min_separation_m: float | None = None) -> SearchResult:
     """The k best keyframes for the query after the filters (and ``min_similarity``), best first.
 
-    Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best
-    ``max(k, settings.rerank_candidates)`` candidates, the query's range image is aligned with each of
-    theirs (``model.rerank.align_lateral``, one store read; ordered with the ring-key and descriptor terms
-    unless their weights are 0, see ``range_alignment``), and the k best are returned; each hit's yaw and
-    yaw_score come from that alignment, its similarity is still the descriptor's Eq. 11 value. The time of
-    that stage goes to the clock's ``rerank`` stage.
+    Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best ``max(k,
+    settings.rerank_candidates)`` candidates (with ``settings.rerank_candidate_separation_m`` > 0, the first
+    that many of ``model.rerank.distinct_places`` over its best ``CANDIDATE_POOL_FACTOR`` times as many: one
+    frame per place where the descriptor's top is crowded with near-copies), the query's range image is
+    aligned with each of theirs (``model.rerank.align_lateral``, one store read; ordered with the ring-key and
+    descriptor terms unless their weights are 0, see ``range_alignment``), and the k best are returned; each
+    hit's yaw and yaw_score come from that alignment, its similarity is still the descriptor's Eq. 11 value.
+    The time of that stage goes to the clock's ``rerank`` stage.
 
     Descriptor order (ranking ``descriptor``, column-feature yaw, as before re-ranking existed) when:
       * re-ranking is off: ``settings.rerank_candidates`` is 0 (``CCTNET_RERANK_CANDIDATES=0``) or the
@@ -387,8 +390,11 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     separation = state.settings.min_separation_m if min_separation_m is None else min_separation_m
     candidates = state.settings.rerank_candidates if rerank and record.keep_range_images else 0
     pool = candidates or (state.settings.rerank_candidates if separation > 0 else 0)
-    ranked = await run_in_threadpool(index.search, query.descriptor, max(k, pool), excluded,
-                                     filters.min_similarity)
+    spread = state.settings.rerank_candidate_separation_m if candidates else 0.0
+    fetch = max(k, pool * CANDIDATE_POOL_FACTOR if spread > 0 else pool)
+    ranked = await run_in_threadpool(index.search, query.descriptor, fetch, excluded, filters.min_similarity)
+    if spread > 0:  # the descriptor's candidates as distinct places (model.rerank.CANDIDATE_SEPARATION_M)
+        ranked = distinct_first(index, ranked, [kid for kid, _ in ranked], spread)[:max(k, pool)]
     query_key = None  # the query's ring key, computed once for the ring-key candidates and the fusion
     if candidates and state.settings.rerank_ring_key_candidates > 0:
         from service.ring_keys import query_ring_key

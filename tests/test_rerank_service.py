@@ -543,3 +543,30 @@ def test_bev_grids_are_held_between_queries_and_give_the_same_scores(tmp_path, c
             r = c.delete(f"/v1/maps/town/keyframes/{ids[0]}")
             assert r.status_code in (200, 204), r.text
             assert len(grids) == (N_PLACES - 1 if capacity else 0)  # a deleted keyframe's grid goes too
+
+
+def test_candidate_separation_reranks_one_frame_per_place(tmp_path, checkpoint):
+    query = synthetic_scan(3)  # its three stored copies share the top descriptor similarity
+    chosen = {}
+    for spread in (0.0, 2.0):
+        with _client(tmp_path / str(spread), checkpoint, rerank_candidates=2, rerank_ring_key_candidates=0,
+                     rerank_candidate_separation_m=spread) as c:
+            _map(c)
+            ids = _places(c, n=6)  # x = 0, 10, ..., 50
+            x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
+            for x in (30.5, 31.0):  # two more scans of place 3, a metre or less from it
+                r = c.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(3)),
+                           data=meta_form(pose=pose_at(x, 0.0), session_id="s1", timestamp=x))
+                assert r.status_code == 201, r.text
+                x_of[r.json()["id"]] = x
+            order = [h["keyframe_id"] for h in _query(c, query, k=8, rerank=False)["hits"]]
+            body = _query(c, query, k=2)
+        assert body["ranking"] == "range_alignment"
+        chosen[spread] = {h["keyframe_id"] for h in body["hits"]}  # k = candidates: the re-ranked ones
+        if spread:
+            want = [order[i] for i in _greedy_distinct([x_of[kid] for kid in order], spread)][:2]
+        else:
+            want = order[:2]
+        assert chosen[spread] == set(want)
+        places = {round(x_of[kid] / 10) for kid in chosen[spread]}
+        assert len(places) == (2 if spread else 1)  # the three copies of place 3 crowd out the rest at 0
