@@ -133,7 +133,7 @@ class NetworkScorer:
         return out
 
 
-def distinct_first(scores: np.ndarray, positions: np.ndarray, separation_m: float) -> np.ndarray:
+def separated_scores(scores: np.ndarray, positions: np.ndarray, separation_m: float) -> np.ndarray:
     """Re-ranking ``scores`` whose best-first order is ``rerank.distinct_places``' over those ``positions``:
     the kept candidates gain ``DISTINCT_OFFSET``, so each keeps its score relative to the others of its kind
     and the best stays best (a query's top-1 moves by the same constant as every other query's). A
@@ -268,7 +268,7 @@ class RerankScorer:
             alignment = with_bev(alignment, self.bev_match(query, database[top]).score, self.bev_weight)
         if self.place_separation_m:
             positions = self.seq.poses[database[top], :3, 3]
-            alignment = distinct_first(alignment, positions, self.place_separation_m)
+            alignment = separated_scores(alignment, positions, self.place_separation_m)
         scores[top] = RERANK_OFFSET + alignment
         return scores
 
@@ -798,7 +798,7 @@ def check_baselines(baselines: list[str]) -> None:
 
 def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_penalty: float,
                 ring_key_candidates: int, descriptor_weight: float, bev_weight: float,
-                place_separation_m: float) -> list[dict[str, Any]]:
+                place_separation_m: float, candidate_separation_m: float = 0.0) -> list[dict[str, Any]]:
     """``RerankScorer`` keyword sets of ``build_scorers``' re-ranking rows: the alignment alone, then one row
     per option that is on, each adding it to the row before (in this order)."""
     steps = [(ring_key, {"ring_key": True}),
@@ -807,7 +807,8 @@ def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_pe
              (ring_key_candidates > 0, {"ring_key_candidates": ring_key_candidates}),
              (descriptor_weight > 0, {"descriptor_weight": descriptor_weight}),
              (bev_weight > 0, {"bev_weight": bev_weight}),
-             (place_separation_m > 0, {"place_separation_m": place_separation_m})]
+             (place_separation_m > 0, {"place_separation_m": place_separation_m}),
+             (candidate_separation_m > 0, {"candidate_separation_m": candidate_separation_m})]
     rows: list[dict[str, Any]] = [{}]
     for on, options in steps:
         if on:
@@ -820,7 +821,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                   backend: str = "torch", rerank: int = 0, ring_key: bool = False,
                   lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                   ring_key_candidates: int = 0, descriptor_weight: float = 0.0,
-                  bev_weight: float = 0.0, place_separation_m: float = 0.0) -> list[Any]:
+                  bev_weight: float = 0.0, place_separation_m: float = 0.0,
+                  candidate_separation_m: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -834,7 +836,9 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     ``bev_weight`` > 0 adds one more: the last row again with that weight times the bird's-eye-view
     registration score added (``rerank.with_bev``, model/bev.py). ``place_separation_m`` > 0 adds one more:
     the last row again with candidates within that distance of a better one moved after the others
-    (``rerank.distinct_places``; ``distinct_first``).
+    (``rerank.distinct_places``; ``separated_scores``). ``candidate_separation_m`` > 0 adds one more: the
+    last row again with the descriptor's candidates chosen as distinct places
+    (``RerankScorer(candidate_separation_m=)``).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -862,7 +866,7 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             base = scorers[-1]
             scorers.extend(RerankScorer(base, rerank, **row) for row in rerank_rows(
                 ring_key, lateral_offsets_m, lateral_penalty, ring_key_candidates, descriptor_weight,
-                bev_weight, place_separation_m))
+                bev_weight, place_separation_m, candidate_separation_m))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -886,14 +890,16 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    ring_key: bool = False, lateral_offsets_m: tuple[float, ...] = (0.0,),
                    lateral_penalty: float = 0.0, ring_key_candidates: int = 0,
                    descriptor_weight: float = 0.0, bev_weight: float = 0.0,
-                   place_separation_m: float = 0.0) -> tuple[list[MethodResult], dict]:
+                   place_separation_m: float = 0.0, candidate_separation_m: float = 0.0
+                   ) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
                             backend=backend, rerank=rerank, ring_key=ring_key,
                             lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty,
                             ring_key_candidates=ring_key_candidates, descriptor_weight=descriptor_weight,
-                            bev_weight=bev_weight, place_separation_m=place_separation_m)
+                            bev_weight=bev_weight, place_separation_m=place_separation_m,
+                            candidate_separation_m=candidate_separation_m)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

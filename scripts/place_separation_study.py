@@ -5,7 +5,7 @@
 Runs the service's order once (``RerankScorer`` with the service's defaults: 50 + 25 candidates by ring key,
 lateral views, ring-key fusion, descriptor term 0.3, BEV term 2) and keeps every query's scores. Each
 separation ``r`` of ``--separations`` then re-orders the re-ranked candidates exactly as the eval and the
-service do (``model.evaluate.distinct_first``: candidates within ``r`` m of a better one, by the database
+service do (``model.evaluate.separated_scores``: candidates within ``r`` m of a better one, by the database
 frames' poses, come after the others) and scores the order with the eval's protocol
 (``model.evaluate.evaluate_scorer``), one line per separation; ``r = 0`` is the order without it. Recall@1
 and F1max cannot change (the best candidate stays first); Recall@1% and AR@N can, either way: a wrong frame
@@ -23,18 +23,18 @@ import numpy as np
 
 
 class SeparatedScorer:
-    """Stored service-order scores, with ``distinct_first`` applied to each query's re-ranked candidates."""
+    """Stored service-order scores, with ``separated_scores`` applied to each query's re-ranked candidates."""
 
     def __init__(self, name: str, scores: dict, tops: dict, poses: np.ndarray, separation_m: float) -> None:
         self.name, self.stored, self.tops = name, scores, tops
         self.poses, self.separation_m = poses, separation_m
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
-        from model.evaluate import distinct_first
+        from model.evaluate import separated_scores
 
         scores, top = self.stored[query].copy(), self.tops[query]
         if self.separation_m > 0 and len(top):
-            scores[top] = distinct_first(scores[top], self.poses[database[top], :3, 3], self.separation_m)
+            scores[top] = separated_scores(scores[top], self.poses[database[top], :3, 3], self.separation_m)
         return scores
 
 

@@ -331,7 +331,7 @@ def test_distinct_places_keeps_hits_of_unknown_position() -> None:
 
 
 def test_rerank_scorer_with_place_separation_lists_distinct_places_first() -> None:
-    from model.evaluate import DISTINCT_OFFSET, distinct_first
+    from model.evaluate import DISTINCT_OFFSET, separated_scores
 
     images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(6)]
                       + [project(rotate_z(scene_points(SPEC, seed=1), 30.0), SPEC).range])
@@ -353,9 +353,9 @@ def test_rerank_scorer_with_place_separation_lists_distinct_places_first() -> No
     kept = scores - plain == DISTINCT_OFFSET
     assert kept.sum() == 3  # one per place
     # a direct call gives the same, and 0 m leaves the scores as they are
-    direct = distinct_first(plain[database] - RERANK_OFFSET, poses[database, :3, 3], 5.0) + RERANK_OFFSET
+    direct = separated_scores(plain[database] - RERANK_OFFSET, poses[database, :3, 3], 5.0) + RERANK_OFFSET
     np.testing.assert_allclose(direct, scores)
-    np.testing.assert_array_equal(distinct_first(plain, poses[:6, :3, 3], 0.0), plain)
+    np.testing.assert_array_equal(separated_scores(plain, poses[:6, :3, 3], 0.0), plain)
     with pytest.raises(ValueError, match="place_separation_m"):
         RerankScorer(base, candidates=6, place_separation_m=-1.0)
 
@@ -363,12 +363,12 @@ def test_rerank_scorer_with_place_separation_lists_distinct_places_first() -> No
 def test_rerank_rows_add_one_option_per_row_in_order() -> None:
     from model.evaluate import rerank_rows
 
-    rows = rerank_rows(True, (0.0, -3.6, 3.6), 0.005, 25, 0.3, 2.0, 10.0)
-    assert len(rows) == 7 and rows[0] == {}
+    rows = rerank_rows(True, (0.0, -3.6, 3.6), 0.005, 25, 0.3, 2.0, 10.0, 2.0)
+    assert len(rows) == 8 and rows[0] == {}
     assert rows[-1] == {"ring_key": True, "lateral_offsets_m": (0.0, -3.6, 3.6), "lateral_penalty": 0.005,
                         "ring_key_candidates": 25, "descriptor_weight": 0.3, "bev_weight": 2.0,
-                        "place_separation_m": 10.0}
-    assert all(rows[i].items() <= rows[i + 1].items() for i in range(6))  # cumulative
+                        "place_separation_m": 10.0, "candidate_separation_m": 2.0}
+    assert all(rows[i].items() <= rows[i + 1].items() for i in range(7))  # cumulative
     assert rerank_rows(False, (0.0,), 0.0, 0, 0.0, 2.0, 0.0) == [{}, {"bev_weight": 2.0}]
 
 
