@@ -57,6 +57,7 @@ def main() -> None:
     ap.add_argument("--save", type=Path)
     ap.add_argument("--load", type=Path)
     ap.add_argument("--out", type=Path, help="a JSON summary")
+    ap.add_argument("--top1", type=Path, help="JSON of the last separation's top-1 rows (bev_yaw_study.py)")
     args = ap.parse_args()
 
     config = EvalConfig(rotate_queries=args.rotate_queries)
@@ -84,7 +85,7 @@ def main() -> None:
             np.savez_compressed(args.save, queries=np.array(sorted(stored)),
                                 **{f"scores_{q}": stored[q] for q in stored},
                                 **{f"top_{q}": tops[q] for q in tops})
-    rows = []
+    rows, result = [], None
     for separation in [float(r) for r in args.separations.split(",")]:
         scorer = SeparatedScorer(f"places {separation:g} m", stored, tops, seq.poses, separation)
         result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
@@ -94,6 +95,8 @@ def main() -> None:
         print(f"separation {separation:4g} m: R@1 {result.recall_at_1:.4f}  "
               f"R@1% {result.recall_at_1pct:.4f}  "
               f"AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  F1max {result.f1_max:.4f}", flush=True)
+    if args.top1 and result is not None:
+        args.top1.write_text(json.dumps(result.top1))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "rotate_queries": args.rotate_queries,
