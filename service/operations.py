@@ -390,11 +390,12 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     separation = state.settings.min_separation_m if min_separation_m is None else min_separation_m
     candidates = state.settings.rerank_candidates if rerank and record.keep_range_images else 0
     pool = candidates or (state.settings.rerank_candidates if separation > 0 else 0)
-    spread = state.settings.rerank_candidate_separation_m if candidates else 0.0
-    fetch = max(k, pool * CANDIDATE_POOL_FACTOR if spread > 0 else pool)
+    candidate_separation = state.settings.rerank_candidate_separation_m if candidates else 0.0
+    fetch = max(k, pool * CANDIDATE_POOL_FACTOR if candidate_separation > 0 else pool)
     ranked = await run_in_threadpool(index.search, query.descriptor, fetch, excluded, filters.min_similarity)
-    if spread > 0:  # the descriptor's candidates as distinct places (model.rerank.CANDIDATE_SEPARATION_M)
-        ranked = distinct_first(index, ranked, [kid for kid, _ in ranked], spread)[:max(k, pool)]
+    if candidate_separation > 0:  # the descriptor's candidates as distinct places
+        ranked = distinct_first(index, ranked, [kid for kid, _ in ranked], candidate_separation)
+        ranked = ranked[:max(k, pool)]
     query_key = None  # the query's ring key, computed once for the ring-key candidates and the fusion
     if candidates and state.settings.rerank_ring_key_candidates > 0:
         from service.ring_keys import query_ring_key
