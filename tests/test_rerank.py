@@ -9,6 +9,7 @@ from model.evaluate import RERANK_OFFSET, EvalConfig, NetworkScorer, RerankScore
 from model.range_image import PRESETS, project
 from model.rerank import align, alignment_input, rerank_order
 from model.scan_cache import CachedSequence
+from tests.distinct_spec import greedy_distinct
 from tests.scenes import rotate_z, scene_points
 
 SPEC = PRESETS["VLP-16"]  # 16 x 900: 0.4 deg per column
@@ -288,15 +289,6 @@ def test_ring_key_candidates_bring_in_a_frame_the_descriptor_ranks_low() -> None
         RerankScorer(base, candidates=1, ring_key_candidates=-1)
 
 
-def _greedy_distinct(xs: list[float], r: float) -> list[int]:
-    """Distinct places first, written out for a line of positions: the specification, independently."""
-    kept: list[int] = []
-    rest: list[int] = []
-    for i, x in enumerate(xs):
-        (rest if any(abs(x - xs[j]) <= r for j in kept) else kept).append(i)
-    return kept + rest
-
-
 def test_distinct_places_puts_one_hit_per_place_first_and_drops_nothing() -> None:
     from model.rerank import distinct_kept, distinct_places
 
@@ -304,7 +296,7 @@ def test_distinct_places_puts_one_hit_per_place_first_and_drops_nothing() -> Non
     xs = [0.0, 1.0, 30.0, 2.0, 31.0, 80.0]
     positions = np.array([[x, 5.0, 0.2] for x in xs])
     order = distinct_places(positions, 5.0)
-    assert order.tolist() == [0, 2, 5, 1, 3, 4] == _greedy_distinct(xs, 5.0)
+    assert order.tolist() == [0, 2, 5, 1, 3, 4] == greedy_distinct(xs, 5.0)
     assert distinct_kept(positions, 5.0).tolist() == [True, False, True, False, False, True]
     # a hit exactly at the separation is suppressed; one just beyond it is kept
     assert distinct_places(np.array([[0.0, 0.0], [5.0, 0.0], [5.001, 0.0]]), 5.0).tolist() == [0, 2, 1]
@@ -319,7 +311,7 @@ def test_distinct_places_puts_one_hit_per_place_first_and_drops_nothing() -> Non
         xs = rng.uniform(0, 60, size=int(rng.integers(2, 30))).tolist()
         r = float(rng.uniform(0.5, 20))
         order = distinct_places(np.array([[x, 0.0] for x in xs]), r)
-        assert order.tolist() == _greedy_distinct(xs, r)
+        assert order.tolist() == greedy_distinct(xs, r)
         assert sorted(order.tolist()) == list(range(len(xs))) and order[0] == 0
 
 
@@ -346,7 +338,7 @@ def test_rerank_scorer_with_place_separation_lists_distinct_places_first() -> No
     assert "places 5 m" in separated.name
     scores = separated.scores(6, database)
     order = np.argsort(-plain, kind="stable")
-    want = order[_greedy_distinct(poses[order, 0, 3].tolist(), 5.0)]
+    want = order[greedy_distinct(poses[order, 0, 3].tolist(), 5.0)]
     assert np.argsort(-scores, kind="stable").tolist() == want.tolist()
     assert order.tolist() != want.tolist()  # the separation changed the order: the check is not vacuous
     assert scores[want[0]] == pytest.approx(plain[want[0]] + DISTINCT_OFFSET)  # best first, shifted alike

@@ -28,6 +28,7 @@ from model.rerank import (
 from service import codec
 from service.app import create_app
 from service.config import Settings
+from tests.distinct_spec import greedy_distinct
 from tests.service_util import (
     TINY_GEOMETRY,
     TINY_SPEC,
@@ -477,15 +478,6 @@ def test_ring_keys_are_kept_and_filled_in_at_start_up(tmp_path, checkpoint):
     db.close()
 
 
-def _greedy_distinct(xs: list[float], r: float) -> list[int]:
-    """Distinct places first over a line of positions, written out independently of model.rerank."""
-    kept: list[int] = []
-    rest: list[int] = []
-    for i, x in enumerate(xs):
-        (rest if any(abs(x - xs[j]) <= r for j in kept) else kept).append(i)
-    return kept + rest
-
-
 @pytest.mark.parametrize("rerank", [True, False])
 def test_min_separation_lists_distinct_places_first(client, rerank):
     _map(client)
@@ -494,7 +486,7 @@ def test_min_separation_lists_distinct_places_first(client, rerank):
     query = rotate_z(synthetic_scan(4), 25.0)
     plain = _query(client, query, k=N_PLACES, rerank=rerank, min_separation_m=0)
     order = [h["keyframe_id"] for h in plain["hits"]]
-    want = [order[i] for i in _greedy_distinct([x_of[kid] for kid in order], 15.0)]
+    want = [order[i] for i in greedy_distinct([x_of[kid] for kid in order], 15.0)]
     assert want != order  # the separation must move something, or this test proves nothing
     body = _query(client, query, k=N_PLACES, rerank=rerank, min_separation_m=15.0)
     assert body["ranking"] == plain["ranking"] == ("range_alignment" if rerank else "descriptor")
@@ -517,7 +509,7 @@ def test_min_separation_default_comes_from_the_settings_and_a_request_overrides_
         x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
         off = [h["keyframe_id"] for h in _query(c, query, k=N_PLACES, min_separation_m=0)["hits"]]
         default = [h["keyframe_id"] for h in _query(c, query, k=N_PLACES)["hits"]]
-        assert default == [off[i] for i in _greedy_distinct([x_of[kid] for kid in off], 15.0)] != off
+        assert default == [off[i] for i in greedy_distinct([x_of[kid] for kid in off], 15.0)] != off
         for bad in (-1.0, "far"):
             r = c.post("/v1/maps/town/query", files=scan_files(query), data=meta_form(min_separation_m=bad))
             assert r.status_code == 422, r.text
@@ -564,7 +556,7 @@ def test_candidate_separation_reranks_one_frame_per_place(tmp_path, checkpoint):
         assert body["ranking"] == "range_alignment"
         chosen[spread] = {h["keyframe_id"] for h in body["hits"]}  # k = candidates: the re-ranked ones
         if spread:
-            want = [order[i] for i in _greedy_distinct([x_of[kid] for kid in order], spread)][:2]
+            want = [order[i] for i in greedy_distinct([x_of[kid] for kid in order], spread)][:2]
         else:
             want = order[:2]
         assert chosen[spread] == set(want)
