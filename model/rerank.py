@@ -145,13 +145,17 @@ def distinct_kept(positions: np.ndarray, min_separation_m: float) -> np.ndarray:
     (unknown) suppresses nothing and is kept. ``min_separation_m <= 0`` keeps all.
     """
     positions = np.asarray(positions, dtype=np.float64)
-    kept = np.ones(len(positions), dtype=bool)
-    if min_separation_m <= 0:
+    n = len(positions)
+    kept = np.ones(n, dtype=bool)
+    if min_separation_m <= 0 or n < 2:
         return kept
-    for i in range(1, len(positions)):
-        earlier = positions[:i][kept[:i]]
-        distance = np.linalg.norm(earlier - positions[i], axis=1)
-        kept[i] = not np.any(distance <= min_separation_m)
+    # spared[i, j]: a kept hit i leaves hit j alone (j comes first, or lies beyond the separation; NaN
+    # distances compare False, so they spare)
+    distance = np.sqrt(((positions[:, None] - positions[None]) ** 2).sum(axis=-1))
+    spared = ~(distance <= min_separation_m) | ~np.triu(np.ones((n, n), dtype=bool), k=1)
+    for i in range(n):
+        if kept[i]:
+            np.logical_and(kept, spared[i], out=kept)
     return kept
 
 
