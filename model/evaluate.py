@@ -157,13 +157,14 @@ class RerankScorer:
                  lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0, bev_weight: float = 0.0,
                  bev_config: Any = None, yaw_switch_deg: float | None = None,
-                 place_separation_m: float = 0.0, candidate_separation_m: float = 0.0) -> None:
+                 place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
+                 ring_key_separation_m: float = 0.0) -> None:
         if candidates < 1 or min(ring_key_candidates, descriptor_weight, bev_weight, place_separation_m,
-                                 candidate_separation_m) < 0:
+                                 candidate_separation_m, ring_key_separation_m) < 0:
             raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight, "
-                             f"place_separation_m and candidate_separation_m >= 0, got {candidates}, "
-                             f"{ring_key_candidates}, {descriptor_weight}, {bev_weight}, "
-                             f"{place_separation_m}, {candidate_separation_m}")
+                             f"place_separation_m, candidate_separation_m and ring_key_separation_m >= 0, "
+                             f"got {candidates}, {ring_key_candidates}, {descriptor_weight}, {bev_weight}, "
+                             f"{place_separation_m}, {candidate_separation_m}, {ring_key_separation_m}")
         self.base = base
         self.candidates = candidates
         self.lateral_offsets_m = tuple(lateral_offsets_m)  # ``rerank.align_lateral``; (0,) = ``align``
@@ -187,12 +188,15 @@ class RerankScorer:
         # the descriptor's candidates as distinct places too: ``rerank.distinct_places`` with this radius over
         # its best CANDIDATE_POOL_FACTOR x candidates, the first ``candidates`` of that order; 0 = off
         self.candidate_separation_m = candidate_separation_m
+        # the same for the ring-key candidates: over the CANDIDATE_POOL_FACTOR x ring_key_candidates nearest
+        self.ring_key_separation_m = ring_key_separation_m
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
         descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
         bev = f"+bev {bev_weight:g}" if bev_weight else ""
         distinct = f"+places {place_separation_m:g} m" if place_separation_m else ""
         distinct += f"+distinct candidates {candidate_separation_m:g} m" if candidate_separation_m else ""
+        distinct += f"+distinct ring-key candidates {ring_key_separation_m:g} m" if ring_key_separation_m else ""
         self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}{bev}"
                      f"{distinct}@{candidates}{by_key}")
         self.seq = base.seq
@@ -231,27 +235,44 @@ class RerankScorer:
         k = min(self.candidates, len(descriptor_scores))
         if k == 0:
             return np.zeros(0, dtype=np.int64)
-        if self.candidate_separation_m > 0:
-            from model.rerank import CANDIDATE_POOL_FACTOR, distinct_places
-
-            pool_size = min(len(descriptor_scores), k * CANDIDATE_POOL_FACTOR)
-            pool = np.argpartition(-descriptor_scores, pool_size - 1)[:pool_size]
-            pool = pool[np.argsort(-descriptor_scores[pool], kind="stable")]
-            positions = self.seq.poses[database[pool], :3, 3]
-            top = pool[distinct_places(positions, self.candidate_separation_m)[:k]]
-        else:
-            top = np.argpartition(-descriptor_scores, k - 1)[:k]
+        top = self._distinct_best(database, descriptor_scores, k, self.candidate_separation_m)
         if self.ring_key_candidates and self.ring_keys is not None and self.query_ring_keys is not None:
             key_distance = np.linalg.norm(self.ring_keys[database] - self.query_ring_keys[query], axis=1)
             r = min(self.ring_key_candidates, len(database))
-            top = np.concatenate([top, np.setdiff1d(np.argpartition(key_distance, r - 1)[:r], top)])
+            by_key = self._distinct_best(database, -key_distance, r, self.ring_key_separation_m)
+            top = np.concatenate([top, np.setdiff1d(by_key, top)])
         return top
+
+    def _distinct_best(self, database: np.ndarray, scores: np.ndarray, k: int, separation_m: float
+                       ) -> np.ndarray:
+        """Positions of the best ``k`` of ``scores`` (higher is better); with ``separation_m`` > 0 the
+        first ``k`` of ``rerank.distinct_places`` over the best ``CANDIDATE_POOL_FACTOR * k``."""
+        if separation_m <= 0:
+            return np.argpartition(-scores, k - 1)[:k]
+        from model.rerank import CANDIDATE_POOL_FACTOR, distinct_places
+
+        pool_size = min(len(scores), k * CANDIDATE_POOL_FACTOR)
+        pool = np.argpartition(-scores, pool_size - 1)[:pool_size]
+        pool = pool[np.argsort(-scores[pool], kind="stable")]
+        return pool[distinct_places(self.seq.poses[database[pool], :3, 3], separation_m)[:k]]
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
         scores = np.asarray(self.base.scores(query, database), dtype=np.float64).copy()
         top = self.candidate_positions(query, database, scores)
         if len(top) == 0:
             return scores
+        alignment = self.candidate_scores(query, database, top, scores)
+        if self.place_separation_m:
+            positions = self.seq.poses[database[top], :3, 3]
+            alignment = separated_scores(alignment, positions, self.place_separation_m)
+        scores[top] = RERANK_OFFSET + alignment
+        return scores
+
+    def candidate_scores(self, query: int, database: np.ndarray, top: np.ndarray,
+                         descriptor_scores: np.ndarray) -> np.ndarray:
+        """The re-ranking score of each candidate ``database[top]`` (alignment, then the ring-key,
+        descriptor and BEV terms that are on), before the place separation. Each candidate's score depends
+        on it and the query alone, not on the other candidates."""
         _, alignment = self._align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
         if self.fuse_ring_key and self.ring_keys is not None and self.query_ring_keys is not None:
             from model.rerank import fused_score
@@ -261,16 +282,12 @@ class RerankScorer:
         if self.descriptor_weight:
             from model.rerank import with_descriptor
 
-            alignment = with_descriptor(alignment, scores[top], self.descriptor_weight)
+            alignment = with_descriptor(alignment, descriptor_scores[top], self.descriptor_weight)
         if self.bev_weight:
             from model.rerank import with_bev
 
             alignment = with_bev(alignment, self.bev_match(query, database[top]).score, self.bev_weight)
-        if self.place_separation_m:
-            positions = self.seq.poses[database[top], :3, 3]
-            alignment = separated_scores(alignment, positions, self.place_separation_m)
-        scores[top] = RERANK_OFFSET + alignment
-        return scores
+        return alignment
 
     def bev_match(self, query: int, frames: np.ndarray) -> Any:
         """BEV registration (``model.bev.register``) of the query as scored against each frame."""

@@ -390,3 +390,76 @@ def test_distinct_candidates_reach_past_near_copies_in_the_descriptor_order() ->
     assert few.candidate_positions(n - 1, database, descriptor).tolist() == [0, 1, 2, 3, 4, 5, 6, 7]
     with pytest.raises(ValueError, match="candidate_separation_m"):
         RerankScorer(base, candidates=3, candidate_separation_m=-1.0)
+
+
+def test_distinct_ring_key_candidates_reach_past_near_copies_by_ring_key() -> None:
+    n = 9
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(n)])
+    descriptors = np.tile(np.array([[1.0, 0.0]], dtype=np.float32), (n, 1))
+    poses = np.stack([np.eye(4)] * n)
+    poses[:n - 1, 0, 3] = [0.0, 0.5, 1.0, 1.5, 40.0, 40.5, 80.0, 120.0]
+    seq = CachedSequence("toy", images.astype(np.float16), poses, SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database = np.arange(n - 1)
+    descriptor = np.asarray(base.scores(n - 1, database), dtype=np.float64)
+    keys = np.zeros((n, 1))
+    keys[:n - 1, 0] = [7.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5]  # by ring key: 7, 1, 2, 3, 4, 5, 6, 0
+    plain = RerankScorer(base, candidates=1, ring_key_candidates=3)
+    distinct = RerankScorer(base, candidates=1, ring_key_candidates=3, ring_key_separation_m=5.0)
+    assert "distinct ring-key candidates 5 m" in distinct.name
+    for scorer in (plain, distinct):
+        scorer.ring_keys, scorer.query_ring_keys = keys, keys
+    # the descriptor's one candidate is frame 0 (all tie; the first wins), then the ring key's
+    assert plain.candidate_positions(n - 1, database, descriptor).tolist() == [0, 1, 2, 7]
+    # one ring-key candidate per place: 7 (x = 120), 1 (x = 0.5), 4 (x = 40); 2 and 3 are near 1
+    top = distinct.candidate_positions(n - 1, database, descriptor)
+    assert top[0] == 0 and sorted(top[1:].tolist()) == [1, 4, 7]
+    with pytest.raises(ValueError, match="ring_key_separation_m"):
+        RerankScorer(base, candidates=1, ring_key_separation_m=-1.0)
+
+
+def test_candidate_scores_depend_on_each_candidate_alone() -> None:
+    """What scripts/candidate_pool_study.py relies on: scoring candidates together or in parts agrees."""
+    n = 7
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(n - 1)]
+                      + [project(rotate_z(scene_points(SPEC, seed=2), 20.0), SPEC).range])
+    angles = np.radians(np.arange(n) * 7.0)
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * n), SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    scorer = RerankScorer(base, candidates=6, ring_key=True, lateral_offsets_m=(0.0, -1.0, 1.0),
+                          lateral_penalty=0.01, descriptor_weight=0.3)
+    database = np.arange(n - 1)
+    descriptor = np.asarray(base.scores(n - 1, database), dtype=np.float64)
+    every = scorer.candidate_scores(n - 1, database, database, descriptor)
+    parts = np.concatenate([scorer.candidate_scores(n - 1, database, database[[4, 1]], descriptor),
+                            scorer.candidate_scores(n - 1, database, database[[0, 2, 3, 5]], descriptor)])
+    np.testing.assert_allclose(parts, every[[4, 1, 0, 2, 3, 5]], rtol=0, atol=1e-9)
+    assert len(np.unique(np.round(every, 6))) == len(every)  # the check compares distinct values
+
+
+def test_candidate_pool_study_rebuilds_the_scorers_order_exactly() -> None:
+    from scripts.candidate_pool_study import PoolScorer, parse_configs
+
+    n = 10
+    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(n)])
+    angles = np.radians(np.arange(n) * 4.0)
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    poses = np.stack([np.eye(4)] * n)
+    poses[:, 0, 3] = [0.0, 1.0, 20.0, 21.0, 50.0, 51.0, 90.0, 91.0, 130.0, 0.0]
+    seq = CachedSequence("toy", images.astype(np.float16), poses, SPEC)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database, query = np.arange(n - 1), n - 1
+    configs = parse_configs("2/2/0,4/2/5")
+    assert [c.label for c in configs] == ["2/2/0", "4/2/5"]
+    scorers = [RerankScorer(base, c.descriptor, ring_key=True, ring_key_candidates=c.ring_key,
+                            descriptor_weight=0.3, candidate_separation_m=2.0, place_separation_m=10.0,
+                            ring_key_separation_m=c.ring_key_separation_m) for c in configs]
+    descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
+    tops = [s.candidate_positions(query, database, descriptor) for s in scorers]
+    assert len(tops[0]) != len(tops[1])  # two different candidate sets
+    union = np.unique(np.concatenate(tops))
+    fused = scorers[0].candidate_scores(query, database, union, descriptor)
+    for scorer, top in zip(scorers, tops):
+        rebuilt = PoolScorer("x", {query: (descriptor, union, fused, top)}, poses, 10.0).scores(query, database)
+        np.testing.assert_allclose(rebuilt, scorer.scores(query, database), rtol=0, atol=1e-9)
