@@ -148,6 +148,23 @@ def separated_scores(scores: np.ndarray, positions: np.ndarray, separation_m: fl
     return np.asarray(scores, dtype=np.float64) + np.where(kept, DISTINCT_OFFSET, 0.0)
 
 
+def fuse_terms(terms: dict[str, np.ndarray], ring_key_weight: float, descriptor_weight: float,
+               bev_weight: float) -> np.ndarray:
+    """The second stage's score of each candidate from ``RerankScorer.candidate_terms``: the alignment,
+    less the weighted ring-key distance (``rerank.fused_score``), plus the weighted descriptor similarity and
+    BEV score (``rerank.with_descriptor``, ``rerank.with_bev``); a term that is absent counts as off."""
+    from model.rerank import fused_score, with_bev, with_descriptor
+
+    score = np.asarray(terms["alignment"], dtype=np.float64)
+    if "ring_key_distance" in terms:
+        score = fused_score(score, terms["ring_key_distance"], weight=ring_key_weight)
+    if descriptor_weight and "descriptor" in terms:
+        score = with_descriptor(score, terms["descriptor"], descriptor_weight)
+    if bev_weight and "bev" in terms:
+        score = with_bev(score, terms["bev"], bev_weight)
+    return score
+
+
 class RerankScorer:
     """A ``NetworkScorer`` whose best ``candidates`` frames are re-ordered by range-image alignment
     (model/rerank.py): they score ``RERANK_OFFSET`` + the alignment peak, the rest keep their descriptor
@@ -196,7 +213,8 @@ class RerankScorer:
         bev = f"+bev {bev_weight:g}" if bev_weight else ""
         distinct = f"+places {place_separation_m:g} m" if place_separation_m else ""
         distinct += f"+distinct candidates {candidate_separation_m:g} m" if candidate_separation_m else ""
-        distinct += f"+distinct ring-key candidates {ring_key_separation_m:g} m" if ring_key_separation_m else ""
+        if ring_key_separation_m:
+            distinct += f"+distinct ring-key candidates {ring_key_separation_m:g} m"
         self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}{bev}"
                      f"{distinct}@{candidates}{by_key}")
         self.seq = base.seq
@@ -273,21 +291,25 @@ class RerankScorer:
         """The re-ranking score of each candidate ``database[top]`` (alignment, then the ring-key,
         descriptor and BEV terms that are on), before the place separation. Each candidate's score depends
         on it and the query alone, not on the other candidates."""
+        from model.rerank import RING_KEY_WEIGHT
+
+        return fuse_terms(self.candidate_terms(query, database, top, descriptor_scores), RING_KEY_WEIGHT,
+                          self.descriptor_weight, self.bev_weight)
+
+    def candidate_terms(self, query: int, database: np.ndarray, top: np.ndarray,
+                        descriptor_scores: np.ndarray) -> dict[str, np.ndarray]:
+        """The terms ``fuse_terms`` adds up, per candidate: ``alignment`` (the peak less the lateral penalty),
+        and where the scorer uses them ``ring_key_distance``, ``descriptor`` (its similarity) and ``bev``."""
         _, alignment = self._align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
+        terms = {"alignment": alignment}
         if self.fuse_ring_key and self.ring_keys is not None and self.query_ring_keys is not None:
-            from model.rerank import fused_score
-
-            distance = np.linalg.norm(self.ring_keys[database[top]] - self.query_ring_keys[query], axis=1)
-            alignment = fused_score(alignment, distance)
+            terms["ring_key_distance"] = np.linalg.norm(
+                self.ring_keys[database[top]] - self.query_ring_keys[query], axis=1)
         if self.descriptor_weight:
-            from model.rerank import with_descriptor
-
-            alignment = with_descriptor(alignment, descriptor_scores[top], self.descriptor_weight)
+            terms["descriptor"] = np.asarray(descriptor_scores, dtype=np.float64)[top]
         if self.bev_weight:
-            from model.rerank import with_bev
-
-            alignment = with_bev(alignment, self.bev_match(query, database[top]).score, self.bev_weight)
-        return alignment
+            terms["bev"] = self.bev_match(query, database[top]).score
+        return terms
 
     def bev_match(self, query: int, frames: np.ndarray) -> Any:
         """BEV registration (``model.bev.register``) of the query as scored against each frame."""

@@ -22,7 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-DEFAULT_CONFIGS = "50/25/0,75/25/0,100/25/0,50/50/0,75/50/0,100/50/0,50/25/2,75/25/2,100/25/2,50/50/2,75/50/2,100/50/2"
+TERMS = ("alignment", "ring_key_distance", "descriptor", "bev")
+DEFAULT_WEIGHTS = ",".join(f"{k:g}/{d:g}/{b:g}" for k in (0.25, 0.5, 1.0) for d in (0.0, 0.3, 0.6, 1.0)
+                           for b in (1.0, 2.0, 4.0))
+DEFAULT_CONFIGS = ",".join(f"{n}/{m}/{s}" for s in (0, 2) for m in (25, 50) for n in (50, 75, 100))
 
 
 @dataclass(frozen=True)
@@ -45,21 +48,34 @@ def parse_configs(text: str) -> list[PoolConfig]:
 
 
 class PoolScorer:
-    """One configuration's order, rebuilt from the stored descriptor scores and candidate scores."""
+    """One configuration's order, rebuilt from the stored descriptor scores and candidate terms, fused with
+    ``weights`` (ring key, descriptor, BEV: ``model.evaluate.fuse_terms``)."""
 
-    def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float) -> None:
+    def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float,
+                 weights: tuple[float, float, float]) -> None:
         self.name, self.stored, self.poses, self.separation_m = label, stored, poses, separation_m
+        self.weights = weights
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
-        from model.evaluate import RERANK_OFFSET, separated_scores
+        from model.evaluate import RERANK_OFFSET, fuse_terms, separated_scores
 
-        descriptor, union, fused, top = self.stored[query]
+        descriptor, union, terms, top = self.stored[query]
         scores = descriptor.copy()
         if len(top):
             where = np.searchsorted(union, top)
-            scores[top] = RERANK_OFFSET + separated_scores(fused[where], self.poses[database[top], :3, 3],
+            fused = fuse_terms({name: term[where] for name, term in terms.items()}, *self.weights)
+            scores[top] = RERANK_OFFSET + separated_scores(fused, self.poses[database[top], :3, 3],
                                                            self.separation_m)
         return scores
+
+
+def parse_weights(text: str) -> list[tuple[float, float, float]]:
+    """``K/D/B,...``: ring-key, descriptor and BEV weights."""
+    weights = []
+    for item in text.split(","):
+        k, d, b = (float(v) for v in item.split("/"))
+        weights.append((k, d, b))
+    return weights
 
 
 def candidate_recall(gt, tops: dict, first: int, exclusion: int, n: int) -> float:
@@ -75,12 +91,43 @@ def candidate_recall(gt, tops: dict, first: int, exclusion: int, n: int) -> floa
     return found / max(1, counted)
 
 
+def evaluate_rows(seq, gt, config, stored: dict, labels: list[str], weights: list[tuple[float, float, float]],
+                  separation_m: float) -> list[dict]:
+    """One row per (configuration, weights): the eval's metrics and the candidate recall."""
+    from model.evaluate import evaluate_scorer
+
+    rows = []
+    for label in labels:
+        recall = candidate_recall(gt, {q: v[3] for q, v in stored[label].items()}, config.exclusion + 1,
+                                  config.exclusion, len(seq))
+        mean_candidates = float(np.mean([len(v[3]) for v in stored[label].values()]))
+        for weight in weights:
+            scorer = PoolScorer(label, stored[label], seq.poses, separation_m, weight)
+            result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
+            rows.append({"config": label, "weights": "/".join(f"{w:g}" for w in weight),
+                         "candidates_mean": mean_candidates, "candidate_recall": recall,
+                         "recall_at_1": result.recall_at_1, "recall_at_1pct": result.recall_at_1pct,
+                         "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max})
+            print(f"{label:>10} weights {rows[-1]['weights']:>12}: candidates {mean_candidates:6.1f}  "
+                  f"candidate recall {recall:.4f}  R@1 {result.recall_at_1:.4f}  "
+                  f"R@1% {result.recall_at_1pct:.4f}  AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  "
+                  f"F1max {result.f1_max:.4f}", flush=True)
+    return rows
+
+
 def main() -> None:
     from tqdm import tqdm
 
-    from model.evaluate import EvalConfig, RerankScorer, build_scorers, evaluate_scorer, ground_truth
-    from model.rerank import (BEV_WEIGHT, CANDIDATE_SEPARATION_M, DESCRIPTOR_WEIGHT, LATERAL_OFFSETS_M,
-                              LATERAL_PENALTY_PER_M, MIN_SEPARATION_M)
+    from model.evaluate import EvalConfig, ground_truth
+    from model.rerank import (
+        BEV_WEIGHT,
+        CANDIDATE_SEPARATION_M,
+        DESCRIPTOR_WEIGHT,
+        LATERAL_OFFSETS_M,
+        LATERAL_PENALTY_PER_M,
+        MIN_SEPARATION_M,
+        RING_KEY_WEIGHT,
+    )
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
 
@@ -88,67 +135,81 @@ def main() -> None:
     ap.add_argument("--split", required=True)
     ap.add_argument("--checkpoint", type=Path, default=Path("model/weights/cctnet.pt"))
     ap.add_argument("--cache", default="runs/cache")
-    ap.add_argument("--configs", default=DEFAULT_CONFIGS, help="N/M/S,...: descriptor / ring-key candidates / "
-                    "the ring-key candidates' separation in m")
+    ap.add_argument("--configs", default=DEFAULT_CONFIGS,
+                    help="N/M/S,...: descriptor / ring-key candidates / their separation in m")
+    ap.add_argument("--weights", default=DEFAULT_WEIGHTS,
+                    help="K/D/B,...: ring-key / descriptor / BEV weights scored on --weights-config")
+    ap.add_argument("--weights-config", default="50/25/0",
+                    help="the configuration the weight grid is scored on")
     ap.add_argument("--rotate-queries", action="store_true")
+    ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
     ap.add_argument("--save", type=Path)
     ap.add_argument("--load", type=Path)
+    ap.add_argument("--save-only", action="store_true", help="score nothing yet (with --save): for a split "
+                    "that is to be scored only after a decision")
     ap.add_argument("--out", type=Path, help="a JSON summary")
     args = ap.parse_args()
 
     configs = parse_configs(args.configs)
-    config = EvalConfig(rotate_queries=args.rotate_queries)
+    config = EvalConfig(rotate_queries=args.rotate_queries, exclusion=args.exclusion)
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
-    first = config.exclusion + 1
     if args.load:
         arrays = np.load(args.load)
         saved = [str(label) for label in arrays["labels"]]
         configs = [c for c in configs if c.label in saved]
-        queries = [int(q) for q in arrays["queries"]]
-        stored = {c.label: {q: (arrays[f"descriptor_{q}"], arrays[f"union_{q}"], arrays[f"fused_{q}"],
-                                arrays[f"top_{saved.index(c.label)}_{q}"]) for q in queries} for c in configs}
-    else:
-        base = build_scorers(seq, config, [("model", args.checkpoint)], [], progress=False)[0]
-        scorers = [RerankScorer(base, c.descriptor, ring_key=True, lateral_offsets_m=LATERAL_OFFSETS_M,
-                                lateral_penalty=LATERAL_PENALTY_PER_M, ring_key_candidates=c.ring_key,
-                                descriptor_weight=DESCRIPTOR_WEIGHT, bev_weight=BEV_WEIGHT,
-                                candidate_separation_m=CANDIDATE_SEPARATION_M,
-                                ring_key_separation_m=c.ring_key_separation_m) for c in configs]
         stored = {c.label: {} for c in configs}
-        arrays = {}
-        for query in tqdm(range(first, len(seq)), desc="candidate pools", unit="query"):
-            database = np.arange(0, query - config.exclusion)
-            descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
-            tops = [s.candidate_positions(query, database, descriptor) for s in scorers]
-            union = np.unique(np.concatenate(tops))
-            fused = scorers[0].candidate_scores(query, database, union, descriptor)
-            for c, top in zip(configs, tops):
-                stored[c.label][query] = (descriptor, union, fused, top)
-            arrays.update({f"descriptor_{query}": descriptor, f"union_{query}": union,
-                           f"fused_{query}": fused,
-                           **{f"top_{k}_{query}": top for k, top in enumerate(tops)}})
-        if args.save:
-            args.save.parent.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(args.save, labels=np.array([c.label for c in configs]),
-                                queries=np.array(sorted(stored[configs[0].label])), **arrays)
-    rows = []
-    for c in configs:
-        scorer = PoolScorer(c.label, stored[c.label], seq.poses, MIN_SEPARATION_M)
-        result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
-        recall = candidate_recall(gt, {q: v[3] for q, v in stored[c.label].items()}, first, config.exclusion,
-                                  len(seq))
-        mean_candidates = float(np.mean([len(v[3]) for v in stored[c.label].values()]))
-        rows.append({"config": c.label, "candidates_mean": mean_candidates, "candidate_recall": recall,
-                     "recall_at_1": result.recall_at_1, "recall_at_1pct": result.recall_at_1pct,
-                     "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max})
-        print(f"{c.label:>10}: candidates {mean_candidates:6.1f}  candidate recall {recall:.4f}  "
-              f"R@1 {result.recall_at_1:.4f}  R@1% {result.recall_at_1pct:.4f}  AR@5 {result.ar[4]:.4f}  "
-              f"AR@10 {result.ar[9]:.4f}  F1max {result.f1_max:.4f}", flush=True)
+        for q in (int(q) for q in arrays["queries"]):
+            descriptor, union = arrays[f"descriptor_{q}"], arrays[f"union_{q}"]
+            terms = {t: arrays[f"term_{t}_{q}"] for t in TERMS}
+            for c in configs:
+                stored[c.label][q] = (descriptor, union, terms, arrays[f"top_{saved.index(c.label)}_{q}"])
+    else:
+        service = dict(lateral_offsets_m=LATERAL_OFFSETS_M, lateral_penalty=LATERAL_PENALTY_PER_M,
+                       descriptor_weight=DESCRIPTOR_WEIGHT, bev_weight=BEV_WEIGHT,
+                       candidate_separation_m=CANDIDATE_SEPARATION_M)
+        stored = score_candidates(seq, config, args.checkpoint, configs, args.save, tqdm, service)
+        if args.save_only:
+            return
+    service_weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
+    rows = evaluate_rows(seq, gt, config, stored, [c.label for c in configs], [service_weights],
+                         MIN_SEPARATION_M)
+    grid = [w for w in parse_weights(args.weights) if w != service_weights] if args.weights else []
+    if grid and args.weights_config in stored:
+        rows += evaluate_rows(seq, gt, config, stored, [args.weights_config], grid, MIN_SEPARATION_M)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "rotate_queries": args.rotate_queries,
-                                        "place_separation_m": MIN_SEPARATION_M, "rows": rows}, indent=1))
+                                        "place_separation_m": MIN_SEPARATION_M,
+                                        "service_weights": service_weights, "rows": rows}, indent=1))
+
+
+def score_candidates(seq, config, checkpoint: Path, configs: list[PoolConfig], save: Path | None, tqdm,
+                     service: dict) -> dict:
+    """Every query's candidates of every configuration, scored once together; saved to ``save``."""
+    from model.evaluate import RerankScorer, build_scorers
+
+    base = build_scorers(seq, config, [("model", checkpoint)], [], progress=False)[0]
+    scorers = [RerankScorer(base, c.descriptor, ring_key=True, ring_key_candidates=c.ring_key,
+                            ring_key_separation_m=c.ring_key_separation_m, **service) for c in configs]
+    stored: dict = {c.label: {} for c in configs}
+    arrays: dict = {}
+    for query in tqdm(range(config.exclusion + 1, len(seq)), desc="candidate pools", unit="query"):
+        database = np.arange(0, query - config.exclusion)
+        descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
+        tops = [s.candidate_positions(query, database, descriptor) for s in scorers]
+        union = np.unique(np.concatenate(tops))
+        terms = scorers[0].candidate_terms(query, database, union, descriptor)
+        for c, top in zip(configs, tops, strict=True):
+            stored[c.label][query] = (descriptor, union, terms, top)
+        arrays.update({f"descriptor_{query}": descriptor, f"union_{query}": union,
+                       **{f"term_{t}_{query}": terms[t] for t in TERMS},
+                       **{f"top_{k}_{query}": top for k, top in enumerate(tops)}})
+    if save:
+        save.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(save, labels=np.array([c.label for c in configs]),
+                            queries=np.array(sorted(stored[configs[0].label])), **arrays)
+    return stored
 
 
 if __name__ == "__main__":

@@ -439,6 +439,7 @@ def test_candidate_scores_depend_on_each_candidate_alone() -> None:
 
 
 def test_candidate_pool_study_rebuilds_the_scorers_order_exactly() -> None:
+    from model.rerank import RING_KEY_WEIGHT
     from scripts.candidate_pool_study import PoolScorer, parse_configs
 
     n = 10
@@ -453,13 +454,24 @@ def test_candidate_pool_study_rebuilds_the_scorers_order_exactly() -> None:
     configs = parse_configs("2/2/0,4/2/5")
     assert [c.label for c in configs] == ["2/2/0", "4/2/5"]
     scorers = [RerankScorer(base, c.descriptor, ring_key=True, ring_key_candidates=c.ring_key,
-                            descriptor_weight=0.3, candidate_separation_m=2.0, place_separation_m=10.0,
-                            ring_key_separation_m=c.ring_key_separation_m) for c in configs]
+                            descriptor_weight=0.3, bev_weight=2.0, candidate_separation_m=2.0,
+                            place_separation_m=10.0, ring_key_separation_m=c.ring_key_separation_m)
+               for c in configs]
     descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
     tops = [s.candidate_positions(query, database, descriptor) for s in scorers]
     assert len(tops[0]) != len(tops[1])  # two different candidate sets
     union = np.unique(np.concatenate(tops))
-    fused = scorers[0].candidate_scores(query, database, union, descriptor)
-    for scorer, top in zip(scorers, tops):
-        rebuilt = PoolScorer("x", {query: (descriptor, union, fused, top)}, poses, 10.0).scores(query, database)
+    terms = scorers[0].candidate_terms(query, database, union, descriptor)
+    assert sorted(terms) == ["alignment", "bev", "descriptor", "ring_key_distance"]
+    weights = (RING_KEY_WEIGHT, 0.3, 2.0)
+    for scorer, top in zip(scorers, tops, strict=True):
+        stored = {query: (descriptor, union, terms, top)}
+        rebuilt = PoolScorer("x", stored, poses, 10.0, weights).scores(query, database)
         np.testing.assert_allclose(rebuilt, scorer.scores(query, database), rtol=0, atol=1e-9)
+    # other weights rebuild the order of a scorer built with them
+    other = RerankScorer(base, 4, ring_key=True, ring_key_candidates=2, descriptor_weight=1.0, bev_weight=0.5,
+                         candidate_separation_m=2.0, place_separation_m=10.0, ring_key_separation_m=5.0)
+    rebuilt = PoolScorer("x", {query: (descriptor, union, terms, tops[1])}, poses, 10.0,
+                         (RING_KEY_WEIGHT, 1.0, 0.5)).scores(query, database)
+    np.testing.assert_allclose(rebuilt, other.scores(query, database), rtol=0, atol=1e-9)
+    assert not np.allclose(rebuilt, scorers[1].scores(query, database))  # the weights do change the scores
