@@ -837,7 +837,8 @@ def check_baselines(baselines: list[str]) -> None:
 
 def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_penalty: float,
                 ring_key_candidates: int, descriptor_weight: float, bev_weight: float,
-                place_separation_m: float, candidate_separation_m: float = 0.0) -> list[dict[str, Any]]:
+                place_separation_m: float, candidate_separation_m: float = 0.0,
+                ring_key_separation_m: float = 0.0) -> list[dict[str, Any]]:
     """``RerankScorer`` keyword sets of ``build_scorers``' re-ranking rows: the alignment alone, then one row
     per option that is on, each adding it to the row before (in this order)."""
     steps = [(ring_key, {"ring_key": True}),
@@ -847,7 +848,8 @@ def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_pe
              (descriptor_weight > 0, {"descriptor_weight": descriptor_weight}),
              (bev_weight > 0, {"bev_weight": bev_weight}),
              (place_separation_m > 0, {"place_separation_m": place_separation_m}),
-             (candidate_separation_m > 0, {"candidate_separation_m": candidate_separation_m})]
+             (candidate_separation_m > 0, {"candidate_separation_m": candidate_separation_m}),
+             (ring_key_separation_m > 0, {"ring_key_separation_m": ring_key_separation_m})]
     rows: list[dict[str, Any]] = [{}]
     for on, options in steps:
         if on:
@@ -861,7 +863,7 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                   lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                   ring_key_candidates: int = 0, descriptor_weight: float = 0.0,
                   bev_weight: float = 0.0, place_separation_m: float = 0.0,
-                  candidate_separation_m: float = 0.0) -> list[Any]:
+                  candidate_separation_m: float = 0.0, ring_key_separation_m: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -877,7 +879,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     the last row again with candidates within that distance of a better one moved after the others
     (``rerank.distinct_places``; ``separated_scores``). ``candidate_separation_m`` > 0 adds one more: the
     last row again with the descriptor's candidates chosen as distinct places
-    (``RerankScorer(candidate_separation_m=)``).
+    (``RerankScorer(candidate_separation_m=)``). ``ring_key_separation_m`` > 0 adds one more: the last row
+    again with the ring-key candidates chosen as distinct places (``RerankScorer(ring_key_separation_m=)``).
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
@@ -905,7 +908,7 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             base = scorers[-1]
             scorers.extend(RerankScorer(base, rerank, **row) for row in rerank_rows(
                 ring_key, lateral_offsets_m, lateral_penalty, ring_key_candidates, descriptor_weight,
-                bev_weight, place_separation_m, candidate_separation_m))
+                bev_weight, place_separation_m, candidate_separation_m, ring_key_separation_m))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -929,8 +932,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    ring_key: bool = False, lateral_offsets_m: tuple[float, ...] = (0.0,),
                    lateral_penalty: float = 0.0, ring_key_candidates: int = 0,
                    descriptor_weight: float = 0.0, bev_weight: float = 0.0,
-                   place_separation_m: float = 0.0, candidate_separation_m: float = 0.0
-                   ) -> tuple[list[MethodResult], dict]:
+                   place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
+                   ring_key_separation_m: float = 0.0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
@@ -938,7 +941,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                             lateral_offsets_m=lateral_offsets_m, lateral_penalty=lateral_penalty,
                             ring_key_candidates=ring_key_candidates, descriptor_weight=descriptor_weight,
                             bev_weight=bev_weight, place_separation_m=place_separation_m,
-                            candidate_separation_m=candidate_separation_m)
+                            candidate_separation_m=candidate_separation_m,
+                            ring_key_separation_m=ring_key_separation_m)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

@@ -75,6 +75,13 @@ CANDIDATE_POOL_FACTOR: int = 4
 # (0.9517 -> 0.9522, tied with 5 m) and kept because it won on seeds 3 and 4 (0.9441 -> 0.9573, mean Recall@1
 # 0.9138 -> 0.9161); docs/evaluation.md, "Session 13".
 CANDIDATE_SEPARATION_M: float = 2.0
+# How many candidates the descriptor gives the second stage (the service's CCTNET_RERANK_CANDIDATES; 50
+# from session 3 to 13), and the ring-key candidates as distinct places too: the first of
+# ``distinct_places`` over the CANDIDATE_POOL_FACTOR times as many nearest by ring key. Chosen together
+# (N / M / S grid) by the mean Recall@1% over val_city seeds 0-2 (0.9522 -> 0.9558) and kept because they
+# won on seeds 3 and 4 (0.9573 -> 0.9583, mean Recall@1 0.9161 -> 0.9177); docs/evaluation.md, "Session 14".
+RERANK_CANDIDATES: int = 75
+RING_KEY_SEPARATION_M: float = 2.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:

@@ -107,7 +107,8 @@ def evaluate_rows(seq, gt, config, stored: dict, labels: list[str], weights: lis
             rows.append({"config": label, "weights": "/".join(f"{w:g}" for w in weight),
                          "candidates_mean": mean_candidates, "candidate_recall": recall,
                          "recall_at_1": result.recall_at_1, "recall_at_1pct": result.recall_at_1pct,
-                         "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max})
+                         "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max,
+                         "top1": result.top1})
             print(f"{label:>10} weights {rows[-1]['weights']:>12}: candidates {mean_candidates:6.1f}  "
                   f"candidate recall {recall:.4f}  R@1 {result.recall_at_1:.4f}  "
                   f"R@1% {result.recall_at_1pct:.4f}  AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  "
@@ -148,6 +149,9 @@ def main() -> None:
     ap.add_argument("--save-only", action="store_true", help="score nothing yet (with --save): for a split "
                     "that is to be scored only after a decision")
     ap.add_argument("--out", type=Path, help="a JSON summary")
+    ap.add_argument("--top1", type=Path, help="JSON of --top1-config's top-1 rows at the service's weights "
+                    "(scripts/bev_yaw_study.py)")
+    ap.add_argument("--top1-config", default="75/25/2")
     args = ap.parse_args()
 
     configs = parse_configs(args.configs)
@@ -177,6 +181,10 @@ def main() -> None:
     grid = [w for w in parse_weights(args.weights) if w != service_weights] if args.weights else []
     if grid and args.weights_config in stored:
         rows += evaluate_rows(seq, gt, config, stored, [args.weights_config], grid, MIN_SEPARATION_M)
+    if args.top1:
+        args.top1.write_text(json.dumps(next(r["top1"] for r in rows if r["config"] == args.top1_config)))
+    for row in rows:
+        del row["top1"]
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "rotate_queries": args.rotate_queries,

@@ -183,7 +183,12 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              candidate_separation: float = typer.Option(
                  0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
                  "the descriptor's candidates chosen as distinct places with this radius over its best 4 x "
-                 "--rerank (the service's CCTNET_RERANK_CANDIDATE_SEPARATION_M)")) -> None:
+                 "--rerank (the service's CCTNET_RERANK_CANDIDATE_SEPARATION_M)"),
+             ring_key_separation: float = typer.Option(
+                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
+                 "the ring-key candidates chosen as distinct places with this radius over the 4 x "
+                 "--ring-key-candidates nearest by key (the service's CCTNET_RERANK_RING_KEY_SEPARATION_M)")
+             ) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
 
@@ -230,7 +235,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                  ring_key_candidates=ring_key_candidates,
                                  descriptor_weight=descriptor_weight, bev_weight=bev_weight,
                                  place_separation_m=place_separation,
-                                 candidate_separation_m=candidate_separation)
+                                 candidate_separation_m=candidate_separation,
+                                 ring_key_separation_m=ring_key_separation)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

@@ -16,6 +16,8 @@ from model.rerank import (
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
     MIN_SEPARATION_M,
+    RERANK_CANDIDATES,
+    RING_KEY_SEPARATION_M,
     RING_KEY_WEIGHT,
     YAW_SWITCH_DEG,
     check_lateral_offsets,
@@ -78,10 +80,12 @@ class Settings(BaseSettings):
         "to the process allocator after each pass (same outputs)")
     # docs/evaluation.md "Session 3" (val split, shipped model): re-ranking the descriptor's best 50 lifted
     # Recall@1 0.527 -> 0.650 (overlap criterion; unpooled 25: 0.591, 50: 0.647, 100: 0.658) and
-    # 0.130 -> 0.540 (4 m criterion).
+    # 0.130 -> 0.540 (4 m criterion). "Session 14": 75, with the ring-key candidates as distinct places,
+    # chosen by the mean Recall@1% over val_city seeds 0-2 and kept on seeds 3 and 4.
     rerank_candidates: int = Field(
-        50, ge=0, description="0 = off; how many descriptor candidates are re-ranked by range-image "
-        "alignment (model/rerank.py) before the k best are returned; needs maps that keep their range images")
+        RERANK_CANDIDATES, ge=0, description="0 = off; how many descriptor candidates are re-ranked by "
+        "range-image alignment (model/rerank.py) before the k best are returned; needs maps that keep their "
+        "range images")
     # docs/evaluation.md "Session 4" (val split, shipped model, 50 candidates): fusing the alignment with the
     # Scan Context ring-key distance (model.rerank.fused_score) lifted Recall@1 0.650 -> 0.711.
     rerank_ring_key_weight: float = Field(
@@ -126,6 +130,11 @@ class Settings(BaseSettings):
     rerank_ring_key_candidates: int = Field(
         25, ge=0, description="re-rank also this many keyframes nearest to the query by Scan Context ring "
         "key (beside the descriptor's rerank_candidates; the same filters apply); 0 = the descriptor's only")
+    # docs/evaluation.md "Session 14": the ring-key candidates as distinct places (with 75 by descriptor).
+    rerank_ring_key_separation_m: float = Field(
+        RING_KEY_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the ring-key candidates as distinct "
+        "places: the first rerank_ring_key_candidates of model.rerank.distinct_places with this radius over "
+        "the CANDIDATE_POOL_FACTOR (4) x as many nearest by ring key; 0 = the nearest ones")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

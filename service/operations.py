@@ -9,6 +9,7 @@ alignment (model/rerank.py, ``search``).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import TypeVar
 
@@ -402,9 +403,10 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
         skip = {kid for kid, _ in ranked}
         query_key = await run_in_threadpool(query_ring_key, query.image, spec_of(record))
-        ranked += await run_in_threadpool(lambda: index.ring_key_neighbours(
-            query_key, query.descriptor, state.settings.rerank_ring_key_candidates, skip, excluded,
-            filters.min_similarity))
+        ranked += await run_in_threadpool(
+            ring_key_candidates, index, query_key, query.descriptor,
+            state.settings.rerank_ring_key_candidates, state.settings.rerank_ring_key_separation_m, skip,
+            excluded, filters.min_similarity)
     similarity = dict(ranked)
 
     async def records(ids: list[int]) -> dict[int, KeyframeRecord]:
@@ -440,6 +442,25 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         estimate_yaw_batch, query.features, np.stack([features[kid] for kid in present]))
     return SearchResult([hit(frames[kid], float(yaw), float(score))
                          for kid, yaw, score in zip(present, yaws, scores, strict=True)], "descriptor")
+
+
+def ring_key_candidates(index: MapIndex, query_key: np.ndarray, query_descriptor: np.ndarray, count: int,
+                        separation_m: float, skip: set[int], excluded: Callable[[], np.ndarray],
+                        min_similarity: float) -> list[tuple[int, float]]:
+    """The re-ranked candidates by ring key, (keyframe id, similarity), that are not in ``skip`` (the
+    descriptor's).
+
+    With ``separation_m`` 0 the ``count`` nearest by ring key outside ``skip``. Otherwise, as
+    ``model.evaluate.RerankScorer`` does with ``ring_key_separation_m``: the first ``count`` of
+    ``model.rerank.distinct_places`` over the ``CANDIDATE_POOL_FACTOR * count`` nearest (``skip`` included,
+    so a place the descriptor already brought in still suppresses its near-copies), less those in ``skip``.
+    """
+    if separation_m <= 0:
+        return index.ring_key_neighbours(query_key, query_descriptor, count, skip, excluded, min_similarity)
+    pool = index.ring_key_neighbours(query_key, query_descriptor, count * CANDIDATE_POOL_FACTOR, set(),
+                                     excluded, min_similarity)
+    distinct = distinct_first(index, pool, [kid for kid, _ in pool], separation_m)[:count]
+    return [item for item in distinct if item[0] not in skip]
 
 
 def distinct_first(index: MapIndex, items: list[T], keyframe_ids: list[int], separation_m: float) -> list[T]:

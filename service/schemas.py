@@ -235,7 +235,7 @@ class QueryFilters(BaseModel):
 
 
 RERANK_DESCRIPTION = (
-    "re-rank the descriptor's best CCTNET_RERANK_CANDIDATES (default 50) candidates by range-image "
+    "re-rank the descriptor's best CCTNET_RERANK_CANDIDATES (default 75) candidates by range-image "
     "alignment before the k best are returned (see QueryOut.ranking); false keeps the descriptor's order")
 Ranking = Literal["descriptor", "range_alignment"]
 SEPARATION_DESCRIPTION = (

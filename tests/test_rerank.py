@@ -355,12 +355,13 @@ def test_rerank_scorer_with_place_separation_lists_distinct_places_first() -> No
 def test_rerank_rows_add_one_option_per_row_in_order() -> None:
     from model.evaluate import rerank_rows
 
-    rows = rerank_rows(True, (0.0, -3.6, 3.6), 0.005, 25, 0.3, 2.0, 10.0, 2.0)
-    assert len(rows) == 8 and rows[0] == {}
+    rows = rerank_rows(True, (0.0, -3.6, 3.6), 0.005, 25, 0.3, 2.0, 10.0, 2.0, 2.0)
+    assert len(rows) == 9 and rows[0] == {}
     assert rows[-1] == {"ring_key": True, "lateral_offsets_m": (0.0, -3.6, 3.6), "lateral_penalty": 0.005,
                         "ring_key_candidates": 25, "descriptor_weight": 0.3, "bev_weight": 2.0,
-                        "place_separation_m": 10.0, "candidate_separation_m": 2.0}
-    assert all(rows[i].items() <= rows[i + 1].items() for i in range(7))  # cumulative
+                        "place_separation_m": 10.0, "candidate_separation_m": 2.0,
+                        "ring_key_separation_m": 2.0}
+    assert all(rows[i].items() <= rows[i + 1].items() for i in range(8))  # cumulative
     assert rerank_rows(False, (0.0,), 0.0, 0, 0.0, 2.0, 0.0) == [{}, {"bev_weight": 2.0}]
 
 

@@ -562,3 +562,49 @@ def test_candidate_separation_reranks_one_frame_per_place(tmp_path, checkpoint):
         assert chosen[spread] == set(want)
         places = {round(x_of[kid] / 10) for kid in chosen[spread]}
         assert len(places) == (2 if spread else 1)  # the three copies of place 3 crowd out the rest at 0
+
+
+def test_ring_key_separation_brings_in_one_frame_per_place(tmp_path, checkpoint, monkeypatch):
+    from service import operations
+
+    seen: list[list[int]] = []
+    real = operations.range_alignment
+
+    def spy(state, index, spec, query_image, ids, *rest):
+        seen.append(list(ids))
+        return real(state, index, spec, query_image, ids, *rest)
+
+    monkeypatch.setattr(operations, "range_alignment", spy)
+    query = rotate_z(synthetic_scan(3), 45.0)  # 8 whole columns: the ring key does not change
+    brought = {}
+    for spread in (0.0, 2.0):
+        with _client(tmp_path / str(spread), checkpoint, rerank_candidates=1,
+                     rerank_candidate_separation_m=0.0, rerank_ring_key_candidates=2,
+                     rerank_ring_key_separation_m=spread) as c:
+            assert c.app.state.service.settings.rerank_ring_key_separation_m == spread
+            _map(c)
+            ids = _places(c, n=6)  # x = 0, 10, ..., 50
+            x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
+            for x in (30.5, 31.0):  # two more scans of place 3, a metre or less from it
+                r = c.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(3)),
+                           data=meta_form(pose=pose_at(x, 0.0), session_id="s1", timestamp=x))
+                assert r.status_code == 201, r.text
+                x_of[r.json()["id"]] = x
+            seen.clear()
+            assert _query(c, query, k=1)["ranking"] == "range_alignment"
+        (candidates,) = seen
+        brought[spread] = [x_of[kid] for kid in candidates[1:]]  # after the descriptor's one
+        assert len(candidates) == len(set(candidates)) <= 3
+    assert all(abs(x - 30.0) <= 1.0 for x in brought[0.0]) and len(brought[0.0]) == 2  # near-copies
+    assert brought[2.0] and all(abs(a - b) > 2.0 for a in brought[2.0] for b in brought[2.0] if a != b)
+    assert len({round(x) for x in brought[2.0]}) == len(brought[2.0])  # one frame per place
+
+
+def test_ring_key_separation_default_is_the_models():
+    from model.rerank import RERANK_CANDIDATES, RING_KEY_SEPARATION_M
+
+    settings = Settings()
+    assert settings.rerank_ring_key_separation_m == RING_KEY_SEPARATION_M > 0
+    assert settings.rerank_candidates == RERANK_CANDIDATES
+    with pytest.raises(ValueError, match="rerank_ring_key_separation_m"):
+        Settings(rerank_ring_key_separation_m=-1.0)

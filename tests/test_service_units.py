@@ -68,6 +68,32 @@ def test_index_remove_and_filters(kind):
     assert len(index.search(vecs[0], 19, None, min_similarity=cut)) == 5
 
 
+def test_ring_key_candidates_as_distinct_places():
+    from service.operations import ring_key_candidates
+
+    xs = [0.0, 0.5, 1.0, 20.0, 20.5, 40.0, 60.0, 80.0]  # ids 100-102 one place, 103-104 another
+    index = MapIndex(8)
+    vecs = _unit(np.random.default_rng(2), len(xs))
+    index.add([Entry(e.keyframe_id, e.descriptor, e.position, e.timestamp, e.session_id,
+                     np.array([0.1 * (i + 1)], np.float32)) for i, e in enumerate(_entries(vecs, xs=xs))])
+    key, q = np.zeros(1, np.float32), vecs[0]
+
+    def ids(count, separation, skip=frozenset(), excluded=None):
+        excluded = excluded or (lambda: np.zeros(len(xs), dtype=bool))
+        hits = ring_key_candidates(index, key, q, count, separation, set(skip), excluded, 0.0)
+        return [kid for kid, _ in hits]
+
+    assert ids(3, 0.0) == [100, 101, 102]  # the nearest by key: one place three times
+    assert ids(3, 5.0) == [100, 103, 105]  # one per place, nearest by key first
+    assert ids(3, 5.0, skip={100}) == [103, 105]  # a skipped keyframe still suppresses its near-copies
+    assert ids(3, 0.0, skip={100}) == [101, 102, 103]  # without separation, count new ones
+    without_103 = np.array([False, False, False, True] + [False] * 4)
+    assert ids(3, 5.0, excluded=lambda: without_103) == [100, 104, 105]
+    assert ids(9, 200.0) == [100, 101, 102, 103, 104, 105, 106, 107]  # one place: the rest fill up in order
+    similarity = dict(ring_key_candidates(index, key, q, 3, 5.0, set(), lambda: np.zeros(8, bool), 0.0))
+    assert similarity[100] == pytest.approx(1.0, abs=1e-6)  # Eq. 11 of the descriptor, as the index gives
+
+
 def test_index_rejects_wrong_dimension():
     index = MapIndex(8)
     with pytest.raises(ValueError):
