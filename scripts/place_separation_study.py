@@ -2,8 +2,10 @@
 
     python scripts/place_separation_study.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt
 
-Runs the service's order once (``RerankScorer`` with the service's defaults: 50 + 25 candidates by ring key,
-lateral views, ring-key fusion, descriptor term 0.3, BEV term 2) and keeps every query's scores. Each
+Runs session 13's service order once (``RerankScorer`` with the service's defaults then: 50 + 25 candidates
+by ring key, lateral views, ring-key fusion, descriptor term 0.3, BEV term 2; since session 14 the service
+re-ranks 75 + 25, the ring-key ones as distinct places too, see scripts/candidate_pool_study.py) and keeps
+every query's scores. Each
 separation ``r`` of ``--separations`` then re-orders the re-ranked candidates exactly as the eval and the
 service do (``model.evaluate.separated_scores``: candidates within ``r`` m of a better one, by the database
 frames' poses, come after the others) and scores the order with the eval's protocol
