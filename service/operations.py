@@ -356,7 +356,9 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
     Re-ranking (ranking ``range_alignment``): the index gives the descriptor's best ``max(k,
     settings.rerank_candidates)`` candidates (with ``settings.rerank_candidate_separation_m`` > 0, the first
     that many of ``model.rerank.distinct_places`` over its best ``CANDIDATE_POOL_FACTOR`` times as many: one
-    frame per place where the descriptor's top is crowded with near-copies), the query's range image is
+    frame per place where the descriptor's top is crowded with near-copies) and the ring key's
+    ``settings.rerank_ring_key_candidates`` (``ring_key_candidates``: one per place with
+    ``settings.rerank_ring_key_separation_m`` > 0), the query's range image is
     aligned with each of theirs (``model.rerank.align_lateral``, one store read; ordered with the ring-key and
     descriptor terms unless their weights are 0, see ``range_alignment``), and the k best are returned; each
     hit's yaw and yaw_score come from that alignment, its similarity is still the descriptor's Eq. 11 value.

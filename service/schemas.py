@@ -330,8 +330,9 @@ class QueryOut(BaseModel):
     hits: list[Hit]
     ranking: Ranking = Field(
         description="'range_alignment': the descriptor's best max(k, CCTNET_RERANK_CANDIDATES) candidates "
-                    "(after the filters), and the CCTNET_RERANK_RING_KEY_CANDIDATES nearest by ring key, "
-                    "were re-ordered by the re-ranking score (how well the query's range image aligns with "
+                    "(after the filters), and the CCTNET_RERANK_RING_KEY_CANDIDATES nearest by ring key "
+                    "(one per place, CCTNET_RERANK_RING_KEY_SEPARATION_M), were re-ordered by the re-ranking "
+                    "score (how well the query's range image aligns with "
                     "theirs, yaw_score, with the ring-key, descriptor and BEV terms of docs/api.md) and the "
                     "first k kept; 'descriptor': hits in descriptor similarity "
                     "order (re-ranking off by setting or request, the map keeps no range images, or a "

@@ -537,20 +537,27 @@ def test_bev_grids_are_held_between_queries_and_give_the_same_scores(tmp_path, c
             assert len(grids) == (N_PLACES - 1 if capacity else 0)  # a deleted keyframe's grid goes too
 
 
+def _places_with_copies_of_place_3(c) -> dict[int, float]:
+    """A map of six places 10 m apart (x = 0, 10, ..., 50) and two more scans of place 3 a metre or less from
+    it; keyframe id -> x."""
+    _map(c)
+    ids = _places(c, n=6)
+    x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
+    for x in (30.5, 31.0):
+        r = c.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(3)),
+                   data=meta_form(pose=pose_at(x, 0.0), session_id="s1", timestamp=x))
+        assert r.status_code == 201, r.text
+        x_of[r.json()["id"]] = x
+    return x_of
+
+
 def test_candidate_separation_reranks_one_frame_per_place(tmp_path, checkpoint):
     query = synthetic_scan(3)  # its three stored copies share the top descriptor similarity
     chosen = {}
     for spread in (0.0, 2.0):
         with _client(tmp_path / str(spread), checkpoint, rerank_candidates=2, rerank_ring_key_candidates=0,
                      rerank_candidate_separation_m=spread) as c:
-            _map(c)
-            ids = _places(c, n=6)  # x = 0, 10, ..., 50
-            x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
-            for x in (30.5, 31.0):  # two more scans of place 3, a metre or less from it
-                r = c.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(3)),
-                           data=meta_form(pose=pose_at(x, 0.0), session_id="s1", timestamp=x))
-                assert r.status_code == 201, r.text
-                x_of[r.json()["id"]] = x
+            x_of = _places_with_copies_of_place_3(c)
             order = [h["keyframe_id"] for h in _query(c, query, k=8, rerank=False)["hits"]]
             body = _query(c, query, k=2)
         assert body["ranking"] == "range_alignment"
@@ -582,14 +589,7 @@ def test_ring_key_separation_brings_in_one_frame_per_place(tmp_path, checkpoint,
                      rerank_candidate_separation_m=0.0, rerank_ring_key_candidates=2,
                      rerank_ring_key_separation_m=spread) as c:
             assert c.app.state.service.settings.rerank_ring_key_separation_m == spread
-            _map(c)
-            ids = _places(c, n=6)  # x = 0, 10, ..., 50
-            x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
-            for x in (30.5, 31.0):  # two more scans of place 3, a metre or less from it
-                r = c.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(3)),
-                           data=meta_form(pose=pose_at(x, 0.0), session_id="s1", timestamp=x))
-                assert r.status_code == 201, r.text
-                x_of[r.json()["id"]] = x
+            x_of = _places_with_copies_of_place_3(c)
             seen.clear()
             assert _query(c, query, k=1)["ranking"] == "range_alignment"
         (candidates,) = seen
