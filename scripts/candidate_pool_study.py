@@ -5,12 +5,15 @@
 Each configuration ``N/M/S`` is the service's order (``RerankScorer`` with the service's defaults: lateral
 views, ring-key fusion, descriptor term, BEV term, distinct candidates at 2 m, distinct places at 50 m) with
 ``N`` candidates by descriptor and ``M`` by ring key, the ring-key ones chosen as distinct places at ``S`` m
-(0 = the nearest ``M`` by ring key, as the service does now). A candidate's re-ranking score depends on it
+(0 = the nearest ``M`` by ring key, as the service did until session 14; it takes 75/25/2 since). A
+candidate's re-ranking score depends on it
 and the query alone (``RerankScorer.candidate_scores``), so each query's candidates of every configuration
 are scored once, together, and each configuration's order is then rebuilt from those scores exactly as
 ``RerankScorer.scores`` builds it. Per configuration the script prints the eval's metrics and the
 candidate recall: the share of the queries with a match that have a true match among the candidates at all,
-which bounds Recall@1% from above. ``--save`` keeps the scores in an .npz and ``--load`` reads one instead.
+which bounds Recall@1% from above. Each candidate's terms are stored, so ``--weights`` (ring key /
+descriptor / BEV) re-fuses them on ``--weights-config`` (``model.evaluate.fuse_terms``) without scoring
+again. ``--save`` keeps the scores in an .npz and ``--load`` reads one instead.
 """
 
 from __future__ import annotations
