@@ -81,11 +81,13 @@ def parse_weights(text: str) -> list[tuple[float, float, float]]:
     return weights
 
 
-def candidate_recall(gt, tops: dict, first: int, exclusion: int, n: int) -> float:
+def candidate_recall(gt, tops: dict, exclusion: int) -> float:
+    """Share of the queries of ``tops`` (query -> candidate positions) with a match that have one among
+    their candidates."""
     from model.evaluate import first_correct
 
     found = counted = 0
-    for query in range(first, n):
+    for query in sorted(tops):
         database = np.arange(0, query - exclusion)
         if not gt.has_match(query, database):
             continue
@@ -101,8 +103,7 @@ def evaluate_rows(seq, gt, config, stored: dict, labels: list[str], weights: lis
 
     rows = []
     for label in labels:
-        recall = candidate_recall(gt, {q: v[3] for q, v in stored[label].items()}, config.exclusion + 1,
-                                  config.exclusion, len(seq))
+        recall = candidate_recall(gt, {q: v[3] for q, v in stored[label].items()}, config.exclusion)
         mean_candidates = float(np.mean([len(v[3]) for v in stored[label].values()]))
         for weight in weights:
             scorer = PoolScorer(label, stored[label], seq.poses, separation_m, weight)
@@ -120,18 +121,8 @@ def evaluate_rows(seq, gt, config, stored: dict, labels: list[str], weights: lis
 
 
 def main() -> None:
-    from tqdm import tqdm
-
     from model.evaluate import EvalConfig, ground_truth
-    from model.rerank import (
-        BEV_WEIGHT,
-        CANDIDATE_SEPARATION_M,
-        DESCRIPTOR_WEIGHT,
-        LATERAL_OFFSETS_M,
-        LATERAL_PENALTY_PER_M,
-        MIN_SEPARATION_M,
-        RING_KEY_WEIGHT,
-    )
+    from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
 
@@ -172,10 +163,7 @@ def main() -> None:
             for c in configs:
                 stored[c.label][q] = (descriptor, union, terms, arrays[f"top_{saved.index(c.label)}_{q}"])
     else:
-        service = dict(lateral_offsets_m=LATERAL_OFFSETS_M, lateral_penalty=LATERAL_PENALTY_PER_M,
-                       descriptor_weight=DESCRIPTOR_WEIGHT, bev_weight=BEV_WEIGHT,
-                       candidate_separation_m=CANDIDATE_SEPARATION_M)
-        stored = score_candidates(seq, config, args.checkpoint, configs, args.save, tqdm, service)
+        stored = score_candidates(seq, config, args.checkpoint, configs, args.save)
         if args.save_only:
             return
     service_weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
@@ -195,14 +183,27 @@ def main() -> None:
                                         "service_weights": service_weights, "rows": rows}, indent=1))
 
 
-def score_candidates(seq, config, checkpoint: Path, configs: list[PoolConfig], save: Path | None, tqdm,
-                     service: dict) -> dict:
-    """Every query's candidates of every configuration, scored once together; saved to ``save``."""
+def score_candidates(seq, config, checkpoint: Path, configs: list[PoolConfig], save: Path | None) -> dict:
+    """Every query's candidates of every configuration (the service's second stage otherwise), scored once
+    together; saved to ``save``."""
+    from tqdm import tqdm
+
     from model.evaluate import RerankScorer, build_scorers
+    from model.rerank import (
+        BEV_WEIGHT,
+        CANDIDATE_SEPARATION_M,
+        DESCRIPTOR_WEIGHT,
+        LATERAL_OFFSETS_M,
+        LATERAL_PENALTY_PER_M,
+    )
 
     base = build_scorers(seq, config, [("model", checkpoint)], [], progress=False)[0]
     scorers = [RerankScorer(base, c.descriptor, ring_key=True, ring_key_candidates=c.ring_key,
-                            ring_key_separation_m=c.ring_key_separation_m, **service) for c in configs]
+                            ring_key_separation_m=c.ring_key_separation_m,
+                            lateral_offsets_m=LATERAL_OFFSETS_M, lateral_penalty=LATERAL_PENALTY_PER_M,
+                            descriptor_weight=DESCRIPTOR_WEIGHT,
+                            bev_weight=BEV_WEIGHT, candidate_separation_m=CANDIDATE_SEPARATION_M)
+               for c in configs]
     stored: dict = {c.label: {} for c in configs}
     arrays: dict = {}
     for query in tqdm(range(config.exclusion + 1, len(seq)), desc="candidate pools", unit="query"):
