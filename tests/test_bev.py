@@ -149,3 +149,23 @@ def test_rerank_scorer_adds_the_weighted_bev_score_to_the_fused_score() -> None:
     assert (plain >= RERANK_OFFSET - 1.0).all()
     with pytest.raises(ValueError, match="bev_weight"):
         RerankScorer(base, candidates=4, bev_weight=-1.0)
+
+
+def test_the_reach_study_reads_every_shift_limit_off_one_correlation_as_register_would() -> None:
+    from scripts.bev_reach_study import peaks_by_reach
+
+    points = scene_points(SPEC, seed=0)
+    query = raised_points(_image(points), SPEC)
+    moved = [_moved(points, 30.0, (18.0, 12.0)), _moved(points, -90.0, (4.0, 0.0)),
+             _moved(scene_points(SPEC, seed=2), 10.0, (0.0, 0.0))]
+    widest = BevConfig(max_shift_m=50.0)
+    limits = [10.0, 30.0, 50.0]
+    grids = np.stack([occupancy(raised_points(_image(p), SPEC), widest) for p in moved])
+    got = peaks_by_reach(query, grids, widest, limits)
+    assert got.shape == (3, 3)
+    for limit, row in zip(limits, got, strict=True):
+        own = BevConfig(max_shift_m=limit)  # its own, smaller FFT where the limit allows
+        np.testing.assert_allclose(row, register(query, grids, own).score, atol=1e-5)
+    assert got[0, 0] < got[1, 0] - 0.1  # the 21.6 m shift is found only by the limits that reach it
+    with pytest.raises(ValueError, match="exceed"):
+        peaks_by_reach(query, grids, BevConfig(), [40.0])

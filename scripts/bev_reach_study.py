@@ -1,0 +1,161 @@
+"""Does a bird's-eye-view registration that reaches further lift Recall@1% of the service order?
+
+    python scripts/candidate_pool_study.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt \
+        --configs 75/25/2 --save runs/s15/s0.npz --save-only
+    python scripts/bev_reach_study.py --split datasets/val_city --pools runs/s15/s0.npz --save runs/s15/s0_bev.npz
+
+The Recall@1% misses left in session 14 are distant revisits whose best true match stands 28-34 m away
+(median), about where the BEV search of ``model/bev.py`` stops (shifts up to 30 m on grids of +-40 m). This
+script takes the service's order as ``candidate_pool_study.py --save`` stored it (its candidates and their
+alignment, ring-key and descriptor terms) and recomputes only the BEV term for every grid point ``R/S``
+of ``--reaches``: grids of +-``R`` m, shifts up to ``S`` m (cell and yaw steps as the service's). Each
+point's order is then rebuilt at the service's weights and place separation (``PoolScorer``) and scored
+with the eval's protocol, one line per point. The correlations of one radius are computed once, at the
+FFT size of its largest shift, and every shift limit is read from them (``peaks_by_reach``; without
+wrap-around the values are those of ``model.bev.register`` at each point's own size, which
+tests/test_bev.py checks). ``--save`` keeps the BEV terms in an .npz, ``--load`` reads one instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_REACHES = "40/30,40/40,40/50,60/30,60/40,60/50"
+
+
+def parse_reaches(text: str) -> list[tuple[float, float]]:
+    """``R/S,...``: grid radius and largest shift, metres."""
+    return [tuple(float(v) for v in item.split("/")) for item in text.split(",")]  # type: ignore[misc]
+
+
+def reach_label(radius_m: float, shift_m: float) -> str:
+    return f"{radius_m:g}/{shift_m:g}"
+
+
+def peaks_by_reach(query_xy: np.ndarray, candidate_grids: np.ndarray, config, shifts_m: list[float]
+                   ) -> np.ndarray:
+    """``[len(shifts_m), N]``: for each shift limit (at most ``config.max_shift_m``), the score
+    ``model.bev.register`` gives each candidate grid with that limit: the best normalised correlation over
+    the yaws and the shifts within it, at least 0."""
+    import torch
+
+    from model.bev import _shift_mask, _spectra, occupancy, rotated
+
+    if max(shifts_m) > config.max_shift_m:
+        raise ValueError(f"shift limits {shifts_m} exceed the config's {config.max_shift_m} m")
+    count, size = len(candidate_grids), config.fft_size
+    flat, lags = _shift_mask(config)
+    distance = np.hypot(lags[:, 0], lags[:, 1]) * config.cell_m
+    masks = [torch.as_tensor(np.nonzero(distance <= s)[0]) for s in shifts_m]
+    flat_t = torch.as_tensor(flat)
+    spectra = _spectra(np.asarray(candidate_grids), config)
+    queries = np.stack([occupancy(rotated(query_xy, yaw), config) for yaw in config.yaws_rad])
+    query_spectra = torch.conj(_spectra(queries, config))
+    best = torch.full((len(shifts_m), count), -np.inf)
+    for k in range(len(queries)):
+        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)[:, flat_t]
+        for i, mask in enumerate(masks):
+            best[i] = torch.maximum(best[i], corr[:, mask].max(dim=1).values)
+    return np.maximum(best.numpy().astype(np.float64), 0.0)
+
+
+def bev_terms(seq, pools: dict, reaches: list[tuple[float, float]]) -> dict[str, dict[int, np.ndarray]]:
+    """Per reach label, per query: the BEV score of each of the query's stored candidates (``union``)."""
+    from tqdm import tqdm
+
+    from model.bev import BevConfig, occupancy, raised_points
+
+    by_radius: dict[float, list[float]] = {}
+    for radius, shift in reaches:
+        by_radius.setdefault(radius, []).append(shift)
+    configs = {radius: replace(BevConfig(), radius_m=radius, max_shift_m=max(shifts))
+               for radius, shifts in by_radius.items()}
+    grids: dict[float, dict[int, np.ndarray]] = {radius: {} for radius in configs}
+    points: dict[int, np.ndarray] = {}
+
+    def raised(frame: int) -> np.ndarray:
+        if frame not in points:
+            points[frame] = raised_points(np.asarray(seq.ranges[frame]), seq.spec, BevConfig().raised_m)
+        return points[frame]
+
+    out: dict[str, dict[int, np.ndarray]] = {reach_label(r, s): {} for r, s in reaches}
+    for query in tqdm(sorted(pools), desc="BEV reach", unit="query"):
+        union = pools[query]
+        for radius, config in configs.items():
+            held = grids[radius]
+            for frame in (int(f) for f in union):
+                if frame not in held:
+                    held[frame] = occupancy(raised(frame), config)
+            stacked = np.stack([held[int(f)] for f in union])
+            scores = peaks_by_reach(raised(query), stacked, config, by_radius[radius])
+            for shift, row in zip(by_radius[radius], scores, strict=True):
+                out[reach_label(radius, shift)][query] = row
+    return out
+
+
+def main() -> None:
+    from model.evaluate import EvalConfig, ground_truth
+    from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import resolve_spec
+    from scripts.candidate_pool_study import TERMS, evaluate_rows
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", required=True)
+    ap.add_argument("--pools", type=Path, required=True, help="candidate_pool_study.py --save of one configuration")
+    ap.add_argument("--reaches", default=DEFAULT_REACHES, help="R/S,...: grid radius / largest shift, m")
+    ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
+    ap.add_argument("--save", type=Path, help="the BEV terms of every reach, .npz")
+    ap.add_argument("--load", type=Path, help="read the BEV terms from an .npz of --save instead")
+    ap.add_argument("--out", type=Path, help="a JSON summary")
+    ap.add_argument("--top1", type=Path, help="JSON of --top1-reach's top-1 rows (scripts/bev_yaw_study.py)")
+    ap.add_argument("--top1-reach", default="40/30")
+    args = ap.parse_args()
+
+    config = EvalConfig(exclusion=args.exclusion)
+    seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
+    gt = ground_truth(seq, config, Path(args.cache), progress=False)
+    arrays = np.load(args.pools)
+    if len(arrays["labels"]) != 1:
+        raise SystemExit(f"{args.pools} holds {len(arrays['labels'])} configurations; save one (--configs)")
+    queries = [int(q) for q in arrays["queries"]]
+    reaches = parse_reaches(args.reaches)
+    labels = [reach_label(r, s) for r, s in reaches]
+    if args.load:
+        saved = np.load(args.load)
+        bev = {label: {q: saved[f"bev_{label}_{q}"] for q in queries} for label in labels}
+    else:
+        bev = bev_terms(seq, {q: arrays[f"union_{q}"] for q in queries}, reaches)
+        if args.save:
+            args.save.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(args.save, **{f"bev_{label}_{q}": bev[label][q] for label in labels
+                                              for q in queries})
+    stored = {}
+    for label in labels:
+        stored[label] = {}
+        for q in queries:
+            terms = {t: arrays[f"term_{t}_{q}"] for t in TERMS}
+            terms["bev"] = bev[label][q]
+            stored[label][q] = (arrays[f"descriptor_{q}"], arrays[f"union_{q}"], terms, arrays[f"top_0_{q}"])
+    weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
+    rows = evaluate_rows(seq, gt, config, stored, labels, [weights], MIN_SEPARATION_M)
+    if args.top1:
+        args.top1.write_text(json.dumps(next(r["top1"] for r in rows if r["config"] == args.top1_reach)))
+    for row in rows:
+        row["reach"] = row.pop("config")
+        del row["top1"]
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"split": args.split, "pools": str(args.pools),
+                                        "place_separation_m": MIN_SEPARATION_M, "service_weights": weights,
+                                        "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
