@@ -38,6 +38,16 @@ GROUND_RADIUS_M: float = 20.0
 _TINY: float = 1e-12
 
 
+def fast_fft_size(need: int) -> int:
+    """The smallest side >= ``need`` of the form 2^a 3^b with b <= 2. torch.fft (pocketfft) is fastest on
+    those radices: a 72-point side costs little more than 64, where the next power of two, 128, costs several
+    times as much (docs/evaluation.md, "Session 15")."""
+    if need < 1:
+        raise ValueError(f"an FFT side must be >= 1, got {need}")
+    sizes = [factor * 2 ** max(0, int(np.ceil(np.log2(need / factor)))) for factor in (1, 3, 9)]
+    return min(n for n in sizes if n >= need)
+
+
 @dataclass(frozen=True)
 class BevConfig:
     """Geometry of the grids and of the search."""
@@ -60,8 +70,7 @@ class BevConfig:
     @property
     def fft_size(self) -> int:
         """Padded side: a shift up to ``max_shift_m`` never wraps content onto content."""
-        need = self.cells + int(np.ceil(self.max_shift_m / self.cell_m))
-        return int(2 ** np.ceil(np.log2(need)))
+        return fast_fft_size(self.cells + int(np.ceil(self.max_shift_m / self.cell_m)))
 
     @property
     def yaws_rad(self) -> np.ndarray:

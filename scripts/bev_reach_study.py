@@ -2,7 +2,7 @@
 
     python scripts/candidate_pool_study.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt \
         --configs 75/25/2 --save runs/s15/s0.npz --save-only
-    python scripts/bev_reach_study.py --split datasets/val_city --pools runs/s15/s0.npz --save runs/s15/s0_bev.npz
+    python -m scripts.bev_reach_study --split datasets/val_city --pools runs/s15/s0.npz --save runs/s15/s0_bev.npz
 
 The Recall@1% misses left in session 14 are distant revisits whose best true match stands 28-34 m away
 (median), about where the BEV search of ``model/bev.py`` stops (shifts up to 30 m on grids of +-40 m). This
@@ -100,6 +100,7 @@ def bev_terms(seq, pools: dict, reaches: list[tuple[float, float]]) -> dict[str,
 
 def main() -> None:
     from model.evaluate import EvalConfig, ground_truth
+    from model.bev import MAX_SHIFT_M, RADIUS_M
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -136,6 +137,10 @@ def main() -> None:
             args.save.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(args.save, **{f"bev_{label}_{q}": bev[label][q] for label in labels
                                               for q in queries})
+    service = reach_label(RADIUS_M, MAX_SHIFT_M)
+    if service in bev:  # the stored BEV term is the service's: the recomputed one must match it
+        gap = max(float(np.max(np.abs(bev[service][q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
+        print(f"{service}: largest difference from the stored BEV term {gap:.2e}", flush=True)
     stored = {}
     for label in labels:
         stored[label] = {}

@@ -169,3 +169,15 @@ def test_the_reach_study_reads_every_shift_limit_off_one_correlation_as_register
     assert got[0, 0] < got[1, 0] - 0.1  # the 21.6 m shift is found only by the limits that reach it
     with pytest.raises(ValueError, match="exceed"):
         peaks_by_reach(query, grids, BevConfig(), [40.0])
+
+
+def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
+    from model.bev import fast_fft_size
+
+    fast = sorted({f * 2 ** a for f in (1, 3, 9) for a in range(12)})
+    for need in range(1, 400):
+        assert fast_fft_size(need) == next(n for n in fast if n >= need)
+    assert BevConfig().fft_size == 64  # the service's 40 + 15 cells: unchanged by the fast sizes
+    assert BevConfig(max_shift_m=50.0).fft_size == 72
+    with pytest.raises(ValueError, match="FFT side"):
+        fast_fft_size(0)
