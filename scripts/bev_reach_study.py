@@ -2,7 +2,8 @@
 
     python scripts/candidate_pool_study.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt \
         --configs 75/25/2 --save runs/s15/s0.npz --save-only
-    python -m scripts.bev_reach_study --split datasets/val_city --pools runs/s15/s0.npz --save runs/s15/s0_bev.npz
+    python -m scripts.bev_reach_study --split datasets/val_city --pools runs/s15/s0.npz \
+        --save runs/s15/s0_bev.npz
 
 The Recall@1% misses left in session 14 are distant revisits whose best true match stands 28-34 m away
 (median), about where the BEV search of ``model/bev.py`` stops (shifts up to 30 m on grids of +-40 m). This
@@ -58,7 +59,8 @@ def peaks_by_reach(query_xy: np.ndarray, candidate_grids: np.ndarray, config, sh
     query_spectra = torch.conj(_spectra(queries, config))
     best = torch.full((len(shifts_m), count), -np.inf)
     for k in range(len(queries)):
-        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)[:, flat_t]
+        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)
+        corr = corr[:, flat_t]
         for i, mask in enumerate(masks):
             best[i] = torch.maximum(best[i], corr[:, mask].max(dim=1).values)
     return np.maximum(best.numpy().astype(np.float64), 0.0)
@@ -99,8 +101,8 @@ def bev_terms(seq, pools: dict, reaches: list[tuple[float, float]]) -> dict[str,
 
 
 def main() -> None:
-    from model.evaluate import EvalConfig, ground_truth
     from model.bev import MAX_SHIFT_M, RADIUS_M
+    from model.evaluate import EvalConfig, ground_truth
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -108,7 +110,8 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", required=True)
-    ap.add_argument("--pools", type=Path, required=True, help="candidate_pool_study.py --save of one configuration")
+    ap.add_argument("--pools", type=Path, required=True,
+                    help="candidate_pool_study.py --save of one configuration")
     ap.add_argument("--reaches", default=DEFAULT_REACHES, help="R/S,...: grid radius / largest shift, m")
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
@@ -139,7 +142,8 @@ def main() -> None:
                                               for q in queries})
     service = reach_label(RADIUS_M, MAX_SHIFT_M)
     if service in bev:  # the stored BEV term is the service's: the recomputed one must match it
-        gap = max(float(np.max(np.abs(bev[service][q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
+        gap = max(float(np.max(np.abs(bev[service][q] - arrays[f"term_bev_{q}"]), initial=0.0))
+                  for q in queries)
         print(f"{service}: largest difference from the stored BEV term {gap:.2e}", flush=True)
     stored = {}
     for label in labels:
