@@ -117,6 +117,8 @@ def main() -> None:
     ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
     ap.add_argument("--save", type=Path, help="the BEV terms of every reach, .npz")
     ap.add_argument("--load", type=Path, help="read the BEV terms from an .npz of --save instead")
+    ap.add_argument("--save-only", action="store_true", help="score nothing yet (with --save): for a split "
+                    "that is to be scored only after a decision")
     ap.add_argument("--out", type=Path, help="a JSON summary")
     ap.add_argument("--top1", type=Path, help="JSON of --top1-reach's top-1 rows (scripts/bev_yaw_study.py)")
     ap.add_argument("--top1-reach", default="40/30")
@@ -140,6 +142,8 @@ def main() -> None:
             args.save.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(args.save, **{f"bev_{label}_{q}": bev[label][q] for label in labels
                                               for q in queries})
+        if args.save_only:
+            return
     service = reach_label(RADIUS_M, MAX_SHIFT_M)
     if service in bev:  # the stored BEV term is the service's: the recomputed one must match it
         gap = max(float(np.max(np.abs(bev[service][q] - arrays[f"term_bev_{q}"]), initial=0.0))
