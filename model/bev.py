@@ -22,12 +22,15 @@ import numpy as np
 
 from model.range_image import LidarSpec
 
-# Cells of CELL_M metres over a square of +-RADIUS_M around the sensor. 2 m keeps the FFT at 64 x 64 (about
-# 60 ms for 36 yaws x 75 candidates on one core, against 0.9 s at 1 m); session 12's rule was run with it.
+# Cells of CELL_M metres over a square of +-RADIUS_M around the sensor, and shifts up to MAX_SHIFT_M searched
+# (the FFT size keeps them free of wrap-around). Session 12 chose 2 m cells on +-40 m with shifts to 30 m
+# (a 64 x 64 FFT; 1 m cells cost 15 times as much). Session 15 chose 60 / 40 m from R in 40 / 60 / 80 and S
+# in 30 / 40 / 50 by the mean Recall@1% over val_city seeds 0-2 (0.9558 -> 0.9575; 80 / 40 had 0.9579 but
+# lost to 60 / 40 on the deciding seeds 3 and 4) and kept it because it won there (0.9582 -> 0.9631, mean
+# Recall@1 0.9177 -> 0.9211): a 96 x 96 FFT; docs/evaluation.md, "Session 15".
 CELL_M: float = 2.0
-RADIUS_M: float = 40.0
-# Shifts beyond MAX_SHIFT_M are not searched (and the FFT size keeps them free of wrap-around).
-MAX_SHIFT_M: float = 30.0
+RADIUS_M: float = 60.0
+MAX_SHIFT_M: float = 40.0
 # Yaw angles tried, evenly over the full turn.
 YAW_STEPS: int = 36
 # A point is raised when it stands RAISED_M above the scan's ground level, taken as the GROUND_PERCENTILE-th

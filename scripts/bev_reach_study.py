@@ -101,7 +101,6 @@ def bev_terms(seq, pools: dict, reaches: list[tuple[float, float]]) -> dict[str,
 
 
 def main() -> None:
-    from model.bev import MAX_SHIFT_M, RADIUS_M
     from model.evaluate import EvalConfig, ground_truth
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
@@ -121,7 +120,7 @@ def main() -> None:
                     "that is to be scored only after a decision")
     ap.add_argument("--out", type=Path, help="a JSON summary")
     ap.add_argument("--top1", type=Path, help="JSON of --top1-reach's top-1 rows (scripts/bev_yaw_study.py)")
-    ap.add_argument("--top1-reach", default="40/30")
+    ap.add_argument("--top1-reach", help="R/S; the service's reach (model.bev) by default")
     args = ap.parse_args()
 
     config = EvalConfig(exclusion=args.exclusion)
@@ -144,11 +143,13 @@ def main() -> None:
                                               for q in queries})
         if args.save_only:
             return
-    service = reach_label(RADIUS_M, MAX_SHIFT_M)
-    if service in bev:  # the stored BEV term is the service's: the recomputed one must match it
-        gap = max(float(np.max(np.abs(bev[service][q] - arrays[f"term_bev_{q}"]), initial=0.0))
+    # the stored BEV term was computed at the reach candidate_pool_study.py records (the service's then): the
+    # recomputed one must match it (files written before session 15 record none)
+    stored_reach = reach_label(*arrays["bev_reach"]) if "bev_reach" in arrays.files else None
+    if stored_reach in bev:
+        gap = max(float(np.max(np.abs(bev[stored_reach][q] - arrays[f"term_bev_{q}"]), initial=0.0))
                   for q in queries)
-        print(f"{service}: largest difference from the stored BEV term {gap:.2e}", flush=True)
+        print(f"{stored_reach}: largest difference from the stored BEV term {gap:.2e}", flush=True)
     stored = {}
     for label in labels:
         stored[label] = {}
@@ -159,7 +160,10 @@ def main() -> None:
     weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
     rows = evaluate_rows(seq, gt, config, stored, labels, [weights], MIN_SEPARATION_M)
     if args.top1:
-        args.top1.write_text(json.dumps(next(r["top1"] for r in rows if r["config"] == args.top1_reach)))
+        from model.bev import MAX_SHIFT_M, RADIUS_M
+
+        chosen = args.top1_reach or reach_label(RADIUS_M, MAX_SHIFT_M)
+        args.top1.write_text(json.dumps(next(r["top1"] for r in rows if r["config"] == chosen)))
     for row in rows:
         row["reach"] = row.pop("config")
         del row["top1"]

@@ -4,7 +4,7 @@ The BEV term of the re-ranking registers the query onto the occupancy grid of ea
 Building a candidate's grid from its stored range image is about half of that term's time
 (``python -m bench.rerank``: 0.49x / 0.41x with every grid held at 50 / 75 candidates), and a robot's
 successive queries meet mostly the same candidates, so each map keeps the grids of the keyframes it used
-last: one bit per cell (``cells**2 / 8`` bytes each, 200 at the default 40 x 40), least recently used out
+last: one bit per cell (``cells**2 / 8`` bytes each, 450 at the default 60 x 60), least recently used out
 first. A grid depends only on the keyframe's range image, which never changes, so an entry stays valid
 until its keyframe is deleted (keyframe ids are never reused).
 """

@@ -104,7 +104,7 @@ class Settings(BaseSettings):
         "0 = off")
     bev_grid_cache_per_map: int = Field(
         20_000, ge=0, description="BEV grids of recently re-ranked keyframes held per map between queries "
-        "(service/bev_cache.py; 200 bytes each); 0 = build every candidate's grid on every query")
+        "(service/bev_cache.py; 450 bytes each); 0 = build every candidate's grid on every query")
     rerank_candidate_separation_m: float = Field(
         CANDIDATE_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the descriptor's re-ranked "
         "candidates as distinct places: the first rerank_candidates of model.rerank.distinct_places with "

@@ -158,17 +158,17 @@ def test_the_reach_study_reads_every_shift_limit_off_one_correlation_as_register
     query = raised_points(_image(points), SPEC)
     moved = [_moved(points, 30.0, (18.0, 12.0)), _moved(points, -90.0, (4.0, 0.0)),
              _moved(scene_points(SPEC, seed=2), 10.0, (0.0, 0.0))]
-    widest = BevConfig(max_shift_m=50.0)
+    widest = BevConfig(radius_m=40.0, max_shift_m=50.0)  # a 72-point FFT
     limits = [10.0, 30.0, 50.0]
     grids = np.stack([occupancy(raised_points(_image(p), SPEC), widest) for p in moved])
     got = peaks_by_reach(query, grids, widest, limits)
     assert got.shape == (3, 3)
     for limit, row in zip(limits, got, strict=True):
-        own = BevConfig(max_shift_m=limit)  # its own, smaller FFT where the limit allows
+        own = BevConfig(radius_m=40.0, max_shift_m=limit)  # its own, smaller FFT where the limit allows
         np.testing.assert_allclose(row, register(query, grids, own).score, atol=1e-5)
     assert got[0, 0] < got[1, 0] - 0.1  # the 21.6 m shift is found only by the limits that reach it
     with pytest.raises(ValueError, match="exceed"):
-        peaks_by_reach(query, grids, BevConfig(), [40.0])
+        peaks_by_reach(query, grids, BevConfig(radius_m=40.0, max_shift_m=30.0), [40.0])
 
 
 def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
@@ -177,7 +177,8 @@ def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
     fast = sorted({f * 2 ** a for f in (1, 3, 9) for a in range(12)})
     for need in range(1, 400):
         assert fast_fft_size(need) == next(n for n in fast if n >= need)
-    assert BevConfig().fft_size == 64  # the service's 40 + 15 cells: unchanged by the fast sizes
-    assert BevConfig(max_shift_m=50.0).fft_size == 72
+    assert BevConfig(radius_m=40.0, max_shift_m=30.0).fft_size == 64  # session 12's 40 + 15 cells
+    assert BevConfig(radius_m=40.0, max_shift_m=50.0).fft_size == 72
+    assert BevConfig(radius_m=60.0, max_shift_m=40.0).fft_size == 96  # session 15's 60 + 20, not 128
     with pytest.raises(ValueError, match="FFT side"):
         fast_fft_size(0)
