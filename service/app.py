@@ -64,7 +64,8 @@ def load_state(state: ServiceState) -> None:
                                  on_batch=state.metrics.batch_size.observe, threads=settings.torch_threads)
     state.encoder.start()
     state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,
-                                  settings.hnsw_ef_search, settings.bev_grid_cache_per_map)
+                                  settings.hnsw_ef_search, settings.bev_grid_cache_per_map,
+                                  settings.bev_config().cells)
     after = None
     while True:
         page = state.store.list_maps(after, MAP_PAGE)

@@ -6,9 +6,10 @@ import ipaddress
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from model.bev import MAX_SHIFT_M, RADIUS_M, BevConfig
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,
@@ -113,6 +114,13 @@ class Settings(BaseSettings):
     rerank_bev_weight: float = Field(
         BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "
         "[0, 1]) added to the re-ranking score (model.rerank.with_bev); 0 = off")
+    # docs/evaluation.md "Session 15": how far the BEV registration reaches (+-40 m and 30 m until then).
+    rerank_bev_radius_m: float = Field(
+        RADIUS_M, gt=0.0, allow_inf_nan=False, description="the BEV grids cover +-this many metres around "
+        "the sensor (model.bev.RADIUS_M; 2 m cells); more also costs more, the FFT side growing with it")
+    rerank_bev_max_shift_m: float = Field(
+        MAX_SHIFT_M, ge=0.0, allow_inf_nan=False, description="shifts up to this many metres are searched "
+        "by the BEV registration (model.bev.MAX_SHIFT_M)")
     rerank_bev_yaw_switch_deg: float = Field(
         YAW_SWITCH_DEG, ge=0.0, le=180.0, description="with the BEV term on, a hit's yaw is BEV's instead of "
         "the range-image alignment's where the two differ by more than this many degrees "
@@ -144,6 +152,15 @@ class Settings(BaseSettings):
     @classmethod
     def _offsets_include_zero(cls, offsets: tuple[float, ...]) -> tuple[float, ...]:
         return check_lateral_offsets(offsets)
+
+    @model_validator(mode="after")
+    def _bev_config_is_valid(self) -> Settings:
+        self.bev_config()  # raises ValueError on a grid no larger than its cell
+        return self
+
+    def bev_config(self) -> BevConfig:
+        """The BEV registration's geometry (model/bev.py) with the reach set here."""
+        return BevConfig(radius_m=self.rerank_bev_radius_m, max_shift_m=self.rerank_bev_max_shift_m)
 
     @property
     def db_path(self) -> Path:

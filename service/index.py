@@ -41,7 +41,7 @@ class MapIndex:
     """One map's vectors. Thread-safe: searches and writes take a lock."""
 
     def __init__(self, dim: int, kind: str = "flat", hnsw_m: int = 32, hnsw_ef_search: int = 256,
-                 bev_grid_capacity: int = 0) -> None:
+                 bev_grid_capacity: int = 0, bev_grid_cells: int | None = None) -> None:
         if kind not in ("flat", "hnsw"):
             raise ValueError(f"unknown index kind {kind!r}")
         self.dim = dim
@@ -58,7 +58,7 @@ class MapIndex:
         self._row_of: dict[int, int] = {}  # keyframe id -> row
         self._faiss = self._new_faiss()
         # the BEV grids of recently re-ranked keyframes (service/bev_cache.py), dropped with their keyframes
-        self.bev_grids = BevGridCache(bev_grid_capacity, BevConfig().cells)
+        self.bev_grids = BevGridCache(bev_grid_capacity, bev_grid_cells or BevConfig().cells)
 
     def _new_faiss(self):  # noqa: ANN202 - faiss has no type stubs
         import faiss
@@ -262,16 +262,19 @@ class MapIndex:
 class IndexRegistry:
     """Map id -> MapIndex."""
 
-    def __init__(self, dim: int, hnsw_m: int, hnsw_ef_search: int, bev_grid_capacity: int = 0) -> None:
+    def __init__(self, dim: int, hnsw_m: int, hnsw_ef_search: int, bev_grid_capacity: int = 0,
+                 bev_grid_cells: int | None = None) -> None:
         self.dim = dim
         self._hnsw_m = hnsw_m
         self._ef = hnsw_ef_search
         self._bev_grid_capacity = bev_grid_capacity
+        self._bev_grid_cells = bev_grid_cells  # the side of the service's grids (Settings.bev_config)
         self._indexes: dict[int, MapIndex] = {}
         self._lock = threading.Lock()
 
     def create(self, map_id: int, kind: str) -> MapIndex:
-        index = MapIndex(self.dim, kind, self._hnsw_m, self._ef, self._bev_grid_capacity)
+        index = MapIndex(self.dim, kind, self._hnsw_m, self._ef, self._bev_grid_capacity,
+                         self._bev_grid_cells)
         with self._lock:
             self._indexes[map_id] = index
         return index

@@ -16,7 +16,7 @@ from typing import TypeVar
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
-from model.bev import BevMatch
+from model.bev import BevConfig, BevMatch
 from model.range_image import LidarSpec
 from model.rerank import (
     CANDIDATE_POOL_FACTOR,
@@ -324,7 +324,7 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
                                    settings.rerank_descriptor_weight)
     bev: np.ndarray | None = None
     if settings.rerank_bev_weight > 0:
-        match = bev_match(index, present, query_image, images, spec)
+        match = bev_match(index, present, query_image, images, spec, settings.bev_config())
         bev = match.score
         order_by = with_bev(order_by, bev, settings.rerank_bev_weight)
         yaws = combined_yaw(yaws, match.relative_yaw_deg, settings.rerank_bev_yaw_switch_deg)
@@ -333,13 +333,16 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
 
 
 def bev_match(index: MapIndex, ids: list[int], query_image: np.ndarray, images: list[np.ndarray],
-              spec: LidarSpec) -> BevMatch:
+              spec: LidarSpec, config: BevConfig | None = None) -> BevMatch:
     """BEV registration (model/bev.py: score in [0, 1], yaw, shift) of the query against each candidate
     (keyframe ``ids[i]`` with range image ``images[i]``); candidates' grids come from the map's
-    ``bev_grids`` cache where it holds them, and the ones built here go into it."""
+    ``bev_grids`` cache where it holds them, and the ones built here go into it. ``config``: the grids'
+    geometry (model.bev's defaults if None), whose side must be the cache's."""
     from model.bev import BevConfig, occupancy, raised_points, register
 
-    config = BevConfig()
+    config = config or BevConfig()
+    if config.cells != index.bev_grids.cells:
+        raise ValueError(f"BEV grids of side {config.cells} asked of a cache of side {index.bev_grids.cells}")
     held = index.bev_grids.get_many(ids)
     built = {kid: occupancy(raised_points(image, spec, config.raised_m), config)
              for kid, image in zip(ids, images, strict=True) if kid not in held}

@@ -345,10 +345,10 @@ def _bev(q_img: np.ndarray, stored: np.ndarray) -> np.ndarray:
     return _bev_match(q_img, stored).score
 
 
-def _bev_match(q_img: np.ndarray, stored: np.ndarray):
+def _bev_match(q_img: np.ndarray, stored: np.ndarray, config=None):
     from model.bev import BevConfig, occupancy, raised_points, register
 
-    config = BevConfig()
+    config = config or BevConfig()
     grids = np.stack([occupancy(raised_points(image, TINY_SPEC), config) for image in stored])
     return register(raised_points(q_img, TINY_SPEC), grids, config)
 
@@ -535,6 +535,35 @@ def test_bev_grids_are_held_between_queries_and_give_the_same_scores(tmp_path, c
             r = c.delete(f"/v1/maps/town/keyframes/{ids[0]}")
             assert r.status_code in (200, 204), r.text
             assert len(grids) == (N_PLACES - 1 if capacity else 0)  # a deleted keyframe's grid goes too
+
+
+def test_the_bev_reach_is_a_setting_and_the_grids_follow_it(tmp_path, checkpoint):
+    from model.bev import BevConfig
+    from service.operations import bev_match
+
+    query = rotate_z(synthetic_scan(3), 40.0)
+    query[:, 0] += 6.0
+    q_img = range_image(query, TINY_SPEC)
+    near = BevConfig(radius_m=20.0, max_shift_m=4.0)  # too near for the 6 m shift of the query
+    scores = {}
+    for name, config in (("default", BevConfig()), ("near", near)):
+        overrides = {} if name == "default" else {"rerank_bev_radius_m": 20.0, "rerank_bev_max_shift_m": 4.0}
+        with _client(tmp_path / name, checkpoint, **overrides) as c:
+            _map(c)
+            ids = _places(c)
+            got = {h["keyframe_id"]: h["bev_score"] for h in _query(c, query, k=N_PLACES)["hits"]}
+            state = c.app.state.service
+            index = state.indexes.get(state.store.get_map("town").id)
+            assert index.bev_grids.cells == config.cells
+            if name == "near":  # grids of another side than the map's cache holds are refused
+                with pytest.raises(ValueError, match="cache of side"):
+                    bev_match(index, [], q_img, [], TINY_SPEC, BevConfig())
+        scores[name] = [got[kid] for kid in ids]
+        assert scores[name] == pytest.approx(_bev_match(q_img, _stored_places(), config).score, abs=1e-6)
+    assert scores["near"][3] < scores["default"][3] - 0.05  # the setting changed the search
+    for bad in ({"rerank_bev_radius_m": 1.0}, {"rerank_bev_radius_m": 0.0}, {"rerank_bev_max_shift_m": -1.0}):
+        with pytest.raises(ValueError):
+            Settings(**bad)
 
 
 def _places_with_copies_of_place_3(c) -> dict[int, float]:
