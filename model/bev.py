@@ -15,8 +15,10 @@ the eval and real KITTI-layout data share this code.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
@@ -162,6 +164,28 @@ def _shift_mask(config: BevConfig) -> tuple[np.ndarray, np.ndarray]:
                                                        dy.reshape(-1)[keep.reshape(-1)]], 1)
 
 
+def searched_shifts(config: BevConfig) -> np.ndarray:
+    """``[S, 2]`` (dx, dy) in cells of the shifts within ``max_shift_m``, in the order of the columns of
+    ``yaw_correlations``."""
+    return _shift_mask(config)[1]
+
+
+def yaw_correlations(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> Iterator[Any]:
+    """For each of ``config.yaws_rad`` in turn, a torch tensor ``[N, S]``: the normalised correlation of the
+    query's raised points ``[M, 2]``, turned by that yaw, with each candidate grid ``[N, cells, cells]``
+    (``occupancy``) at every searched shift (``searched_shifts``); one FFT for all candidates per yaw."""
+    import torch
+
+    count, size = len(candidate_grids), config.fft_size
+    spectra = _spectra(np.asarray(candidate_grids), config)
+    flat_t = torch.as_tensor(_shift_mask(config)[0])
+    queries = np.stack([occupancy(rotated(query_xy, yaw), config) for yaw in config.yaws_rad])
+    query_spectra = torch.conj(_spectra(queries, config))
+    for k in range(len(queries)):
+        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)
+        yield corr[:, flat_t]
+
+
 def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> BevMatch:
     """Best yaw and shift of the query's raised points ``[M, 2]`` onto each candidate grid ``[N, cells,
     cells]`` (``occupancy``): for each of ``config.yaw_steps`` turns of the query, one FFT correlation with
@@ -172,19 +196,12 @@ def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfi
     count = len(candidate_grids)
     if count == 0:
         return BevMatch(np.zeros(0), np.zeros(0), np.zeros((0, 2)))
-    spectra = _spectra(candidate_grids, config)
-    flat, shifts = _shift_mask(config)
-    flat_t = torch.as_tensor(flat)
-    size = config.fft_size
-    queries = np.stack([occupancy(rotated(query_xy, yaw), config) for yaw in config.yaws_rad])
-    query_spectra = torch.conj(_spectra(queries, config))
-    values = torch.empty(len(queries), count)
-    peaks = torch.empty(len(queries), count, dtype=torch.int64)
-    for k in range(len(queries)):
-        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)
-        values[k], peaks[k] = corr[:, flat_t].max(dim=1)
+    values = torch.empty(config.yaw_steps, count)
+    peaks = torch.empty(config.yaw_steps, count, dtype=torch.int64)
+    for k, corr in enumerate(yaw_correlations(query_xy, candidate_grids, config)):
+        values[k], peaks[k] = corr.max(dim=1)
     best_k = values.argmax(dim=0).numpy()
     columns = np.arange(count)
     score = values.numpy()[best_k, columns].astype(np.float64)
-    shift = shifts[peaks.numpy()[best_k, columns]] * config.cell_m
+    shift = searched_shifts(config)[peaks.numpy()[best_k, columns]] * config.cell_m
     return BevMatch(np.maximum(score, 0.0), np.degrees(config.yaws_rad[best_k]), shift)

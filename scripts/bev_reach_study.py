@@ -23,8 +23,12 @@ import argparse
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from model.bev import BevConfig
 
 DEFAULT_REACHES = "40/30,40/40,40/50,60/30,60/40,60/50"
 
@@ -38,29 +42,22 @@ def reach_label(radius_m: float, shift_m: float) -> str:
     return f"{radius_m:g}/{shift_m:g}"
 
 
-def peaks_by_reach(query_xy: np.ndarray, candidate_grids: np.ndarray, config, shifts_m: list[float]
-                   ) -> np.ndarray:
+def peaks_by_reach(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig,
+                   shifts_m: list[float]) -> np.ndarray:
     """``[len(shifts_m), N]``: for each shift limit (at most ``config.max_shift_m``), the score
     ``model.bev.register`` gives each candidate grid with that limit: the best normalised correlation over
     the yaws and the shifts within it, at least 0."""
     import torch
 
-    from model.bev import _shift_mask, _spectra, occupancy, rotated
+    from model.bev import searched_shifts, yaw_correlations
 
     if max(shifts_m) > config.max_shift_m:
         raise ValueError(f"shift limits {shifts_m} exceed the config's {config.max_shift_m} m")
-    count, size = len(candidate_grids), config.fft_size
-    flat, lags = _shift_mask(config)
+    lags = searched_shifts(config)
     distance = np.hypot(lags[:, 0], lags[:, 1]) * config.cell_m
     masks = [torch.as_tensor(np.nonzero(distance <= s)[0]) for s in shifts_m]
-    flat_t = torch.as_tensor(flat)
-    spectra = _spectra(np.asarray(candidate_grids), config)
-    queries = np.stack([occupancy(rotated(query_xy, yaw), config) for yaw in config.yaws_rad])
-    query_spectra = torch.conj(_spectra(queries, config))
-    best = torch.full((len(shifts_m), count), -np.inf)
-    for k in range(len(queries)):
-        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)
-        corr = corr[:, flat_t]
+    best = torch.full((len(shifts_m), len(candidate_grids)), -np.inf)
+    for corr in yaw_correlations(query_xy, candidate_grids, config):
         for i, mask in enumerate(masks):
             best[i] = torch.maximum(best[i], corr[:, mask].max(dim=1).values)
     return np.maximum(best.numpy().astype(np.float64), 0.0)

@@ -188,6 +188,7 @@ def score_candidates(seq, config, checkpoint: Path, configs: list[PoolConfig], s
     together; saved to ``save``."""
     from tqdm import tqdm
 
+    from model.bev import MAX_SHIFT_M, RADIUS_M
     from model.evaluate import RerankScorer, build_scorers
     from model.rerank import (
         BEV_WEIGHT,
@@ -219,8 +220,6 @@ def score_candidates(seq, config, checkpoint: Path, configs: list[PoolConfig], s
                        **{f"top_{k}_{query}": top for k, top in enumerate(tops)}})
     if save:
         save.parent.mkdir(parents=True, exist_ok=True)
-        from model.bev import MAX_SHIFT_M, RADIUS_M
-
         np.savez_compressed(save, labels=np.array([c.label for c in configs]),
                             queries=np.array(sorted(stored[configs[0].label])),
                             bev_reach=np.array([RADIUS_M, MAX_SHIFT_M]), **arrays)

@@ -311,12 +311,12 @@ def test_rerank_bench_times_other_bev_reaches_against_the_service_s(tmp_path) ->
     from bench import rerank
 
     out = tmp_path / "rerank.json"
-    rerank.main(["--candidates", "3", "--repeats", "1", "--bev-reaches", "60/40", "--out", str(out)])
+    rerank.main(["--candidates", "3", "--repeats", "1", "--bev-reaches", "20/10", "--out", str(out)])
     from model.bev import BevConfig
 
     rows = json.loads(out.read_text())["bev_reaches"]
     service = BevConfig()
     assert [(r["reach"], r["fft_size"]) for r in rows] == [
-        (f"{service.radius_m:g}/{service.max_shift_m:g}", service.fft_size), ("60/40", 96)]
+        (f"{service.radius_m:g}/{service.max_shift_m:g}", service.fft_size), ("20/10", 32)]
     assert rows[0]["over_service"] == 1.0
     assert rows[1]["over_service"] == pytest.approx(rows[1]["register_p50_ms"] / rows[0]["register_p50_ms"])
