@@ -5,7 +5,9 @@ robot's own recent past (the frames driven in the last ``revisit_exclude_m`` met
 simulator marks as revisits the top hit counts as correct when it lies within ``revisit_radius_m`` of
 the query. Prints recall@1, similarity / overlap estimate / yaw of the hits against the ground-truth
 relative heading, latency (with the re-ranking stage's ``rerank_ms``), and writes a plot of the trajectory
-with the detected loops. ``CCTNET_RERANK_CANDIDATES=0`` in the environment runs it in descriptor order.
+with the detected loops and a CSV of every localize call (``demo_steps.csv``: query and hit frame, distance,
+scores, yaw, timings), so two runs under different settings can be compared scan by scan.
+``CCTNET_RERANK_CANDIDATES=0`` in the environment runs it in descriptor order.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ SIM_PRESET = "demo"
 MAP_NAME = "demo-town"
 SESSION = "demo-drive"
 PLOT_NAME = "demo_loops.png"
+STEPS_NAME = "demo_steps.csv"
 PLOT_DPI = 130
 FULL_TURN_DEG = 360.0
 MS = 1000.0
@@ -158,7 +161,8 @@ def run_demo(
         stored = client.get_map(MAP_NAME).keyframes
     summary = _report(steps, radius, exclude_s, stored)
     _plot(steps, xy, radius, summary, out / PLOT_NAME)
-    print(f"plot: {out / PLOT_NAME}")
+    _write_steps(steps, out / STEPS_NAME)
+    print(f"plot: {out / PLOT_NAME}; every scan: {out / STEPS_NAME}")
     return summary
 
 
@@ -223,6 +227,18 @@ def _report(steps: list[Step], radius: float, exclude_s: float, stored: int) -> 
             f"over {s.overlap:.3f}  yaw {s.yaw_deg:7.1f} / {s.yaw_true_deg:7.1f} deg"
         )
     return summary
+
+
+def _write_steps(steps: list[Step], path: Path) -> None:
+    """One CSV row per localize call, the columns of ``Step`` (an empty hit frame where there was no hit)."""
+    import csv
+    from dataclasses import asdict, fields
+
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[field.name for field in fields(Step)])
+        writer.writeheader()
+        for step in steps:
+            writer.writerow({k: ("" if v is None else v) for k, v in asdict(step).items()})
 
 
 def _plot(steps: list[Step], xy: np.ndarray, radius: float, summary: dict, path: Path) -> None:

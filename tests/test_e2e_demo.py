@@ -1,10 +1,12 @@
 """`cctnet demo` end to end on the simulator's tiny preset with the tiny random-weight model (mechanics)."""
 
+import csv
 import math
 
 import pytest
 
-from service.demo import PLOT_NAME, run_demo
+from service.demo import PLOT_NAME, STEPS_NAME, run_demo
+from sim.presets import REVISIT_RADIUS
 from tests.service_util import make_checkpoint
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
@@ -23,3 +25,10 @@ def test_demo_runs_and_writes_its_plot(tmp_path, capsys):
     assert "re-ranked by range-image alignment" in out
     png = tmp_path / "out" / PLOT_NAME
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the per-scan CSV holds every call, and the summary's recall follows from its rows
+    with (tmp_path / "out" / STEPS_NAME).open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == summary["frames"] and [int(r["frame"]) for r in rows] == list(range(len(rows)))
+    revisits = [r for r in rows if r["revisit"] == "True"]
+    right = [r for r in revisits if float(r["distance_m"]) <= REVISIT_RADIUS]
+    assert len(revisits) == summary["revisits"] and len(right) / len(revisits) == summary["recall_at_1"]
