@@ -205,3 +205,12 @@ def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfi
     score = values.numpy()[best_k, columns].astype(np.float64)
     shift = searched_shifts(config)[peaks.numpy()[best_k, columns]] * config.cell_m
     return BevMatch(np.maximum(score, 0.0), np.degrees(config.yaws_rad[best_k]), shift)
+
+
+def placed_query_xy(candidate_poses: np.ndarray, shift_m: np.ndarray) -> np.ndarray:
+    """``[N, 2]`` map x, y of the query's sensor as each candidate's registration places it: the query's
+    origin lands at ``shift_m`` in the candidate's frame (``BevMatch``), carried into the map by the
+    candidate's pose ``[N, 4, 4]`` (sensor to map; a level sensor is assumed, as for the grids)."""
+    poses = np.asarray(candidate_poses, dtype=np.float64)
+    shift = np.asarray(shift_m, dtype=np.float64)
+    return poses[:, :2, 3] + np.einsum("nij,nj->ni", poses[:, :2, :2], shift)

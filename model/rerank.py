@@ -283,3 +283,21 @@ def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: L
     best = np.argmax(penalised(scores, offsets[:, None], penalty_per_m), axis=0)
     columns = np.arange(len(candidate_ranges))
     return yaws[best, columns], scores[best, columns], offsets[best]
+
+
+def nearest_agreeing(best: int, candidate_xy: np.ndarray, placed_xy: np.ndarray, tolerance_m: float) -> int:
+    """The candidate that stands nearest where the ``best`` one's BEV registration places the query, among
+    the candidates whose own registrations place it within ``tolerance_m`` of there (``best`` among them).
+
+    Why: the BEV term finds one place from any frame within its shift reach, so the best-scored frame of a
+    street need not be the one nearest the query; the registrations' shifts say which one is
+    (``model.bev.placed_query_xy``). ``candidate_xy`` and ``placed_xy``: ``[N, 2]`` map positions."""
+    candidate_xy = np.asarray(candidate_xy, dtype=np.float64)
+    placed_xy = np.asarray(placed_xy, dtype=np.float64)
+    target = placed_xy[best]
+    if not np.all(np.isfinite(target)):
+        return best
+    agree = np.linalg.norm(placed_xy - target, axis=1) <= tolerance_m
+    agree[best] = True
+    distance = np.where(agree, np.linalg.norm(candidate_xy - target, axis=1), np.inf)
+    return int(np.argmin(distance))

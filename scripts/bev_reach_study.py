@@ -14,7 +14,8 @@ point's order is then rebuilt at the service's weights and place separation (``P
 with the eval's protocol, one line per point. The correlations of one radius are computed once, at the
 FFT size of its largest shift, and every shift limit is read from them (``peaks_by_reach``; without
 wrap-around the values are those of ``model.bev.register`` at each point's own size, which
-tests/test_bev.py checks). ``--save`` keeps the BEV terms in an .npz, ``--load`` reads one instead.
+tests/test_bev.py checks). ``--save`` keeps the BEV terms in an .npz, ``--load`` reads one instead;
+``--criterion distance`` scores the same orders against true matches within 4 m instead of Over() > 0.3.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ def bev_terms(seq, pools: dict, reaches: list[tuple[float, float]]) -> dict[str,
 
 
 def main() -> None:
-    from model.evaluate import EvalConfig, ground_truth
+    from model.evaluate import CRITERIA, EvalConfig, ground_truth
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -111,6 +112,8 @@ def main() -> None:
     ap.add_argument("--reaches", default=DEFAULT_REACHES, help="R/S,...: grid radius / largest shift, m")
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
+    ap.add_argument("--criterion", choices=CRITERIA, default=EvalConfig().criterion,
+                    help="a true match: Over() > 0.3 (overlap) or within 4 m (distance)")
     ap.add_argument("--save", type=Path, help="the BEV terms of every reach, .npz")
     ap.add_argument("--load", type=Path, help="read the BEV terms from an .npz of --save instead")
     ap.add_argument("--save-only", action="store_true", help="score nothing yet (with --save): for a split "
@@ -120,7 +123,7 @@ def main() -> None:
     ap.add_argument("--top1-reach", help="R/S; the service's reach (model.bev) by default")
     args = ap.parse_args()
 
-    config = EvalConfig(exclusion=args.exclusion)
+    config = EvalConfig(exclusion=args.exclusion, criterion=args.criterion)
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
     arrays = np.load(args.pools)
@@ -167,6 +170,7 @@ def main() -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "pools": str(args.pools),
+                                        "criterion": args.criterion,
                                         "place_separation_m": MIN_SEPARATION_M, "service_weights": weights,
                                         "rows": rows}, indent=1))
 

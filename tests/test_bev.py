@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.bev import BevConfig, occupancy, raised_points, register, rotated
+from model.bev import BevConfig, occupancy, placed_query_xy, raised_points, register, rotated
 from model.range_image import PRESETS, project, unproject
 from tests.scenes import SENSOR_HEIGHT_M, rotate_z, scene_points
 
@@ -182,3 +182,23 @@ def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
     assert BevConfig(radius_m=60.0, max_shift_m=40.0).fft_size == 96  # session 15's 60 + 20, not 128
     with pytest.raises(ValueError, match="FFT side"):
         fast_fft_size(0)
+
+
+@pytest.mark.parametrize(("yaw", "position"), [(50.0, (7.0, -5.0)), (-150.0, (-12.0, 18.0))])
+def test_the_registration_places_the_query_where_it_stands_on_the_map(yaw: float,
+                                                                       position: tuple[float, float]) -> None:
+    # the query sensor stands at the map origin; a candidate sensor at `position`, turned by `yaw`
+    world = scene_points(SPEC)
+    pose = np.eye(4)
+    pose[:3, :3] = rotate_z(np.eye(3), yaw).T
+    pose[:2, 3] = position
+    seen_by_candidate = rotate_z(world - np.array([*position, 0.0]), -yaw)
+    config = BevConfig()
+    grid = occupancy(raised_points(_image(seen_by_candidate), SPEC), config)
+    match = register(raised_points(_image(world), SPEC), grid[None], config)
+    placed = placed_query_xy(pose[None], match.shift_m)
+    assert np.linalg.norm(placed[0]) <= config.cell_m  # the query's origin, to a cell
+    # moving the candidate on the map moves the placement with it
+    moved = pose.copy()
+    moved[:2, 3] += (100.0, -40.0)
+    np.testing.assert_allclose(placed_query_xy(moved[None], match.shift_m)[0], placed[0] + (100.0, -40.0))

@@ -476,3 +476,18 @@ def test_candidate_pool_study_rebuilds_the_scorers_order_exactly() -> None:
                          (RING_KEY_WEIGHT, 1.0, 0.5)).scores(query, database)
     np.testing.assert_allclose(rebuilt, other.scores(query, database), rtol=0, atol=1e-9)
     assert not np.allclose(rebuilt, scorers[1].scores(query, database))  # the weights do change the scores
+
+
+def test_nearest_agreeing_hands_the_top_to_the_nearest_frame_that_places_the_query_alike() -> None:
+    from model.rerank import nearest_agreeing
+
+    # the best candidate (0) stands 9 m from where it places the query; 1 places it alike and stands 1 m
+    # from there; 2 stands nearer still but places the query 30 m away (another pass); 3 agrees, farther
+    candidates = np.array([[9.0, 0.0], [1.0, 0.0], [0.5, 0.0], [6.0, 0.0]])
+    placed = np.array([[0.0, 0.0], [1.5, 0.0], [30.0, 0.0], [0.0, 1.0]])
+    assert nearest_agreeing(0, candidates, placed, tolerance_m=2.0) == 1
+    assert nearest_agreeing(0, candidates, placed, tolerance_m=40.0) == 2  # a loose tolerance lets 2 in
+    assert nearest_agreeing(0, candidates, placed, tolerance_m=1.0) == 3  # 1 (1.5 m off) no longer agrees
+    assert nearest_agreeing(0, candidates, placed, tolerance_m=0.0) == 0  # the best agrees with itself
+    # NaN placements agree with nothing, and the best keeps the top when nothing agrees with it
+    assert nearest_agreeing(0, candidates, np.full((4, 2), np.nan), tolerance_m=5.0) == 0
