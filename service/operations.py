@@ -274,6 +274,7 @@ class Aligned:
     yaw_deg: float
     score: float
     bev_score: float | None = None  # model/bev.py, when rerank_bev_weight > 0
+    bev_offset_m: tuple[float, float] | None = None  # the query's x, y in the keyframe's frame, by BEV
 
 
 def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query_image: np.ndarray,
@@ -322,14 +323,15 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     if settings.rerank_descriptor_weight > 0:
         order_by = with_descriptor(order_by, np.array([similarity[kid] for kid in present]),
                                    settings.rerank_descriptor_weight)
-    bev: np.ndarray | None = None
+    match: BevMatch | None = None
     if settings.rerank_bev_weight > 0:
         match = bev_match(index, present, query_image, images, spec, settings.bev_config())
-        bev = match.score
-        order_by = with_bev(order_by, bev, settings.rerank_bev_weight)
+        order_by = with_bev(order_by, match.score, settings.rerank_bev_weight)
         yaws = combined_yaw(yaws, match.relative_yaw_deg, settings.rerank_bev_yaw_switch_deg)
-    return [Aligned(present[i], float(yaws[i]), float(scores[i]), None if bev is None else float(bev[i]))
-            for i in rerank_order(order_by)]
+    if match is None:
+        return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(order_by)]
+    return [Aligned(present[i], float(yaws[i]), float(scores[i]), float(match.score[i]),
+                    (float(match.shift_m[i, 0]), float(match.shift_m[i, 1]))) for i in rerank_order(order_by)]
 
 
 def bev_match(index: MapIndex, ids: list[int], query_image: np.ndarray, images: list[np.ndarray],
@@ -418,10 +420,13 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         # keyframes deleted between the search and this lookup are missing from the answer, and dropped
         return await run_in_threadpool(state.store.get_keyframes, record.id, ids)
 
-    def hit(kf: KeyframeRecord, yaw: float, score: float, bev_score: float | None = None) -> Hit:
+    def hit(kf: KeyframeRecord, yaw: float, score: float, bev_score: float | None = None,
+            bev_offset_m: tuple[float, float] | None = None) -> Hit:
         sim = similarity[kf.id]
         return Hit(keyframe_id=kf.id, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
-                   yaw_deg=yaw, yaw_score=score, bev_score=bev_score, pose=PoseOut.from_matrix(kf.pose),
+                   yaw_deg=yaw, yaw_score=score, bev_score=bev_score,
+                   bev_offset_m=None if bev_offset_m is None else list(bev_offset_m),
+                   pose=PoseOut.from_matrix(kf.pose),
                    timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
                    metadata=kf.metadata)
 
@@ -433,8 +438,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         if aligned is not None:
             best = distinct_first(index, aligned, [a.keyframe_id for a in aligned], separation)[:k]
             frames = await records([a.keyframe_id for a in best])
-            return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score) for a in best
-                                 if a.keyframe_id in frames], "range_alignment")
+            return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score, a.bev_offset_m)
+                                 for a in best if a.keyframe_id in frames], "range_alignment")
 
     frames = await records([kid for kid, _ in ranked])
     found = [kid for kid, _ in ranked if kid in frames]

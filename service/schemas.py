@@ -308,6 +308,13 @@ class Hit(BaseModel):
                           "the best normalised correlation of their top-down occupancy grids over yaw and "
                           "shift), part of the re-ranking score when CCTNET_RERANK_BEV_WEIGHT > 0; null when "
                           "it was not computed")
+    bev_offset_m: list[float] | None = Field(
+        None, min_length=2, max_length=2,
+        description="where the query's sensor stands in the keyframe's sensor frame, x and y in metres, by "
+                    "the BEV registration's shift (model/bev.py: 2 m cells, so good to about a cell; "
+                    "model.bev.placed_query_xy carries it onto the map with the keyframe's pose). With "
+                    "yaw_deg it is the query's planar pose relative to the keyframe, e.g. a loop-closure "
+                    "constraint's first guess. Null when the BEV term is off")
     pose: PoseOut
     timestamp: float
     robot_id: str

@@ -376,10 +376,16 @@ def test_bev_weight_adds_the_registration_score_and_reports_it(tmp_path, checkpo
         orders[weight] = [h["keyframe_id"] for h in body["hits"]]
         assert orders[weight] == [ids[i] for i in want]
         got_bev = [h["bev_score"] for h in body["hits"]]
+        got_offset = [h["bev_offset_m"] for h in body["hits"]]
         if weight:
             assert got_bev == pytest.approx(bev[want], abs=1e-6)
+            np.testing.assert_allclose(got_offset, _bev_match(q_img, stored).shift_m[want], atol=1e-6)
+            # the query's sensor stood 6 m along its own x from keyframe 3's, turned by 40 deg: in keyframe
+            # 3's frame that is -6 m turned back by 40 deg, and the registration finds it to a cell
+            truth = -6.0 * np.array([np.cos(np.radians(40.0)), -np.sin(np.radians(40.0))])
+            assert np.linalg.norm(np.array(got_offset[orders[weight].index(ids[3])]) - truth) <= 2.0
         else:
-            assert got_bev == [None] * N_PLACES  # not computed when the term is off
+            assert got_bev == got_offset == [None] * N_PLACES  # not computed when the term is off
     assert orders[0.0] != orders[100.0]  # the term changed the order, so the checks above are not vacuous
 
 
