@@ -82,6 +82,12 @@ CANDIDATE_SEPARATION_M: float = 2.0
 # won on seeds 3 and 4 (0.9573 -> 0.9583, mean Recall@1 0.9161 -> 0.9177); docs/evaluation.md, "Session 14".
 RERANK_CANDIDATES: int = 75
 RING_KEY_SEPARATION_M: float = 2.0
+# The nearest agreeing frame first (session 16, ``nearest_agreeing``): the top spot goes to the candidate
+# standing nearest where the top hit's BEV registration places the query, among those whose registrations
+# place it within NEAREST_TOLERANCE_M of there. Chosen from 2 / 4 / 8 m by Recall@1 with the 4 m criterion on
+# val_city seed 0 (0.9032 -> 0.9810; the overlap criterion's metrics unchanged) and kept because it won on
+# seed 1 too (0.8267 -> 0.9574, the overlap criterion's unchanged); docs/evaluation.md, "Session 16".
+NEAREST_TOLERANCE_M: float = 8.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:

@@ -17,6 +17,7 @@ from model.rerank import (
     LATERAL_OFFSETS_M,
     LATERAL_PENALTY_PER_M,
     MIN_SEPARATION_M,
+    NEAREST_TOLERANCE_M,
     RERANK_CANDIDATES,
     RING_KEY_SEPARATION_M,
     RING_KEY_WEIGHT,
@@ -143,6 +144,12 @@ class Settings(BaseSettings):
         RING_KEY_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the ring-key candidates as distinct "
         "places: the first rerank_ring_key_candidates of model.rerank.distinct_places with this radius over "
         "the CANDIDATE_POOL_FACTOR (4) x as many nearest by ring key; 0 = the nearest ones")
+    # docs/evaluation.md "Session 16": the nearest agreeing frame first.
+    rerank_nearest_tolerance_m: float = Field(
+        NEAREST_TOLERANCE_M, ge=0.0, allow_inf_nan=False, description="with the BEV term on, the top hit is "
+        "handed to the re-ranked candidate that stands nearest where the top hit's BEV registration places "
+        "the query, among those whose registrations place it within this many metres of there "
+        "(model.rerank.nearest_agreeing; the two swap places in the list); 0 = off")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

@@ -30,6 +30,7 @@ class Entry:
     timestamp: float
     session_id: str
     ring_key: np.ndarray | None = None  # None: this keyframe is never a ring-key candidate
+    planar_axes: np.ndarray | None = None  # (2, 2): the x, y block of the pose's rotation; None = identity
 
 
 def cosine_to_similarity(cos: np.ndarray | float) -> np.ndarray | float:
@@ -52,6 +53,7 @@ class MapIndex:
         self._ids: list[int] = []
         self._vectors = np.zeros((0, dim), dtype=np.float32)
         self._positions = np.zeros((0, 3), dtype=np.float64)
+        self._axes = np.zeros((0, 2, 2), dtype=np.float64)
         self._times = np.zeros(0, dtype=np.float64)
         self._sessions: list[str] = []
         self._ring_keys: np.ndarray | None = None  # [n, rings] float32, NaN rows where unknown
@@ -102,6 +104,8 @@ class MapIndex:
         self._ids.extend(e.keyframe_id for e in entries)
         self._vectors = np.concatenate([self._vectors, vecs])
         self._positions = np.concatenate([self._positions, np.stack([e.position for e in entries])])
+        axes = [np.eye(2) if e.planar_axes is None else e.planar_axes for e in entries]
+        self._axes = np.concatenate([self._axes, np.stack(axes)])
         self._times = np.concatenate([self._times, [e.timestamp for e in entries]])
         self._sessions.extend(e.session_id for e in entries)
         self._append_ring_keys(entries)
@@ -131,6 +135,7 @@ class MapIndex:
             self._sessions = [s for s, k in zip(self._sessions, keep, strict=True) if k]
             self._vectors = self._vectors[keep]
             self._positions = self._positions[keep]
+            self._axes = self._axes[keep]
             self._times = self._times[keep]
             if self._ring_keys is not None:
                 self._ring_keys = self._ring_keys[keep]
@@ -148,6 +153,7 @@ class MapIndex:
             self._ids, self._sessions = [], []
             self._vectors = np.zeros((0, self.dim), dtype=np.float32)
             self._positions = np.zeros((0, 3), dtype=np.float64)
+            self._axes = np.zeros((0, 2, 2), dtype=np.float64)
             self._times = np.zeros(0, dtype=np.float64)
             self._ring_keys = None
             self._row_of = {}
@@ -176,6 +182,19 @@ class MapIndex:
                 row = self._row_of.get(kid)
                 if row is not None:
                     out[i] = self._positions[row]
+            return out
+
+    def planar_poses_of(self, keyframe_ids: list[int]) -> np.ndarray:
+        """The keyframes' poses ``[len(keyframe_ids), 4, 4]`` as the index holds them: the map position and
+        the x, y block of the rotation (z left unturned); a NaN pose for one that is not indexed."""
+        with self._lock:
+            out = np.full((len(keyframe_ids), 4, 4), np.nan, dtype=np.float64)
+            for i, kid in enumerate(keyframe_ids):
+                row = self._row_of.get(kid)
+                if row is not None:
+                    out[i] = np.eye(4)
+                    out[i, :2, :2] = self._axes[row]
+                    out[i, :3, 3] = self._positions[row]
             return out
 
     def excluded_positions(self, session_id: str | None, timestamp: float | None, within_s: float | None,

@@ -24,6 +24,7 @@ from model.rerank import (
     combined_yaw,
     distinct_places,
     fused_score,
+    nearest_agreeing,
     penalised,
     rerank_order,
     with_bev,
@@ -112,7 +113,8 @@ def require_current(state: ServiceState, record: MapRecord) -> None:
 
 
 def entry_of(kf: KeyframeRecord) -> Entry:
-    return Entry(kf.id, kf.descriptor, kf.pose[:3, 3].copy(), kf.timestamp, kf.session_id, kf.ring_key)
+    return Entry(kf.id, kf.descriptor, kf.pose[:3, 3].copy(), kf.timestamp, kf.session_id, kf.ring_key,
+                 np.array(kf.pose[:2, :2], dtype=np.float64))
 
 
 def with_ring_keys(state: ServiceState, record: MapRecord,
@@ -436,7 +438,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
                                           [kid for kid, _ in ranked], similarity, query_key)
         clock.lap("rerank")
         if aligned is not None:
-            best = distinct_first(index, aligned, [a.keyframe_id for a in aligned], separation)[:k]
+            best = distinct_first(index, aligned, [a.keyframe_id for a in aligned], separation)
+            best = nearest_first(index, best, state.settings.rerank_nearest_tolerance_m)[:k]
             frames = await records([a.keyframe_id for a in best])
             return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score, a.bev_offset_m)
                                  for a in best if a.keyframe_id in frames], "range_alignment")
@@ -480,6 +483,27 @@ def distinct_first(index: MapIndex, items: list[T], keyframe_ids: list[int], sep
     if separation_m <= 0 or len(items) < 2:
         return items
     return [items[i] for i in distinct_places(index.positions_of(keyframe_ids), separation_m)]
+
+
+def nearest_first(index: MapIndex, aligned: list[Aligned], tolerance_m: float) -> list[Aligned]:
+    """``aligned`` (best first) with the top spot handed to ``model.rerank.nearest_agreeing``'s candidate:
+    of those whose BEV registrations place the query within ``tolerance_m`` of where the best one's does,
+    the one whose keyframe stands nearest there; the two swap places. Unchanged when the tolerance is 0 or the
+    BEV term was not computed. Why: the BEV term scores a street alike from every frame within its reach,
+    so the best-scored frame is often metres farther from the query than another frame of the same street
+    (docs/evaluation.md, "Session 16")."""
+    from model.bev import placed_query_xy
+
+    if tolerance_m <= 0 or len(aligned) < 2 or any(a.bev_offset_m is None for a in aligned):
+        return aligned
+    poses = index.planar_poses_of([a.keyframe_id for a in aligned])
+    placed = placed_query_xy(poses, np.array([a.bev_offset_m for a in aligned]))
+    chosen = nearest_agreeing(0, poses[:, :2, 3], placed, tolerance_m)
+    if chosen == 0:
+        return aligned
+    out = list(aligned)
+    out[0], out[chosen] = out[chosen], out[0]
+    return out
 
 
 def check_k(state: ServiceState, k: int) -> None:

@@ -643,3 +643,42 @@ def test_ring_key_separation_default_is_the_models():
     assert settings.rerank_candidates == RERANK_CANDIDATES
     with pytest.raises(ValueError, match="rerank_ring_key_separation_m"):
         Settings(rerank_ring_key_separation_m=-1.0)
+
+
+def test_the_top_hit_goes_to_the_nearest_frame_that_places_the_query_alike(tmp_path, checkpoint):
+    # place 3 is mapped from three other spots: 3.6 m to the side (which the lateral views align best, so
+    # it scores first), 1.5 m ahead (its scan noisier, so it scores a little lower) and 6 m ahead. The query
+    # is place 3's scan from place 3 itself. Every registration places the query near (30, 0), and the frame
+    # 1.5 m ahead stands nearest there, so with the tolerance on it takes the top spot from the side one.
+    base = synthetic_scan(3)
+    spots = {"side": (0.0, 3.6), "near": (1.5, 0.0), "far": (6.0, 0.0)}
+    lists = {}
+    for tolerance in (0.0, 8.0):
+        # the ring-key and descriptor terms off, so the fused order is the alignment's and BEV's alone
+        with _client(tmp_path / str(tolerance), checkpoint, rerank_nearest_tolerance_m=tolerance,
+                     rerank_ring_key_weight=0.0, rerank_descriptor_weight=0.0) as c:
+            _map(c)
+            names = {}
+            for s in (s for s in range(N_PLACES) if s != 3):
+                r = c.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(s)),
+                           data=meta_form(pose=pose_at(10.0 * s, 0.0), session_id="s1", timestamp=float(s)))
+                names[r.json()["id"]] = f"place {s}"
+            for name, (dx, dy) in spots.items():
+                points = base.copy()
+                points[:, :2] -= (dx, dy)
+                if name == "near":
+                    points[:, :2] += np.random.default_rng(0).normal(0.0, 0.6, (len(points), 2))
+                r = c.post("/v1/maps/town/keyframes", files=scan_files(points),
+                           data=meta_form(pose=pose_at(30.0 + dx, dy), session_id="s1", timestamp=10.0))
+                names[r.json()["id"]] = name
+            hits = _query(c, base, k=N_PLACES)["hits"]
+        lists[tolerance] = [names[h["keyframe_id"]] for h in hits]
+        if tolerance == 0.0:
+            placed = np.array([np.array(h["pose"]["position"][:2]) + h["bev_offset_m"] for h in hits])
+            agree = [names[h["keyframe_id"]] for h, p in zip(hits, placed, strict=True)
+                     if np.linalg.norm(p - placed[0]) <= 8.0]
+    assert lists[0.0][0] == "side" and set(spots) <= set(agree)  # the scenario holds as described
+    swapped = list(lists[0.0])
+    first, near = 0, swapped.index("near")
+    swapped[first], swapped[near] = swapped[near], swapped[first]
+    assert lists[8.0] == swapped and lists[8.0][0] == "near"

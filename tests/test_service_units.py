@@ -386,3 +386,31 @@ def test_store_adds_the_ring_key_column_to_an_older_keyframes_table(tmp_path):
     store.set_ring_keys({kf.id: np.array([1.5, 2.5], dtype=np.float32), 12345: np.zeros(2)})
     store.close()
     assert SqliteMapStore(path).get_keyframe(m.id, kf.id).ring_key.tolist() == [1.5, 2.5]
+
+
+def test_nearest_first_hands_the_top_to_the_nearest_agreeing_keyframe_by_the_indexed_poses():
+    from service.operations import Aligned, nearest_first
+
+    def turned(deg: float) -> np.ndarray:
+        a = np.radians(deg)
+        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    index = MapIndex(8)
+    vecs = _unit(np.random.default_rng(0), 4)
+    # the query stands at (10, 0) on the map. Keyframe 1 (the best) at (20, 0), turned by 90 deg: the query
+    # is 10 m behind its right side, at (0, 10) in its frame. Keyframe 2 at (11, 0), unturned: the query at
+    # (-1, 0). Keyframe 3 at (10.5, 0) places the query 30 m off (another pass). Keyframe 4 is deleted.
+    poses = [((20.0, 0.0), 90.0), ((11.0, 0.0), 0.0), ((10.5, 0.0), 0.0), ((12.0, 0.0), 0.0)]
+    index.add([Entry(i + 1, vecs[i], np.array([*xy, 0.0]), float(i), "s", None, turned(deg))
+               for i, (xy, deg) in enumerate(poses)])
+    got = index.planar_poses_of([1, 99])
+    np.testing.assert_allclose(got[0][:2, :2], turned(90.0))
+    np.testing.assert_allclose(got[0][:3, 3], (20.0, 0.0, 0.0))
+    assert np.isnan(got[1]).all()
+    index.remove([4])
+    aligned = [Aligned(1, 0.0, 0.9, 0.8, (0.0, 10.0)), Aligned(4, 0.0, 0.85, 0.8, (-2.0, 0.0)),
+               Aligned(3, 0.0, 0.8, 0.7, (30.0, 0.0)), Aligned(2, 0.0, 0.7, 0.6, (-1.0, 0.0))]
+    assert [a.keyframe_id for a in nearest_first(index, aligned, 8.0)] == [2, 4, 3, 1]
+    assert nearest_first(index, aligned, 0.0) == aligned  # off
+    no_bev = [Aligned(a.keyframe_id, a.yaw_deg, a.score) for a in aligned]
+    assert nearest_first(index, no_bev, 8.0) == no_bev  # the BEV term was not computed
