@@ -148,6 +148,25 @@ def separated_scores(scores: np.ndarray, positions: np.ndarray, separation_m: fl
     return np.asarray(scores, dtype=np.float64) + np.where(kept, DISTINCT_OFFSET, 0.0)
 
 
+def nearest_swapped(scores: np.ndarray, top: np.ndarray, candidate_poses: np.ndarray, shift_m: np.ndarray,
+                    tolerance_m: float) -> np.ndarray:
+    """``scores`` with the best of the re-ranked positions ``top`` and ``rerank.nearest_agreeing``'s
+    candidate swapped (the service's ``nearest_first``): of the candidates whose BEV registrations
+    (``shift_m``, ``[len(top), 2]``; poses ``[len(top), 4, 4]``) place the query within ``tolerance_m`` of
+    where the best one's does, the one standing nearest there takes the best score."""
+    from model.bev import placed_query_xy
+    from model.rerank import nearest_agreeing
+
+    if len(top) < 2:
+        return scores
+    placed = placed_query_xy(candidate_poses, shift_m)
+    best = int(np.argmax(scores[top]))
+    chosen = nearest_agreeing(best, np.asarray(candidate_poses)[:, :2, 3], placed, tolerance_m)
+    out = np.array(scores, dtype=np.float64)
+    out[top[best]], out[top[chosen]] = scores[top[chosen]], scores[top[best]]
+    return out
+
+
 def fuse_terms(terms: dict[str, np.ndarray], ring_key_weight: float, descriptor_weight: float,
                bev_weight: float) -> np.ndarray:
     """The second stage's score of each candidate from ``RerankScorer.candidate_terms``: the alignment,
@@ -175,7 +194,10 @@ class RerankScorer:
                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0, bev_weight: float = 0.0,
                  bev_config: Any = None, yaw_switch_deg: float | None = None,
                  place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
-                 ring_key_separation_m: float = 0.0) -> None:
+                 ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0) -> None:
+        if nearest_tolerance_m < 0 or (nearest_tolerance_m > 0 and not bev_weight):
+            raise ValueError(f"nearest_tolerance_m must be >= 0 and needs the BEV term, got "
+                             f"{nearest_tolerance_m} with bev_weight {bev_weight}")
         if candidates < 1 or min(ring_key_candidates, descriptor_weight, bev_weight, place_separation_m,
                                  candidate_separation_m, ring_key_separation_m) < 0:
             raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight, "
@@ -207,6 +229,9 @@ class RerankScorer:
         self.candidate_separation_m = candidate_separation_m
         # the same for the ring-key candidates: over the CANDIDATE_POOL_FACTOR x ring_key_candidates nearest
         self.ring_key_separation_m = ring_key_separation_m
+        # ``nearest_swapped``: the top spot goes to the nearest agreeing candidate
+        # (``rerank.nearest_agreeing``)
+        self.nearest_tolerance_m = nearest_tolerance_m
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
         descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
@@ -215,6 +240,8 @@ class RerankScorer:
         distinct += f"+distinct candidates {candidate_separation_m:g} m" if candidate_separation_m else ""
         if ring_key_separation_m:
             distinct += f"+distinct ring-key candidates {ring_key_separation_m:g} m"
+        if nearest_tolerance_m:
+            distinct += f"+nearest agreeing {nearest_tolerance_m:g} m"
         self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}{bev}"
                      f"{distinct}@{candidates}{by_key}")
         self.seq = base.seq
@@ -279,11 +306,17 @@ class RerankScorer:
         top = self.candidate_positions(query, database, scores)
         if len(top) == 0:
             return scores
-        alignment = self.candidate_scores(query, database, top, scores)
+        from model.rerank import RING_KEY_WEIGHT
+
+        terms = self.candidate_terms(query, database, top, scores)
+        alignment = fuse_terms(terms, RING_KEY_WEIGHT, self.descriptor_weight, self.bev_weight)
         if self.place_separation_m:
             positions = self.seq.poses[database[top], :3, 3]
             alignment = separated_scores(alignment, positions, self.place_separation_m)
         scores[top] = RERANK_OFFSET + alignment
+        if self.nearest_tolerance_m:
+            scores = nearest_swapped(scores, top, self.seq.poses[database[top]], terms["bev_shift_m"],
+                                     self.nearest_tolerance_m)
         return scores
 
     def candidate_scores(self, query: int, database: np.ndarray, top: np.ndarray,
@@ -308,7 +341,8 @@ class RerankScorer:
         if self.descriptor_weight:
             terms["descriptor"] = np.asarray(descriptor_scores, dtype=np.float64)[top]
         if self.bev_weight:
-            terms["bev"] = self.bev_match(query, database[top]).score
+            match = self.bev_match(query, database[top])
+            terms["bev"], terms["bev_shift_m"] = match.score, match.shift_m
         return terms
 
     def bev_match(self, query: int, frames: np.ndarray) -> Any:
@@ -838,7 +872,7 @@ def check_baselines(baselines: list[str]) -> None:
 def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_penalty: float,
                 ring_key_candidates: int, descriptor_weight: float, bev_weight: float,
                 place_separation_m: float, candidate_separation_m: float = 0.0,
-                ring_key_separation_m: float = 0.0) -> list[dict[str, Any]]:
+                ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0) -> list[dict[str, Any]]:
     """``RerankScorer`` keyword sets of ``build_scorers``' re-ranking rows: the alignment alone, then one row
     per option that is on, each adding it to the row before (in this order)."""
     steps = [(ring_key, {"ring_key": True}),
@@ -849,7 +883,8 @@ def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_pe
              (bev_weight > 0, {"bev_weight": bev_weight}),
              (place_separation_m > 0, {"place_separation_m": place_separation_m}),
              (candidate_separation_m > 0, {"candidate_separation_m": candidate_separation_m}),
-             (ring_key_separation_m > 0, {"ring_key_separation_m": ring_key_separation_m})]
+             (ring_key_separation_m > 0, {"ring_key_separation_m": ring_key_separation_m}),
+             (nearest_tolerance_m > 0, {"nearest_tolerance_m": nearest_tolerance_m})]
     rows: list[dict[str, Any]] = [{}]
     for on, options in steps:
         if on:
@@ -863,7 +898,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                   lateral_offsets_m: tuple[float, ...] = (0.0,), lateral_penalty: float = 0.0,
                   ring_key_candidates: int = 0, descriptor_weight: float = 0.0,
                   bev_weight: float = 0.0, place_separation_m: float = 0.0,
-                  candidate_separation_m: float = 0.0, ring_key_separation_m: float = 0.0) -> list[Any]:
+                  candidate_separation_m: float = 0.0, ring_key_separation_m: float = 0.0,
+                  nearest_tolerance_m: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -884,6 +920,10 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
 
     "m2dp" and "map_closures" need optional packages (``pip install -e '.[baselines]'``); without them
     this raises ImportError naming the pip command before any other scorer is built.
+
+    ``nearest_tolerance_m`` > 0 (needs ``bev_weight``) adds one more: the last row again with the top spot
+    handed to the nearest agreeing candidate (``nearest_swapped``, the service's
+    CCTNET_RERANK_NEAREST_TOLERANCE_M).
 
     ``backend="onnx"`` encodes through ONNX Runtime (model/onnx_encoder.py), the service's fast path.
     """
@@ -908,7 +948,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             base = scorers[-1]
             scorers.extend(RerankScorer(base, rerank, **row) for row in rerank_rows(
                 ring_key, lateral_offsets_m, lateral_penalty, ring_key_candidates, descriptor_weight,
-                bev_weight, place_separation_m, candidate_separation_m, ring_key_separation_m))
+                bev_weight, place_separation_m, candidate_separation_m, ring_key_separation_m,
+                nearest_tolerance_m))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -933,7 +974,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    lateral_penalty: float = 0.0, ring_key_candidates: int = 0,
                    descriptor_weight: float = 0.0, bev_weight: float = 0.0,
                    place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
-                   ring_key_separation_m: float = 0.0) -> tuple[list[MethodResult], dict]:
+                   ring_key_separation_m: float = 0.0,
+                   nearest_tolerance_m: float = 0.0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
@@ -942,7 +984,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                             ring_key_candidates=ring_key_candidates, descriptor_weight=descriptor_weight,
                             bev_weight=bev_weight, place_separation_m=place_separation_m,
                             candidate_separation_m=candidate_separation_m,
-                            ring_key_separation_m=ring_key_separation_m)
+                            ring_key_separation_m=ring_key_separation_m,
+                            nearest_tolerance_m=nearest_tolerance_m)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

@@ -38,21 +38,12 @@ class NearestScorer(PoolScorer):
         self.shifts, self.tolerance_m = shifts, tolerance_m
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
-        from model.bev import placed_query_xy
-        from model.rerank import nearest_agreeing
+        from model.evaluate import nearest_swapped
 
         scores = super().scores(query, database)
         _, union, _, top = self.stored[query]
-        if len(top) < 2:
-            return scores
-        poses = self.poses[database[top]]
-        placed = placed_query_xy(poses, self.shifts[query][np.searchsorted(union, top)])
-        best = int(np.argmax(scores[top]))
-        chosen = nearest_agreeing(best, poses[:, :2, 3], placed, self.tolerance_m)
-        if chosen != best:
-            a, b = top[best], top[chosen]
-            scores[a], scores[b] = scores[b], scores[a]
-        return scores
+        return nearest_swapped(scores, top, self.poses[database[top]],
+                               self.shifts[query][np.searchsorted(union, top)], self.tolerance_m)
 
 
 def bev_matches(seq, pools: dict[int, np.ndarray]) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:

@@ -187,7 +187,12 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              ring_key_separation: float = typer.Option(
                  0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
                  "the ring-key candidates chosen as distinct places with this radius over the 4 x "
-                 "--ring-key-candidates nearest by key (the service's CCTNET_RERANK_RING_KEY_SEPARATION_M)")
+                 "--ring-key-candidates nearest by key (the service's CCTNET_RERANK_RING_KEY_SEPARATION_M)"),
+             nearest_tolerance: float = typer.Option(
+                 0.0, min=0.0, help="with --rerank and --bev-weight, one more row per checkpoint when > 0: "
+                 "the last row with the top spot handed to the candidate nearest where the top hit's BEV "
+                 "registration places the query, among those placing it within this many metres of there "
+                 "(the service's CCTNET_RERANK_NEAREST_TOLERANCE_M)")
              ) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
@@ -217,6 +222,9 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         offsets = parse_lateral_offsets(lateral_offsets)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--lateral-offsets") from exc
+    if nearest_tolerance > 0 and not bev_weight:
+        raise typer.BadParameter("needs --bev-weight > 0 (the BEV registration places the query)",
+                                 param_hint="--nearest-tolerance")
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
     from model.evaluate import check_baselines
 
@@ -236,7 +244,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                  descriptor_weight=descriptor_weight, bev_weight=bev_weight,
                                  place_separation_m=place_separation,
                                  candidate_separation_m=candidate_separation,
-                                 ring_key_separation_m=ring_key_separation)
+                                 ring_key_separation_m=ring_key_separation,
+                                 nearest_tolerance_m=nearest_tolerance)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

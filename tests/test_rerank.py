@@ -463,7 +463,7 @@ def test_candidate_pool_study_rebuilds_the_scorers_order_exactly() -> None:
     assert len(tops[0]) != len(tops[1])  # two different candidate sets
     union = np.unique(np.concatenate(tops))
     terms = scorers[0].candidate_terms(query, database, union, descriptor)
-    assert sorted(terms) == ["alignment", "bev", "descriptor", "ring_key_distance"]
+    assert sorted(terms) == ["alignment", "bev", "bev_shift_m", "descriptor", "ring_key_distance"]
     weights = (RING_KEY_WEIGHT, 0.3, 2.0)
     for scorer, top in zip(scorers, tops, strict=True):
         stored = {query: (descriptor, union, terms, top)}
@@ -491,3 +491,50 @@ def test_nearest_agreeing_hands_the_top_to_the_nearest_frame_that_places_the_que
     assert nearest_agreeing(0, candidates, placed, tolerance_m=0.0) == 0  # the best agrees with itself
     # NaN placements agree with nothing, and the best keeps the top when nothing agrees with it
     assert nearest_agreeing(0, candidates, np.full((4, 2), np.nan), tolerance_m=5.0) == 0
+
+
+def test_rerank_scorer_hands_the_top_to_the_nearest_agreeing_frame_as_the_study_rebuilds_it() -> None:
+    from model.evaluate import nearest_swapped
+    from model.rerank import RING_KEY_WEIGHT
+    from scripts.bev_nearest_study import NearestScorer
+
+    # one yard (the query's, taken at x = 1 m) seen from 0.5 m ahead (a noisier scan), 4 m and 8 m ahead;
+    # three other yards far away
+    yard = scene_points(SPEC, seed=0)
+    rng = np.random.default_rng(0)
+    frames, xs = [], []
+    for ahead, noise in ((0.5, 0.6), (4.0, 0.0), (8.0, 0.0)):
+        points = yard - np.array([ahead, 0.0, 0.0])
+        points[:, :2] += rng.normal(0.0, noise, (len(points), 2)) if noise else 0.0
+        frames.append(points)
+        xs.append(1.0 + ahead)
+    frames += [scene_points(SPEC, seed=s) for s in (1, 2, 3)] + [yard]
+    xs += [100.0, 200.0, 300.0, 1.0]
+    n = len(frames)
+    poses = np.stack([np.eye(4)] * n)
+    poses[:, 0, 3] = xs
+    images = np.stack([project(p, SPEC).range for p in frames]).astype(np.float16)
+    seq = CachedSequence("toy", images, poses, SPEC)
+    angles = np.radians(np.arange(n) * 4.0)
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database, query = np.arange(n - 1), n - 1
+    plain = RerankScorer(base, 6, bev_weight=2.0)
+    nearest = RerankScorer(base, 6, bev_weight=2.0, nearest_tolerance_m=8.0)
+    before, after = plain.scores(query, database), nearest.scores(query, database)
+    # the frame 4 m ahead scores best; the one 0.5 m ahead stands nearer the query
+    assert int(np.argmax(before)) == 1 and int(np.argmax(after)) == 0
+    descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
+    top = plain.candidate_positions(query, database, descriptor)
+    terms = plain.candidate_terms(query, database, top, descriptor)
+    swapped = nearest_swapped(before, top, poses[database[top]], terms["bev_shift_m"], 8.0)
+    np.testing.assert_array_equal(after, swapped)
+    # the study rebuilds the same scores from the stored candidates and their registrations' shifts
+    union = np.sort(top)
+    stored_terms = plain.candidate_terms(query, database, union, descriptor)
+    stored = {query: (descriptor, union, stored_terms, top)}
+    rebuilt = NearestScorer("x", stored, poses, 0.0, (RING_KEY_WEIGHT, 0.0, 2.0),
+                            {query: stored_terms["bev_shift_m"]}, 8.0).scores(query, database)
+    np.testing.assert_allclose(rebuilt, after, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="BEV"):
+        RerankScorer(base, 6, nearest_tolerance_m=8.0)
