@@ -214,3 +214,15 @@ def placed_query_xy(candidate_poses: np.ndarray, shift_m: np.ndarray) -> np.ndar
     poses = np.asarray(candidate_poses, dtype=np.float64)
     shift = np.asarray(shift_m, dtype=np.float64)
     return poses[:, :2, 3] + np.einsum("nij,nj->ni", poses[:, :2, :2], shift)
+
+
+def placed_query_heading_deg(candidate_poses: np.ndarray, relative_yaw_deg: np.ndarray) -> np.ndarray:
+    """``[N]`` map heading (deg, in (-180, 180]) of the query as each candidate's registration turns it: the
+    candidate's heading (its pose's x axis seen from above) less the relative yaw
+    (``BevMatch.relative_yaw_deg``, the convention of ``model.metrics.relative_yaw_deg``: the candidate's
+    heading less the query's)."""
+    from model.metrics import wrap_degrees
+
+    poses = np.asarray(candidate_poses, dtype=np.float64)
+    heading = np.degrees(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
+    return wrap_degrees(heading - np.asarray(relative_yaw_deg, dtype=np.float64))

@@ -149,19 +149,24 @@ def separated_scores(scores: np.ndarray, positions: np.ndarray, separation_m: fl
 
 
 def nearest_swapped(scores: np.ndarray, top: np.ndarray, candidate_poses: np.ndarray, shift_m: np.ndarray,
-                    tolerance_m: float) -> np.ndarray:
+                    tolerance_m: float, relative_yaw_deg: np.ndarray | None = None,
+                    heading_tolerance_deg: float | None = None) -> np.ndarray:
     """``scores`` with the best of the re-ranked positions ``top`` and ``rerank.nearest_agreeing``'s
     candidate swapped (the service's ``nearest_first``): of the candidates whose BEV registrations
     (``shift_m``, ``[len(top), 2]``; poses ``[len(top), 4, 4]``) place the query within ``tolerance_m`` of
-    where the best one's does, the one standing nearest there takes the best score."""
-    from model.bev import placed_query_xy
+    where the best one's does (and, with ``heading_tolerance_deg``, turn it alike by their
+    ``relative_yaw_deg``), the one standing nearest there takes the best score."""
+    from model.bev import placed_query_heading_deg, placed_query_xy
     from model.rerank import nearest_agreeing
 
     if len(top) < 2:
         return scores
     placed = placed_query_xy(candidate_poses, shift_m)
+    headings = (None if heading_tolerance_deg is None
+                else placed_query_heading_deg(candidate_poses, np.asarray(relative_yaw_deg)))
     best = int(np.argmax(scores[top]))
-    chosen = nearest_agreeing(best, np.asarray(candidate_poses)[:, :2, 3], placed, tolerance_m)
+    chosen = nearest_agreeing(best, np.asarray(candidate_poses)[:, :2, 3], placed, tolerance_m, headings,
+                              heading_tolerance_deg)
     out = np.array(scores, dtype=np.float64)
     out[top[best]], out[top[chosen]] = scores[top[chosen]], scores[top[best]]
     return out
@@ -194,7 +199,8 @@ class RerankScorer:
                  ring_key_candidates: int = 0, descriptor_weight: float = 0.0, bev_weight: float = 0.0,
                  bev_config: Any = None, yaw_switch_deg: float | None = None,
                  place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
-                 ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0) -> None:
+                 ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0,
+                 nearest_heading_tolerance_deg: float | None = None) -> None:
         if nearest_tolerance_m < 0 or (nearest_tolerance_m > 0 and not bev_weight):
             raise ValueError(f"nearest_tolerance_m must be >= 0 and needs the BEV term, got "
                              f"{nearest_tolerance_m} with bev_weight {bev_weight}")
@@ -232,6 +238,7 @@ class RerankScorer:
         # ``nearest_swapped``: the top spot goes to the nearest agreeing candidate
         # (``rerank.nearest_agreeing``)
         self.nearest_tolerance_m = nearest_tolerance_m
+        self.nearest_heading_tolerance_deg = nearest_heading_tolerance_deg  # and the heading, when not None
         lateral = "+lateral" if self.lateral_offsets_m != (0.0,) else ""
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
         descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
@@ -242,6 +249,8 @@ class RerankScorer:
             distinct += f"+distinct ring-key candidates {ring_key_separation_m:g} m"
         if nearest_tolerance_m:
             distinct += f"+nearest agreeing {nearest_tolerance_m:g} m"
+            if nearest_heading_tolerance_deg is not None:
+                distinct += f" / {nearest_heading_tolerance_deg:g} deg"
         self.name = (f"{base.name} + align{'+ring key' if ring_key else ''}{lateral}{descriptor}{bev}"
                      f"{distinct}@{candidates}{by_key}")
         self.seq = base.seq
@@ -316,7 +325,8 @@ class RerankScorer:
         scores[top] = RERANK_OFFSET + alignment
         if self.nearest_tolerance_m:
             scores = nearest_swapped(scores, top, self.seq.poses[database[top]], terms["bev_shift_m"],
-                                     self.nearest_tolerance_m)
+                                     self.nearest_tolerance_m, terms["bev_yaw_deg"],
+                                     self.nearest_heading_tolerance_deg)
         return scores
 
     def candidate_scores(self, query: int, database: np.ndarray, top: np.ndarray,
@@ -343,6 +353,7 @@ class RerankScorer:
         if self.bev_weight:
             match = self.bev_match(query, database[top])
             terms["bev"], terms["bev_shift_m"] = match.score, match.shift_m
+            terms["bev_yaw_deg"] = match.relative_yaw_deg
         return terms
 
     def bev_match(self, query: int, frames: np.ndarray) -> Any:
@@ -872,7 +883,8 @@ def check_baselines(baselines: list[str]) -> None:
 def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_penalty: float,
                 ring_key_candidates: int, descriptor_weight: float, bev_weight: float,
                 place_separation_m: float, candidate_separation_m: float = 0.0,
-                ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0) -> list[dict[str, Any]]:
+                ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0,
+                nearest_heading_tolerance_deg: float | None = None) -> list[dict[str, Any]]:
     """``RerankScorer`` keyword sets of ``build_scorers``' re-ranking rows: the alignment alone, then one row
     per option that is on, each adding it to the row before (in this order)."""
     steps = [(ring_key, {"ring_key": True}),
@@ -884,7 +896,8 @@ def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_pe
              (place_separation_m > 0, {"place_separation_m": place_separation_m}),
              (candidate_separation_m > 0, {"candidate_separation_m": candidate_separation_m}),
              (ring_key_separation_m > 0, {"ring_key_separation_m": ring_key_separation_m}),
-             (nearest_tolerance_m > 0, {"nearest_tolerance_m": nearest_tolerance_m})]
+             (nearest_tolerance_m > 0, {"nearest_tolerance_m": nearest_tolerance_m,
+                                        "nearest_heading_tolerance_deg": nearest_heading_tolerance_deg})]
     rows: list[dict[str, Any]] = [{}]
     for on, options in steps:
         if on:
@@ -899,7 +912,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                   ring_key_candidates: int = 0, descriptor_weight: float = 0.0,
                   bev_weight: float = 0.0, place_separation_m: float = 0.0,
                   candidate_separation_m: float = 0.0, ring_key_separation_m: float = 0.0,
-                  nearest_tolerance_m: float = 0.0) -> list[Any]:
+                  nearest_tolerance_m: float = 0.0,
+                  nearest_heading_tolerance_deg: float | None = None) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -923,7 +937,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
 
     ``nearest_tolerance_m`` > 0 (needs ``bev_weight``) adds one more: the last row again with the top spot
     handed to the nearest agreeing candidate (``nearest_swapped``, the service's
-    CCTNET_RERANK_NEAREST_TOLERANCE_M).
+    CCTNET_RERANK_NEAREST_TOLERANCE_M), with ``nearest_heading_tolerance_deg`` (None = placement only) the
+    service's CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG.
 
     ``backend="onnx"`` encodes through ONNX Runtime (model/onnx_encoder.py), the service's fast path.
     """
@@ -949,7 +964,7 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             scorers.extend(RerankScorer(base, rerank, **row) for row in rerank_rows(
                 ring_key, lateral_offsets_m, lateral_penalty, ring_key_candidates, descriptor_weight,
                 bev_weight, place_separation_m, candidate_separation_m, ring_key_separation_m,
-                nearest_tolerance_m))
+                nearest_tolerance_m, nearest_heading_tolerance_deg))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -975,7 +990,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    descriptor_weight: float = 0.0, bev_weight: float = 0.0,
                    place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
                    ring_key_separation_m: float = 0.0,
-                   nearest_tolerance_m: float = 0.0) -> tuple[list[MethodResult], dict]:
+                   nearest_tolerance_m: float = 0.0,
+                   nearest_heading_tolerance_deg: float | None = None) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
@@ -985,7 +1001,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                             bev_weight=bev_weight, place_separation_m=place_separation_m,
                             candidate_separation_m=candidate_separation_m,
                             ring_key_separation_m=ring_key_separation_m,
-                            nearest_tolerance_m=nearest_tolerance_m)
+                            nearest_tolerance_m=nearest_tolerance_m,
+                            nearest_heading_tolerance_deg=nearest_heading_tolerance_deg)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

@@ -88,6 +88,9 @@ RING_KEY_SEPARATION_M: float = 2.0
 # val_city seed 0 (0.9032 -> 0.9810; the overlap criterion's metrics unchanged) and kept because it won on
 # seed 1 too (0.8267 -> 0.9574, the overlap criterion's unchanged); docs/evaluation.md, "Session 16".
 NEAREST_TOLERANCE_M: float = 8.0
+# Round 2 (session 16): a candidate agrees only if its registration also turns the query to within this many
+# degrees of the top hit's heading; None = the placement alone. PENDING round 2's decision.
+NEAREST_HEADING_TOLERANCE_DEG: float | None = 20.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:
@@ -291,19 +294,30 @@ def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: L
     return yaws[best, columns], scores[best, columns], offsets[best]
 
 
-def nearest_agreeing(best: int, candidate_xy: np.ndarray, placed_xy: np.ndarray, tolerance_m: float) -> int:
+def nearest_agreeing(best: int, candidate_xy: np.ndarray, placed_xy: np.ndarray, tolerance_m: float,
+                     placed_heading_deg: np.ndarray | None = None,
+                     heading_tolerance_deg: float | None = None) -> int:
     """The candidate that stands nearest where the ``best`` one's BEV registration places the query, among
-    the candidates whose own registrations place it within ``tolerance_m`` of there (``best`` among them).
+    the candidates whose own registrations place it within ``tolerance_m`` of there (``best`` among them)
+    and, with ``heading_tolerance_deg``, turn it to within that many degrees of the heading the best one's
+    gives it (``placed_heading_deg``: the query's map heading by each registration).
 
     Why: the BEV term finds one place from any frame within its shift reach, so the best-scored frame of a
     street need not be the one nearest the query; the registrations' shifts say which one is
     (``model.bev.placed_query_xy``). ``candidate_xy`` and ``placed_xy``: ``[N, 2]`` map positions."""
+    from model.metrics import yaw_errors
+
     candidate_xy = np.asarray(candidate_xy, dtype=np.float64)
     placed_xy = np.asarray(placed_xy, dtype=np.float64)
     target = placed_xy[best]
     if not np.all(np.isfinite(target)):
         return best
     agree = np.linalg.norm(placed_xy - target, axis=1) <= tolerance_m
+    if heading_tolerance_deg is not None:
+        if placed_heading_deg is None:
+            raise ValueError("a heading tolerance needs the placed headings")
+        headings = np.asarray(placed_heading_deg, dtype=np.float64)
+        agree &= yaw_errors(headings, np.full(len(headings), headings[best])) <= heading_tolerance_deg
     agree[best] = True
     distance = np.where(agree, np.linalg.norm(candidate_xy - target, axis=1), np.inf)
     return int(np.argmin(distance))

@@ -8,11 +8,12 @@ The BEV term (model/bev.py) scores one place alike from every frame within its s
 service's top hit is often a frame of the right street some metres from the query: a true match by the
 eval's overlap criterion, not by its 4 m criterion or the demo's 5 m (docs/evaluation.md, "Session 16").
 Each registration also says where the query stands (``model.bev.placed_query_xy``). For each tolerance T of
-``--tolerances`` this script rebuilds the service order that ``candidate_pool_study.py --save`` stored and
-gives the top spot to ``model.rerank.nearest_agreeing``'s frame: of the candidates whose registrations place
-the query within T m of where the top hit's does, the one standing nearest there (the two swap scores, so
-the list keeps its distinct places). Every order is scored by both criteria. It also prints how far from the
-query's true position the top hit's registration places it.
+``--tolerances`` (``T/H``: the heading too, within H deg) this script rebuilds the service order that
+``candidate_pool_study.py --save`` stored and gives the top spot to ``model.rerank.nearest_agreeing``'s
+frame: of the candidates whose registrations place the query within T m of where the top hit's does, the
+one standing nearest there (the two swap scores, so the list keeps its distinct places). Every order is
+scored by both criteria. It also prints how far from the query's true position the top hit's registration
+places it; ``--top1-dir`` keeps each order's top-1 rows for ``scripts/bev_yaw_study.py --top1``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 
 from scripts.candidate_pool_study import PoolScorer
 
-DEFAULT_TOLERANCES = "2,4,8"
+DEFAULT_TOLERANCES = "2,4,8,8/20"
 
 
 class NearestScorer(PoolScorer):
@@ -33,22 +34,26 @@ class NearestScorer(PoolScorer):
 
     def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float,
                  weights: tuple[float, float, float], shifts: dict[int, np.ndarray],
-                 tolerance_m: float) -> None:
+                 tolerance_m: float, yaws: dict[int, np.ndarray] | None = None,
+                 heading_tolerance_deg: float | None = None) -> None:
         super().__init__(label, stored, poses, separation_m, weights)
         self.shifts, self.tolerance_m = shifts, tolerance_m
+        self.yaws, self.heading_tolerance_deg = yaws, heading_tolerance_deg
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
         from model.evaluate import nearest_swapped
 
         scores = super().scores(query, database)
         _, union, _, top = self.stored[query]
-        return nearest_swapped(scores, top, self.poses[database[top]],
-                               self.shifts[query][np.searchsorted(union, top)], self.tolerance_m)
+        where = np.searchsorted(union, top)
+        yaws = None if self.yaws is None else self.yaws[query][where]
+        return nearest_swapped(scores, top, self.poses[database[top]], self.shifts[query][where],
+                               self.tolerance_m, yaws, self.heading_tolerance_deg)
 
 
-def bev_matches(seq, pools: dict[int, np.ndarray]) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
-    """Per query, the service's BEV registration (model.bev defaults) of each stored candidate: scores and
-    shifts (m)."""
+def bev_matches(seq, pools: dict[int, np.ndarray]) -> tuple[dict, dict, dict]:
+    """Per query, the service's BEV registration (model.bev defaults) of each stored candidate: scores,
+    shifts (m) and relative yaws (deg, ``BevMatch.relative_yaw_deg``)."""
     from tqdm import tqdm
 
     from model.bev import BevConfig, occupancy, raised_points, register
@@ -62,15 +67,15 @@ def bev_matches(seq, pools: dict[int, np.ndarray]) -> tuple[dict[int, np.ndarray
             points[frame] = raised_points(np.asarray(seq.ranges[frame]), seq.spec, config.raised_m)
         return points[frame]
 
-    scores, shifts = {}, {}
+    scores, shifts, yaws = {}, {}, {}
     for query in tqdm(sorted(pools), desc="BEV registration", unit="query"):
         union = [int(f) for f in pools[query]]
         for frame in union:
             if frame not in grids:
                 grids[frame] = occupancy(raised(frame), config)
         match = register(raised(query), np.stack([grids[f] for f in union]), config)
-        scores[query], shifts[query] = match.score, match.shift_m
-    return scores, shifts
+        scores[query], shifts[query], yaws[query] = match.score, match.shift_m, match.relative_yaw_deg
+    return scores, shifts, yaws
 
 
 def placement_errors(seq, stored: dict, shifts: dict, top1: list[dict]) -> dict:
@@ -109,7 +114,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", required=True)
     ap.add_argument("--pools", type=Path, required=True, help="an .npz of candidate_pool_study.py --save")
-    ap.add_argument("--tolerances", default=DEFAULT_TOLERANCES, help="T,...: agreement tolerances, m")
+    ap.add_argument("--tolerances", default=DEFAULT_TOLERANCES,
+                    help="T[/H],...: agreement tolerances, m (and heading, deg)")
+    ap.add_argument("--top1-dir", type=Path, help="write each order's top-1 rows (overlap criterion) here, "
+                    "for scripts/bev_yaw_study.py --top1")
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
     ap.add_argument("--out", type=Path, help="a JSON summary")
@@ -120,18 +128,19 @@ def main() -> None:
     if len(arrays["labels"]) != 1:
         raise SystemExit(f"{args.pools} holds {len(arrays['labels'])} configurations; save one (--configs)")
     queries = [int(q) for q in arrays["queries"]]
-    scores, shifts = bev_matches(seq, {q: arrays[f"union_{q}"] for q in queries})
+    scores, shifts, yaws = bev_matches(seq, {q: arrays[f"union_{q}"] for q in queries})
     gap = max(float(np.max(np.abs(scores[q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
     print(f"largest difference of the recomputed BEV score from the stored term: {gap:.2e}", flush=True)
     stored = {q: (arrays[f"descriptor_{q}"], arrays[f"union_{q}"],
                   {t: arrays[f"term_{t}_{q}"] for t in TERMS}, arrays[f"top_0_{q}"]) for q in queries}
     weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
     label = str(arrays["labels"][0])
-    tolerances = [float(t) for t in args.tolerances.split(",")]
     scorers = [("service order", PoolScorer(label, stored, seq.poses, MIN_SEPARATION_M, weights))]
-    scorers += [(f"nearest agreeing, {t:g} m",
-                 NearestScorer(label, stored, seq.poses, MIN_SEPARATION_M, weights, shifts, t))
-                for t in tolerances]
+    for item in args.tolerances.split(","):
+        tolerance, _, heading = item.partition("/")
+        name = f"nearest agreeing, {float(tolerance):g} m" + (f" / {float(heading):g} deg" if heading else "")
+        scorers.append((name, NearestScorer(label, stored, seq.poses, MIN_SEPARATION_M, weights, shifts,
+                                            float(tolerance), yaws, float(heading) if heading else None)))
     rows = []
     for criterion in ("overlap", "distance"):
         config = EvalConfig(exclusion=args.exclusion, criterion=criterion)
@@ -145,6 +154,10 @@ def main() -> None:
                    "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max}
             if criterion == "overlap":
                 row.update(placement_errors(seq, stored, shifts, result.top1))
+                if args.top1_dir:
+                    args.top1_dir.mkdir(parents=True, exist_ok=True)
+                    slug = name.replace(", ", "_").replace(" / ", "_").replace(" ", "")
+                    (args.top1_dir / f"{slug}.json").write_text(json.dumps(result.top1))
             rows.append(row)
             placement = (f"  hit distance median {row['hit_distance_m_median']:.1f} m (p90 "
                          f"{row['hit_distance_m_p90']:.1f}), placed error median "

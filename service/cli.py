@@ -192,7 +192,11 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                  0.0, min=0.0, help="with --rerank and --bev-weight, one more row per checkpoint when > 0: "
                  "the last row with the top spot handed to the candidate nearest where the top hit's BEV "
                  "registration places the query, among those placing it within this many metres of there "
-                 "(the service's CCTNET_RERANK_NEAREST_TOLERANCE_M)")
+                 "(the service's CCTNET_RERANK_NEAREST_TOLERANCE_M)"),
+             nearest_heading_tolerance: float = typer.Option(
+                 None, min=0.0, max=180.0, help="with --nearest-tolerance: a candidate must also turn the "
+                 "query to within this many degrees of the top hit's heading (the service's "
+                 "CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG); unset = the placement alone")
              ) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
@@ -245,7 +249,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                  place_separation_m=place_separation,
                                  candidate_separation_m=candidate_separation,
                                  ring_key_separation_m=ring_key_separation,
-                                 nearest_tolerance_m=nearest_tolerance)
+                                 nearest_tolerance_m=nearest_tolerance,
+                                 nearest_heading_tolerance_deg=nearest_heading_tolerance)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

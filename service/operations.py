@@ -277,6 +277,7 @@ class Aligned:
     score: float
     bev_score: float | None = None  # model/bev.py, when rerank_bev_weight > 0
     bev_offset_m: tuple[float, float] | None = None  # the query's x, y in the keyframe's frame, by BEV
+    bev_yaw_deg: float | None = None  # BEV's own relative yaw (BevMatch.relative_yaw_deg)
 
 
 def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query_image: np.ndarray,
@@ -332,8 +333,10 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
         yaws = combined_yaw(yaws, match.relative_yaw_deg, settings.rerank_bev_yaw_switch_deg)
     if match is None:
         return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(order_by)]
+    bev_yaws = match.relative_yaw_deg
     return [Aligned(present[i], float(yaws[i]), float(scores[i]), float(match.score[i]),
-                    (float(match.shift_m[i, 0]), float(match.shift_m[i, 1]))) for i in rerank_order(order_by)]
+                    (float(match.shift_m[i, 0]), float(match.shift_m[i, 1])), float(bev_yaws[i]))
+            for i in rerank_order(order_by)]
 
 
 def bev_match(index: MapIndex, ids: list[int], query_image: np.ndarray, images: list[np.ndarray],
@@ -439,7 +442,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         clock.lap("rerank")
         if aligned is not None:
             best = distinct_first(index, aligned, [a.keyframe_id for a in aligned], separation)
-            best = nearest_first(index, best, state.settings.rerank_nearest_tolerance_m)[:k]
+            best = nearest_first(index, best, state.settings.rerank_nearest_tolerance_m,
+                                 state.settings.rerank_nearest_heading_tolerance_deg)[:k]
             frames = await records([a.keyframe_id for a in best])
             return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score, a.bev_offset_m)
                                  for a in best if a.keyframe_id in frames], "range_alignment")
@@ -485,20 +489,25 @@ def distinct_first(index: MapIndex, items: list[T], keyframe_ids: list[int], sep
     return [items[i] for i in distinct_places(index.positions_of(keyframe_ids), separation_m)]
 
 
-def nearest_first(index: MapIndex, aligned: list[Aligned], tolerance_m: float) -> list[Aligned]:
+def nearest_first(index: MapIndex, aligned: list[Aligned], tolerance_m: float,
+                  heading_tolerance_deg: float | None = None) -> list[Aligned]:
     """``aligned`` (best first) with the top spot handed to ``model.rerank.nearest_agreeing``'s candidate:
-    of those whose BEV registrations place the query within ``tolerance_m`` of where the best one's does,
+    of those whose BEV registrations place the query within ``tolerance_m`` of where the best one's does
+    (and, with ``heading_tolerance_deg``, turn it to within that many degrees of the best one's heading),
     the one whose keyframe stands nearest there; the two swap places. Unchanged when the tolerance is 0 or the
     BEV term was not computed. Why: the BEV term scores a street alike from every frame within its reach,
     so the best-scored frame is often metres farther from the query than another frame of the same street
     (docs/evaluation.md, "Session 16")."""
-    from model.bev import placed_query_xy
+    from model.bev import placed_query_heading_deg, placed_query_xy
 
     if tolerance_m <= 0 or len(aligned) < 2 or any(a.bev_offset_m is None for a in aligned):
         return aligned
     poses = index.planar_poses_of([a.keyframe_id for a in aligned])
     placed = placed_query_xy(poses, np.array([a.bev_offset_m for a in aligned]))
-    chosen = nearest_agreeing(0, poses[:, :2, 3], placed, tolerance_m)
+    headings = None
+    if heading_tolerance_deg is not None:
+        headings = placed_query_heading_deg(poses, np.array([a.bev_yaw_deg for a in aligned], dtype=float))
+    chosen = nearest_agreeing(0, poses[:, :2, 3], placed, tolerance_m, headings, heading_tolerance_deg)
     if chosen == 0:
         return aligned
     out = list(aligned)

@@ -5,7 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.bev import BevConfig, occupancy, placed_query_xy, raised_points, register, rotated
+from model.bev import (
+    BevConfig,
+    occupancy,
+    placed_query_heading_deg,
+    placed_query_xy,
+    raised_points,
+    register,
+    rotated,
+)
 from model.range_image import PRESETS, project, unproject
 from tests.scenes import SENSOR_HEIGHT_M, rotate_z, scene_points
 
@@ -198,6 +206,9 @@ def test_the_registration_places_the_query_where_it_stands_on_the_map(yaw: float
     match = register(raised_points(_image(world), SPEC), grid[None], config)
     placed = placed_query_xy(pose[None], match.shift_m)
     assert np.linalg.norm(placed[0]) <= config.cell_m  # the query's origin, to a cell
+    # and its heading (0: the map's x axis), to one of the yaw steps
+    heading = placed_query_heading_deg(pose[None], match.relative_yaw_deg)[0]
+    assert abs(heading) <= 360.0 / config.yaw_steps / 2 + 1e-6
     # moving the candidate on the map moves the placement with it
     moved = pose.copy()
     moved[:2, 3] += (100.0, -40.0)

@@ -463,7 +463,8 @@ def test_candidate_pool_study_rebuilds_the_scorers_order_exactly() -> None:
     assert len(tops[0]) != len(tops[1])  # two different candidate sets
     union = np.unique(np.concatenate(tops))
     terms = scorers[0].candidate_terms(query, database, union, descriptor)
-    assert sorted(terms) == ["alignment", "bev", "bev_shift_m", "descriptor", "ring_key_distance"]
+    assert sorted(terms) == ["alignment", "bev", "bev_shift_m", "bev_yaw_deg", "descriptor",
+                            "ring_key_distance"]
     weights = (RING_KEY_WEIGHT, 0.3, 2.0)
     for scorer, top in zip(scorers, tops, strict=True):
         stored = {query: (descriptor, union, terms, top)}
@@ -491,6 +492,14 @@ def test_nearest_agreeing_hands_the_top_to_the_nearest_frame_that_places_the_que
     assert nearest_agreeing(0, candidates, placed, tolerance_m=0.0) == 0  # the best agrees with itself
     # NaN placements agree with nothing, and the best keeps the top when nothing agrees with it
     assert nearest_agreeing(0, candidates, np.full((4, 2), np.nan), tolerance_m=5.0) == 0
+    # with a heading tolerance, a candidate must also turn the query alike: 1 turns it 30 deg off (and 3 by
+    # 350 deg, 10 deg the short way round)
+    headings = np.array([170.0, -160.0, 170.0, 160.0])
+    assert nearest_agreeing(0, candidates, placed, 2.0, headings, heading_tolerance_deg=20.0) == 3
+    assert nearest_agreeing(0, candidates, placed, 2.0, headings, heading_tolerance_deg=40.0) == 1
+    assert nearest_agreeing(0, candidates, placed, 2.0, headings, heading_tolerance_deg=5.0) == 0
+    with pytest.raises(ValueError, match="heading"):
+        nearest_agreeing(0, candidates, placed, 8.0, heading_tolerance_deg=20.0)
 
 
 def test_rerank_scorer_hands_the_top_to_the_nearest_agreeing_frame_as_the_study_rebuilds_it() -> None:
@@ -529,6 +538,12 @@ def test_rerank_scorer_hands_the_top_to_the_nearest_agreeing_frame_as_the_study_
     terms = plain.candidate_terms(query, database, top, descriptor)
     swapped = nearest_swapped(before, top, poses[database[top]], terms["bev_shift_m"], 8.0)
     np.testing.assert_array_equal(after, swapped)
+    # with the heading checked too (every frame of the yard was taken at the query's heading)
+    turned = RerankScorer(base, 6, bev_weight=2.0, nearest_tolerance_m=8.0,
+                          nearest_heading_tolerance_deg=20.0)
+    np.testing.assert_array_equal(turned.scores(query, database), nearest_swapped(
+        before, top, poses[database[top]], terms["bev_shift_m"], 8.0, terms["bev_yaw_deg"], 20.0))
+    assert int(np.argmax(turned.scores(query, database))) == 0
     # the study rebuilds the same scores from the stored candidates and their registrations' shifts
     union = np.sort(top)
     stored_terms = plain.candidate_terms(query, database, union, descriptor)

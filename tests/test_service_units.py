@@ -414,3 +414,14 @@ def test_nearest_first_hands_the_top_to_the_nearest_agreeing_keyframe_by_the_ind
     assert nearest_first(index, aligned, 0.0) == aligned  # off
     no_bev = [Aligned(a.keyframe_id, a.yaw_deg, a.score) for a in aligned]
     assert nearest_first(index, no_bev, 8.0) == no_bev  # the BEV term was not computed
+    # with a heading tolerance: keyframe 1 (turned 90 deg) sees the query turned by 90 deg (heading 0), and
+    # keyframe 2 by 0 (heading 0) or by 60 deg (heading -60: it turns the query another way)
+    def with_yaws(yaws: dict[int, float]) -> list[Aligned]:
+        return [Aligned(a.keyframe_id, a.yaw_deg, a.score, a.bev_score, a.bev_offset_m,
+                        yaws.get(a.keyframe_id, 0.0)) for a in aligned]
+
+    alike = with_yaws({1: 90.0, 2: 0.0})
+    assert [a.keyframe_id for a in nearest_first(index, alike, 8.0, 20.0)] == [2, 4, 3, 1]
+    turned_away = with_yaws({1: 90.0, 2: 60.0})
+    assert nearest_first(index, turned_away, 8.0, 20.0) == turned_away
+    assert [a.keyframe_id for a in nearest_first(index, turned_away, 8.0, 90.0)] == [2, 4, 3, 1]
