@@ -24,7 +24,8 @@ pytestmark = pytest.mark.e2e
 # 241 (89.9%); the session-2 file 211 (78.7%), 193 (72.0%) with the alignment alone, 30 (11%) in
 # descriptor order. With the descriptor term (session 11) 263 (98.1%); with the BEV term as well (session
 # 12's default) 255 (95.1%, median yaw error 0.20 deg), against 263 without it in the same session; with
-# session 13's distinct places and candidates 255 again.
+# session 13's distinct places and candidates 255 again; with session 15's wider BEV reach 244 (every top hit
+# a true match by Over(), 24 of them 5-15 m away); with session 16's nearest agreeing frame first 267.
 # 0.85 fails if the shipped file falls back to the session-2 model.
 MIN_CORRECT_FIRST = 0.85
 MAX_MEDIAN_YAW_ERROR_DEG = 5.0
