@@ -23,7 +23,9 @@ SPEC_NAME = "HDL-64E"
 
 
 def read_steps(run_dir: Path) -> list[dict]:
-    with (run_dir / "demo_steps.csv").open() as f:
+    from service.demo import STEPS_NAME
+
+    with (run_dir / STEPS_NAME).open() as f:
         return list(csv.DictReader(f))
 
 
@@ -58,8 +60,9 @@ class HitOverlap:
 
 
 def yaw_error(row: dict) -> float:
-    err = (float(row["yaw_deg"]) - float(row["yaw_true_deg"]) + 180.0) % 360.0 - 180.0
-    return abs(err)
+    from model.metrics import yaw_errors
+
+    return float(yaw_errors(float(row["yaw_deg"]), float(row["yaw_true_deg"])))
 
 
 def main() -> None:
@@ -80,9 +83,10 @@ def main() -> None:
     over = HitOverlap(sim_sequence(args.runs[0]))
     revisits = [i for i, row in enumerate(steps[0]) if row["revisit"] == "True"]
     report: dict = {"radius_m": radius, "revisits": len(revisits), "runs": {}, "disagreements": []}
+    overlaps_of: dict[str, dict[int, float]] = {}
     for name, rows in zip(names, steps, strict=True):
         hits = [(i, int(rows[i]["hit_frame"])) for i in revisits if rows[i]["hit_frame"]]
-        overlaps = {i: over(i, h) for i, h in hits}
+        overlaps = overlaps_of[name] = {i: over(i, h) for i, h in hits}
         near = [i for i in revisits if rows[i]["hit_frame"] and float(rows[i]["distance_m"]) <= radius]
         overlapping = [i for i in overlaps if overlaps[i] > OVERLAP_TRUE]
         far_but_true = [i for i in overlapping if i not in near]
@@ -103,7 +107,7 @@ def main() -> None:
         cells, entry = [], {"frame": i}
         for name, rows in zip(names, steps, strict=True):
             hit = int(rows[i]["hit_frame"]) if rows[i]["hit_frame"] else None
-            o = over(i, hit) if hit is not None else float("nan")
+            o = overlaps_of[name].get(i, float("nan"))
             d = float(rows[i]["distance_m"])
             entry[name] = {"hit": hit, "distance_m": d, "overlap": o, "yaw_error_deg": yaw_error(rows[i])}
             cells.append(f"{hit!s:>5} {d:7.1f} m {o:6.3f} {yaw_error(rows[i]):7.1f} deg")

@@ -151,10 +151,10 @@ class Settings(BaseSettings):
         "handed to the re-ranked candidate that stands nearest where the top hit's BEV registration places "
         "the query, among those whose registrations place it within this many metres of there "
         "(model.rerank.nearest_agreeing; the two swap places in the list); 0 = off")
-    rerank_nearest_heading_tolerance_deg: float | None = Field(
+    rerank_nearest_heading_tolerance_deg: float = Field(
         NEAREST_HEADING_TOLERANCE_DEG, ge=0.0, le=180.0, description="with the nearest step on, a candidate "
         "agrees only if its BEV registration also turns the query to within this many degrees of the "
-        "heading the top hit's gives it (model.rerank.nearest_agreeing); null = the placement alone")
+        "heading the top hit's gives it (model.rerank.nearest_agreeing); 180 = the placement alone")
     hnsw_m: int = Field(32, gt=1, description="HNSW graph degree for maps created with index kind hnsw")
     # bench/search.py (docs/benchmarks.md): efSearch 256 keeps recall@1 >= 0.996 of exact search up to 1M
     # keyframes at p50 0.42 ms (100k) / 0.84 ms (1M); 64 drops to 0.985 / 0.966.

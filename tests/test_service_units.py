@@ -425,3 +425,18 @@ def test_nearest_first_hands_the_top_to_the_nearest_agreeing_keyframe_by_the_ind
     turned_away = with_yaws({1: 90.0, 2: 60.0})
     assert nearest_first(index, turned_away, 8.0, 20.0) == turned_away
     assert [a.keyframe_id for a in nearest_first(index, turned_away, 8.0, 90.0)] == [2, 4, 3, 1]
+    assert nearest_first(index, turned_away, 8.0, 180.0) == nearest_first(index, turned_away, 8.0)  # any turn
+
+
+def test_nearest_settings_are_bounded_and_read_from_the_environment(monkeypatch):
+    from service.config import Settings
+
+    monkeypatch.setenv("CCTNET_RERANK_NEAREST_TOLERANCE_M", "4")
+    monkeypatch.setenv("CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG", "180")
+    settings = Settings()
+    got = (settings.rerank_nearest_tolerance_m, settings.rerank_nearest_heading_tolerance_deg)
+    assert got == (4.0, 180.0)
+    for bad in ({"rerank_nearest_tolerance_m": -1.0}, {"rerank_nearest_heading_tolerance_deg": 181.0},
+                {"rerank_nearest_tolerance_m": float("nan")}):
+        with pytest.raises(ValueError):
+            Settings(**bad)
