@@ -176,13 +176,7 @@ class MapIndex:
     def positions_of(self, keyframe_ids: list[int]) -> np.ndarray:
         """The indexed map positions ``[len(keyframe_ids), 3]`` of those keyframes; a NaN row for one that
         is not indexed (deleted meanwhile)."""
-        with self._lock:
-            out = np.full((len(keyframe_ids), 3), np.nan, dtype=np.float64)
-            for i, kid in enumerate(keyframe_ids):
-                row = self._row_of.get(kid)
-                if row is not None:
-                    out[i] = self._positions[row]
-            return out
+        return self.planar_poses_of(keyframe_ids)[:, :3, 3]
 
     def planar_poses_of(self, keyframe_ids: list[int]) -> np.ndarray:
         """The keyframes' poses ``[len(keyframe_ids), 4, 4]`` as the index holds them: the map position and
