@@ -51,9 +51,11 @@ class NearestScorer(PoolScorer):
                                self.tolerance_m, yaws, self.heading_tolerance_deg)
 
 
-def bev_matches(seq, pools: dict[int, np.ndarray]) -> tuple[dict, dict, dict]:
+def bev_matches(seq, pools: dict[int, np.ndarray],
+                query_columns: np.ndarray | None = None) -> tuple[dict, dict, dict]:
     """Per query, the service's BEV registration (model.bev defaults) of each stored candidate: scores,
-    shifts (m) and relative yaws (deg, ``BevMatch.relative_yaw_deg``)."""
+    shifts (m) and relative yaws (deg, ``BevMatch.relative_yaw_deg``). ``query_columns`` rolls each query's
+    image by that many columns first (``model.evaluate.query_shifts``: the eval's random yaw)."""
     from tqdm import tqdm
 
     from model.bev import BevConfig, occupancy, raised_points, register
@@ -67,13 +69,19 @@ def bev_matches(seq, pools: dict[int, np.ndarray]) -> tuple[dict, dict, dict]:
             points[frame] = raised_points(np.asarray(seq.ranges[frame]), seq.spec, config.raised_m)
         return points[frame]
 
+    def raised_query(frame: int) -> np.ndarray:
+        if query_columns is None:
+            return raised(frame)
+        image = np.roll(np.asarray(seq.ranges[frame]), int(query_columns[frame]), axis=1)
+        return raised_points(image, seq.spec, config.raised_m)
+
     scores, shifts, yaws = {}, {}, {}
     for query in tqdm(sorted(pools), desc="BEV registration", unit="query"):
         union = [int(f) for f in pools[query]]
         for frame in union:
             if frame not in grids:
                 grids[frame] = occupancy(raised(frame), config)
-        match = register(raised(query), np.stack([grids[f] for f in union]), config)
+        match = register(raised_query(query), np.stack([grids[f] for f in union]), config)
         scores[query], shifts[query], yaws[query] = match.score, match.shift_m, match.relative_yaw_deg
     return scores, shifts, yaws
 
@@ -105,7 +113,7 @@ def placement_errors(seq, stored: dict, shifts: dict, top1: list[dict]) -> dict:
 
 
 def main() -> None:
-    from model.evaluate import EvalConfig, evaluate_scorer, ground_truth
+    from model.evaluate import EvalConfig, evaluate_scorer, ground_truth, query_shifts
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -120,6 +128,8 @@ def main() -> None:
                     "for scripts/bev_yaw_study.py --top1")
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
+    ap.add_argument("--rotate-queries", action="store_true", help="the pools were saved with "
+                    "candidate_pool_study.py --rotate-queries: roll each query alike (the eval's random yaw)")
     ap.add_argument("--out", type=Path, help="a JSON summary")
     args = ap.parse_args()
 
@@ -128,7 +138,8 @@ def main() -> None:
     if len(arrays["labels"]) != 1:
         raise SystemExit(f"{args.pools} holds {len(arrays['labels'])} configurations; save one (--configs)")
     queries = [int(q) for q in arrays["queries"]]
-    scores, shifts, yaws = bev_matches(seq, {q: arrays[f"union_{q}"] for q in queries})
+    query_columns = query_shifts(seq, EvalConfig(rotate_queries=args.rotate_queries))
+    scores, shifts, yaws = bev_matches(seq, {q: arrays[f"union_{q}"] for q in queries}, query_columns)
     gap = max(float(np.max(np.abs(scores[q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
     print(f"largest difference of the recomputed BEV score from the stored term: {gap:.2e}", flush=True)
     stored = {q: (arrays[f"descriptor_{q}"], arrays[f"union_{q}"],
@@ -143,7 +154,7 @@ def main() -> None:
                                             float(tolerance), yaws, float(heading) if heading else None)))
     rows = []
     for criterion in ("overlap", "distance"):
-        config = EvalConfig(exclusion=args.exclusion, criterion=criterion)
+        config = EvalConfig(exclusion=args.exclusion, criterion=criterion, rotate_queries=args.rotate_queries)
         gt = ground_truth(seq, config, Path(args.cache), progress=False)
         for name, scorer in scorers:
             scorer.name = name
@@ -168,7 +179,8 @@ def main() -> None:
                   f"{placement}", flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        summary = {"split": args.split, "pools": str(args.pools), "rows": rows}
+        summary = {"split": args.split, "pools": str(args.pools), "rotate_queries": args.rotate_queries,
+                   "rows": rows}
         args.out.write_text(json.dumps(summary, indent=1))
 
 

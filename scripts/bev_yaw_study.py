@@ -44,7 +44,7 @@ def correct_pairs(args: argparse.Namespace, gt, exclusion: int) -> list[tuple[in
 def main() -> None:
     from model import metrics
     from model.bev import BevConfig, occupancy, raised_points, register
-    from model.evaluate import EvalConfig, ground_truth
+    from model.evaluate import EvalConfig, ground_truth, query_shifts
     from model.rerank import BEV_WEIGHT, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align_lateral, combined_yaw
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -56,23 +56,31 @@ def main() -> None:
     ap.add_argument("--bev-weight", type=float, default=BEV_WEIGHT)
     ap.add_argument("--switches", default="5,10,15,20,30,45,90", help="comma list of thresholds, degrees")
     ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--rotate-queries", action="store_true", help="roll each query by the eval's random yaw "
+                    "(model.evaluate.query_shifts), as candidate_pool_study.py --rotate-queries did")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
 
-    config = EvalConfig()
+    config = EvalConfig(rotate_queries=args.rotate_queries)
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
     bev_config = BevConfig()
+    query_columns = query_shifts(seq, config)
     alignment, bev, true = [], [], []
     for query, match in correct_pairs(args, gt, config.exclusion):
         q_img = np.asarray(seq.ranges[query], dtype=np.float32)
+        turn_deg = 0.0
+        if query_columns is not None:
+            q_img = np.roll(q_img, int(query_columns[query]), axis=1)
+            turn_deg = float(query_columns[query]) * seq.spec.column_deg  # model.evaluate.evaluate_scorer's
         m_img = np.asarray(seq.ranges[match], dtype=np.float32)
         alignment.append(align_lateral(q_img, m_img[None], seq.spec, LATERAL_OFFSETS_M,
                                        LATERAL_PENALTY_PER_M)[0][0])
         grid = occupancy(raised_points(m_img, seq.spec, bev_config.raised_m), bev_config)
         bev.append(register(raised_points(q_img, seq.spec, bev_config.raised_m), grid[None],
                             bev_config).relative_yaw_deg[0])
-        true.append(float(metrics.relative_yaw_deg(seq.poses[query], seq.poses[match])))
+        true.append(float(metrics.wrap_degrees(metrics.relative_yaw_deg(seq.poses[query], seq.poses[match])
+                                               - turn_deg)))
     alignment, bev, true = np.array(alignment), np.array(bev), np.array(true)
     rows = []
 
@@ -90,7 +98,8 @@ def main() -> None:
         report(f"switch at {switch:g} deg", combined_yaw(alignment, bev, switch))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"split": args.split, "bev_weight": args.bev_weight,
+        args.out.write_text(json.dumps({"split": args.split, "rotate_queries": args.rotate_queries,
+                                        "bev_weight": args.bev_weight,
                                         "pairs": len(true), "rows": rows}, indent=1))
 
 

@@ -553,3 +553,38 @@ def test_rerank_scorer_hands_the_top_to_the_nearest_agreeing_frame_as_the_study_
     np.testing.assert_allclose(rebuilt, after, rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="BEV"):
         RerankScorer(base, 6, nearest_tolerance_m=8.0)
+
+
+def test_nearest_study_registers_rotated_queries_as_the_eval_does() -> None:
+    """``bev_nearest_study --rotate-queries`` must recompute the BEV terms that the eval stored for queries
+    turned by its random yaw; registering the unturned query instead gives other terms."""
+    from model.evaluate import query_shifts
+    from scripts.bev_nearest_study import bev_matches
+
+    yard = scene_points(SPEC, seed=0)
+    frames = [yard - np.array([ahead, 0.0, 0.0]) for ahead in (0.5, 4.0)]
+    frames += [scene_points(SPEC, seed=s) for s in (1, 2, 3)] + [yard]
+    n = len(frames)
+    poses = np.stack([np.eye(4)] * n)
+    poses[:, 0, 3] = [1.5, 5.0, 100.0, 200.0, 300.0, 1.0]
+    seq = CachedSequence("toy", np.stack([project(p, SPEC).range for p in frames]).astype(np.float16), poses,
+                         SPEC)
+    config = EvalConfig(exclusion=0, rotate_queries=True)
+    columns = query_shifts(seq, config)
+    assert columns[n - 1] % SPEC.width != 0  # the query is turned
+    angles = np.radians(np.arange(n) * 4.0)
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    # the eval encodes the database, then the turned queries
+    encoder = FixedEncoder(np.concatenate([descriptors, descriptors]))
+    base = NetworkScorer(encoder, seq, config, progress=False)
+    scorer = RerankScorer(base, 5, bev_weight=2.0)
+    database, query = np.arange(n - 1), n - 1
+    descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
+    union = np.sort(scorer.candidate_positions(query, database, descriptor))
+    terms = scorer.candidate_terms(query, database, union, descriptor)
+    scores, shifts, yaws = bev_matches(seq, {query: database[union]}, columns)
+    np.testing.assert_allclose(scores[query], terms["bev"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(shifts[query], terms["bev_shift_m"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(yaws[query], terms["bev_yaw_deg"], rtol=0, atol=1e-6)
+    _, _, unturned_yaws = bev_matches(seq, {query: database[union]})
+    assert not np.allclose(unturned_yaws[query], terms["bev_yaw_deg"])
