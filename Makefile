@@ -3,12 +3,18 @@ PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# PyPI's torch for Linux x86_64 is a CUDA build of several GB. This team's machines find the CPU build of
+# the pinned release on disk; elsewhere `make TORCH_INDEX=https://download.pytorch.org/whl/cpu test` installs
+# it from the CPU index first (the Dockerfile does the same). Keep TORCH_PIN equal to pyproject.toml's pin.
+TORCH_INDEX ?=
+TORCH_PIN   := torch==2.13.0
 
-.PHONY: demo serve test test-all lint openapi bench clean
+.PHONY: demo serve test test-all openapi clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
+	$(if $(TORCH_INDEX),$(BIN)/python -m pip install -q '$(TORCH_PIN)' --index-url $(TORCH_INDEX))
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 

@@ -241,7 +241,8 @@ Ranking = Literal["descriptor", "range_alignment"]
 SEPARATION_DESCRIPTION = (
     "distinct places first: walking down the ranked candidates, one within this many metres (keyframe poses) "
     "of a better hit already kept moves behind every kept one, so the k hits show k places where the "
-    "candidates hold them (model.rerank.distinct_places; nothing is dropped, the best hit stays first). "
+    "candidates hold them (model.rerank.distinct_places; nothing is dropped, the best hit stays first, "
+    "before the nearest-frame step of QueryOut.ranking). "
     "The candidates are the re-ranked ones, or with the descriptor's order its best "
     "max(k, CCTNET_RERANK_CANDIDATES). 0 = off; null = the server's CCTNET_MIN_SEPARATION_M")
 
@@ -286,7 +287,8 @@ class Hit(BaseModel):
     similarity: float = Field(
         description="Eq. 11: (cos(dq, dr) + 1) / 2 of the descriptors, in [0, 1]. Hits are sorted by it only "
                     "when the response's ranking is 'descriptor' and min_separation_m is 0; with "
-                    "'range_alignment' they are sorted by the re-ranking score (see QueryOut.ranking), and "
+                    "'range_alignment' they are sorted by the re-ranking score (see QueryOut.ranking: "
+                    "the top one may be swapped for a nearer frame), and "
                     "with a separation distinct places come first, so similarities need not decrease down "
                     "the list")
     overlap_estimate: float = Field(
@@ -344,7 +346,11 @@ class QueryOut(BaseModel):
                     "first k kept; 'descriptor': hits in descriptor similarity "
                     "order (re-ranking off by setting or request, the map keeps no range images, or a "
                     "candidate has none). Either order then lists distinct places first when the request's "
-                    "min_separation_m (default CCTNET_MIN_SEPARATION_M, 50) is above 0")
+                    "min_separation_m (default CCTNET_MIN_SEPARATION_M, 50) is above 0. With "
+                    "'range_alignment' and the BEV term on, the top hit last swaps places with the re-ranked "
+                    "candidate standing nearest where its BEV registration places the query, among those "
+                    "that place it within CCTNET_RERANK_NEAREST_TOLERANCE_M (8) and turn it within "
+                    "CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG (20) alike (docs/api.md)")
     timings: Timings
 
 

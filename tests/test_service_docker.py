@@ -65,3 +65,11 @@ def test_healthcheck_route_and_compose_file():
     assert "/healthz" in paths
     compose = COMPOSE.read_text()
     assert "build: ." in compose and "cctnet-data:/data" in compose and '"8000:8000"' in compose
+
+
+def test_makefile_torch_pin_is_pyproject_pin():
+    """``make TORCH_INDEX=...`` installs TORCH_PIN from the CPU index first; a pin that drifted from
+    pyproject.toml's would install one torch and then let pip replace it with another."""
+    pyproject = re.search(r'"(torch==[^"]+)"', (ROOT / "pyproject.toml").read_text()).group(1)
+    makefile = re.search(r"^TORCH_PIN\s*:=\s*(\S+)$", (ROOT / "Makefile").read_text(), re.M).group(1)
+    assert makefile == pyproject
