@@ -9,13 +9,16 @@ The Recall@1% misses left in session 14 are distant revisits whose best true mat
 (median), about where the BEV search of ``model/bev.py`` stops (shifts up to 30 m on grids of +-40 m). This
 script takes the service's order as ``candidate_pool_study.py --save`` stored it (its candidates and their
 alignment, ring-key and descriptor terms) and recomputes only the BEV term for every grid point ``R/S``
-of ``--reaches``: grids of +-``R`` m, shifts up to ``S`` m (cell and yaw steps as the service's). Each
+of ``--reaches``: grids of +-``R`` m, shifts up to ``S`` m (cell and yaw steps as the service's; ``R/S/Y``
+also tries ``Y`` yaw steps over the turn instead of ``model.bev.YAW_STEPS``). Each
 point's order is then rebuilt at the service's weights and place separation (``PoolScorer``) and scored
 with the eval's protocol, one line per point. The correlations of one radius are computed once, at the
 FFT size of its largest shift, and every shift limit is read from them (``peaks_by_reach``; without
 wrap-around the values are those of ``model.bev.register`` at each point's own size, which
 tests/test_bev.py checks). ``--save`` keeps the BEV terms in an .npz, ``--load`` reads one instead;
-``--criterion distance`` scores the same orders against true matches within 4 m instead of Over() > 0.3.
+``--criterion distance`` scores the same orders against true matches within 4 m instead of Over() > 0.3;
+``--rotate-queries`` reads pools saved with ``candidate_pool_study.py --rotate-queries`` and rolls each query
+alike (the eval's random yaw).
 """
 
 from __future__ import annotations
@@ -34,13 +37,27 @@ if TYPE_CHECKING:
 DEFAULT_REACHES = "40/30,40/40,40/50,60/30,60/40,60/50"
 
 
-def parse_reaches(text: str) -> list[tuple[float, float]]:
-    """``R/S,...``: grid radius and largest shift, metres."""
-    return [tuple(float(v) for v in item.split("/")) for item in text.split(",")]  # type: ignore[misc]
+def parse_reaches(text: str) -> list[tuple[float, float, int]]:
+    """``R/S[/Y],...``: grid radius and largest shift, metres, and the yaw steps (``model.bev.YAW_STEPS``
+    when left out)."""
+    from model.bev import YAW_STEPS
+
+    reaches = []
+    for item in text.split(","):
+        values = item.split("/")
+        if len(values) not in (2, 3):
+            raise ValueError(f"a reach is R/S or R/S/Y, got {item!r}")
+        yaw_steps = int(values[2]) if len(values) == 3 else YAW_STEPS
+        reaches.append((float(values[0]), float(values[1]), yaw_steps))
+    return reaches
 
 
-def reach_label(radius_m: float, shift_m: float) -> str:
-    return f"{radius_m:g}/{shift_m:g}"
+def reach_label(radius_m: float, shift_m: float, yaw_steps: int | None = None) -> str:
+    """``R/S``, or ``R/S/Y`` where the yaw steps are not the service's."""
+    from model.bev import YAW_STEPS
+
+    label = f"{radius_m:g}/{shift_m:g}"
+    return label if yaw_steps in (None, YAW_STEPS) else f"{label}/{yaw_steps}"
 
 
 def peaks_by_reach(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig,
@@ -64,18 +81,21 @@ def peaks_by_reach(query_xy: np.ndarray, candidate_grids: np.ndarray, config: Be
     return np.maximum(best.numpy().astype(np.float64), 0.0)
 
 
-def bev_terms(seq, pools: dict, reaches: list[tuple[float, float]]) -> dict[str, dict[int, np.ndarray]]:
-    """Per reach label, per query: the BEV score of each of the query's stored candidates (``union``)."""
+def bev_terms(seq, pools: dict, reaches: list[tuple[float, float, int]],
+              query_columns: np.ndarray | None = None) -> dict[str, dict[int, np.ndarray]]:
+    """Per reach label, per query: the BEV score of each of the query's stored candidates (``union``).
+    ``query_columns`` rolls each query's image by that many columns first
+    (``model.evaluate.query_shifts``)."""
     from tqdm import tqdm
 
     from model.bev import BevConfig, occupancy, raised_points
 
-    by_radius: dict[float, list[float]] = {}
-    for radius, shift in reaches:
-        by_radius.setdefault(radius, []).append(shift)
-    configs = {radius: replace(BevConfig(), radius_m=radius, max_shift_m=max(shifts))
-               for radius, shifts in by_radius.items()}
-    grids: dict[float, dict[int, np.ndarray]] = {radius: {} for radius in configs}
+    by_search: dict[tuple[float, int], list[float]] = {}
+    for radius, shift, yaw_steps in reaches:
+        by_search.setdefault((radius, yaw_steps), []).append(shift)
+    configs = {key: replace(BevConfig(), radius_m=key[0], yaw_steps=key[1], max_shift_m=max(shifts))
+               for key, shifts in by_search.items()}
+    grids: dict[float, dict[int, np.ndarray]] = {radius: {} for radius, _ in configs}
     points: dict[int, np.ndarray] = {}
 
     def raised(frame: int) -> np.ndarray:
@@ -83,23 +103,30 @@ def bev_terms(seq, pools: dict, reaches: list[tuple[float, float]]) -> dict[str,
             points[frame] = raised_points(np.asarray(seq.ranges[frame]), seq.spec, BevConfig().raised_m)
         return points[frame]
 
-    out: dict[str, dict[int, np.ndarray]] = {reach_label(r, s): {} for r, s in reaches}
+    def raised_query(frame: int) -> np.ndarray:
+        if query_columns is None:
+            return raised(frame)
+        image = np.roll(np.asarray(seq.ranges[frame]), int(query_columns[frame]), axis=1)
+        return raised_points(image, seq.spec, BevConfig().raised_m)
+
+    out: dict[str, dict[int, np.ndarray]] = {reach_label(*reach): {} for reach in reaches}
     for query in tqdm(sorted(pools), desc="BEV reach", unit="query"):
         union = pools[query]
-        for radius, config in configs.items():
-            held = grids[radius]
+        query_xy = raised_query(query)
+        for (radius, yaw_steps), config in configs.items():
+            held = grids[radius]  # a grid depends on the radius (and cell) only, not on the yaw steps
             for frame in (int(f) for f in union):
                 if frame not in held:
                     held[frame] = occupancy(raised(frame), config)
             stacked = np.stack([held[int(f)] for f in union])
-            scores = peaks_by_reach(raised(query), stacked, config, by_radius[radius])
-            for shift, row in zip(by_radius[radius], scores, strict=True):
-                out[reach_label(radius, shift)][query] = row
+            scores = peaks_by_reach(query_xy, stacked, config, by_search[(radius, yaw_steps)])
+            for shift, row in zip(by_search[(radius, yaw_steps)], scores, strict=True):
+                out[reach_label(radius, shift, yaw_steps)][query] = row
     return out
 
 
 def main() -> None:
-    from model.evaluate import CRITERIA, EvalConfig, ground_truth
+    from model.evaluate import CRITERIA, EvalConfig, ground_truth, query_shifts
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
@@ -114,6 +141,8 @@ def main() -> None:
     ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
     ap.add_argument("--criterion", choices=CRITERIA, default=EvalConfig().criterion,
                     help="a true match: Over() > 0.3 (overlap) or within 4 m (distance)")
+    ap.add_argument("--rotate-queries", action="store_true", help="the pools were saved with "
+                    "candidate_pool_study.py --rotate-queries: roll each query alike (the eval's random yaw)")
     ap.add_argument("--save", type=Path, help="the BEV terms of every reach, .npz")
     ap.add_argument("--load", type=Path, help="read the BEV terms from an .npz of --save instead")
     ap.add_argument("--save-only", action="store_true", help="score nothing yet (with --save): for a split "
@@ -123,7 +152,8 @@ def main() -> None:
     ap.add_argument("--top1-reach", help="R/S; the service's reach (model.bev) by default")
     args = ap.parse_args()
 
-    config = EvalConfig(exclusion=args.exclusion, criterion=args.criterion)
+    config = EvalConfig(exclusion=args.exclusion, criterion=args.criterion,
+                        rotate_queries=args.rotate_queries)
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
     arrays = np.load(args.pools)
@@ -131,12 +161,12 @@ def main() -> None:
         raise SystemExit(f"{args.pools} holds {len(arrays['labels'])} configurations; save one (--configs)")
     queries = [int(q) for q in arrays["queries"]]
     reaches = parse_reaches(args.reaches)
-    labels = [reach_label(r, s) for r, s in reaches]
+    labels = [reach_label(*reach) for reach in reaches]
     if args.load:
         saved = np.load(args.load)
         bev = {label: {q: saved[f"bev_{label}_{q}"] for q in queries} for label in labels}
     else:
-        bev = bev_terms(seq, {q: arrays[f"union_{q}"] for q in queries}, reaches)
+        bev = bev_terms(seq, {q: arrays[f"union_{q}"] for q in queries}, reaches, query_shifts(seq, config))
         if args.save:
             args.save.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(args.save, **{f"bev_{label}_{q}": bev[label][q] for label in labels
@@ -170,7 +200,7 @@ def main() -> None:
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "pools": str(args.pools),
-                                        "criterion": args.criterion,
+                                        "criterion": args.criterion, "rotate_queries": args.rotate_queries,
                                         "place_separation_m": MIN_SEPARATION_M, "service_weights": weights,
                                         "rows": rows}, indent=1))
 

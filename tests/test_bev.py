@@ -179,6 +179,33 @@ def test_the_reach_study_reads_every_shift_limit_off_one_correlation_as_register
         peaks_by_reach(query, grids, BevConfig(radius_m=40.0, max_shift_m=30.0), [40.0])
 
 
+def test_the_reach_study_scores_other_yaw_steps_and_rolled_queries_as_register_would() -> None:
+    from types import SimpleNamespace
+
+    from model.bev import YAW_STEPS
+    from scripts.bev_reach_study import bev_terms, parse_reaches
+
+    points = scene_points(SPEC, seed=0)
+    frames = [_moved(points, 5.0, (6.0, 2.0)), _moved(scene_points(SPEC, seed=2), 0.0, (0.0, 0.0)), points]
+    seq = SimpleNamespace(ranges=np.stack([_image(p) for p in frames]), spec=SPEC)
+    reaches = parse_reaches(f"40/30,40/30/{2 * YAW_STEPS}")
+    assert reaches == [(40.0, 30.0, YAW_STEPS), (40.0, 30.0, 2 * YAW_STEPS)]
+    pools = {2: np.array([0, 1])}
+    columns = np.array([0, 0, 7])  # 2.8 deg: not a whole number of yaw steps, which BEV could not tell
+    for query_columns, roll in ((None, 0), (columns, 7)):
+        got = bev_terms(seq, pools, reaches, query_columns)
+        query = raised_points(np.roll(seq.ranges[2], roll, axis=1), SPEC)
+        for label, steps in (("40/30", YAW_STEPS), (f"40/30/{2 * YAW_STEPS}", 2 * YAW_STEPS)):
+            config = BevConfig(radius_m=40.0, max_shift_m=30.0, yaw_steps=steps)
+            grids = np.stack([occupancy(raised_points(seq.ranges[f], SPEC), config) for f in (0, 1)])
+            np.testing.assert_allclose(got[label][2], register(query, grids, config).score, atol=1e-5)
+    # a turn halfway between two of the service's yaw steps (the unrolled query) is met by twice as many
+    unrolled = bev_terms(seq, pools, reaches)
+    assert unrolled[f"40/30/{2 * YAW_STEPS}"][2][0] > unrolled["40/30"][2][0] + 0.1
+    with pytest.raises(ValueError, match="R/S"):
+        parse_reaches("40")
+
+
 def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
     from model.bev import fast_fft_size
 
