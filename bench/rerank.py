@@ -11,13 +11,13 @@ alignment: ``lateral_over_plain`` is their ratio. The bird's-eye-view term (sess
 (service/bev_cache.py): ``bev_p50_ms`` builds every grid (an empty cache, each query), ``bev_held_p50_ms``
 finds them all held, and ``bev_held_over_built`` is the ratio.
 
-``--bev-reaches R/S,...`` (session 15) also times ``model.bev.register`` alone on held grids at other grid
-radii ``R`` and shift limits ``S`` (metres), each against the service's own reach in the same run
-(``over_service``), with the FFT side each needs.
+``--bev-reaches R/S[/Y],...`` (session 15) also times ``model.bev.register`` alone on held grids at other grid
+radii ``R`` and shift limits ``S`` (metres), and ``Y`` yaw steps (session 20; the service's when left out),
+each against the service's own search in the same run (``over_service``), with the FFT side each needs.
 
 Usage::
 
-    python -m bench.rerank [--candidates 25,50,100] [--repeats 20] [--bev-reaches 40/30,60/40] [--out PATH]
+    python -m bench.rerank [--candidates 25,50,100] [--repeats 20] [--bev-reaches 40/30,60/40/36] [--out PATH]
 
 The images are simulated HDL-64E scans projected to 64 x 900 and stored with the service's codec, so the
 decode step is the service's own. The ratios (unpooled / pooled alignment, decode share) are the figures to
@@ -85,8 +85,19 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
     return {"repeats": repeats, "rows": rows}
 
 
-def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, float]], repeats: int
-                        ) -> list[dict[str, Any]]:
+def parse_bev_reaches(text: str) -> list[tuple[float, float, int | None]]:
+    """``R/S[/Y],...``: grid radius and shift limit (m), and yaw steps (None: the service's)."""
+    reaches = []
+    for item in text.split(","):
+        values = item.split("/")
+        if len(values) not in (2, 3):
+            raise ValueError(f"a BEV reach is R/S or R/S/Y, got {item!r}")
+        reaches.append((float(values[0]), float(values[1]), int(values[2]) if len(values) == 3 else None))
+    return reaches
+
+
+def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, float, int | None]],
+                        repeats: int) -> list[dict[str, Any]]:
     """``model.bev.register`` of one query onto ``n`` held grids at each reach, and at the service's."""
     from dataclasses import replace
 
@@ -100,14 +111,16 @@ def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, 
     rows = []
     for n in candidates:
         timed = {}
-        for radius, shift in [(service.radius_m, service.max_shift_m), *reaches]:
-            config = replace(service, radius_m=radius, max_shift_m=shift)
+        searches = [(service.radius_m, service.max_shift_m, service.yaw_steps),
+                    *((r, s, y or service.yaw_steps) for r, s, y in reaches)]
+        for radius, shift, yaw_steps in searches:
+            config = replace(service, radius_m=radius, max_shift_m=shift, yaw_steps=yaw_steps)
             grids = np.stack([occupancy(points[i % len(points)], config) for i in range(n)])
             stats = latency_stats(time_calls(lambda g=grids, c=config: register(points[0], g, c), repeats))
-            timed[(radius, shift)] = (config.fft_size, stats.p50_ms)
-        base = timed[(service.radius_m, service.max_shift_m)][1]
-        rows += [{"candidates": n, "reach": f"{r:g}/{s:g}", "fft_size": size, "register_p50_ms": ms,
-                  "over_service": ms / base} for (r, s), (size, ms) in timed.items()]
+            timed[(radius, shift, yaw_steps)] = (config.fft_size, stats.p50_ms)
+        base = timed[searches[0]][1]
+        rows += [{"candidates": n, "reach": f"{r:g}/{s:g}/{y}", "fft_size": size, "register_p50_ms": ms,
+                  "over_service": ms / base} for (r, s, y), (size, ms) in timed.items()]
     return rows
 
 
@@ -115,15 +128,15 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--candidates", default=",".join(map(str, DEFAULT_CANDIDATES)))
     p.add_argument("--repeats", type=int, default=DEFAULT_REPEATS)
-    p.add_argument("--bev-reaches", default="", help="R/S,...: also time the BEV registration at these grid "
-                   "radii / shift limits (m) against the service's")
+    p.add_argument("--bev-reaches", default="", help="R/S[/Y],...: also time the BEV registration at these "
+                   "grid radii / shift limits (m) / yaw steps against the service's")
     p.add_argument("--out", type=Path, default=None, help="JSON result [bench/results/rerank.json]")
     args = p.parse_args(argv)
     candidates = tuple(int(c) for c in args.candidates.split(","))
     result = measure(candidates, args.repeats)
     print(format_table(result["rows"]))
     if args.bev_reaches:
-        reaches = [tuple(float(v) for v in item.split("/")) for item in args.bev_reaches.split(",")]
+        reaches = parse_bev_reaches(args.bev_reaches)
         result["bev_reaches"] = measure_bev_reaches(candidates, reaches, args.repeats)
         print(format_table(result["bev_reaches"]))
     print(f"wrote {write_result('rerank', result, args.out)}")

@@ -33,8 +33,11 @@ from model.range_image import LidarSpec
 CELL_M: float = 2.0
 RADIUS_M: float = 60.0
 MAX_SHIFT_M: float = 40.0
-# Yaw angles tried, evenly over the full turn.
-YAW_STEPS: int = 36
+# Yaw angles tried, evenly over the full turn. 36 (10 deg) until session 20, which chose 72 (5 deg) by a rule
+# written beforehand: with the queries turned by a random yaw Recall@1 rose on val_city seeds 0 and 1
+# (0.9192 -> 0.9346, 0.8844 -> 0.9094) and unturned it fell nowhere; one FFT per step, so twice the cost
+# (docs/evaluation.md, "Session 20").
+YAW_STEPS: int = 72
 # A point is raised when it stands RAISED_M above the scan's ground level, taken as the GROUND_PERCENTILE-th
 # percentile of the heights of the points within GROUND_RADIUS_M (a spinning LiDAR sees mostly road there).
 RAISED_M: float = 0.5

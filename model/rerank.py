@@ -89,9 +89,10 @@ RING_KEY_SEPARATION_M: float = 2.0
 # seed 1 too (0.8267 -> 0.9574, the overlap criterion's unchanged); docs/evaluation.md, "Session 16".
 NEAREST_TOLERANCE_M: float = 8.0
 # Round 2 (session 16): a candidate agrees only if its registration also turns the query to within this many
-# degrees of the top hit's heading (two of BEV's yaw steps); 180 = the placement alone. With the placement
-# alone the mean yaw error of the correct top-1s rose on seed 1 (0.93 -> 1.11 deg); with the heading checked
-# it fell on both seeds (0.40 -> 0.34, 0.93 -> 0.87 deg) and the 4 m Recall@1 kept its gain (0.9810, 0.9560).
+# degrees of the top hit's heading (two of BEV's 10 deg yaw steps then, four of its 5 deg steps since session
+# 20); 180 = the placement alone. With the placement alone the mean yaw error of the correct top-1s rose on
+# seed 1 (0.93 -> 1.11 deg); with the heading checked it fell on both seeds (0.40 -> 0.34, 0.93 -> 0.87 deg)
+# and the 4 m Recall@1 kept its gain (0.9810, 0.9560).
 NEAREST_HEADING_TOLERANCE_DEG: float = 20.0
 
 

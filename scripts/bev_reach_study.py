@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from model.bev import BevConfig
 
 DEFAULT_REACHES = "40/30,40/40,40/50,60/30,60/40,60/50"
+PRE_SESSION_20_YAW_STEPS = 36  # what pools files that record no yaw steps were scored with
 
 
 def parse_reaches(text: str) -> list[tuple[float, float, int]]:
@@ -58,6 +59,14 @@ def reach_label(radius_m: float, shift_m: float, yaw_steps: int | None = None) -
 
     label = f"{radius_m:g}/{shift_m:g}"
     return label if yaw_steps in (None, YAW_STEPS) else f"{label}/{yaw_steps}"
+
+
+def stored_reach_label(bev_reach: np.ndarray) -> str:
+    """The label of the reach a pools file records: ``[R, S]`` (before session 20, 36 yaw steps) or
+    ``[R, S, Y]``."""
+    values = [float(v) for v in bev_reach]
+    yaw_steps = int(values[2]) if len(values) == 3 else PRE_SESSION_20_YAW_STEPS
+    return reach_label(values[0], values[1], yaw_steps)
 
 
 def peaks_by_reach(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig,
@@ -174,8 +183,9 @@ def main() -> None:
         if args.save_only:
             return
     # the stored BEV term was computed at the reach candidate_pool_study.py records (the service's then): the
-    # recomputed one must match it (files written before session 15 record none)
-    stored_reach = reach_label(*arrays["bev_reach"]) if "bev_reach" in arrays.files else None
+    # recomputed one must match it (files written before session 15 record none, and before session 20 no
+    # yaw steps: theirs were 36)
+    stored_reach = stored_reach_label(arrays["bev_reach"]) if "bev_reach" in arrays.files else None
     if stored_reach in bev:
         gap = max(float(np.max(np.abs(bev[stored_reach][q] - arrays[f"term_bev_{q}"]), initial=0.0))
                   for q in queries)

@@ -188,7 +188,7 @@ def score_candidates(seq, config, checkpoint: Path, configs: list[PoolConfig], s
     together; saved to ``save``."""
     from tqdm import tqdm
 
-    from model.bev import MAX_SHIFT_M, RADIUS_M
+    from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS
     from model.evaluate import RerankScorer, build_scorers
     from model.rerank import (
         BEV_WEIGHT,
@@ -222,7 +222,7 @@ def score_candidates(seq, config, checkpoint: Path, configs: list[PoolConfig], s
         save.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(save, labels=np.array([c.label for c in configs]),
                             queries=np.array(sorted(stored[configs[0].label])),
-                            bev_reach=np.array([RADIUS_M, MAX_SHIFT_M]), **arrays)
+                            bev_reach=np.array([RADIUS_M, MAX_SHIFT_M, YAW_STEPS]), **arrays)
     return stored
 
 

@@ -9,7 +9,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from model.bev import MAX_SHIFT_M, RADIUS_M, BevConfig
+from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,
@@ -123,6 +123,10 @@ class Settings(BaseSettings):
     rerank_bev_max_shift_m: float = Field(
         MAX_SHIFT_M, ge=0.0, allow_inf_nan=False, description="shifts up to this many metres are searched "
         "by the BEV registration (model.bev.MAX_SHIFT_M)")
+    # docs/evaluation.md "Session 20": 72 steps (5 deg) since then, 36 before.
+    rerank_bev_yaw_steps: int = Field(
+        YAW_STEPS, ge=1, le=360, description="yaw angles tried by the BEV registration, evenly over the turn "
+        "(model.bev.YAW_STEPS); each costs one FFT per query, so fewer are cheaper and coarser")
     rerank_bev_yaw_switch_deg: float = Field(
         YAW_SWITCH_DEG, ge=0.0, le=180.0, description="with the BEV term on, a hit's yaw is BEV's instead of "
         "the range-image alignment's where the two differ by more than this many degrees "
@@ -171,8 +175,9 @@ class Settings(BaseSettings):
         return self
 
     def bev_config(self) -> BevConfig:
-        """The BEV registration's geometry (model/bev.py) with the reach set here."""
-        return BevConfig(radius_m=self.rerank_bev_radius_m, max_shift_m=self.rerank_bev_max_shift_m)
+        """The BEV registration's geometry (model/bev.py) with the reach and yaw steps set here."""
+        return BevConfig(radius_m=self.rerank_bev_radius_m, max_shift_m=self.rerank_bev_max_shift_m,
+                         yaw_steps=self.rerank_bev_yaw_steps)
 
     @property
     def db_path(self) -> Path:

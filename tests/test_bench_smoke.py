@@ -311,12 +311,22 @@ def test_rerank_bench_times_other_bev_reaches_against_the_service_s(tmp_path) ->
     from bench import rerank
 
     out = tmp_path / "rerank.json"
-    rerank.main(["--candidates", "3", "--repeats", "1", "--bev-reaches", "20/10", "--out", str(out)])
+    rerank.main(["--candidates", "3", "--repeats", "1", "--bev-reaches", "20/10,20/10/4", "--out", str(out)])
     from model.bev import BevConfig
 
     rows = json.loads(out.read_text())["bev_reaches"]
     service = BevConfig()
     assert [(r["reach"], r["fft_size"]) for r in rows] == [
-        (f"{service.radius_m:g}/{service.max_shift_m:g}", service.fft_size), ("20/10", 32)]
+        (f"{service.radius_m:g}/{service.max_shift_m:g}/{service.yaw_steps}", service.fft_size),
+        (f"20/10/{service.yaw_steps}", 32), ("20/10/4", 32)]
     assert rows[0]["over_service"] == 1.0
-    assert rows[1]["over_service"] == pytest.approx(rows[1]["register_p50_ms"] / rows[0]["register_p50_ms"])
+    for row in rows[1:]:
+        assert row["over_service"] == pytest.approx(row["register_p50_ms"] / rows[0]["register_p50_ms"])
+
+
+def test_rerank_bench_refuses_a_malformed_bev_reach() -> None:
+    from bench.rerank import parse_bev_reaches
+
+    assert parse_bev_reaches("60/40,40/30/72") == [(60.0, 40.0, None), (40.0, 30.0, 72)]
+    with pytest.raises(ValueError, match="R/S or R/S/Y"):
+        parse_bev_reaches("60")

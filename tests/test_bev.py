@@ -185,25 +185,38 @@ def test_the_reach_study_scores_other_yaw_steps_and_rolled_queries_as_register_w
     from model.bev import YAW_STEPS
     from scripts.bev_reach_study import bev_terms, parse_reaches
 
+    coarse = YAW_STEPS // 2  # half the service's yaw steps
     points = scene_points(SPEC, seed=0)
-    frames = [_moved(points, 5.0, (6.0, 2.0)), _moved(scene_points(SPEC, seed=2), 0.0, (0.0, 0.0)), points]
+    # frame 0 is turned by one of the service's yaw steps: halfway between two of the coarse search's
+    frames = [_moved(points, 360.0 / YAW_STEPS, (6.0, 2.0)),
+              _moved(scene_points(SPEC, seed=2), 0.0, (0.0, 0.0)), points]
     seq = SimpleNamespace(ranges=np.stack([_image(p) for p in frames]), spec=SPEC)
-    reaches = parse_reaches(f"40/30,40/30/{2 * YAW_STEPS}")
-    assert reaches == [(40.0, 30.0, YAW_STEPS), (40.0, 30.0, 2 * YAW_STEPS)]
+    reaches = parse_reaches(f"40/30,40/30/{coarse}")
+    assert reaches == [(40.0, 30.0, YAW_STEPS), (40.0, 30.0, coarse)]
     pools = {2: np.array([0, 1])}
     columns = np.array([0, 0, 7])  # 2.8 deg: not a whole number of yaw steps, which BEV could not tell
     for query_columns, roll in ((None, 0), (columns, 7)):
         got = bev_terms(seq, pools, reaches, query_columns)
         query = raised_points(np.roll(seq.ranges[2], roll, axis=1), SPEC)
-        for label, steps in (("40/30", YAW_STEPS), (f"40/30/{2 * YAW_STEPS}", 2 * YAW_STEPS)):
+        for label, steps in (("40/30", YAW_STEPS), (f"40/30/{coarse}", coarse)):
             config = BevConfig(radius_m=40.0, max_shift_m=30.0, yaw_steps=steps)
             grids = np.stack([occupancy(raised_points(seq.ranges[f], SPEC), config) for f in (0, 1)])
             np.testing.assert_allclose(got[label][2], register(query, grids, config).score, atol=1e-5)
-    # a turn halfway between two of the service's yaw steps (the unrolled query) is met by twice as many
+    # the unrolled query's turn onto frame 0 is met by the service's steps, not by half as many
     unrolled = bev_terms(seq, pools, reaches)
-    assert unrolled[f"40/30/{2 * YAW_STEPS}"][2][0] > unrolled["40/30"][2][0] + 0.1
+    assert unrolled["40/30"][2][0] > unrolled[f"40/30/{coarse}"][2][0] + 0.1
     with pytest.raises(ValueError, match="R/S"):
         parse_reaches("40")
+
+
+def test_the_reach_study_reads_the_yaw_steps_a_pools_file_records() -> None:
+    from model.bev import YAW_STEPS
+    from scripts.bev_reach_study import stored_reach_label
+
+    assert stored_reach_label(np.array([60.0, 40.0, YAW_STEPS])) == "60/40"
+    assert stored_reach_label(np.array([60.0, 40.0, 18])) == "60/40/18"
+    # files written before session 20 record the reach only; their BEV terms used 36 yaw steps
+    assert stored_reach_label(np.array([60.0, 40.0])) == ("60/40" if YAW_STEPS == 36 else "60/40/36")
 
 
 def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:

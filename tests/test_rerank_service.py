@@ -543,7 +543,7 @@ def test_bev_grids_are_held_between_queries_and_give_the_same_scores(tmp_path, c
             assert len(grids) == (N_PLACES - 1 if capacity else 0)  # a deleted keyframe's grid goes too
 
 
-def test_the_bev_reach_is_a_setting_and_the_grids_follow_it(tmp_path, checkpoint):
+def test_the_bev_reach_and_yaw_steps_are_settings_and_the_grids_follow_them(tmp_path, checkpoint):
     from model.bev import BevConfig
     from service.operations import bev_match
 
@@ -551,10 +551,12 @@ def test_the_bev_reach_is_a_setting_and_the_grids_follow_it(tmp_path, checkpoint
     query[:, 0] += 6.0
     q_img = range_image(query, TINY_SPEC)
     near = BevConfig(radius_m=20.0, max_shift_m=4.0)  # too near for the 6 m shift of the query
+    coarse = BevConfig(yaw_steps=4)  # 90 deg apart: the query's 40 deg turn falls between two of them
+    overrides = {"default": {}, "near": {"rerank_bev_radius_m": 20.0, "rerank_bev_max_shift_m": 4.0},
+                 "coarse": {"rerank_bev_yaw_steps": 4}}
     scores = {}
-    for name, config in (("default", BevConfig()), ("near", near)):
-        overrides = {} if name == "default" else {"rerank_bev_radius_m": 20.0, "rerank_bev_max_shift_m": 4.0}
-        with _client(tmp_path / name, checkpoint, **overrides) as c:
+    for name, config in (("default", BevConfig()), ("near", near), ("coarse", coarse)):
+        with _client(tmp_path / name, checkpoint, **overrides[name]) as c:
             _map(c)
             ids = _places(c)
             got = {h["keyframe_id"]: h["bev_score"] for h in _query(c, query, k=N_PLACES)["hits"]}
@@ -566,8 +568,10 @@ def test_the_bev_reach_is_a_setting_and_the_grids_follow_it(tmp_path, checkpoint
                     bev_match(index, [], q_img, [], TINY_SPEC, BevConfig())
         scores[name] = [got[kid] for kid in ids]
         assert scores[name] == pytest.approx(_bev_match(q_img, _stored_places(), config).score, abs=1e-6)
-    assert scores["near"][3] < scores["default"][3] - 0.05  # the setting changed the search
-    for bad in ({"rerank_bev_radius_m": 1.0}, {"rerank_bev_radius_m": 0.0}, {"rerank_bev_max_shift_m": -1.0}):
+    assert scores["near"][3] < scores["default"][3] - 0.05  # the settings changed the search
+    assert scores["coarse"][3] < scores["default"][3] - 0.05
+    for bad in ({"rerank_bev_radius_m": 1.0}, {"rerank_bev_radius_m": 0.0}, {"rerank_bev_max_shift_m": -1.0},
+                {"rerank_bev_yaw_steps": 0}):
         with pytest.raises(ValueError):
             Settings(**bad)
 
