@@ -85,18 +85,7 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
     return {"repeats": repeats, "rows": rows}
 
 
-def parse_bev_reaches(text: str) -> list[tuple[float, float, int | None]]:
-    """``R/S[/Y],...``: grid radius and shift limit (m), and yaw steps (None: the service's)."""
-    reaches = []
-    for item in text.split(","):
-        values = item.split("/")
-        if len(values) not in (2, 3):
-            raise ValueError(f"a BEV reach is R/S or R/S/Y, got {item!r}")
-        reaches.append((float(values[0]), float(values[1]), int(values[2]) if len(values) == 3 else None))
-    return reaches
-
-
-def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, float, int | None]],
+def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, float, int]],
                         repeats: int) -> list[dict[str, Any]]:
     """``model.bev.register`` of one query onto ``n`` held grids at each reach, and at the service's."""
     from dataclasses import replace
@@ -111,8 +100,7 @@ def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, 
     rows = []
     for n in candidates:
         timed = {}
-        searches = [(service.radius_m, service.max_shift_m, service.yaw_steps),
-                    *((r, s, y or service.yaw_steps) for r, s, y in reaches)]
+        searches = [(service.radius_m, service.max_shift_m, service.yaw_steps), *reaches]
         for radius, shift, yaw_steps in searches:
             config = replace(service, radius_m=radius, max_shift_m=shift, yaw_steps=yaw_steps)
             grids = np.stack([occupancy(points[i % len(points)], config) for i in range(n)])
@@ -136,7 +124,9 @@ def main(argv: list[str] | None = None) -> None:
     result = measure(candidates, args.repeats)
     print(format_table(result["rows"]))
     if args.bev_reaches:
-        reaches = parse_bev_reaches(args.bev_reaches)
+        from scripts.bev_reach_study import parse_reaches
+
+        reaches = parse_reaches(args.bev_reaches)
         result["bev_reaches"] = measure_bev_reaches(candidates, reaches, args.repeats)
         print(format_table(result["bev_reaches"]))
     print(f"wrote {write_result('rerank', result, args.out)}")

@@ -322,11 +322,3 @@ def test_rerank_bench_times_other_bev_reaches_against_the_service_s(tmp_path) ->
     assert rows[0]["over_service"] == 1.0
     for row in rows[1:]:
         assert row["over_service"] == pytest.approx(row["register_p50_ms"] / rows[0]["register_p50_ms"])
-
-
-def test_rerank_bench_refuses_a_malformed_bev_reach() -> None:
-    from bench.rerank import parse_bev_reaches
-
-    assert parse_bev_reaches("60/40,40/30/72") == [(60.0, 40.0, None), (40.0, 30.0, 72)]
-    with pytest.raises(ValueError, match="R/S or R/S/Y"):
-        parse_bev_reaches("60")
