@@ -229,3 +229,17 @@ def placed_query_heading_deg(candidate_poses: np.ndarray, relative_yaw_deg: np.n
     poses = np.asarray(candidate_poses, dtype=np.float64)
     heading = np.degrees(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
     return wrap_degrees(heading - np.asarray(relative_yaw_deg, dtype=np.float64))
+
+
+def query_to_candidate(match: BevMatch) -> np.ndarray:
+    """``[N, 4, 4]`` transforms that carry the query's points into each candidate's sensor frame as the
+    registration estimates it: turned by ``yaw_deg`` about z, then moved by ``shift_m`` (``BevMatch``'s
+    convention). Both sensors are taken as level and at the same height above their ground, as the grids
+    assume, so the transforms have no tilt and no vertical shift."""
+    yaw = np.radians(np.asarray(match.yaw_deg, dtype=np.float64))
+    shift = np.asarray(match.shift_m, dtype=np.float64).reshape(-1, 2)
+    transforms = np.tile(np.eye(4), (len(yaw), 1, 1))
+    transforms[:, 0, 0], transforms[:, 0, 1] = np.cos(yaw), -np.sin(yaw)
+    transforms[:, 1, 0], transforms[:, 1, 1] = np.sin(yaw), np.cos(yaw)
+    transforms[:, :2, 3] = shift
+    return transforms

@@ -203,6 +203,42 @@ class OverlapComputer:
         return result
 
 
+    def under_transforms(self, range_q: np.ndarray, ranges_r: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+        """Over(R_r, R'_q) for each reference image of ``ranges_r`` (N, h, w), the query's image ``range_q``
+        (h, w) reprojected into that reference's frame by ``transforms[k]`` (N, 4, 4: query frame to
+        reference frame). Eq. (10) with the pose given instead of read off two LiDAR-to-world poses: with
+        ``transforms[k] = relative_pose(pose_r, pose_q)`` it is :func:`overlap` with the two scans' roles
+        swapped (tests/test_overlap.py). Used to verify a candidate under the relative pose a registration
+        estimated (model/verify.py)."""
+        import torch
+
+        ranges_r = np.asarray(ranges_r, dtype=np.float32)
+        transforms = np.asarray(transforms, dtype=np.float64)
+        if np.asarray(range_q).shape != self.spec.shape or ranges_r.shape[1:] != self.spec.shape:
+            raise ValueError(f"range images {np.asarray(range_q).shape} / {ranges_r.shape[1:]} do not match "
+                             f"the spec {self.spec.shape}")
+        if transforms.shape != (len(ranges_r), 4, 4):
+            raise ValueError(f"expected {len(ranges_r)} transforms 4x4, got {transforms.shape}")
+        result = np.zeros(len(ranges_r), dtype=np.float32)
+        xyz, _ = unproject(np.asarray(range_q, dtype=np.float32), self.spec)
+        if len(xyz) == 0 or len(ranges_r) == 0:
+            return result
+        points = torch.from_numpy(xyz.astype(np.float32)).to(self.device)
+        hw = self.spec.beams * self.spec.width
+        step = max(1, self.chunk_points // len(xyz))
+        for lo in range(0, len(ranges_r), step):
+            hi = min(len(ranges_r), lo + step)
+            moved = self._reproject_batch(points, torch.from_numpy(transforms[lo:hi].astype(np.float32)))
+            rr = torch.from_numpy(ranges_r[lo:hi].reshape(hi - lo, hw)).to(self.device)
+            valid_r, valid_q = rr > 0, torch.isfinite(moved)
+            hits = (valid_r & valid_q & ((rr - moved).abs() <= self.delta)).sum(1)
+            denominator = torch.minimum(valid_r.sum(1), valid_q.sum(1))
+            value = torch.where(denominator > 0, hits.double() / denominator.clamp(min=1).double(),
+                                torch.zeros_like(hits, dtype=torch.float64))
+            result[lo:hi] = value.cpu().numpy().astype(np.float32)
+        return result
+
+
 def window_pairs(poses: np.ndarray, spec: LidarSpec, delta: float = DEFAULT_DELTA,
                  exclusion: int = 0, max_distance: float | None = None) -> np.ndarray:
     """All ordered pairs (q, r) with r < q - exclusion whose origins are close enough to overlap.

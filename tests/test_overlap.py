@@ -129,6 +129,29 @@ def test_batched_small_chunks_agree(world: np.ndarray) -> None:
     np.testing.assert_array_equal(full, tiny)
 
 
+def test_under_transforms_is_over_with_the_pose_given_and_the_roles_swapped(world: np.ndarray) -> None:
+    rng = np.random.default_rng(4)
+    poses = np.stack([pose(rng.uniform(-8, 8), rng.uniform(-6, 6), rng.uniform(-180, 180)) for _ in range(5)])
+    ranges = np.stack([scan(world, p) for p in poses])
+    query = 0
+    # query frame -> each reference's frame
+    transforms = np.stack([np.linalg.solve(poses[r], poses[query]) for r in range(5)])
+    got = OverlapComputer(SPEC, chunk_points=30_000).under_transforms(ranges[query], ranges, transforms)
+    scalar = np.array([overlap(ranges[r], ranges[query], poses[r], poses[query], SPEC) for r in range(5)])
+    np.testing.assert_allclose(got, scalar, atol=2e-3)
+    assert got[query] == 1.0
+    # a wrong pose (the query moved 6 m) scores lower than the right one for every reference
+    wrong = transforms.copy()
+    wrong[:, 0, 3] += 6.0
+    assert np.all(OverlapComputer(SPEC).under_transforms(ranges[query], ranges, wrong) < got)
+    with pytest.raises(ValueError, match="transforms"):
+        OverlapComputer(SPEC).under_transforms(ranges[query], ranges, transforms[:2])
+    with pytest.raises(ValueError, match="spec"):
+        OverlapComputer(SPEC).under_transforms(ranges[query][:, :10], ranges, transforms)
+    empty = np.full(SPEC.shape, -1.0, dtype=np.float32)
+    assert np.all(OverlapComputer(SPEC).under_transforms(empty, ranges, transforms) == 0.0)
+
+
 def test_batched_rejects_bad_input() -> None:
     ranges = np.full((2, *SPEC.shape), -1.0, dtype=np.float32)
     with pytest.raises(ValueError, match="out of range"):

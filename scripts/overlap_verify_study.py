@@ -1,0 +1,141 @@
+"""Does Over() under the BEV registration's pose lift the service order's Recall@1%?
+
+    python scripts/candidate_pool_study.py --split datasets/val_city --checkpoint runs/v6_shipped/cctnet.pt \
+        --configs 75/25/2 --weights "" --save runs/s21/vc0.npz --save-only
+    python -m scripts.overlap_verify_study --split datasets/val_city --pools runs/s21/vc0.npz \
+        --save runs/s21/vc0_verify.npz --out J
+
+The eval counts a database frame as a true match when Over() of Eq. (10) exceeds 0.3, which in this world
+holds up to ~40 m away (docs/evaluation.md, "Ground truth"). The queries that Recall@1% misses are revisits
+whose best true match stands ~30 m away (sessions 14-15): the fused score ranks such a frame below wrong
+places. Over() needs a relative pose, and the BEV registration estimates one for every candidate (yaw, x,
+y; ``model.bev.query_to_candidate``). This script computes, for every stored candidate, Over() of the
+candidate's image and the query's reprojected into it under that pose (``OverlapComputer.under_transforms``,
+delta as ``--delta``), and scores the service order with ``W`` times that verified overlap added to the
+fused score, for each ``W`` of ``--weights`` (0 = the service order as stored). ``--load`` reads the
+verified overlaps of an earlier ``--save`` instead of computing them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from scripts.candidate_pool_study import PoolScorer
+
+
+class VerifiedScorer(PoolScorer):
+    """The stored service order with ``weight`` times each candidate's verified overlap in its fused score."""
+
+    def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float,
+                 weights: tuple[float, float, float], verified: dict[int, np.ndarray], weight: float) -> None:
+        super().__init__(label, stored, poses, separation_m, weights)
+        self.verified, self.weight = verified, weight
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        from model.evaluate import RERANK_OFFSET, fuse_terms, separated_scores
+
+        descriptor, union, terms, top = self.stored[query]
+        scores = descriptor.copy()
+        if len(top):
+            where = np.searchsorted(union, top)
+            fused = fuse_terms({name: term[where] for name, term in terms.items()}, *self.weights)
+            fused = fused + self.weight * self.verified[query][where]
+            scores[top] = RERANK_OFFSET + separated_scores(fused, self.poses[database[top], :3, 3],
+                                                           self.separation_m)
+        return scores
+
+
+def verified_overlaps(seq, unions: dict[int, np.ndarray], shifts: dict, yaws: dict, delta: float,
+                      query_columns: np.ndarray | None) -> dict[int, np.ndarray]:
+    """Per query, Over() of each candidate under the pose its BEV registration found."""
+    from tqdm import tqdm
+
+    from model.bev import BevMatch, query_to_candidate
+    from model.overlap import OverlapComputer
+
+    computer = OverlapComputer(seq.spec, delta)
+    verified = {}
+    for query in tqdm(sorted(unions), desc="verified overlap", unit="query"):
+        image = np.asarray(seq.ranges[query], dtype=np.float32)
+        if query_columns is not None:
+            image = np.roll(image, int(query_columns[query]), axis=1)
+        union = np.asarray(unions[query], dtype=np.int64)
+        match = BevMatch(np.zeros(len(union)), -np.asarray(yaws[query]), np.asarray(shifts[query]))
+        verified[query] = computer.under_transforms(image, np.asarray(seq.ranges[union], dtype=np.float32),
+                                                    query_to_candidate(match))
+    return verified
+
+
+def main() -> None:
+    from model.evaluate import EvalConfig, evaluate_scorer, ground_truth, query_shifts
+    from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import resolve_spec
+    from scripts.bev_nearest_study import bev_matches
+    from scripts.candidate_pool_study import TERMS
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--split", required=True)
+    ap.add_argument("--pools", type=Path, required=True, help="an .npz of candidate_pool_study.py --save")
+    ap.add_argument("--weights", default="0,0.5,1,2,4", help="W,...: weights of the verified overlap")
+    ap.add_argument("--delta", type=float, default=1.0, help="Over()'s range tolerance, m")
+    ap.add_argument("--save", type=Path, help="keep the verified overlaps in an .npz")
+    ap.add_argument("--load", type=Path, help="read the verified overlaps of an earlier --save")
+    ap.add_argument("--save-only", action="store_true", help="score nothing (with --save)")
+    ap.add_argument("--cache", default="runs/cache")
+    ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
+    ap.add_argument("--rotate-queries", action="store_true", help="the pools were saved with "
+                    "candidate_pool_study.py --rotate-queries: roll each query alike (the eval's random yaw)")
+    ap.add_argument("--out", type=Path, help="a JSON summary")
+    args = ap.parse_args()
+
+    seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
+    arrays = np.load(args.pools)
+    if len(arrays["labels"]) != 1:
+        raise SystemExit(f"{args.pools} holds {len(arrays['labels'])} configurations; save one (--configs)")
+    queries = [int(q) for q in arrays["queries"]]
+    unions = {q: arrays[f"union_{q}"] for q in queries}
+    if args.load:
+        loaded = np.load(args.load)
+        verified = {q: loaded[f"verified_{q}"] for q in queries}
+    else:
+        query_columns = query_shifts(seq, EvalConfig(rotate_queries=args.rotate_queries))
+        scores, shifts, yaws = bev_matches(seq, unions, query_columns)
+        gap = max(float(np.max(np.abs(scores[q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
+        print(f"largest difference of the recomputed BEV score from the stored term: {gap:.2e}", flush=True)
+        verified = verified_overlaps(seq, unions, shifts, yaws, args.delta, query_columns)
+        if args.save:
+            args.save.parent.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(args.save, delta=args.delta, **{f"verified_{q}": v for q, v in verified.items()},
+                                **{f"shift_{q}": shifts[q] for q in queries},
+                                **{f"yaw_{q}": yaws[q] for q in queries})
+        if args.save_only:
+            return
+    stored = {q: (arrays[f"descriptor_{q}"], unions[q], {t: arrays[f"term_{t}_{q}"] for t in TERMS},
+                  arrays[f"top_0_{q}"]) for q in queries}
+    config = EvalConfig(exclusion=args.exclusion, rotate_queries=args.rotate_queries)
+    gt = ground_truth(seq, config, Path(args.cache), progress=False)
+    label = str(arrays["labels"][0])
+    fusion = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
+    rows = []
+    for weight in (float(w) for w in args.weights.split(",")):
+        scorer = VerifiedScorer(label, stored, seq.poses, MIN_SEPARATION_M, fusion, verified, weight)
+        scorer.name = f"verified x {weight:g}"
+        result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
+        rows.append({"weight": weight, "recall_at_1": result.recall_at_1,
+                     "recall_at_1pct": result.recall_at_1pct, "ar_5": result.ar[4], "ar_10": result.ar[9],
+                     "f1_max": result.f1_max})
+        print(f"verified overlap x {weight:<5g}: R@1 {result.recall_at_1:.4f}  R@1% {result.recall_at_1pct:.4f}"
+              f"  AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  F1max {result.f1_max:.4f}", flush=True)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"split": args.split, "pools": str(args.pools), "delta": args.delta,
+                                        "rotate_queries": args.rotate_queries, "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
