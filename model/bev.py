@@ -94,8 +94,8 @@ def _directions(spec: LidarSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                  for a in (np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)))
 
 
-def raised_points(image: np.ndarray, spec: LidarSpec, raised_m: float = RAISED_M) -> np.ndarray:
-    """The ``[M, 2]`` x, y of the range image's points that stand ``raised_m`` above its ground level."""
+def raised_mask(image: np.ndarray, spec: LidarSpec, raised_m: float = RAISED_M) -> np.ndarray:
+    """``[H, W]`` bool: the range image's pixels whose points stand ``raised_m`` above its ground level."""
     image = np.asarray(image, dtype=np.float32)
     if image.shape != spec.shape:
         raise ValueError(f"range image shape {image.shape} does not match the spec {spec.shape}")
@@ -105,11 +105,18 @@ def raised_points(image: np.ndarray, spec: LidarSpec, raised_m: float = RAISED_M
     near = valid & (x * x + y * y < GROUND_RADIUS_M ** 2)
     heights = z[near] if near.any() else z[valid]
     if len(heights) == 0:
-        return np.zeros((0, 2), dtype=np.float32)
+        return np.zeros(spec.shape, dtype=bool)
     rank = int(GROUND_PERCENTILE / 100.0 * (len(heights) - 1))
     ground = np.partition(heights, rank)[rank]
-    raised = valid & (z > ground + raised_m)
-    return np.stack([x[raised], y[raised]], axis=1)
+    return valid & (z > ground + raised_m)
+
+
+def raised_points(image: np.ndarray, spec: LidarSpec, raised_m: float = RAISED_M) -> np.ndarray:
+    """The ``[M, 2]`` x, y of the range image's points that stand ``raised_m`` above its ground level."""
+    image = np.asarray(image, dtype=np.float32)
+    raised = raised_mask(image, spec, raised_m)
+    ux, uy, _ = _directions(spec)
+    return np.stack([(image * ux)[raised], (image * uy)[raised]], axis=1)
 
 
 def occupancy(xy: np.ndarray, config: BevConfig) -> np.ndarray:

@@ -173,11 +173,12 @@ def nearest_swapped(scores: np.ndarray, top: np.ndarray, candidate_poses: np.nda
 
 
 def fuse_terms(terms: dict[str, np.ndarray], ring_key_weight: float, descriptor_weight: float,
-               bev_weight: float) -> np.ndarray:
+               bev_weight: float, verify_weight: float = 0.0) -> np.ndarray:
     """The second stage's score of each candidate from ``RerankScorer.candidate_terms``: the alignment,
-    less the weighted ring-key distance (``rerank.fused_score``), plus the weighted descriptor similarity and
-    BEV score (``rerank.with_descriptor``, ``rerank.with_bev``); a term that is absent counts as off."""
-    from model.rerank import fused_score, with_bev, with_descriptor
+    less the weighted ring-key distance (``rerank.fused_score``), plus the weighted descriptor similarity,
+    BEV score and verified overlap (``rerank.with_descriptor``, ``rerank.with_bev``,
+    ``rerank.with_verified``); a term that is absent counts as off."""
+    from model.rerank import fused_score, with_bev, with_descriptor, with_verified
 
     score = np.asarray(terms["alignment"], dtype=np.float64)
     if "ring_key_distance" in terms:
@@ -186,6 +187,8 @@ def fuse_terms(terms: dict[str, np.ndarray], ring_key_weight: float, descriptor_
         score = with_descriptor(score, terms["descriptor"], descriptor_weight)
     if bev_weight and "bev" in terms:
         score = with_bev(score, terms["bev"], bev_weight)
+    if verify_weight and "verified" in terms:
+        score = with_verified(score, terms["verified"], verify_weight)
     return score
 
 

@@ -203,7 +203,8 @@ class OverlapComputer:
         return result
 
 
-    def under_transforms(self, range_q: np.ndarray, ranges_r: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    def under_transforms(self, range_q: np.ndarray, ranges_r: np.ndarray,
+                         transforms: np.ndarray) -> np.ndarray:
         """Over(R_r, R'_q) for each reference image of ``ranges_r`` (N, h, w), the query's image ``range_q``
         (h, w) reprojected into that reference's frame by ``transforms[k]`` (N, 4, 4: query frame to
         reference frame). Eq. (10) with the pose given instead of read off two LiDAR-to-world poses: with

@@ -145,6 +145,12 @@ def with_bev(score: np.ndarray, bev_score: np.ndarray, weight: float = BEV_WEIGH
     return np.asarray(score, dtype=np.float64) + weight * np.asarray(bev_score, dtype=np.float64)
 
 
+def with_verified(score: np.ndarray, verified: np.ndarray, weight: float) -> np.ndarray:
+    """A re-ranking score plus ``weight`` times the candidate's verified overlap (``model.verify``: Over() of
+    Eq. (10) under the pose its BEV registration found, in [0, 1])."""
+    return np.asarray(score, dtype=np.float64) + weight * np.asarray(verified, dtype=np.float64)
+
+
 def combined_yaw(alignment_yaw_deg: np.ndarray, bev_yaw_deg: np.ndarray,
                  switch_deg: float = YAW_SWITCH_DEG) -> np.ndarray:
     """Per candidate, the alignment's yaw, or BEV's (``BevMatch.relative_yaw_deg``, the same convention)

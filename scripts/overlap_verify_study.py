@@ -42,8 +42,8 @@ class VerifiedScorer(PoolScorer):
         scores = descriptor.copy()
         if len(top):
             where = np.searchsorted(union, top)
-            fused = fuse_terms({name: term[where] for name, term in terms.items()}, *self.weights)
-            fused = fused + self.weight * self.verified[query][where]
+            fused = fuse_terms({**{name: term[where] for name, term in terms.items()},
+                                "verified": self.verified[query][where]}, *self.weights, self.weight)
             scores[top] = RERANK_OFFSET + separated_scores(fused, self.poses[database[top], :3, 3],
                                                            self.separation_m)
         return scores
@@ -54,10 +54,9 @@ def verified_overlaps(seq, unions: dict[int, np.ndarray], shifts: dict, yaws: di
     """Per query, Over() of each candidate under the pose its BEV registration found."""
     from tqdm import tqdm
 
-    from model.bev import BevMatch, query_to_candidate
-    from model.overlap import OverlapComputer
+    from model.bev import BevMatch
+    from model.verify import verified_overlaps as verify
 
-    computer = OverlapComputer(seq.spec, delta)
     verified = {}
     for query in tqdm(sorted(unions), desc="verified overlap", unit="query"):
         image = np.asarray(seq.ranges[query], dtype=np.float32)
@@ -65,8 +64,8 @@ def verified_overlaps(seq, unions: dict[int, np.ndarray], shifts: dict, yaws: di
             image = np.roll(image, int(query_columns[query]), axis=1)
         union = np.asarray(unions[query], dtype=np.int64)
         match = BevMatch(np.zeros(len(union)), -np.asarray(yaws[query]), np.asarray(shifts[query]))
-        verified[query] = computer.under_transforms(image, np.asarray(seq.ranges[union], dtype=np.float32),
-                                                    query_to_candidate(match))
+        candidates = np.asarray(seq.ranges[union], dtype=np.float32)
+        verified[query] = verify(image, candidates, match, seq.spec, delta)
     return verified
 
 
@@ -110,7 +109,8 @@ def main() -> None:
         verified = verified_overlaps(seq, unions, shifts, yaws, args.delta, query_columns)
         if args.save:
             args.save.parent.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(args.save, delta=args.delta, **{f"verified_{q}": v for q, v in verified.items()},
+            np.savez_compressed(args.save, delta=args.delta,
+                                **{f"verified_{q}": v for q, v in verified.items()},
                                 **{f"shift_{q}": shifts[q] for q in queries},
                                 **{f"yaw_{q}": yaws[q] for q in queries})
         if args.save_only:
@@ -129,7 +129,8 @@ def main() -> None:
         rows.append({"weight": weight, "recall_at_1": result.recall_at_1,
                      "recall_at_1pct": result.recall_at_1pct, "ar_5": result.ar[4], "ar_10": result.ar[9],
                      "f1_max": result.f1_max})
-        print(f"verified overlap x {weight:<5g}: R@1 {result.recall_at_1:.4f}  R@1% {result.recall_at_1pct:.4f}"
+        print(f"verified overlap x {weight:<5g}: R@1 {result.recall_at_1:.4f}  "
+              f"R@1% {result.recall_at_1pct:.4f}"
               f"  AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  F1max {result.f1_max:.4f}", flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
