@@ -203,10 +203,13 @@ class RerankScorer:
                  bev_config: Any = None, yaw_switch_deg: float | None = None,
                  place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
                  ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0,
-                 nearest_heading_tolerance_deg: float | None = None) -> None:
+                 nearest_heading_tolerance_deg: float | None = None, verify_weight: float = 0.0) -> None:
         if nearest_tolerance_m < 0 or (nearest_tolerance_m > 0 and not bev_weight):
             raise ValueError(f"nearest_tolerance_m must be >= 0 and needs the BEV term, got "
                              f"{nearest_tolerance_m} with bev_weight {bev_weight}")
+        if verify_weight < 0 or (verify_weight > 0 and not bev_weight):
+            raise ValueError(f"verify_weight must be >= 0 and needs the BEV term (its pose), got "
+                             f"{verify_weight} with bev_weight {bev_weight}")
         if candidates < 1 or min(ring_key_candidates, descriptor_weight, bev_weight, place_separation_m,
                                  candidate_separation_m, ring_key_separation_m) < 0:
             raise ValueError(f"candidates must be >= 1, ring_key_candidates, descriptor_weight, bev_weight, "
@@ -224,6 +227,8 @@ class RerankScorer:
         self.descriptor_weight = descriptor_weight  # ``rerank.with_descriptor``
         self.bev_weight = bev_weight  # ``rerank.with_bev``: + weight * the BEV score (model/bev.py)
         self.bev_config = bev_config
+        # ``rerank.with_verified``: + weight * Over() of raised pixels under the BEV pose (model/verify.py)
+        self.verify_weight = verify_weight
         if yaw_switch_deg is None:
             from model.rerank import YAW_SWITCH_DEG
 
@@ -246,6 +251,7 @@ class RerankScorer:
         by_key = f"+{ring_key_candidates} by ring key" if ring_key_candidates else ""
         descriptor = f"+descriptor {descriptor_weight:g}" if descriptor_weight else ""
         bev = f"+bev {bev_weight:g}" if bev_weight else ""
+        bev += f"+verified {verify_weight:g}" if verify_weight else ""
         distinct = f"+places {place_separation_m:g} m" if place_separation_m else ""
         distinct += f"+distinct candidates {candidate_separation_m:g} m" if candidate_separation_m else ""
         if ring_key_separation_m:
@@ -321,7 +327,8 @@ class RerankScorer:
         from model.rerank import RING_KEY_WEIGHT
 
         terms = self.candidate_terms(query, database, top, scores)
-        alignment = fuse_terms(terms, RING_KEY_WEIGHT, self.descriptor_weight, self.bev_weight)
+        alignment = fuse_terms(terms, RING_KEY_WEIGHT, self.descriptor_weight, self.bev_weight,
+                               self.verify_weight)
         if self.place_separation_m:
             positions = self.seq.poses[database[top], :3, 3]
             alignment = separated_scores(alignment, positions, self.place_separation_m)
@@ -340,13 +347,15 @@ class RerankScorer:
         from model.rerank import RING_KEY_WEIGHT
 
         return fuse_terms(self.candidate_terms(query, database, top, descriptor_scores), RING_KEY_WEIGHT,
-                          self.descriptor_weight, self.bev_weight)
+                          self.descriptor_weight, self.bev_weight, self.verify_weight)
 
     def candidate_terms(self, query: int, database: np.ndarray, top: np.ndarray,
                         descriptor_scores: np.ndarray) -> dict[str, np.ndarray]:
         """The terms ``fuse_terms`` adds up, per candidate: ``alignment`` (the peak less the lateral penalty),
-        and where the scorer uses them ``ring_key_distance``, ``descriptor`` (its similarity) and ``bev``."""
-        _, alignment = self._align(self._query_image(query), np.asarray(self.seq.ranges[database[top]]))
+        and where the scorer uses them ``ring_key_distance``, ``descriptor`` (its similarity), ``bev`` and
+        ``verified`` (``model.verify.verified_overlaps`` under the BEV pose)."""
+        candidates = np.asarray(self.seq.ranges[database[top]])
+        _, alignment = self._align(self._query_image(query), candidates)
         terms = {"alignment": alignment}
         if self.fuse_ring_key and self.ring_keys is not None and self.query_ring_keys is not None:
             terms["ring_key_distance"] = np.linalg.norm(
@@ -357,6 +366,11 @@ class RerankScorer:
             match = self.bev_match(query, database[top])
             terms["bev"], terms["bev_shift_m"] = match.score, match.shift_m
             terms["bev_yaw_deg"] = match.relative_yaw_deg
+            if self.verify_weight:
+                from model.verify import verified_overlaps
+
+                terms["verified"] = verified_overlaps(self._query_image(query), candidates, match,
+                                                      self.seq.spec)
         return terms
 
     def bev_match(self, query: int, frames: np.ndarray) -> Any:

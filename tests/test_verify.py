@@ -66,3 +66,40 @@ def test_bad_input_is_refused() -> None:
         verified_overlaps(image, np.stack([image, image]), _match(0.0, (0.0, 0.0)), SPEC)
     assert verified_overlaps(image, np.zeros((0, *SPEC.shape), np.float32),
                              BevMatch(np.zeros(0), np.zeros(0), np.zeros((0, 2))), SPEC).shape == (0,)
+
+
+def test_the_eval_adds_the_weighted_verified_overlap_and_the_study_rebuilds_its_order() -> None:
+    from model.evaluate import EvalConfig, NetworkScorer, RerankScorer
+    from model.rerank import RING_KEY_WEIGHT
+    from model.scan_cache import CachedSequence
+    from scripts.overlap_verify_study import VerifiedScorer
+    from tests.test_rerank import FixedEncoder
+
+    # the query's yard seen from 5 m aside and turned, then three yards of other sizes
+    yard = scene_points(SPEC, seed=0)
+    others = [scene_points(SPEC, seed=s) * np.array([scale, 1.0 / scale, 1.0])
+              for s, scale in ((1, 1.5), (2, 0.7), (3, 1.25))]
+    frames = ([_seen_from(yard, 25.0, (5.0, 0.0))] + [project(points, SPEC).range for points in others]
+              + [project(yard, SPEC).range])
+    n = len(frames)
+    poses = np.stack([np.eye(4)] * n)
+    poses[:, 0, 3] = [0.0, 100.0, 200.0, 300.0, 5.0]
+    seq = CachedSequence("toy", np.stack(frames).astype(np.float16), poses, SPEC)
+    angles = np.radians(np.arange(n) * 4.0)
+    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
+    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
+    database, query = np.arange(n - 1), n - 1
+    plain = RerankScorer(base, 4, ring_key=True, descriptor_weight=0.3, bev_weight=2.0)
+    verified = RerankScorer(base, 4, ring_key=True, descriptor_weight=0.3, bev_weight=2.0, verify_weight=4.0)
+    descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
+    terms = verified.candidate_terms(query, database, database, descriptor)
+    assert terms["verified"][0] > 0.5 > terms["verified"][1:].max()
+    np.testing.assert_allclose(verified.candidate_scores(query, database, database, descriptor),
+                               plain.candidate_scores(query, database, database, descriptor)
+                               + 4.0 * terms["verified"], rtol=0, atol=1e-9)
+    stored = {query: (descriptor, database, {k: v for k, v in terms.items() if k != "verified"}, database)}
+    rebuilt = VerifiedScorer("x", stored, poses, 0.0, (RING_KEY_WEIGHT, 0.3, 2.0), {query: terms["verified"]},
+                             4.0).scores(query, database)
+    np.testing.assert_allclose(rebuilt, verified.scores(query, database), rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="verify_weight"):
+        RerankScorer(base, 4, verify_weight=1.0)  # no BEV term, no pose
