@@ -13,7 +13,10 @@ y; ``model.bev.query_to_candidate``). This script computes, for every stored can
 candidate's image and the query's reprojected into it under that pose (``OverlapComputer.under_transforms``,
 delta as ``--delta``), and scores the service order with ``W`` times that verified overlap added to the
 fused score, for each ``W`` of ``--weights`` (0 = the service order as stored). ``--load`` reads the
-verified overlaps of an earlier ``--save`` instead of computing them.
+verified overlaps of an earlier ``--save`` instead of computing them. ``--nearest T/H`` scores the
+service's full order instead: the top spot handed to the nearest agreeing frame (``model.rerank.
+nearest_agreeing``, T m and H deg; ``scripts/bev_nearest_study.py``), by both criteria; ``--top1-dir``
+keeps each weight's top-1 rows (overlap criterion) for ``scripts/bev_yaw_study.py --top1``.
 """
 
 from __future__ import annotations
@@ -31,9 +34,12 @@ class VerifiedScorer(PoolScorer):
     """The stored service order with ``weight`` times each candidate's verified overlap in its fused score."""
 
     def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float,
-                 weights: tuple[float, float, float], verified: dict[int, np.ndarray], weight: float) -> None:
+                 weights: tuple[float, float, float], verified: dict[int, np.ndarray], weight: float,
+                 nearest: tuple[float, float, dict, dict] | None = None) -> None:
         super().__init__(label, stored, poses, separation_m, weights)
         self.verified, self.weight = verified, weight
+        # (tolerance m, heading tolerance deg, per-query BEV shifts, per-query BEV yaws): the nearest step
+        self.nearest = nearest
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
         from model.evaluate import RERANK_OFFSET, fuse_terms, separated_scores
@@ -46,6 +52,12 @@ class VerifiedScorer(PoolScorer):
                                 "verified": self.verified[query][where]}, *self.weights, self.weight)
             scores[top] = RERANK_OFFSET + separated_scores(fused, self.poses[database[top], :3, 3],
                                                            self.separation_m)
+            if self.nearest is not None:
+                from model.evaluate import nearest_swapped
+
+                tolerance, heading, shifts, yaws = self.nearest
+                scores = nearest_swapped(scores, top, self.poses[database[top]], shifts[query][where],
+                                         tolerance, yaws[query][where], heading)
         return scores
 
 
@@ -89,6 +101,9 @@ def main() -> None:
     ap.add_argument("--exclusion", type=int, default=EvalConfig().exclusion)
     ap.add_argument("--rotate-queries", action="store_true", help="the pools were saved with "
                     "candidate_pool_study.py --rotate-queries: roll each query alike (the eval's random yaw)")
+    ap.add_argument("--nearest", help="T/H: score the full service order, the top spot handed to the "
+                    "nearest agreeing frame within T m and H deg (the service's 8/20), by both criteria")
+    ap.add_argument("--top1-dir", type=Path, help="write each weight's top-1 rows (overlap criterion) here")
     ap.add_argument("--out", type=Path, help="a JSON summary")
     args = ap.parse_args()
 
@@ -101,6 +116,8 @@ def main() -> None:
     if args.load:
         loaded = np.load(args.load)
         verified = {q: loaded[f"verified_{q}"] for q in queries}
+        shifts = {q: loaded[f"shift_{q}"] for q in queries}
+        yaws = {q: loaded[f"yaw_{q}"] for q in queries}
     else:
         query_columns = query_shifts(seq, EvalConfig(rotate_queries=args.rotate_queries))
         scores, shifts, yaws = bev_matches(seq, unions, query_columns)
@@ -117,21 +134,31 @@ def main() -> None:
             return
     stored = {q: (arrays[f"descriptor_{q}"], unions[q], {t: arrays[f"term_{t}_{q}"] for t in TERMS},
                   arrays[f"top_0_{q}"]) for q in queries}
-    config = EvalConfig(exclusion=args.exclusion, rotate_queries=args.rotate_queries)
-    gt = ground_truth(seq, config, Path(args.cache), progress=False)
     label = str(arrays["labels"][0])
     fusion = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
+    nearest = None
+    if args.nearest:
+        tolerance, _, heading = args.nearest.partition("/")
+        nearest = (float(tolerance), float(heading) if heading else None, shifts, yaws)
     rows = []
-    for weight in (float(w) for w in args.weights.split(",")):
-        scorer = VerifiedScorer(label, stored, seq.poses, MIN_SEPARATION_M, fusion, verified, weight)
-        scorer.name = f"verified x {weight:g}"
-        result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
-        rows.append({"weight": weight, "recall_at_1": result.recall_at_1,
-                     "recall_at_1pct": result.recall_at_1pct, "ar_5": result.ar[4], "ar_10": result.ar[9],
-                     "f1_max": result.f1_max})
-        print(f"verified overlap x {weight:<5g}: R@1 {result.recall_at_1:.4f}  "
-              f"R@1% {result.recall_at_1pct:.4f}"
-              f"  AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  F1max {result.f1_max:.4f}", flush=True)
+    for criterion in ("overlap", "distance") if nearest else ("overlap",):
+        config = EvalConfig(exclusion=args.exclusion, criterion=criterion, rotate_queries=args.rotate_queries)
+        gt = ground_truth(seq, config, Path(args.cache), progress=False)
+        for weight in (float(w) for w in args.weights.split(",")):
+            scorer = VerifiedScorer(label, stored, seq.poses, MIN_SEPARATION_M, fusion, verified, weight,
+                                    nearest)
+            scorer.name = f"verified x {weight:g}"
+            result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
+            rows.append({"weight": weight, "criterion": criterion, "nearest": args.nearest,
+                         "queries": int(sum(r["has_match"] for r in result.top1)),
+                         "recall_at_1": result.recall_at_1, "recall_at_1pct": result.recall_at_1pct,
+                         "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max})
+            if args.top1_dir and criterion == "overlap":
+                args.top1_dir.mkdir(parents=True, exist_ok=True)
+                (args.top1_dir / f"verified_{weight:g}.json").write_text(json.dumps(result.top1))
+            print(f"{criterion:>8} verified overlap x {weight:<5g}: R@1 {result.recall_at_1:.4f}  "
+                  f"R@1% {result.recall_at_1pct:.4f}  AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  "
+                  f"F1max {result.f1_max:.4f}", flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "pools": str(args.pools), "delta": args.delta,

@@ -101,5 +101,12 @@ def test_the_eval_adds_the_weighted_verified_overlap_and_the_study_rebuilds_its_
     rebuilt = VerifiedScorer("x", stored, poses, 0.0, (RING_KEY_WEIGHT, 0.3, 2.0), {query: terms["verified"]},
                              4.0).scores(query, database)
     np.testing.assert_allclose(rebuilt, verified.scores(query, database), rtol=0, atol=1e-9)
+    # and with the top spot handed to the nearest agreeing frame, as the service's full order does
+    full = RerankScorer(base, 4, ring_key=True, descriptor_weight=0.3, bev_weight=2.0, verify_weight=4.0,
+                        nearest_tolerance_m=8.0, nearest_heading_tolerance_deg=20.0)
+    nearest = (8.0, 20.0, {query: terms["bev_shift_m"]}, {query: terms["bev_yaw_deg"]})
+    rebuilt = VerifiedScorer("x", stored, poses, 0.0, (RING_KEY_WEIGHT, 0.3, 2.0), {query: terms["verified"]},
+                             4.0, nearest).scores(query, database)
+    np.testing.assert_allclose(rebuilt, full.scores(query, database), rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="verify_weight"):
         RerankScorer(base, 4, verify_weight=1.0)  # no BEV term, no pose
