@@ -901,7 +901,8 @@ def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_pe
                 ring_key_candidates: int, descriptor_weight: float, bev_weight: float,
                 place_separation_m: float, candidate_separation_m: float = 0.0,
                 ring_key_separation_m: float = 0.0, nearest_tolerance_m: float = 0.0,
-                nearest_heading_tolerance_deg: float | None = None) -> list[dict[str, Any]]:
+                nearest_heading_tolerance_deg: float | None = None,
+                verify_weight: float = 0.0) -> list[dict[str, Any]]:
     """``RerankScorer`` keyword sets of ``build_scorers``' re-ranking rows: the alignment alone, then one row
     per option that is on, each adding it to the row before (in this order)."""
     steps = [(ring_key, {"ring_key": True}),
@@ -914,7 +915,8 @@ def rerank_rows(ring_key: bool, lateral_offsets_m: tuple[float, ...], lateral_pe
              (candidate_separation_m > 0, {"candidate_separation_m": candidate_separation_m}),
              (ring_key_separation_m > 0, {"ring_key_separation_m": ring_key_separation_m}),
              (nearest_tolerance_m > 0, {"nearest_tolerance_m": nearest_tolerance_m,
-                                        "nearest_heading_tolerance_deg": nearest_heading_tolerance_deg})]
+                                        "nearest_heading_tolerance_deg": nearest_heading_tolerance_deg}),
+             (verify_weight > 0, {"verify_weight": verify_weight})]
     rows: list[dict[str, Any]] = [{}]
     for on, options in steps:
         if on:
@@ -930,7 +932,8 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
                   bev_weight: float = 0.0, place_separation_m: float = 0.0,
                   candidate_separation_m: float = 0.0, ring_key_separation_m: float = 0.0,
                   nearest_tolerance_m: float = 0.0,
-                  nearest_heading_tolerance_deg: float | None = None) -> list[Any]:
+                  nearest_heading_tolerance_deg: float | None = None,
+                  verify_weight: float = 0.0) -> list[Any]:
     """Scorers for the named checkpoints (label, path) and baselines (``BASELINES``).
 
     ``rerank > 0`` adds, after each checkpoint, the same network with its best ``rerank`` candidates
@@ -955,7 +958,9 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     ``nearest_tolerance_m`` > 0 (needs ``bev_weight``) adds one more: the last row again with the top spot
     handed to the nearest agreeing candidate (``nearest_swapped``, the service's
     CCTNET_RERANK_NEAREST_TOLERANCE_M), with ``nearest_heading_tolerance_deg`` (None = placement only) the
-    service's CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG.
+    service's CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG. ``verify_weight`` > 0 (needs ``bev_weight``) adds
+    one more: the last row again with that weight times the verified overlap added (``rerank.with_verified``,
+    model/verify.py; the service's CCTNET_RERANK_VERIFY_WEIGHT).
 
     ``backend="onnx"`` encodes through ONNX Runtime (model/onnx_encoder.py), the service's fast path.
     """
@@ -981,7 +986,7 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
             scorers.extend(RerankScorer(base, rerank, **row) for row in rerank_rows(
                 ring_key, lateral_offsets_m, lateral_penalty, ring_key_candidates, descriptor_weight,
                 bev_weight, place_separation_m, candidate_separation_m, ring_key_separation_m,
-                nearest_tolerance_m, nearest_heading_tolerance_deg))
+                nearest_tolerance_m, nearest_heading_tolerance_deg, verify_weight))
     for name in baselines:
         if name == "scan_context":
             scorers.append(ScanContextScorer(seq, config, progress=progress))
@@ -1008,7 +1013,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                    place_separation_m: float = 0.0, candidate_separation_m: float = 0.0,
                    ring_key_separation_m: float = 0.0,
                    nearest_tolerance_m: float = 0.0,
-                   nearest_heading_tolerance_deg: float | None = None) -> tuple[list[MethodResult], dict]:
+                   nearest_heading_tolerance_deg: float | None = None,
+                   verify_weight: float = 0.0) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence."""
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
@@ -1019,7 +1025,8 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
                             candidate_separation_m=candidate_separation_m,
                             ring_key_separation_m=ring_key_separation_m,
                             nearest_tolerance_m=nearest_tolerance_m,
-                            nearest_heading_tolerance_deg=nearest_heading_tolerance_deg)
+                            nearest_heading_tolerance_deg=nearest_heading_tolerance_deg,
+                            verify_weight=verify_weight)
     results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,

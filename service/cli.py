@@ -196,7 +196,11 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              nearest_heading_tolerance: float = typer.Option(
                  None, min=0.0, max=180.0, help="with --nearest-tolerance: a candidate must also turn the "
                  "query to within this many degrees of the top hit's heading (the service's "
-                 "CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG); unset = the placement alone")
+                 "CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG); unset = the placement alone"),
+             verify_weight: float = typer.Option(
+                 0.0, min=0.0, help="with --rerank and --bev-weight, one more row per checkpoint when > 0: "
+                 "the last row with this weight times the verified overlap added (Over() of the raised "
+                 "pixels under the BEV pose, model/verify.py; the service's CCTNET_RERANK_VERIFY_WEIGHT)")
              ) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
@@ -229,6 +233,9 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
     if nearest_tolerance > 0 and not bev_weight:
         raise typer.BadParameter("needs --bev-weight > 0 (the BEV registration places the query)",
                                  param_hint="--nearest-tolerance")
+    if verify_weight > 0 and not bev_weight:
+        raise typer.BadParameter("needs --bev-weight > 0 (the BEV registration gives the pose)",
+                                 param_hint="--verify-weight")
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
     from model.evaluate import check_baselines
 
@@ -250,7 +257,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                                  candidate_separation_m=candidate_separation,
                                  ring_key_separation_m=ring_key_separation,
                                  nearest_tolerance_m=nearest_tolerance,
-                                 nearest_heading_tolerance_deg=nearest_heading_tolerance)
+                                 nearest_heading_tolerance_deg=nearest_heading_tolerance,
+                                 verify_weight=verify_weight)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

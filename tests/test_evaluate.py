@@ -123,7 +123,7 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
             "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--rerank", "5", "--ring-key",
             "--lateral-offsets", "0,-1.5,1.5", "--lateral-penalty", "0.01", "--ring-key-candidates", "3",
             "--descriptor-weight", "0.3", "--bev-weight", "100", "--place-separation", "5",
-            "--candidate-separation", "2", "--ring-key-separation", "2"]
+            "--candidate-separation", "2", "--ring-key-separation", "2", "--verify-weight", "1"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     table = json.loads((out / "00" / "results.json").read_text())
@@ -137,6 +137,8 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
                      "@5+3 by ring key",
                      "Tiny + align+ring key+lateral+descriptor 0.3+bev 100+places 5 m+distinct candidates 2 m"
                      "+distinct ring-key candidates 2 m@5+3 by ring key",
+                     "Tiny + align+ring key+lateral+descriptor 0.3+bev 100+verified 1+places 5 m+distinct "
+                     "candidates 2 m+distinct ring-key candidates 2 m@5+3 by ring key",
                      "Scan Context",
                      "Fast Histogram"]
     for m in table["methods"]:

@@ -363,6 +363,8 @@ def test_rerank_rows_add_one_option_per_row_in_order() -> None:
                         "ring_key_separation_m": 2.0}
     assert all(rows[i].items() <= rows[i + 1].items() for i in range(8))  # cumulative
     assert rerank_rows(False, (0.0,), 0.0, 0, 0.0, 2.0, 0.0) == [{}, {"bev_weight": 2.0}]
+    assert rerank_rows(False, (0.0,), 0.0, 0, 0.0, 2.0, 0.0, verify_weight=1.0) == [
+        {}, {"bev_weight": 2.0}, {"bev_weight": 2.0, "verify_weight": 1.0}]
 
 
 def test_distinct_candidates_reach_past_near_copies_in_the_descriptor_order() -> None:
