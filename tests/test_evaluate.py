@@ -164,6 +164,10 @@ def test_cli_eval_refuses_lateral_offsets_without_zero(tmp_path: Path) -> None:
                                       "--lateral-offsets", "3.6"])
     assert result.exit_code == 2
     assert "lateral offsets must be" in result.output
+    result = CliRunner().invoke(app, ["eval", "--split", str(tmp_path), "--rerank", "5",
+                                      "--verify-weight", "1"])
+    assert result.exit_code == 2
+    assert "--bev-weight" in result.output
 
 
 def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_path: Path) -> None:
