@@ -226,14 +226,20 @@ class OverlapComputer:
             return result
         points = torch.from_numpy(xyz.astype(np.float32)).to(self.device)
         hw = self.spec.beams * self.spec.width
+        valid_r_counts = torch.from_numpy((ranges_r.reshape(len(ranges_r), hw) > 0).sum(1)).to(self.device)
         step = max(1, self.chunk_points // len(xyz))
         for lo in range(0, len(ranges_r), step):
             hi = min(len(ranges_r), lo + step)
             moved = self._reproject_batch(points, torch.from_numpy(transforms[lo:hi].astype(np.float32)))
             rr = torch.from_numpy(ranges_r[lo:hi].reshape(hi - lo, hw)).to(self.device)
-            valid_r, valid_q = rr > 0, torch.isfinite(moved)
-            hits = (valid_r & valid_q & ((rr - moved).abs() <= self.delta)).sum(1)
-            denominator = torch.minimum(valid_r.sum(1), valid_q.sum(1))
+            # Only the pixels the moved query fills can overlap: compare there (a few thousand per image)
+            # instead of over every pixel; the counts are those of the dense comparison exactly.
+            image, pixel = torch.nonzero(torch.isfinite(moved), as_tuple=True)
+            reference = rr[image, pixel]
+            agree = (reference > 0) & ((reference - moved[image, pixel]).abs() <= self.delta)
+            hits = torch.bincount(image[agree], minlength=hi - lo)
+            valid_q = torch.bincount(image, minlength=hi - lo)
+            denominator = torch.minimum(valid_r_counts[lo:hi], valid_q)
             value = torch.where(denominator > 0, hits.double() / denominator.clamp(min=1).double(),
                                 torch.zeros_like(hits, dtype=torch.float64))
             result[lo:hi] = value.cpu().numpy().astype(np.float32)
