@@ -9,9 +9,7 @@ alignment: ``lateral_over_plain`` is their ratio. The bird's-eye-view term (sess
 ``model.bev.register``) is timed too: ``bev_over_lateral`` is its cost against the lateral alignment's, and
 ``stage_bev_p50_ms`` the stage with it. Since session 13 a map holds its keyframes' grids between queries
 (service/bev_cache.py): ``bev_p50_ms`` builds every grid (an empty cache, each query), ``bev_held_p50_ms``
-finds them all held, and ``bev_held_over_built`` is the ratio. The verified overlap (session 21,
-``model.verify.verified_overlaps`` under the held registration's poses) is timed after it: ``verify_p50_ms``,
-``verify_over_bev_held`` and ``stage_verify_p50_ms`` (the stage with the BEV grids held, plus it).
+finds them all held, and ``bev_held_over_built`` is the ratio.
 
 ``--bev-reaches R/S[/Y],...`` (session 15) also times ``model.bev.register`` alone on held grids at other grid
 radii ``R`` and shift limits ``S`` (metres), and ``Y`` yaw steps (session 20; the service's when left out),
@@ -45,7 +43,6 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
     from model.baselines.scan_context import ScanContext
     from model.range_image import PRESETS, range_image
     from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align, align_lateral
-    from model.verify import verified_overlaps
     from service import codec
     from service.index import MapIndex
     from service.operations import bev_match
@@ -67,12 +64,10 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
         keys = latency_stats(time_calls(lambda d=decoded: method.ring_keys(d), repeats))
         query_key = latency_stats(time_calls(lambda: method.ring_keys(query[None]), repeats))
         ids, empty, held = list(range(n)), MapIndex(1, bev_grid_capacity=0), MapIndex(1, bev_grid_capacity=n)
-        match = bev_match(held, ids, query, list(decoded), spec)  # fills the cache
+        bev_match(held, ids, query, list(decoded), spec)  # fills the cache
         bev, bev_held = (latency_stats(time_calls(
             lambda d=decoded, i=index, k=ids: bev_match(i, k, query, list(d), spec), repeats))
             for index in (empty, held))
-        verify = latency_stats(time_calls(lambda d=decoded, m=match: verified_overlaps(query, d, m, spec),
-                                          repeats))
         rows.append({"candidates": n, "decode_p50_ms": decode.p50_ms, "align_pooled_p50_ms": pooled.p50_ms,
                      "align_unpooled_p50_ms": unpooled.p50_ms,
                      "unpooled_over_pooled": unpooled.p50_ms / pooled.p50_ms,
@@ -85,9 +80,6 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
                      "bev_p50_ms": bev.p50_ms, "bev_over_lateral": bev.p50_ms / lateral.p50_ms,
                      "stage_bev_p50_ms": decode.p50_ms + lateral.p50_ms + query_key.p50_ms + bev.p50_ms,
                      "bev_held_p50_ms": bev_held.p50_ms, "bev_held_over_built": bev_held.p50_ms / bev.p50_ms,
-                     "verify_p50_ms": verify.p50_ms, "verify_over_bev_held": verify.p50_ms / bev_held.p50_ms,
-                     "stage_verify_p50_ms": (decode.p50_ms + lateral.p50_ms + query_key.p50_ms
-                                             + bev_held.p50_ms + verify.p50_ms),
                      "decode_share": decode.p50_ms / (decode.p50_ms + lateral.p50_ms),
                      "blob_kib": float(np.mean([len(b) for b in chosen]) / 1024)})
     return {"repeats": repeats, "rows": rows}

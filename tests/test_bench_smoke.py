@@ -305,9 +305,6 @@ def test_rerank_bench_tiny_run(tmp_path) -> None:
         assert row["stage_bev_p50_ms"] == pytest.approx(row["stage_warm_p50_ms"] + row["bev_p50_ms"])
         assert row["bev_over_lateral"] == pytest.approx(row["bev_p50_ms"] / row["align_lateral_p50_ms"])
         assert row["bev_held_over_built"] == pytest.approx(row["bev_held_p50_ms"] / row["bev_p50_ms"])
-        assert row["verify_over_bev_held"] == pytest.approx(row["verify_p50_ms"] / row["bev_held_p50_ms"])
-        assert row["stage_verify_p50_ms"] == pytest.approx(row["stage_warm_p50_ms"] + row["bev_held_p50_ms"]
-                                                           + row["verify_p50_ms"])
 
 
 def test_rerank_bench_times_other_bev_reaches_against_the_service_s(tmp_path) -> None:
