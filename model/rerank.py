@@ -94,10 +94,6 @@ NEAREST_TOLERANCE_M: float = 8.0
 # seed 1 (0.93 -> 1.11 deg); with the heading checked it fell on both seeds (0.40 -> 0.34, 0.93 -> 0.87 deg)
 # and the 4 m Recall@1 kept its gain (0.9810, 0.9560).
 NEAREST_HEADING_TOLERANCE_DEG: float = 20.0
-# Verified overlap (session 21, ``with_verified``, model/verify.py): the fused score gains VERIFY_WEIGHT times
-# Over() of Eq. (10) of the raised pixels under the pose the BEV registration found. Off until its rule
-# (docs/evaluation.md, "Session 21") is decided.
-VERIFY_WEIGHT: float = 0.0
 
 
 def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: int = 1) -> np.ndarray:

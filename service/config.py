@@ -22,7 +22,6 @@ from model.rerank import (
     RERANK_CANDIDATES,
     RING_KEY_SEPARATION_M,
     RING_KEY_WEIGHT,
-    VERIFY_WEIGHT,
     YAW_SWITCH_DEG,
     check_lateral_offsets,
 )
@@ -128,12 +127,6 @@ class Settings(BaseSettings):
     rerank_bev_yaw_steps: int = Field(
         YAW_STEPS, ge=1, le=360, description="yaw angles tried by the BEV registration, evenly over the turn "
         "(model.bev.YAW_STEPS); each costs one FFT per query, so fewer are cheaper and coarser")
-    # docs/evaluation.md "Session 21": Over() of the raised pixels under the BEV registration's pose.
-    rerank_verify_weight: float = Field(
-        VERIFY_WEIGHT, ge=0.0, allow_inf_nan=False, description="with the BEV term on, weight of the "
-        "verified overlap (model/verify.py: Over() of Eq. (10) of the raised pixels under the pose the BEV "
-        "registration found, in [0, 1]) added to the re-ranking score (model.rerank.with_verified); 0 = off. "
-        "Costs one reprojection of the query per candidate")
     rerank_bev_yaw_switch_deg: float = Field(
         YAW_SWITCH_DEG, ge=0.0, le=180.0, description="with the BEV term on, a hit's yaw is BEV's instead of "
         "the range-image alignment's where the two differ by more than this many degrees "

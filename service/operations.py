@@ -29,7 +29,6 @@ from model.rerank import (
     rerank_order,
     with_bev,
     with_descriptor,
-    with_verified,
 )
 from service import codec
 from service.app import ServiceState
@@ -279,7 +278,6 @@ class Aligned:
     bev_score: float | None = None  # model/bev.py, when rerank_bev_weight > 0
     bev_offset_m: tuple[float, float] | None = None  # the query's x, y in the keyframe's frame, by BEV
     bev_yaw_deg: float | None = None  # BEV's own relative yaw (BevMatch.relative_yaw_deg)
-    verified_overlap: float | None = None  # model/verify.py, when rerank_verify_weight > 0
 
 
 def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query_image: np.ndarray,
@@ -300,9 +298,7 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
     earlier query in the map's ``bev_grids`` cache; ``model.rerank.with_bev``). Each result's ``score`` is
     the alignment peak of the chosen view (the hit's ``yaw_score``); its yaw is that view's, or BEV's where
     the two differ by more than ``rerank_bev_yaw_switch_deg`` (``model.rerank.combined_yaw``; only when the
-    BEV term is on). With the BEV term on and ``rerank_verify_weight`` > 0, plus that weight times the
-    verified overlap (``model.verify.verified_overlaps``: Over() of Eq. (10) of the raised pixels under the
-    pose the BEV registration found; ``model.rerank.with_verified``).
+    BEV term is on).
     ``query_key`` is the query's ring key when the caller has it already."""
     blobs = state.store.get_range_images(ids)
     present = [kid for kid in ids if kid in blobs]
@@ -337,16 +333,9 @@ def range_alignment(state: ServiceState, index: MapIndex, spec: LidarSpec, query
         yaws = combined_yaw(yaws, match.relative_yaw_deg, settings.rerank_bev_yaw_switch_deg)
     if match is None:
         return [Aligned(present[i], float(yaws[i]), float(scores[i])) for i in rerank_order(order_by)]
-    verified = None
-    if settings.rerank_verify_weight > 0:
-        from model.verify import verified_overlaps
-
-        verified = verified_overlaps(query_image, np.stack(images), match, spec)
-        order_by = with_verified(order_by, verified, settings.rerank_verify_weight)
     bev_yaws = match.relative_yaw_deg
     return [Aligned(present[i], float(yaws[i]), float(scores[i]), float(match.score[i]),
-                    (float(match.shift_m[i, 0]), float(match.shift_m[i, 1])), float(bev_yaws[i]),
-                    None if verified is None else float(verified[i]))
+                    (float(match.shift_m[i, 0]), float(match.shift_m[i, 1])), float(bev_yaws[i]))
             for i in rerank_order(order_by)]
 
 
@@ -437,12 +426,11 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         return await run_in_threadpool(state.store.get_keyframes, record.id, ids)
 
     def hit(kf: KeyframeRecord, yaw: float, score: float, bev_score: float | None = None,
-            bev_offset_m: tuple[float, float] | None = None, verified_overlap: float | None = None) -> Hit:
+            bev_offset_m: tuple[float, float] | None = None) -> Hit:
         sim = similarity[kf.id]
         return Hit(keyframe_id=kf.id, similarity=sim, overlap_estimate=float(np.clip(sim, 0.0, 1.0)),
                    yaw_deg=yaw, yaw_score=score, bev_score=bev_score,
                    bev_offset_m=None if bev_offset_m is None else list(bev_offset_m),
-                   verified_overlap=verified_overlap,
                    pose=PoseOut.from_matrix(kf.pose),
                    timestamp=kf.timestamp, robot_id=kf.robot_id, session_id=kf.session_id, tags=kf.tags,
                    metadata=kf.metadata)
@@ -457,8 +445,7 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
             best = nearest_first(index, best, state.settings.rerank_nearest_tolerance_m,
                                  state.settings.rerank_nearest_heading_tolerance_deg)[:k]
             frames = await records([a.keyframe_id for a in best])
-            return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score, a.bev_offset_m,
-                                     a.verified_overlap)
+            return SearchResult([hit(frames[a.keyframe_id], a.yaw_deg, a.score, a.bev_score, a.bev_offset_m)
                                  for a in best if a.keyframe_id in frames], "range_alignment")
 
     frames = await records([kid for kid, _ in ranked])

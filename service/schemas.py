@@ -317,12 +317,6 @@ class Hit(BaseModel):
                     "model.bev.placed_query_xy carries it onto the map with the keyframe's pose). With "
                     "yaw_deg it is the query's planar pose relative to the keyframe, e.g. a loop-closure "
                     "constraint's first guess. Null when the BEV term is off")
-    verified_overlap: float | None = Field(
-        None, description="Over() of Eq. (10) in [0, 1] of the raised pixels (0.5 m above each scan's "
-                          "ground) of the keyframe's range image and the query's moved into its frame by "
-                          "the BEV registration's yaw and offset (model/verify.py): do the two scans see the "
-                          "same structure where the registration puts it. Part of the re-ranking score when "
-                          "CCTNET_RERANK_VERIFY_WEIGHT > 0; null when it was not computed")
     pose: PoseOut
     timestamp: float
     robot_id: str

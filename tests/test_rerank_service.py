@@ -389,41 +389,6 @@ def test_bev_weight_adds_the_registration_score_and_reports_it(tmp_path, checkpo
     assert orders[0.0] != orders[100.0]  # the term changed the order, so the checks above are not vacuous
 
 
-def test_verify_weight_adds_the_verified_overlap_and_reports_it(tmp_path, checkpoint):
-    from model.rerank import with_verified
-    from model.verify import verified_overlaps
-
-    query = rotate_z(synthetic_scan(3), 40.0)
-    query[:, 0] += 6.0
-    q_img = range_image(query, TINY_SPEC)
-    stored = _stored_places()
-    match = _bev_match(q_img, stored)
-    verified = verified_overlaps(q_img, stored, match, TINY_SPEC)
-    orders = {}
-    for weight in (0.0, 50.0):
-        with _client(tmp_path / str(weight), checkpoint, rerank_verify_weight=weight) as c:
-            _map(c)
-            ids = _places(c)
-            body = _query(c, query, k=N_PLACES)
-            similarity = _similarities(c, query, ids)
-        _, scores, chosen = align_lateral(q_img, stored, TINY_SPEC, LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M)
-        keys = ScanContext(TINY_SPEC).ring_keys(np.concatenate([q_img[None], stored]))
-        fused = fused_score(scores - LATERAL_PENALTY_PER_M * np.abs(chosen),
-                            np.linalg.norm(keys[1:] - keys[0], axis=1))
-        fused = with_verified(with_bev(with_descriptor(fused, similarity, DESCRIPTOR_WEIGHT), match.score,
-                                       BEV_WEIGHT), verified, weight)
-        want = np.argsort(-fused, kind="stable")
-        orders[weight] = [h["keyframe_id"] for h in body["hits"]]
-        assert orders[weight] == [ids[i] for i in want]
-        got = [h["verified_overlap"] for h in body["hits"]]
-        if weight:
-            assert got == pytest.approx(verified[want], abs=1e-6)
-            assert orders[weight][0] == ids[3]  # the place the query was taken at verifies best
-        else:
-            assert got == [None] * N_PLACES  # not computed when the term is off
-    assert orders[0.0] != orders[50.0]  # the term changed the order, so the checks above are not vacuous
-
-
 def test_hit_yaw_is_bevs_where_it_disagrees_with_the_alignment(tmp_path, checkpoint):
     from model.rerank import combined_yaw
 
