@@ -960,7 +960,7 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
     CCTNET_RERANK_NEAREST_TOLERANCE_M), with ``nearest_heading_tolerance_deg`` (None = placement only) the
     service's CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG. ``verify_weight`` > 0 (needs ``bev_weight``) adds
     one more: the last row again with that weight times the verified overlap added (``rerank.with_verified``,
-    model/verify.py; the service's CCTNET_RERANK_VERIFY_WEIGHT).
+    model/verify.py; not adopted by the service, docs/evaluation.md "Session 21").
 
     ``backend="onnx"`` encodes through ONNX Runtime (model/onnx_encoder.py), the service's fast path.
     """

@@ -12,6 +12,10 @@ the grids). Flat ground looks the same from anywhere, so under a pose that is wr
 stays high: on val_city seed 0 frames 130-165 m from the query (true Over() 0) scored 0.33-0.55 under their
 registered poses, above the true matches 30 m away (0.12-0.45); with the ground left out they scored
 0.03-0.15 (docs/evaluation.md, "Session 21").
+
+Not part of the service's order: as a term of the fused score (``cctnet eval --verify-weight``,
+``scripts/overlap_verify_study.py``) it raised Recall@1% on some validation towns and lowered Recall@1 on
+others, and failed both of its rules (docs/evaluation.md, "Session 21").
 """
 
 from __future__ import annotations

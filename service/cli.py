@@ -200,7 +200,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              verify_weight: float = typer.Option(
                  0.0, min=0.0, help="with --rerank and --bev-weight, one more row per checkpoint when > 0: "
                  "the last row with this weight times the verified overlap added (Over() of the raised "
-                 "pixels under the BEV pose, model/verify.py; the service's CCTNET_RERANK_VERIFY_WEIGHT)")
+                 "pixels under the BEV pose, model/verify.py; not in the service: docs/evaluation.md, "
+                 "\"Session 21\")")
              ) -> None:
     """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
     from pathlib import Path
