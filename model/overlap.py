@@ -202,7 +202,6 @@ class OverlapComputer:
                 result[chunk] = value.cpu().numpy().astype(np.float32)
         return result
 
-
     def under_transforms(self, range_q: np.ndarray, ranges_r: np.ndarray,
                          transforms: np.ndarray) -> np.ndarray:
         """Over(R_r, R'_q) for each reference image of ``ranges_r`` (N, h, w), the query's image ``range_q``

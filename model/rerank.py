@@ -147,7 +147,7 @@ def with_bev(score: np.ndarray, bev_score: np.ndarray, weight: float = BEV_WEIGH
 
 def with_verified(score: np.ndarray, verified: np.ndarray, weight: float) -> np.ndarray:
     """A re-ranking score plus ``weight`` times the candidate's verified overlap (``model.verify``: Over() of
-    Eq. (10) under the pose its BEV registration found, in [0, 1])."""
+    Eq. (10) of the raised pixels under the pose its BEV registration found, in [0, 1])."""
     return np.asarray(score, dtype=np.float64) + weight * np.asarray(verified, dtype=np.float64)
 
 

@@ -42,7 +42,7 @@ def verified_overlaps(query_image: np.ndarray, candidate_images: np.ndarray, mat
     candidate_images = np.asarray(candidate_images, dtype=np.float32)
     if len(candidate_images) != len(np.asarray(match.score)):
         raise ValueError(f"{len(candidate_images)} candidate images for {len(match.score)} registrations")
-    candidates = np.stack([raised_only(image, spec, raised_m) for image in candidate_images]) \
-        if len(candidate_images) else candidate_images
-    return OverlapComputer(spec, delta).under_transforms(raised_only(query_image, spec, raised_m), candidates,
-                                                         query_to_candidate(match))
+    if len(candidate_images):
+        candidate_images = np.stack([raised_only(image, spec, raised_m) for image in candidate_images])
+    return OverlapComputer(spec, delta).under_transforms(raised_only(query_image, spec, raised_m),
+                                                         candidate_images, query_to_candidate(match))

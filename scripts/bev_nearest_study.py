@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +34,7 @@ class NearestScorer(PoolScorer):
     """The stored service order with the top spot handed to ``nearest_agreeing``'s frame."""
 
     def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float,
-                 weights: tuple[float, float, float], shifts: dict[int, np.ndarray],
+                 weights: tuple[float, ...], shifts: dict[int, np.ndarray],
                  tolerance_m: float, yaws: dict[int, np.ndarray] | None = None,
                  heading_tolerance_deg: float | None = None) -> None:
         super().__init__(label, stored, poses, separation_m, weights)
@@ -86,6 +87,24 @@ def bev_matches(seq, pools: dict[int, np.ndarray],
     return scores, shifts, yaws
 
 
+def one_config_pools(path: Path) -> tuple[Any, list[int]]:
+    """The arrays of a ``candidate_pool_study.py --save`` file of one configuration, and its queries."""
+    arrays = np.load(path)
+    if len(arrays["labels"]) != 1:
+        raise SystemExit(f"{path} holds {len(arrays['labels'])} configurations; save one (--configs)")
+    return arrays, [int(q) for q in arrays["queries"]]
+
+
+def checked_bev_matches(seq, arrays, queries: list[int], query_columns: np.ndarray | None
+                        ) -> tuple[dict, dict, dict]:
+    """``bev_matches`` of the stored candidates, printing how far the recomputed scores stray from the
+    stored BEV term (0 when the pools were saved with the same model.bev settings)."""
+    scores, shifts, yaws = bev_matches(seq, {q: arrays[f"union_{q}"] for q in queries}, query_columns)
+    gap = max(float(np.max(np.abs(scores[q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
+    print(f"largest difference of the recomputed BEV score from the stored term: {gap:.2e}", flush=True)
+    return scores, shifts, yaws
+
+
 def placement_errors(seq, stored: dict, shifts: dict, top1: list[dict]) -> dict:
     """For the correct top-1 hits: how far the hit stands from the query, and how far from the query's true
     position the hit's registration places it (m)."""
@@ -134,14 +153,9 @@ def main() -> None:
     args = ap.parse_args()
 
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
-    arrays = np.load(args.pools)
-    if len(arrays["labels"]) != 1:
-        raise SystemExit(f"{args.pools} holds {len(arrays['labels'])} configurations; save one (--configs)")
-    queries = [int(q) for q in arrays["queries"]]
+    arrays, queries = one_config_pools(args.pools)
     query_columns = query_shifts(seq, EvalConfig(rotate_queries=args.rotate_queries))
-    scores, shifts, yaws = bev_matches(seq, {q: arrays[f"union_{q}"] for q in queries}, query_columns)
-    gap = max(float(np.max(np.abs(scores[q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
-    print(f"largest difference of the recomputed BEV score from the stored term: {gap:.2e}", flush=True)
+    _, shifts, yaws = checked_bev_matches(seq, arrays, queries, query_columns)
     stored = {q: (arrays[f"descriptor_{q}"], arrays[f"union_{q}"],
                   {t: arrays[f"term_{t}_{q}"] for t in TERMS}, arrays[f"top_0_{q}"]) for q in queries}
     weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)

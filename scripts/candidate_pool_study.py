@@ -52,10 +52,11 @@ def parse_configs(text: str) -> list[PoolConfig]:
 
 class PoolScorer:
     """One configuration's order, rebuilt from the stored descriptor scores and candidate terms, fused with
-    ``weights`` (ring key, descriptor, BEV: ``model.evaluate.fuse_terms``)."""
+    ``weights`` (ring key, descriptor, BEV, and optionally the verified overlap:
+    ``model.evaluate.fuse_terms``; a term that is not stored counts as off)."""
 
     def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float,
-                 weights: tuple[float, float, float]) -> None:
+                 weights: tuple[float, ...]) -> None:
         self.name, self.stored, self.poses, self.separation_m = label, stored, poses, separation_m
         self.weights = weights
 

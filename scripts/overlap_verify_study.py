@@ -12,7 +12,8 @@ places. Over() needs a relative pose, and the BEV registration estimates one for
 y; ``model.bev.query_to_candidate``). This script computes, for every stored candidate, Over() of the
 candidate's image and the query's reprojected into it under that pose (``OverlapComputer.under_transforms``,
 delta as ``--delta``), and scores the service order with ``W`` times that verified overlap added to the
-fused score, for each ``W`` of ``--weights`` (0 = the service order as stored). ``--load`` reads the
+fused score (the stored terms with ``verified`` among them, ``scripts.candidate_pool_study.PoolScorer`` with a
+fourth weight), for each ``W`` of ``--weights`` (0 = the service order as stored). ``--load`` reads the
 verified overlaps of an earlier ``--save`` instead of computing them. ``--nearest T/H`` scores the
 service's full order instead: the top spot handed to the nearest agreeing frame (``model.rerank.
 nearest_agreeing``, T m and H deg; ``scripts/bev_nearest_study.py``), by both criteria; ``--top1-dir``
@@ -26,39 +27,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-
-from scripts.candidate_pool_study import PoolScorer
-
-
-class VerifiedScorer(PoolScorer):
-    """The stored service order with ``weight`` times each candidate's verified overlap in its fused score."""
-
-    def __init__(self, label: str, stored: dict, poses: np.ndarray, separation_m: float,
-                 weights: tuple[float, float, float], verified: dict[int, np.ndarray], weight: float,
-                 nearest: tuple[float, float, dict, dict] | None = None) -> None:
-        super().__init__(label, stored, poses, separation_m, weights)
-        self.verified, self.weight = verified, weight
-        # (tolerance m, heading tolerance deg, per-query BEV shifts, per-query BEV yaws): the nearest step
-        self.nearest = nearest
-
-    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
-        from model.evaluate import RERANK_OFFSET, fuse_terms, separated_scores
-
-        descriptor, union, terms, top = self.stored[query]
-        scores = descriptor.copy()
-        if len(top):
-            where = np.searchsorted(union, top)
-            fused = fuse_terms({**{name: term[where] for name, term in terms.items()},
-                                "verified": self.verified[query][where]}, *self.weights, self.weight)
-            scores[top] = RERANK_OFFSET + separated_scores(fused, self.poses[database[top], :3, 3],
-                                                           self.separation_m)
-            if self.nearest is not None:
-                from model.evaluate import nearest_swapped
-
-                tolerance, heading, shifts, yaws = self.nearest
-                scores = nearest_swapped(scores, top, self.poses[database[top]], shifts[query][where],
-                                         tolerance, yaws[query][where], heading)
-        return scores
 
 
 def verified_overlaps(seq, unions: dict[int, np.ndarray], shifts: dict, yaws: dict, delta: float,
@@ -86,8 +54,8 @@ def main() -> None:
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
-    from scripts.bev_nearest_study import bev_matches
-    from scripts.candidate_pool_study import TERMS
+    from scripts.bev_nearest_study import NearestScorer, checked_bev_matches, one_config_pools
+    from scripts.candidate_pool_study import TERMS, PoolScorer
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", required=True)
@@ -108,10 +76,7 @@ def main() -> None:
     args = ap.parse_args()
 
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
-    arrays = np.load(args.pools)
-    if len(arrays["labels"]) != 1:
-        raise SystemExit(f"{args.pools} holds {len(arrays['labels'])} configurations; save one (--configs)")
-    queries = [int(q) for q in arrays["queries"]]
+    arrays, queries = one_config_pools(args.pools)
     unions = {q: arrays[f"union_{q}"] for q in queries}
     if args.load:
         loaded = np.load(args.load)
@@ -120,9 +85,7 @@ def main() -> None:
         yaws = {q: loaded[f"yaw_{q}"] for q in queries}
     else:
         query_columns = query_shifts(seq, EvalConfig(rotate_queries=args.rotate_queries))
-        scores, shifts, yaws = bev_matches(seq, unions, query_columns)
-        gap = max(float(np.max(np.abs(scores[q] - arrays[f"term_bev_{q}"]), initial=0.0)) for q in queries)
-        print(f"largest difference of the recomputed BEV score from the stored term: {gap:.2e}", flush=True)
+        _, shifts, yaws = checked_bev_matches(seq, arrays, queries, query_columns)
         verified = verified_overlaps(seq, unions, shifts, yaws, args.delta, query_columns)
         if args.save:
             args.save.parent.mkdir(parents=True, exist_ok=True)
@@ -132,21 +95,22 @@ def main() -> None:
                                 **{f"yaw_{q}": yaws[q] for q in queries})
         if args.save_only:
             return
-    stored = {q: (arrays[f"descriptor_{q}"], unions[q], {t: arrays[f"term_{t}_{q}"] for t in TERMS},
+    stored = {q: (arrays[f"descriptor_{q}"], unions[q],
+                  {**{t: arrays[f"term_{t}_{q}"] for t in TERMS}, "verified": verified[q]},
                   arrays[f"top_0_{q}"]) for q in queries}
     label = str(arrays["labels"][0])
-    fusion = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
-    nearest = None
-    if args.nearest:
-        tolerance, _, heading = args.nearest.partition("/")
-        nearest = (float(tolerance), float(heading) if heading else None, shifts, yaws)
     rows = []
-    for criterion in ("overlap", "distance") if nearest else ("overlap",):
+    for criterion in ("overlap", "distance") if args.nearest else ("overlap",):
         config = EvalConfig(exclusion=args.exclusion, criterion=criterion, rotate_queries=args.rotate_queries)
         gt = ground_truth(seq, config, Path(args.cache), progress=False)
         for weight in (float(w) for w in args.weights.split(",")):
-            scorer = VerifiedScorer(label, stored, seq.poses, MIN_SEPARATION_M, fusion, verified, weight,
-                                    nearest)
+            weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT, weight)
+            if args.nearest:
+                tolerance, _, heading = args.nearest.partition("/")
+                scorer = NearestScorer(label, stored, seq.poses, MIN_SEPARATION_M, weights, shifts,
+                                       float(tolerance), yaws, float(heading) if heading else None)
+            else:
+                scorer = PoolScorer(label, stored, seq.poses, MIN_SEPARATION_M, weights)
             scorer.name = f"verified x {weight:g}"
             result = evaluate_scorer(scorer, seq, gt, config, with_yaw=False)
             rows.append({"weight": weight, "criterion": criterion, "nearest": args.nearest,
