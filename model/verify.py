@@ -9,9 +9,9 @@ then says whether the two scans see the same structure where the registration pu
 
 Only the raised pixels take part (``model.bev.raised_mask``: 0.5 m above each scan's ground level, as for
 the grids). Flat ground looks the same from anywhere, so under a pose that is wrong Over() of whole images
-stays high: on val_city seed 0 frames 130-165 m from the query (true Over() 0) scored 0.33-0.55 under their
+stays high: on val_city seed 0 frames 148-164 m from the query (true Over() 0) scored 0.33-0.55 under their
 registered poses, above the true matches 30 m away (0.12-0.45); with the ground left out they scored
-0.03-0.15 (docs/evaluation.md, "Session 21").
+0.05-0.15 (docs/evaluation.md, "Session 21").
 
 Not part of the service's order: as a term of the fused score (``cctnet eval --verify-weight``,
 ``scripts/overlap_verify_study.py``) it raised Recall@1% on some validation towns and lowered Recall@1 on
