@@ -10,14 +10,15 @@ holds up to ~40 m away (docs/evaluation.md, "Ground truth"). The queries that Re
 whose best true match stands ~30 m away (sessions 14-15): the fused score ranks such a frame below wrong
 places. Over() needs a relative pose, and the BEV registration estimates one for every candidate (yaw, x,
 y; ``model.bev.query_to_candidate``). This script computes, for every stored candidate, Over() of the
-candidate's image and the query's reprojected into it under that pose (``OverlapComputer.under_transforms``,
-delta as ``--delta``), and scores the service order with ``W`` times that verified overlap added to the
-fused score (the stored terms with ``verified`` among them, ``scripts.candidate_pool_study.PoolScorer`` with a
-fourth weight), for each ``W`` of ``--weights`` (0 = the service order as stored). ``--load`` reads the
-verified overlaps of an earlier ``--save`` instead of computing them. ``--nearest T/H`` scores the
-service's full order instead: the top spot handed to the nearest agreeing frame (``model.rerank.
-nearest_agreeing``, T m and H deg; ``scripts/bev_nearest_study.py``), by both criteria; ``--top1-dir``
-keeps each weight's top-1 rows (overlap criterion) for ``scripts/bev_yaw_study.py --top1``.
+raised pixels of the candidate's image and the query's reprojected into it under that pose
+(``model.verify.verified_overlaps``, delta as ``--delta``), and scores the service order with ``W`` times
+that verified overlap added to the fused score (the stored terms with ``verified`` among them,
+``scripts.candidate_pool_study.PoolScorer`` with a fourth weight), for each ``W`` of ``--weights`` (0 = the
+service order as stored). ``--load`` reads the verified overlaps of an earlier ``--save`` instead of
+computing them. ``--nearest T/H`` scores the service's full order instead: the top spot handed to the
+nearest agreeing frame (``model.rerank.nearest_agreeing``, T m and H deg; ``scripts/bev_nearest_study.py``),
+by both criteria; ``--top1-dir`` keeps each weight's top-1 rows (overlap criterion) for
+``scripts/bev_yaw_study.py --top1``.
 """
 
 from __future__ import annotations
