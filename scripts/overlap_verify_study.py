@@ -30,13 +30,13 @@ from pathlib import Path
 import numpy as np
 
 
-def verified_overlaps(seq, unions: dict[int, np.ndarray], shifts: dict, yaws: dict, delta: float,
+def verified_by_query(seq, unions: dict[int, np.ndarray], shifts: dict, yaws: dict, delta: float,
                       query_columns: np.ndarray | None) -> dict[int, np.ndarray]:
     """Per query, Over() of each candidate under the pose its BEV registration found."""
     from tqdm import tqdm
 
     from model.bev import BevMatch
-    from model.verify import verified_overlaps as verify
+    from model.verify import verified_overlaps
 
     verified = {}
     for query in tqdm(sorted(unions), desc="verified overlap", unit="query"):
@@ -46,7 +46,7 @@ def verified_overlaps(seq, unions: dict[int, np.ndarray], shifts: dict, yaws: di
         union = np.asarray(unions[query], dtype=np.int64)
         match = BevMatch(np.zeros(len(union)), -np.asarray(yaws[query]), np.asarray(shifts[query]))
         candidates = np.asarray(seq.ranges[union], dtype=np.float32)
-        verified[query] = verify(image, candidates, match, seq.spec, delta)
+        verified[query] = verified_overlaps(image, candidates, match, seq.spec, delta)
     return verified
 
 
@@ -87,7 +87,7 @@ def main() -> None:
     else:
         query_columns = query_shifts(seq, EvalConfig(rotate_queries=args.rotate_queries))
         _, shifts, yaws = checked_bev_matches(seq, arrays, queries, query_columns)
-        verified = verified_overlaps(seq, unions, shifts, yaws, args.delta, query_columns)
+        verified = verified_by_query(seq, unions, shifts, yaws, args.delta, query_columns)
         if args.save:
             args.save.parent.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(args.save, delta=args.delta,
