@@ -11,6 +11,7 @@ import numpy as np
 FIGSIZE = (6.4, 4.8)
 DPI = 120
 SMOOTH_WINDOW = 25
+DEFAULT_CYCLE_COLOURS = 10  # matplotlib's default colour cycle repeats after this many curves
 
 
 def _pyplot() -> Any:
@@ -29,6 +30,13 @@ def _save(fig: Any, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
     _pyplot().close(fig)
     return path
+
+
+def _one_colour_per_curve(ax: Any, curves: int) -> None:
+    """Past the default cycle's 10 colours, draw each curve in its own colour (tab20) instead of repeating."""
+    if curves > DEFAULT_CYCLE_COLOURS:
+        colours = _pyplot().get_cmap("tab20")(np.arange(curves) % 20)
+        ax.set_prop_cycle(color=list(colours))
 
 
 def loss_curve(steps: Sequence[int], losses: Sequence[float], path: Path, title: str = "training loss",
@@ -62,6 +70,7 @@ def pr_curves(results: Sequence[Any], path: Path, title: str = "") -> Path:
     """Precision-recall curves of several methods (``MethodResult`` objects), F1max in the legend."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=FIGSIZE)
+    _one_colour_per_curve(ax, len(results))
     for r in results:
         ax.plot(r.pr_recall, r.pr_precision, lw=1.5, label=f"{r.name} (F1max {r.f1_max:.3f})")
     ax.set_xlabel("recall")
@@ -78,6 +87,7 @@ def recall_curves(results: Sequence[Any], path: Path, title: str = "") -> Path:
     """Recall@N for N = 1..top_n of several methods."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=FIGSIZE)
+    _one_colour_per_curve(ax, len(results))
     for r in results:
         ax.plot(np.arange(1, len(r.ar) + 1), r.ar, "o-", ms=3, lw=1.5, label=r.name)
     ax.set_xlabel("N (top-N candidates)")
