@@ -33,7 +33,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def _one_colour_per_curve(ax: Any, curves: int) -> None:
-    """Past the default cycle's 10 colours, draw each curve in its own colour (tab20) instead of repeating."""
+    """Past the default cycle's 10 colours, give each curve its own (tab20) instead of repeating colours."""
     if curves > DEFAULT_CYCLE_COLOURS:
         colours = _pyplot().get_cmap("tab20")(np.arange(curves) % 20)
         ax.set_prop_cycle(color=list(colours))

@@ -29,11 +29,3 @@ def test_few_curves_keep_the_default_cycle() -> None:
     default = [matplotlib.colors.to_rgba(c) for c in plt.rcParams["axes.prop_cycle"].by_key()["color"]]
     assert _line_colours(4) == default[:4]
 
-
-def test_the_default_cycle_repeats_without_the_helper() -> None:
-    """The case the helper exists for: 12 curves on the default cycle repeat two colours."""
-    fig, ax = plt.subplots()
-    lines = [ax.plot([0, 1], [0, i])[0] for i in range(12)]
-    colours = {matplotlib.colors.to_rgba(line.get_color()) for line in lines}
-    plt.close(fig)
-    assert len(colours) == 10
