@@ -11,7 +11,6 @@ import numpy as np
 FIGSIZE = (6.4, 4.8)
 DPI = 120
 SMOOTH_WINDOW = 25
-DEFAULT_CYCLE_COLOURS = 10  # matplotlib's default colour cycle repeats after this many curves
 
 
 def _pyplot() -> Any:
@@ -33,10 +32,12 @@ def _save(fig: Any, path: Path) -> Path:
 
 
 def _one_colour_per_curve(ax: Any, curves: int) -> None:
-    """Past the default cycle's 10 colours, give each curve its own (tab20) instead of repeating colours."""
-    if curves > DEFAULT_CYCLE_COLOURS:
-        colours = _pyplot().get_cmap("tab20")(np.arange(curves) % 20)
-        ax.set_prop_cycle(color=list(colours))
+    """Past the length of matplotlib's colour cycle (10 by default), give each curve its own colour from
+    tab20 instead of repeating colours."""
+    plt = _pyplot()
+    if curves > len(plt.rcParams["axes.prop_cycle"]):
+        palette = plt.get_cmap("tab20")
+        ax.set_prop_cycle(color=list(palette(np.arange(curves) % palette.N)))
 
 
 def loss_curve(steps: Sequence[int], losses: Sequence[float], path: Path, title: str = "training loss",
