@@ -68,3 +68,62 @@ def test_rerank_misses_moved_view_of_zero_is_the_scan_and_a_move_matches_the_mov
     assert both.sum() > 200
     assert np.median(np.abs(views[1][both] - direct[both])) < 0.5
     assert np.median(np.abs(image[both] - direct[both])) > 2.0  # the move changed the ranges
+
+
+def _results_file(path, methods: dict[str, tuple[float, float, float]]):
+    import json
+
+    rows = [{"name": n, "recall_at_1": r1, "recall_at_1pct": r1p, "f1_max": f1}
+            for n, (r1, r1p, f1) in methods.items()]
+    path.write_text(json.dumps({"methods": rows}))
+    return path
+
+
+def test_ablation_seeds_step_verdict_needs_every_seed_to_agree() -> None:
+    from scripts.ablation_seeds import step_verdict
+
+    assert step_verdict([0.02, 0.001]) == "helps"
+    assert step_verdict([-0.02, -0.001]) == "hurts"
+    assert step_verdict([0.05, -0.01]) == "not resolved"
+    assert step_verdict([0.0, 0.03]) == "not resolved"  # a tie is neither
+    assert step_verdict([]) == "not resolved"
+
+
+def test_ablation_seeds_reads_each_seed_and_compares_neighbouring_rows(tmp_path, capsys) -> None:
+    import json
+
+    from scripts.ablation_seeds import main
+
+    seed0 = _results_file(tmp_path / "s0.json", {"a": (0.6, 0.8, 0.5), "b": (0.5, 0.7, 0.4),
+                                                 "c": (0.55, 0.9, 0.45)})
+    seed1 = _results_file(tmp_path / "s1.json", {"a1": (0.7, 0.8, 0.6), "b1": (0.6, 0.9, 0.5),
+                                                 "c1": (0.5, 0.9, 0.4)})
+    out = tmp_path / "table.json"
+    main(["--entry", f"A|0|{seed0}|a", "--entry", f"B|0|{seed0}|b", "--entry", f"C|0|{seed0}|c",
+          "--entry", f"A|1|{seed1}|a1", "--entry", f"B|1|{seed1}|b1", "--entry", f"C|1|{seed1}|c1",
+          "--json", str(out)])
+    report = json.loads(out.read_text())
+    assert list(report["rows"]) == ["A", "B", "C"]
+    assert report["rows"]["B"]["1"]["recall_at_1pct"] == 0.9
+    first, second = report["steps"]
+    assert (first["from"], first["to"], first["verdict"]) == ("A", "B", "hurts")
+    np.testing.assert_allclose(first["deltas"], [-0.1, -0.1])
+    assert second["verdict"] == "not resolved"  # +0.05 with seed 0, -0.1 with seed 1
+    np.testing.assert_allclose(second["mean_delta"], -0.025)
+    assert "A -> B: -0.100, -0.100 (mean -0.100): hurts" in capsys.readouterr().out
+
+
+def test_ablation_seeds_refuses_a_missing_method_a_repeated_seed_and_a_bad_entry(tmp_path) -> None:
+    import argparse
+
+    from scripts.ablation_seeds import collect, parse_entry
+
+    results = _results_file(tmp_path / "r.json", {"a": (0.6, 0.8, 0.5)})
+    with pytest.raises(KeyError, match="no method 'b'"):
+        collect([parse_entry(f"A|0|{results}|b")])
+    with pytest.raises(ValueError, match="given twice"):
+        collect([parse_entry(f"A|0|{results}|a"), parse_entry(f"A|0|{results}|a")])
+    with pytest.raises(argparse.ArgumentTypeError, match="ROW\\|SEED"):
+        parse_entry(f"A|0|{results}")
+    with pytest.raises(argparse.ArgumentTypeError, match="integer"):
+        parse_entry(f"A|zero|{results}|a")
