@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass
+from itertools import pairwise
 from pathlib import Path
 
 METRICS = ("recall_at_1", "recall_at_1pct", "f1_max")
@@ -77,7 +78,7 @@ def steps(table: dict[str, dict[int, dict[str, float]]], metric: str) -> list[di
     """Each step between neighbouring rows, over the seeds both rows have."""
     rows = list(table)
     out = []
-    for before, after in zip(rows, rows[1:]):
+    for before, after in pairwise(rows):
         shared = sorted(set(table[before]) & set(table[after]))
         if not shared:
             raise ValueError(f"rows {before!r} and {after!r} share no seed")
@@ -115,8 +116,8 @@ def main(argv: list[str] | None = None) -> None:
     table = collect(args.entry)
     print(format_report(table, args.metric))
     if args.json:
-        payload = {"metric": args.metric, "rows": {r: {str(s): m for s, m in v.items()} for r, v in table.items()},
-                   "steps": steps(table, args.metric)}
+        rows = {row: {str(seed): m for seed, m in by_seed.items()} for row, by_seed in table.items()}
+        payload = {"metric": args.metric, "rows": rows, "steps": steps(table, args.metric)}
         args.json.write_text(json.dumps(payload, indent=2) + "\n")
 
 
