@@ -2,7 +2,7 @@
 
     python -m scripts.ablation_seeds \\
         --entry "baseline|0|docs/results/session22/test_ablation/results.json|baseline, 3000 steps" \\
-        --entry "baseline|1|results/test_v13/00/results.json|baseline s1, 3000 steps" ...
+        --entry "baseline|1|docs/results/session23/test_ablation/a_results.json|baseline s1, 3000 steps" ...
 
 An entry is ``ROW|SEED|RESULTS_JSON|METHOD``: the method of that name in a ``cctnet eval`` results file.
 Rows keep the order of their first entry; each step compares a row with the one before it, seed by seed.
@@ -88,7 +88,7 @@ def steps(table: dict[str, dict[int, dict[str, float]]], metric: str) -> list[di
     return out
 
 
-def format_report(table: dict[str, dict[int, dict[str, float]]], metric: str) -> str:
+def format_report(table: dict[str, dict[int, dict[str, float]]], step_list: list[dict], metric: str) -> str:
     seeds = sorted({s for row in table.values() for s in row})
     lines = [f"{'row':<28}" + "".join(f"  seed {s} {HEADERS[m]:<6}" for s in seeds for m in METRICS)
              + "".join(f"  mean {HEADERS[m]:<6}" for m in METRICS)]
@@ -99,7 +99,7 @@ def format_report(table: dict[str, dict[int, dict[str, float]]], metric: str) ->
         lines.append(f"{row:<28}{cells}{means}")
     lines.append("")
     lines.append(f"steps on {HEADERS[metric]} (this row minus the row before, per seed):")
-    for step in steps(table, metric):
+    for step in step_list:
         deltas = ", ".join(f"{d:+.3f}" for d in step["deltas"])
         lines.append(f"  {step['from']} -> {step['to']}: {deltas} (mean {step['mean_delta']:+.3f}): "
                      f"{step['verdict']}")
@@ -114,10 +114,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--json", type=Path, help="also write the table and the steps here")
     args = ap.parse_args(argv)
     table = collect(args.entry)
-    print(format_report(table, args.metric))
+    step_list = steps(table, args.metric)
+    print(format_report(table, step_list, args.metric))
     if args.json:
         rows = {row: {str(seed): m for seed, m in by_seed.items()} for row, by_seed in table.items()}
-        payload = {"metric": args.metric, "rows": rows, "steps": steps(table, args.metric)}
+        payload = {"metric": args.metric, "rows": rows, "steps": step_list}
         args.json.write_text(json.dumps(payload, indent=2) + "\n")
 
 
