@@ -877,6 +877,14 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
     return paths
 
 
+def method_row(table: dict[str, Any], method: str, source: object = "results.json") -> dict[str, Any]:
+    """The named method's row of a parsed ``results.json`` (``write_results``); KeyError if it is absent."""
+    rows = {m["name"]: m for m in table["methods"]}
+    if method not in rows:
+        raise KeyError(f"{source}: no method {method!r} (it has {', '.join(map(repr, rows))})")
+    return rows[method]
+
+
 def check_baselines(baselines: list[str]) -> None:
     """ValueError for an unknown name, ImportError (naming the pip command) for a missing package.
 

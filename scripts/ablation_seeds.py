@@ -46,12 +46,10 @@ def parse_entry(text: str) -> Entry:
 
 def load_metrics(entry: Entry) -> dict[str, float]:
     """The entry's metrics, read from its results file; a missing method is an error, not a zero."""
-    methods = json.loads(entry.results.read_text())["methods"]
-    for method in methods:
-        if method["name"] == entry.method:
-            return {m: float(method[m]) for m in METRICS}
-    names = ", ".join(repr(m["name"]) for m in methods)
-    raise KeyError(f"{entry.results}: no method {entry.method!r} (it has {names})")
+    from model.evaluate import method_row
+
+    row = method_row(json.loads(entry.results.read_text()), entry.method, entry.results)
+    return {m: float(row[m]) for m in METRICS}
 
 
 def step_verdict(deltas: list[float]) -> str:

@@ -23,11 +23,13 @@ CHECK_SCANS = 24
 
 def test_row(results: Path, method: str) -> dict[str, object]:
     """The named method's row of a ``cctnet eval`` results.json, reduced to the headline metrics."""
+    from model.evaluate import method_row
+
     data = json.loads(results.read_text())
-    rows = {m["name"]: m for m in data["methods"]}
-    if method not in rows:
-        raise SystemExit(f"{method!r} is not in {results}; methods: {', '.join(rows)}")
-    row = rows[method]
+    try:
+        row = method_row(data, method, results)
+    except KeyError as err:
+        raise SystemExit(err.args[0]) from None
     return {key: row.get(key) for key in ("recall_at_1", "recall_at_1pct", "f1_max", "queries_with_match",
                                           "yaw_error_median_deg")} | {"split": data.get("sequence")}
 
