@@ -127,3 +127,19 @@ def test_ablation_seeds_refuses_a_missing_method_a_repeated_seed_and_a_bad_entry
         parse_entry(f"A|0|{results}")
     with pytest.raises(argparse.ArgumentTypeError, match="integer"):
         parse_entry(f"A|zero|{results}|a")
+
+
+def test_label_reach_counts_each_unordered_pair_once_in_its_distance_band() -> None:
+    from scripts.label_reach import band_counts
+
+    centres = np.array([[0.0, 0, 0], [30.0, 0, 0], [60.0, 0, 0], [200.0, 0, 0]])
+    overlap = np.array([[1.0, 0.6, 0.35, 0.0],
+                        [0.6, 1.0, 0.2, 0.0],
+                        [0.35, 0.2, 1.0, 0.0],
+                        [0.0, 0.0, 0.0, 1.0]], dtype=np.float32)
+    # below 40 m: (0, 1) and (1, 2), one above 0.3; 40-80 m: (0, 2) only; the diagonal never counts
+    near = band_counts(overlap, centres, 0.0, 40.0)
+    assert near[:2] == (2, 1) and near[2] == pytest.approx(0.8)
+    far = band_counts(overlap, centres, 40.0, 80.0)
+    assert far[:2] == (1, 1) and far[2] == pytest.approx(0.35)
+    assert band_counts(overlap, centres, 80.0, 130.0) == (0, 0, 0.0)  # frame 3 is 140-200 m away
