@@ -51,7 +51,7 @@ def main() -> None:
             row = [band_counts(ts.overlap, centres, lo, hi) for lo, hi in bands]
             totals += np.array(row)
             cells = "  ".join(f"{n:>8} {p:>7} {s / max(n, 1):.3f}" for n, p, s in row)
-            print(f"{Path(root).name + '/' + seq.name:<24} {cells}")
+            print(f"{seq.name:<24} {cells}")
     (_, near_pos, _), (far_pairs, far_pos, far_sum) = totals
     share = far_pos / max(near_pos + far_pos, 1)
     print(f"all: {int(near_pos)} pairs with Over() > {POSITIVE_OVERLAP} closer than {args.cut:g} m, "
