@@ -632,19 +632,25 @@ def train(config: TrainConfig) -> TrainResult:
     return TrainResult(run_dir, step, head, tail, best, wall)
 
 
-def plot_log(log_path: Path, png: Path, title: str) -> Path:
-    """Loss curve (and validation Recall@1) from a run's CSV log."""
-    from model import plots
-
-    steps, losses, vs, vr = [], [], [], []
-    with log_path.open() as fh:
+def read_log(log_path: Path) -> tuple[list[int], list[float], list[int], list[float]]:
+    """A run's CSV log as (steps, losses, validated steps, validation Recall@1 at those steps)."""
+    steps, losses, val_steps, val_recall = [], [], [], []
+    with Path(log_path).open() as fh:
         for row in csv.DictReader(fh):
             steps.append(int(row["step"]))
             losses.append(float(row["loss"]))
             if row["val_recall_at_1"]:
-                vs.append(int(row["step"]))
-                vr.append(float(row["val_recall_at_1"]))
-    return plots.loss_curve(steps, losses, png, f"training loss - {title}", vs, vr)
+                val_steps.append(int(row["step"]))
+                val_recall.append(float(row["val_recall_at_1"]))
+    return steps, losses, val_steps, val_recall
+
+
+def plot_log(log_path: Path, png: Path, title: str) -> Path:
+    """Loss curve (and validation Recall@1) from a run's CSV log."""
+    from model import plots
+
+    steps, losses, val_steps, val_recall = read_log(log_path)
+    return plots.loss_curve(steps, losses, png, f"training loss - {title}", val_steps, val_recall)
 
 
 FP16_MIN_COSINE: float = 0.999

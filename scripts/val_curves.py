@@ -10,18 +10,14 @@ must have been validated at the same steps, so that the curves share one axis; t
 from __future__ import annotations
 
 import argparse
-import csv
 from pathlib import Path
 
 
 def val_points(log_path: Path) -> tuple[list[int], list[float]]:
     """The (steps, validation Recall@1) rows of a run's CSV log: those where validation ran."""
-    steps, recalls = [], []
-    with Path(log_path).open() as fh:
-        for row in csv.DictReader(fh):
-            if row["val_recall_at_1"]:
-                steps.append(int(row["step"]))
-                recalls.append(float(row["val_recall_at_1"]))
+    from model.train import read_log
+
+    _, _, steps, recalls = read_log(log_path)
     return steps, recalls
 
 
