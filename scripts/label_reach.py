@@ -59,5 +59,6 @@ def main() -> None:
           f"pairs); mean Over() {far_sum / max(far_pairs, 1):.3f} over the {int(far_pairs)} pairs of that "
           f"band, which a {args.cut:g} m table labels 0")
 
+
 if __name__ == "__main__":
     main()
