@@ -1,5 +1,8 @@
 """The diagnostic scripts' pure parts."""
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -167,3 +170,40 @@ def test_val_curves_reads_only_validated_steps_and_refuses_mismatched_steps(tmp_
         main(["--log", f"a={a}", "--log", f"c={c}", "--png", str(png)])
     with pytest.raises(SystemExit, match="LABEL=CSV"):
         main(["--log", str(a), "--png", str(png)])
+
+
+def _ship_town(tmp_path, name: str, descriptor_r1: float, service_r1: float, service_r1pct: float) -> str:
+    results = tmp_path / f"{name}_results.json"
+    results.write_text(json.dumps({"methods": [{"name": "net", "recall_at_1": descriptor_r1}]}))
+    summary = tmp_path / f"{name}_service.json"
+    rows = [{"order": "service order", "criterion": "overlap", "recall_at_1": 0.0, "recall_at_1pct": 0.0},
+            {"order": "nearest agreeing, 8 m / 20 deg", "criterion": "overlap", "recall_at_1": service_r1,
+             "recall_at_1pct": service_r1pct},
+            {"order": "nearest agreeing, 8 m / 20 deg", "criterion": "distance", "recall_at_1": 1.0,
+             "recall_at_1pct": 1.0}]
+    summary.write_text(json.dumps({"rows": rows}))
+    return f"net|{results}|{summary}"
+
+
+def test_ship_decision_reads_the_service_row_and_needs_all_three_conditions(tmp_path) -> None:
+    from scripts.ship_decision import decide, mean_scores
+
+    # values exact in binary, so that the means are exact and the ties below are real ties
+    towns = [_ship_town(tmp_path, "s1", 0.5, 0.875, 0.9375), _ship_town(tmp_path, "s2", 0.75, 0.9375, 1.0)]
+    shipped = mean_scores(towns)
+    assert shipped == {"descriptor_r1": 0.625, "service_r1": 0.90625, "service_r1pct": 0.96875}
+    better = {"descriptor_r1": 0.63, "service_r1": 0.90625, "service_r1pct": 0.97}
+    assert decide(shipped, better)["replace"]  # an equal service R@1 is allowed by (b)
+    assert not decide(shipped, {**better, "service_r1pct": 0.96875})["replace"]  # (a) needs a strict gain
+    assert not decide(shipped, {**better, "service_r1": 0.906})["replace"]
+    assert not decide(shipped, {**better, "descriptor_r1": 0.625})["replace"]
+
+
+def test_ship_decision_refuses_a_summary_without_the_service_row(tmp_path) -> None:
+    from scripts.ship_decision import town_scores
+
+    entry = _ship_town(tmp_path, "s1", 0.5, 0.9, 0.9)
+    summary = entry.split("|")[2]
+    Path(summary).write_text(json.dumps({"rows": []}))
+    with pytest.raises(SystemExit, match="nearest agreeing"):
+        town_scores(entry)
