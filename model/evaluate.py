@@ -709,6 +709,7 @@ class MethodResult:
     f1_max: float
     queries_with_match: int
     queries_evaluated: int
+    recall_at_1pct_sequence: float = math.nan
     yaw_error_mean_deg: float | None = None
     yaw_error_median_deg: float | None = None
     encode_ms_per_scan: float | None = None
@@ -732,13 +733,14 @@ def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config
     db_sizes: list[int] = []
     top1_score, top1_ok, has_match, top1_rows = [], [], [], []
     search_seconds = 0.0
+    sequence_count = int(metrics.top_percent_count(n))
     for i in range(n):
         db = np.arange(0, max(0, i - config.exclusion))
         if len(db) == 0:
             continue
         start = time.perf_counter()
         scores = np.asarray(scorer.scores(i, db), dtype=np.float64)
-        depth = int(min(len(db), max(config.top_n, metrics.top_percent_count(len(db)))))
+        depth = int(min(len(db), max(config.top_n, sequence_count, metrics.top_percent_count(len(db)))))
         top = np.argpartition(-scores, depth - 1)[:depth] if depth < len(db) else np.arange(len(db))
         top = top[np.argsort(-scores[top], kind="stable")]
         search_seconds += time.perf_counter() - start
@@ -760,7 +762,7 @@ def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config
             db_sizes.append(len(db))
     search_ms = search_seconds / max(1, len(top1_rows)) * 1000
     gt.save()
-    width = max((len(r) for r in rows_correct), default=config.top_n)
+    width = max([config.top_n, sequence_count, *(len(r) for r in rows_correct)])
     correct_mat = np.zeros((len(rows_correct), width), dtype=bool)
     for k, row in enumerate(rows_correct):
         correct_mat[k, : len(row)] = row
@@ -769,6 +771,8 @@ def evaluate_scorer(scorer: Scorer, seq: CachedSequence, gt: GroundTruth, config
         name=scorer.name,
         recall_at_1=metrics.recall_at_n(correct_mat, 1) if len(correct_mat) else float("nan"),
         recall_at_1pct=metrics.recall_at_percent(correct_mat, np.array(db_sizes)) if len(correct_mat)
+        else float("nan"),
+        recall_at_1pct_sequence=metrics.recall_at_sequence_percent(correct_mat, n) if len(correct_mat)
         else float("nan"),
         ar=metrics.recall_curve(correct_mat, config.top_n).tolist() if len(correct_mat) else [],
         f1_max=pr.f1_max,
@@ -834,14 +838,15 @@ def movable_breakdown(results: list[MethodResult], seq: CachedSequence,
 
 def format_table(results: list[MethodResult], title: str = "") -> str:
     """A plain-text table of the headline numbers."""
-    head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'AR@5':>6s} {'AR@10':>6s} {'F1max':>6s} " \
-           f"{'yaw err':>8s} {'queries':>8s}"
+    head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'R@1%seq':>7s} {'AR@5':>6s} {'AR@10':>6s} " \
+           f"{'F1max':>6s} {'yaw err':>8s} {'queries':>8s}"
     lines = [title, head, "-" * len(head)] if title else [head, "-" * len(head)]
     for r in results:
         yaw = f"{r.yaw_error_mean_deg:7.2f}d" if r.yaw_error_mean_deg is not None else f"{'-':>8s}"
         ar5 = r.ar[4] if len(r.ar) >= 5 else math.nan
         ar10 = r.ar[9] if len(r.ar) >= 10 else math.nan
-        lines.append(f"{r.name:32s} {r.recall_at_1:6.3f} {r.recall_at_1pct:6.3f} {ar5:6.3f} {ar10:6.3f} "
+        lines.append(f"{r.name:32s} {r.recall_at_1:6.3f} {r.recall_at_1pct:6.3f} "
+                     f"{r.recall_at_1pct_sequence:7.3f} {ar5:6.3f} {ar10:6.3f} "
                      f"{r.f1_max:6.3f} {yaw} {r.queries_with_match:8d}")
     return "\n".join(lines)
 

@@ -6,7 +6,12 @@ Conventions:
   given for *every* query that counts (has at least one true match in its database); a query whose true
   matches all fall outside the ranked list simply has no True in its row.
 * Recall@N is the share of those queries with a true match among the top N (AR@N in the paper's Table 4
-  is the same quantity). Recall@1% uses N = max(1, round(1% of that query's database size)).
+  is the same quantity). Two Recall@1% are kept:
+  - ``recall_at_percent``: N = max(1, round(1% of that query's own database size)), so early queries
+    (small databases) get fewer slots. This is the one reported since session 1.
+  - ``recall_at_sequence_percent``: one N for every query, max(1, round(1% of the sequence's frame
+    count)). This is how OverlapTransformer's KITTI 00 script counts its top 1% (one N, 46, for the 4,541
+    frames of sequence 00), and the paper's Recall@1% values (Table 2) are on that protocol.
 * The precision-recall curve thresholds the top-1 similarity of every evaluated query (loop-closure
   detection): a detection above the threshold is a true positive when the top-1 is correct, else a false
   positive; recall divides by the number of queries that have a true match at all.
@@ -64,6 +69,15 @@ def recall_at_percent(correct: np.ndarray, database_sizes: np.ndarray, percent: 
         raise ValueError(f"ranking holds {correct.shape[1]} entries, Recall@{percent}% needs {counts.max()}")
     ranks = np.arange(correct.shape[1])[None, :]
     return float((correct & (ranks < counts[:, None])).any(axis=1).mean())
+
+
+def recall_at_sequence_percent(correct: np.ndarray, sequence_length: int,
+                               percent: float = TOP_PERCENT) -> float:
+    """Recall@percent% as OverlapTransformer's KITTI 00 evaluation counts it: one N for every query,
+    ``top_percent_count`` of the whole sequence's frame count (not of the query's own database)."""
+    if sequence_length < 1:
+        raise ValueError(f"sequence_length must be >= 1, got {sequence_length}")
+    return recall_at_n(correct, int(top_percent_count(sequence_length, percent)))
 
 
 @dataclass(frozen=True)

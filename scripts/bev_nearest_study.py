@@ -176,6 +176,7 @@ def main() -> None:
             matched = int(sum(r["has_match"] for r in result.top1))
             row = {"order": name, "criterion": criterion, "queries": matched,
                    "recall_at_1": result.recall_at_1, "recall_at_1pct": result.recall_at_1pct,
+                   "recall_at_1pct_sequence": result.recall_at_1pct_sequence,
                    "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max}
             if criterion == "overlap":
                 row.update(placement_errors(seq, stored, shifts, result.top1))
@@ -189,7 +190,8 @@ def main() -> None:
                          f"{row['placed_error_m_median']:.1f} m (p90 {row['placed_error_m_p90']:.1f})"
                          if criterion == "overlap" else "")
             print(f"{criterion:>8} {name:>24}: R@1 {row['recall_at_1']:.4f}  "
-                  f"R@1% {row['recall_at_1pct']:.4f}  AR@5 {row['ar_5']:.4f}  F1max {row['f1_max']:.4f}"
+                  f"R@1% {row['recall_at_1pct']:.4f}  R@1%seq {row['recall_at_1pct_sequence']:.4f}  "
+                  f"AR@5 {row['ar_5']:.4f}  F1max {row['f1_max']:.4f}"
                   f"{placement}", flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

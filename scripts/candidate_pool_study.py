@@ -112,11 +112,13 @@ def evaluate_rows(seq, gt, config, stored: dict, labels: list[str], weights: lis
             rows.append({"config": label, "weights": "/".join(f"{w:g}" for w in weight),
                          "candidates_mean": mean_candidates, "candidate_recall": recall,
                          "recall_at_1": result.recall_at_1, "recall_at_1pct": result.recall_at_1pct,
+                         "recall_at_1pct_sequence": result.recall_at_1pct_sequence,
                          "ar_5": result.ar[4], "ar_10": result.ar[9], "f1_max": result.f1_max,
                          "top1": result.top1})
             print(f"{label:>10} weights {rows[-1]['weights']:>12}: candidates {mean_candidates:6.1f}  "
                   f"candidate recall {recall:.4f}  R@1 {result.recall_at_1:.4f}  "
-                  f"R@1% {result.recall_at_1pct:.4f}  AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  "
+                  f"R@1% {result.recall_at_1pct:.4f}  R@1%seq {result.recall_at_1pct_sequence:.4f}  "
+                  f"AR@5 {result.ar[4]:.4f}  AR@10 {result.ar[9]:.4f}  "
                   f"F1max {result.f1_max:.4f}", flush=True)
     return rows
 

@@ -56,6 +56,36 @@ def test_protocol_counts_queries_and_recall_with_distance_criterion() -> None:
     assert {r["query"] for r in flawed.top1 if not r["correct"] and r["has_match"]} == wrong
 
 
+class SecondPlaceScorer:
+    """Puts each query's nearest frame second: just below the frame nearest after it (ties in distance
+    are broken by frame index, so the second place is one frame)."""
+
+    name = "second place"
+
+    def __init__(self, seq: CachedSequence) -> None:
+        self.xy = seq.poses[:, :2, 3]
+
+    def scores(self, query: int, database: np.ndarray) -> np.ndarray:
+        scores = -np.linalg.norm(self.xy[database] - self.xy[query], axis=1) - 1e-6 * database
+        if len(scores) > 1:
+            order = np.argsort(-scores)
+            scores[order[0]] = scores[order[1]] - 1e-7
+        return scores
+
+
+def test_recall_at_one_percent_per_query_against_per_sequence() -> None:
+    seq = line_sequence(100)  # 200 frames: one N of round(2.0) = 2 for every query
+    cfg = EvalConfig(exclusion=5, criterion="distance", distance_threshold=0.5)
+    gt = ground_truth(seq, cfg, cache_dir=None, progress=False)
+    result = evaluate_scorer(SecondPlaceScorer(seq), seq, gt, cfg, with_yaw=False)
+    # Queries 103..199 have their one match (frame 199 - i) in the database, always at rank 2.
+    assert result.queries_with_match == 97
+    assert result.recall_at_1 == 0.0
+    assert result.recall_at_1pct_sequence == 1.0
+    # Per query, N = round((i - 5) / 100) is 2 only from i = 155 on (np.round(1.5) = 2): 45 queries.
+    assert result.recall_at_1pct == pytest.approx(45 / 97)
+
+
 def room_sequence() -> CachedSequence:
     """Scans of one walled room: frames 0-9 drive out along x, frames 10-19 come back, then a far jump."""
     from model.range_image import project

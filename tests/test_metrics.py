@@ -11,6 +11,7 @@ from model.metrics import (
     precision_recall,
     recall_at_n,
     recall_at_percent,
+    recall_at_sequence_percent,
     recall_curve,
     relative_yaw_deg,
     top_percent_count,
@@ -56,6 +57,20 @@ def test_recall_at_percent_uses_each_querys_database() -> None:
         recall_at_percent(RANKING, np.array([100, 600, 50, 100]))
     with pytest.raises(ValueError, match="one database size"):
         recall_at_percent(RANKING, np.array([100, 100]))
+
+
+def test_recall_at_sequence_percent_gives_every_query_one_n() -> None:
+    # 100 frames -> N = 1 for all: only query 0. 200 -> N = 2: queries 0 and 3. 300 -> N = 3: 0, 1, 3.
+    assert recall_at_sequence_percent(RANKING, 100) == 0.25
+    assert recall_at_sequence_percent(RANKING, 200) == 0.5
+    assert recall_at_sequence_percent(RANKING, 300) == 0.75
+    # The per-query version with databases that sum up to the same 300-frame sequence counts fewer:
+    # query 3's database of 100 gives it one slot, so its rank-2 hit is missed.
+    assert recall_at_percent(RANKING, np.array([100, 300, 50, 100])) == 0.5
+    with pytest.raises(ValueError, match="only 5 entries"):
+        recall_at_sequence_percent(RANKING, 600)
+    with pytest.raises(ValueError, match="sequence_length"):
+        recall_at_sequence_percent(RANKING, 0)
 
 
 def test_precision_recall_by_hand() -> None:
