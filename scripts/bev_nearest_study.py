@@ -95,6 +95,15 @@ def one_config_pools(path: Path) -> tuple[Any, list[int]]:
     return arrays, [int(q) for q in arrays["queries"]]
 
 
+def stored_pools(arrays, queries: list[int]) -> dict:
+    """Per query, the stored candidates in the layout ``PoolScorer`` reads: descriptor scores, the union of
+    candidates, each fused term, and the descriptor's top entries."""
+    from scripts.candidate_pool_study import TERMS
+
+    return {q: (arrays[f"descriptor_{q}"], arrays[f"union_{q}"],
+                {t: arrays[f"term_{t}_{q}"] for t in TERMS}, arrays[f"top_0_{q}"]) for q in queries}
+
+
 def checked_bev_matches(seq, arrays, queries: list[int], query_columns: np.ndarray | None
                         ) -> tuple[dict, dict, dict]:
     """``bev_matches`` of the stored candidates, printing how far the recomputed scores stray from the
@@ -136,7 +145,6 @@ def main() -> None:
     from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
-    from scripts.candidate_pool_study import TERMS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--split", required=True)
@@ -156,8 +164,7 @@ def main() -> None:
     arrays, queries = one_config_pools(args.pools)
     query_columns = query_shifts(seq, EvalConfig(rotate_queries=args.rotate_queries))
     _, shifts, yaws = checked_bev_matches(seq, arrays, queries, query_columns)
-    stored = {q: (arrays[f"descriptor_{q}"], arrays[f"union_{q}"],
-                  {t: arrays[f"term_{t}_{q}"] for t in TERMS}, arrays[f"top_0_{q}"]) for q in queries}
+    stored = stored_pools(arrays, queries)
     weights = (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT)
     label = str(arrays["labels"][0])
     scorers = [("service order", PoolScorer(label, stored, seq.poses, MIN_SEPARATION_M, weights))]
