@@ -10,8 +10,9 @@ Conventions:
   - ``recall_at_percent``: N = max(1, round(1% of that query's own database size)), so early queries
     (small databases) get fewer slots. This is the one reported since session 1.
   - ``recall_at_sequence_percent``: one N for every query, max(1, round(1% of the sequence's frame
-    count)). This is how OverlapTransformer's KITTI 00 script counts its top 1% (one N, 46, for the 4,541
-    frames of sequence 00), and the paper's Recall@1% values (Table 2) are on that protocol.
+    count)). This is how OverlapTransformer's KITTI 00 script counts its top 1% (one N for every query: it
+    scores up to the top 45 for the 4,541 frames of sequence 00), the protocol the paper's Recall@1% values
+    (Table 2) appear to follow.
 * The precision-recall curve thresholds the top-1 similarity of every evaluated query (loop-closure
   detection): a detection above the threshold is a true positive when the top-1 is correct, else a false
   positive; recall divides by the number of queries that have a true match at all.

@@ -56,20 +56,20 @@ def test_protocol_counts_queries_and_recall_with_distance_criterion() -> None:
     assert {r["query"] for r in flawed.top1 if not r["correct"] and r["has_match"]} == wrong
 
 
-class SecondPlaceScorer:
-    """Puts each query's nearest frame second: just below the frame nearest after it (ties in distance
-    are broken by frame index, so the second place is one frame)."""
+class PlaceScorer:
+    """Puts each query's nearest frame at rank ``place`` (0-based): just below the frame ranked there by
+    distance (ties in distance are broken by frame index, so every rank is one frame)."""
 
-    name = "second place"
-
-    def __init__(self, seq: CachedSequence) -> None:
+    def __init__(self, seq: CachedSequence, place: int) -> None:
         self.xy = seq.poses[:, :2, 3]
+        self.place = place
+        self.name = f"rank {place}"
 
     def scores(self, query: int, database: np.ndarray) -> np.ndarray:
         scores = -np.linalg.norm(self.xy[database] - self.xy[query], axis=1) - 1e-6 * database
-        if len(scores) > 1:
+        if len(scores) > self.place:
             order = np.argsort(-scores)
-            scores[order[0]] = scores[order[1]] - 1e-7
+            scores[order[0]] = scores[order[self.place]] - 1e-7
         return scores
 
 
@@ -77,13 +77,29 @@ def test_recall_at_one_percent_per_query_against_per_sequence() -> None:
     seq = line_sequence(100)  # 200 frames: one N of round(2.0) = 2 for every query
     cfg = EvalConfig(exclusion=5, criterion="distance", distance_threshold=0.5)
     gt = ground_truth(seq, cfg, cache_dir=None, progress=False)
-    result = evaluate_scorer(SecondPlaceScorer(seq), seq, gt, cfg, with_yaw=False)
-    # Queries 103..199 have their one match (frame 199 - i) in the database, always at rank 2.
+    result = evaluate_scorer(PlaceScorer(seq, 1), seq, gt, cfg, with_yaw=False)
+    # Queries 103..199 have their one match (frame 199 - i) in the database, always at rank 1 (0-based).
     assert result.queries_with_match == 97
     assert result.recall_at_1 == 0.0
     assert result.recall_at_1pct_sequence == 1.0
     # Per query, N = round((i - 5) / 100) is 2 only from i = 155 on (np.round(1.5) = 2): 45 queries.
     assert result.recall_at_1pct == pytest.approx(45 / 97)
+
+
+def test_recall_at_sequence_percent_ranks_deeper_than_top_n() -> None:
+    # 350 frames: N = round(3.5) = 4 for every query, deeper than top_n = 2, and different from what the
+    # largest database (249 frames), or the queries evaluated, would give (2).
+    seq = line_sequence(175)
+    cfg = EvalConfig(exclusion=100, criterion="distance", distance_threshold=0.5, top_n=2)
+    gt = ground_truth(seq, cfg, cache_dir=None, progress=False)
+    at_three = evaluate_scorer(PlaceScorer(seq, 3), seq, gt, cfg, with_yaw=False)
+    # Frame i >= 175 revisits frame 349 - i, in the database from i = 225 on: 125 queries.
+    assert at_three.queries_with_match == 125
+    assert at_three.recall_at_1pct_sequence == 1.0
+    assert at_three.recall_at_1pct == 0.0  # own databases of 125-249 frames: N = 1 or 2
+    assert at_three.ar == [0.0, 0.0]
+    at_four = evaluate_scorer(PlaceScorer(seq, 4), seq, gt, cfg, with_yaw=False)
+    assert at_four.recall_at_1pct_sequence == 0.0
 
 
 def room_sequence() -> CachedSequence:

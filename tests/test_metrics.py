@@ -64,6 +64,8 @@ def test_recall_at_sequence_percent_gives_every_query_one_n() -> None:
     assert recall_at_sequence_percent(RANKING, 100) == 0.25
     assert recall_at_sequence_percent(RANKING, 200) == 0.5
     assert recall_at_sequence_percent(RANKING, 300) == 0.75
+    # N is rounded, not a ceiling: 249 frames -> 2 (OverlapTransformer's script scores top 45 for 4,541).
+    assert recall_at_sequence_percent(RANKING, 249) == 0.5
     # The per-query version with databases that sum up to the same 300-frame sequence counts fewer:
     # query 3's database of 100 gives it one slot, so its rank-2 hit is missed.
     assert recall_at_percent(RANKING, np.array([100, 300, 50, 100])) == 0.5
