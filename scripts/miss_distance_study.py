@@ -23,24 +23,27 @@ import numpy as np
 from scripts.bev_nearest_study import NearestScorer, checked_bev_matches, one_config_pools, stored_pools
 
 DEFAULT_BANDS = "0,4,10,30,60"
-NEAREST_TOLERANCE = "8/20"
 
 
-def band_table(nearest_true_m: np.ndarray, first_rank: np.ndarray, edges: list[float], n: int) -> list[dict]:
+def band_table(nearest_true_m: np.ndarray, first_rank: np.ndarray, edges: list[float], n: int,
+               nearest_frame_m: np.ndarray | None = None) -> list[dict]:
     """Per band ``[edges[k], edges[k+1])`` of the nearest true match's distance (the last band is open):
     how many queries, and the share whose first true match is at rank 0 (R@1) and below rank ``n`` (R@n,
-    "recall_at_n").
-    ``first_rank`` is -1 where no true match was ranked."""
+    "recall_at_n"). ``first_rank`` is -1 where no true match was ranked. With ``nearest_frame_m`` (each
+    query's nearest database frame of any kind), each band also holds its range ("nearest_frame_m")."""
     found = first_rank >= 0
     rows = []
     for k, lo in enumerate(edges):
         hi = edges[k + 1] if k + 1 < len(edges) else np.inf
         inside = (nearest_true_m >= lo) & (nearest_true_m < hi)
         count = int(inside.sum())
-        rows.append({"from_m": float(lo), "to_m": float(hi), "queries": count,
-                     "recall_at_1": float((first_rank[inside] == 0).mean()) if count else float("nan"),
-                     "recall_at_n": float((found & (first_rank < n))[inside].mean()) if count
-                     else float("nan")})
+        row = {"from_m": float(lo), "to_m": float(hi), "queries": count,
+               "recall_at_1": float((first_rank[inside] == 0).mean()) if count else float("nan"),
+               "recall_at_n": float((found & (first_rank < n))[inside].mean()) if count else float("nan")}
+        if nearest_frame_m is not None and count:
+            frames = nearest_frame_m[inside]
+            row["nearest_frame_m"] = [float(frames.min()), float(frames.max())]
+        rows.append(row)
     return rows
 
 
@@ -78,7 +81,14 @@ def first_ranks(seq, gt, scorer, exclusion: int) -> dict[str, np.ndarray]:
 def main() -> None:
     from model import metrics
     from model.evaluate import EvalConfig, ground_truth
-    from model.rerank import BEV_WEIGHT, DESCRIPTOR_WEIGHT, MIN_SEPARATION_M, RING_KEY_WEIGHT
+    from model.rerank import (
+        BEV_WEIGHT,
+        DESCRIPTOR_WEIGHT,
+        MIN_SEPARATION_M,
+        NEAREST_HEADING_TOLERANCE_DEG,
+        NEAREST_TOLERANCE_M,
+        RING_KEY_WEIGHT,
+    )
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec
 
@@ -93,24 +103,21 @@ def main() -> None:
     seq = cache_sequence(find_sequences(args.split)[0], resolve_spec("HDL-64E"), args.cache, progress=False)
     arrays, pool_queries = one_config_pools(args.pools)
     _, shifts, yaws = checked_bev_matches(seq, arrays, pool_queries, None)
-    tolerance, heading = (float(v) for v in NEAREST_TOLERANCE.split("/"))
     scorer = NearestScorer(str(arrays["labels"][0]), stored_pools(arrays, pool_queries), seq.poses,
                            MIN_SEPARATION_M, (RING_KEY_WEIGHT, DESCRIPTOR_WEIGHT, BEV_WEIGHT), shifts,
-                           tolerance, yaws, heading)
+                           NEAREST_TOLERANCE_M, yaws, NEAREST_HEADING_TOLERANCE_DEG)
     config = EvalConfig()
     gt = ground_truth(seq, config, Path(args.cache), progress=False)
     found = first_ranks(seq, gt, scorer, config.exclusion)
     gt.save()
     n = int(metrics.top_percent_count(len(seq)))
     ranks, nearest = found["first_rank"], found["nearest_true_m"]
-    rows = band_table(nearest, ranks, [float(v) for v in args.bands.split(",")], n)
+    rows = band_table(nearest, ranks, [float(v) for v in args.bands.split(",")], n, found["nearest_frame_m"])
     hit = (ranks >= 0) & (ranks < n)
     print(f"{len(ranks)} queries with a true match: R@1 {(ranks == 0).mean():.4f}, R@{n} {hit.mean():.4f}")
-    edges = [row["from_m"] for row in rows] + [np.inf]
-    for k, row in enumerate(rows):
-        inside = (nearest >= edges[k]) & (nearest < edges[k + 1])
-        frames = found["nearest_frame_m"][inside]
-        reach = f", nearest earlier frame {frames.min():.1f}-{frames.max():.1f} m" if inside.any() else ""
+    for row in rows:
+        reach = (f", nearest earlier frame {row['nearest_frame_m'][0]:.1f}-{row['nearest_frame_m'][1]:.1f} m"
+                 if "nearest_frame_m" in row else "")
         print(f"nearest true match {row['from_m']:4g}-{row['to_m']:<4g} m: {row['queries']:5d} queries, "
               f"R@1 {row['recall_at_1']:.3f}, R@{n} {row['recall_at_n']:.3f}{reach}")
     missed = ~hit
@@ -121,6 +128,7 @@ def main() -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"split": args.split, "pools": str(args.pools), "n": n, "bands": rows,
                                         **{key: value.tolist() for key, value in found.items()}}, indent=1))
+
 
 if __name__ == "__main__":
     main()

@@ -214,10 +214,13 @@ def test_miss_distance_bands_by_hand() -> None:
 
     nearest = np.array([0.5, 3.9, 4.0, 12.0, 65.0, 70.0])
     ranks = np.array([0, 2, -1, 0, 20, -1])  # -1: no true match ranked
-    rows = band_table(nearest, ranks, [0.0, 4.0, 30.0], n=3)
+    rows = band_table(nearest, ranks, [0.0, 4.0, 30.0], n=3,
+                      nearest_frame_m=np.array([0.5, 3.0, 4.0, 11.0, 62.0, 79.0]))
     assert [r["queries"] for r in rows] == [2, 2, 2]
+    assert [r["nearest_frame_m"] for r in rows] == [[0.5, 3.0], [4.0, 11.0], [62.0, 79.0]]
     assert rows[0]["recall_at_1"] == 0.5 and rows[0]["recall_at_n"] == 1.0  # ranks 0 and 2 < 3
     assert rows[1]["recall_at_1"] == 0.5 and rows[1]["recall_at_n"] == 0.5  # 4.0 m falls in [4, 30)
     assert rows[2]["to_m"] == np.inf and rows[2]["recall_at_n"] == 0.0  # rank 20 is beyond n, -1 never counts
     empty = band_table(nearest, ranks, [100.0], n=3)
     assert empty[0]["queries"] == 0 and np.isnan(empty[0]["recall_at_1"])
+    assert "nearest_frame_m" not in empty[0]
