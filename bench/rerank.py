@@ -90,25 +90,54 @@ def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, 
     """``model.bev.register`` of one query onto ``n`` held grids at each reach, and at the service's."""
     from dataclasses import replace
 
-    from model.bev import BevConfig, occupancy, raised_points, register
+    from model.bev import BevConfig
+
+    service = BevConfig()
+    configs = {f"{r:g}/{s:g}/{y}": replace(service, radius_m=r, max_shift_m=s, yaw_steps=y)
+               for r, s, y in [(service.radius_m, service.max_shift_m, service.yaw_steps), *reaches]}
+    rows = _time_register(candidates, configs, repeats)
+    for row in rows:
+        row["reach"] = row.pop("label")
+    return rows
+
+
+def measure_bev_fft_sides(candidates: tuple[int, ...], sides: list[int],
+                          repeats: int) -> list[dict[str, Any]]:
+    """``model.bev.register`` at the service's reach with the FFT padded to each side, against the side the
+    service takes (``model.bev.fast_fft_size``): the same values (tests/test_bev.py), other costs."""
+    from dataclasses import replace
+
+    from model.bev import BevConfig
+
+    service = BevConfig()
+    configs = {"service": service, **{f"side {side}": replace(service, fft_side=side) for side in sides}}
+    return _time_register(candidates, configs, repeats)
+
+
+def _time_register(candidates: tuple[int, ...], configs: dict[str, Any],
+                   repeats: int) -> list[dict[str, Any]]:
+    """p50 of ``model.bev.register`` of one query onto ``n`` held grids per config (the first is the base of
+    ``over_service``), configs interleaved within each round of calls."""
+    from model.bev import occupancy, raised_points, register
     from model.range_image import PRESETS, range_image
 
     spec = PRESETS["HDL-64E"]
     points = [raised_points(range_image(scan[:, :3], spec), spec)
               for scan in sim_scans(DISTINCT_SCANS, preset="train")]
-    service = BevConfig()
     rows = []
     for n in candidates:
-        timed = {}
-        searches = [(service.radius_m, service.max_shift_m, service.yaw_steps), *reaches]
-        for radius, shift, yaw_steps in searches:
-            config = replace(service, radius_m=radius, max_shift_m=shift, yaw_steps=yaw_steps)
-            grids = np.stack([occupancy(points[i % len(points)], config) for i in range(n)])
-            stats = latency_stats(time_calls(lambda g=grids, c=config: register(points[0], g, c), repeats))
-            timed[(radius, shift, yaw_steps)] = (config.fft_size, stats.p50_ms)
-        base = timed[searches[0]][1]
-        rows += [{"candidates": n, "reach": f"{r:g}/{s:g}/{y}", "fft_size": size, "register_p50_ms": ms,
-                  "over_service": ms / base} for (r, s, y), (size, ms) in timed.items()]
+        grids = {label: np.stack([occupancy(points[i % len(points)], config) for i in range(n)])
+                 for label, config in configs.items()}
+        calls = {label: (lambda g=grids[label], c=config: register(points[0], g, c))
+                 for label, config in configs.items()}
+        times: dict[str, list[float]] = {label: time_calls(call, 1) for label, call in calls.items()}
+        for _ in range(repeats - 1):
+            for label, call in calls.items():
+                times[label] += time_calls(call, 1, warmup=0)
+        p50 = {label: latency_stats(timed).p50_ms for label, timed in times.items()}
+        base = next(iter(p50.values()))
+        rows += [{"candidates": n, "label": label, "fft_size": configs[label].fft_size,
+                  "register_p50_ms": ms, "over_service": ms / base} for label, ms in p50.items()]
     return rows
 
 
@@ -118,6 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=DEFAULT_REPEATS)
     p.add_argument("--bev-reaches", default="", help="R/S[/Y],...: also time the BEV registration at these "
                    "grid radii / shift limits (m) / yaw steps against the service's")
+    p.add_argument("--bev-fft-sides", default="", help="S,...: also time the BEV registration with its FFTs "
+                   "padded to these sides against the service's (the same values, other costs)")
     p.add_argument("--out", type=Path, default=None, help="JSON result [bench/results/rerank.json]")
     args = p.parse_args(argv)
     candidates = tuple(int(c) for c in args.candidates.split(","))
@@ -129,6 +160,10 @@ def main(argv: list[str] | None = None) -> None:
         reaches = parse_reaches(args.bev_reaches)
         result["bev_reaches"] = measure_bev_reaches(candidates, reaches, args.repeats)
         print(format_table(result["bev_reaches"]))
+    if args.bev_fft_sides:
+        sides = [int(side) for side in args.bev_fft_sides.split(",")]
+        result["bev_fft_sides"] = measure_bev_fft_sides(candidates, sides, args.repeats)
+        print(format_table(result["bev_fft_sides"]))
     print(f"wrote {write_result('rerank', result, args.out)}")
 
 

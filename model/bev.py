@@ -29,7 +29,7 @@ from model.range_image import LidarSpec
 # (a 64 x 64 FFT; 1 m cells cost 15 times as much). Session 15 chose 60 / 40 m from R in 40 / 60 / 80 and S
 # in 30 / 40 / 50 by the mean Recall@1% over val_city seeds 0-2 (0.9558 -> 0.9575; 80 / 40 had 0.9579 but
 # lost to 60 / 40 on the deciding seeds 3 and 4) and kept it because it won there (0.9582 -> 0.9631, mean
-# Recall@1 0.9177 -> 0.9211): a 96 x 96 FFT; docs/evaluation.md, "Session 15".
+# Recall@1 0.9177 -> 0.9211): a 96 x 96 FFT then, 80 x 80 since session 33; docs/evaluation.md, "Session 15".
 CELL_M: float = 2.0
 RADIUS_M: float = 60.0
 MAX_SHIFT_M: float = 40.0
@@ -46,13 +46,20 @@ GROUND_RADIUS_M: float = 20.0
 _TINY: float = 1e-12
 
 
+# Odd factors of the FFT sides tried (times a power of two). pocketfft (torch.fft) is fast on these; on 1
+# thread an inverse 2-D FFT of 100 grids took 1.04 / 1.61 / 2.19 / 3.44 ms at sides 64 / 72 / 80 / 96 and
+# 3.16 / 4.03 / 3.35 ms at 75 / 81 / 90 (interleaved, best of 7; session 33), so 80 = 5 x 16 is worth having
+# and odd parts such as 25, 27 or 45 are not.
+FFT_ODD_FACTORS: tuple[int, ...] = (1, 3, 5, 9)
+
+
 def fast_fft_size(need: int) -> int:
-    """The smallest side >= ``need`` of the form 2^a 3^b with b <= 2. torch.fft (pocketfft) is fastest on
-    those radices: a 72-point side costs little more than 64, where the next power of two, 128, costs several
-    times as much (docs/evaluation.md, "Session 15")."""
+    """The smallest side >= ``need`` of the form 2^a f, f in ``FFT_ODD_FACTORS``. Session 15 chose 2^a 3^b
+    with b <= 2 over the next power of two (for 60 + 20 cells: 96, not 128); session 33 added 5 (80, not 96:
+    the BEV term's FFTs cost 0.64 of 96's)."""
     if need < 1:
         raise ValueError(f"an FFT side must be >= 1, got {need}")
-    sizes = [factor * 2 ** max(0, int(np.ceil(np.log2(need / factor)))) for factor in (1, 3, 9)]
+    sizes = [factor * 2 ** max(0, int(np.ceil(np.log2(need / factor)))) for factor in FFT_ODD_FACTORS]
     return min(n for n in sizes if n >= need)
 
 
@@ -65,10 +72,16 @@ class BevConfig:
     max_shift_m: float = MAX_SHIFT_M
     yaw_steps: int = YAW_STEPS
     raised_m: float = RAISED_M
+    # The padded FFT side; None = ``fast_fft_size`` of the side the search needs. Any side that fits gives
+    # the same correlations up to float rounding (tests/test_bev.py); bench.rerank times the sides.
+    fft_side: int | None = None
 
     def __post_init__(self) -> None:
         if self.cell_m <= 0 or self.radius_m <= self.cell_m or self.max_shift_m < 0 or self.yaw_steps < 1:
             raise ValueError(f"invalid BEV config {self}")
+        if self.fft_side is not None and self.fft_side < self.needed_fft_side:
+            raise ValueError(f"an FFT side of {self.fft_side} wraps shifts of {self.max_shift_m} m onto a "
+                             f"{self.cells}-cell grid; it must be >= {self.needed_fft_side}")
 
     @property
     def cells(self) -> int:
@@ -76,9 +89,20 @@ class BevConfig:
         return int(np.ceil(2 * self.radius_m / self.cell_m))
 
     @property
+    def max_shift_cells(self) -> int:
+        return int(np.ceil(self.max_shift_m / self.cell_m))
+
+    @property
+    def needed_fft_side(self) -> int:
+        """The least padded side at which a shift up to ``max_shift_m`` never wraps content onto content: the
+        circular correlation at lag d then holds only the linear one at d, as the one at d -+ side would need
+        grids wider than ``cells``."""
+        return self.cells + self.max_shift_cells
+
+    @property
     def fft_size(self) -> int:
-        """Padded side: a shift up to ``max_shift_m`` never wraps content onto content."""
-        return fast_fft_size(self.cells + int(np.ceil(self.max_shift_m / self.cell_m)))
+        """Padded side of the FFTs: ``fft_side``, or the fastest that fits (``fast_fft_size``)."""
+        return self.fft_side if self.fft_side is not None else fast_fft_size(self.needed_fft_side)
 
     @property
     def yaws_rad(self) -> np.ndarray:
@@ -135,14 +159,22 @@ def rotated(xy: np.ndarray, yaw_rad: float) -> np.ndarray:
     return np.asarray(xy) @ np.array([[c, s], [-s, c]])
 
 
+def _binary(grids: np.ndarray) -> np.ndarray:
+    """Grids ``[N, cells, cells]`` as float32, refused (ValueError) unless every cell is 0 or 1
+    (``occupancy``): the correlations are then whole counts of shared cells, which ``yaw_correlations``
+    rounds to."""
+    grids = np.asarray(grids, dtype=np.float32)
+    if not np.all((grids == 0) | (grids == 1)):
+        raise ValueError("BEV grids must hold 0 or 1 in every cell (model.bev.occupancy)")
+    return grids
+
+
 def _spectra(grids: np.ndarray, config: BevConfig):
-    """Unit-norm grids ``[N, cells, cells]`` -> their padded 2-D real FFTs (torch, complex64)."""
+    """0/1 grids ``[N, cells, cells]`` -> their padded 2-D real FFTs (torch, complex64)."""
     import torch
 
-    grids = torch.as_tensor(np.asarray(grids, dtype=np.float32))
-    norm = torch.linalg.vector_norm(grids, dim=(-2, -1), keepdim=True).clamp_min(_TINY)
     size = config.fft_size
-    return torch.fft.rfft2(grids / norm, s=(size, size))
+    return torch.fft.rfft2(torch.as_tensor(grids), s=(size, size))
 
 
 @dataclass(frozen=True)
@@ -164,49 +196,65 @@ class BevMatch:
         return wrap_degrees(-np.asarray(self.yaw_deg, dtype=np.float64))
 
 
-def _shift_mask(config: BevConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Flat indices of the shifts searched, and their (dx, dy) in cells."""
+def _shift_mask(config: BevConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The shifts searched: the rows (x lags) of the padded correlation that hold any of them, their flat
+    indices in those rows (row-major, rows in ascending order), and their (dx, dy) in cells."""
     size = config.fft_size
     lags = np.fft.fftfreq(size, 1.0 / size).astype(np.int64)
     dx, dy = np.meshgrid(lags, lags, indexing="ij")
     keep = np.hypot(dx, dy) * config.cell_m <= config.max_shift_m
-    return np.nonzero(keep.reshape(-1))[0], np.stack([dx.reshape(-1)[keep.reshape(-1)],
-                                                       dy.reshape(-1)[keep.reshape(-1)]], 1)
+    rows = np.nonzero(keep.any(axis=1))[0]
+    return rows, np.nonzero(keep[rows].reshape(-1))[0], np.stack([dx[keep], dy[keep]], 1)
 
 
 def searched_shifts(config: BevConfig) -> np.ndarray:
     """``[S, 2]`` (dx, dy) in cells of the shifts within ``max_shift_m``, in the order of the columns of
     ``yaw_correlations``."""
-    return _shift_mask(config)[1]
+    return _shift_mask(config)[2]
 
 
 def yaw_correlations(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> Iterator[Any]:
-    """For each of ``config.yaws_rad`` in turn, a torch tensor ``[N, S]``: the normalised correlation of the
-    query's raised points ``[M, 2]``, turned by that yaw, with each candidate grid ``[N, cells, cells]``
-    (``occupancy``) at every searched shift (``searched_shifts``); one FFT for all candidates per yaw."""
+    """For each of ``config.yaws_rad`` in turn, a torch float64 tensor ``[N, S]``: the normalised
+    correlation of the query's raised points ``[M, 2]``, turned by that yaw, with each 0/1 candidate grid
+    ``[N, cells, cells]`` (``occupancy``) at every searched shift (``searched_shifts``); one FFT for all
+    candidates per yaw.
+
+    Both grids are 0/1, so a correlation is a whole number of shared cells over the two grids' norms (the
+    square roots of their occupied cells). The FFT's sum is rounded to that whole number before the division
+    (its float error is far below 0.5 cell at these sizes), so equal counts tie exactly and the values do not
+    depend on the FFT side or on rounding (session 33; until then the ties between shifts that share as many
+    cells fell to float rounding). The inverse 2-D FFT is taken one axis at a time, the second pass (along
+    y) only over the rows whose x lag lies within the shift limit (41 of 80 at the defaults)."""
     import torch
 
-    count, size = len(candidate_grids), config.fft_size
-    spectra = _spectra(np.asarray(candidate_grids), config)
-    flat_t = torch.as_tensor(_shift_mask(config)[0])
+    grids = _binary(candidate_grids)
+    count, size = len(grids), config.fft_size
+    spectra = _spectra(grids, config)
+    rows, flat, _ = _shift_mask(config)
+    rows_t, flat_t = torch.as_tensor(rows), torch.as_tensor(flat)
     queries = np.stack([occupancy(rotated(query_xy, yaw), config) for yaw in config.yaws_rad])
     query_spectra = torch.conj(_spectra(queries, config))
+    candidate_cells = grids.reshape(count, -1).sum(axis=1, dtype=np.float64)
+    query_cells = queries.reshape(len(queries), -1).sum(axis=1, dtype=np.float64)
     for k in range(len(queries)):
-        corr = torch.fft.irfft2(query_spectra[k][None] * spectra, s=(size, size)).reshape(count, -1)
-        yield corr[:, flat_t]
+        along_x = torch.fft.ifft(query_spectra[k][None] * spectra, dim=-2)[:, rows_t]
+        shared = torch.fft.irfft(along_x, n=size, dim=-1).reshape(count, -1)[:, flat_t].round()
+        norm = torch.as_tensor(np.sqrt(query_cells[k] * candidate_cells)).clamp_min(_TINY)
+        yield shared.double() / norm[:, None]
 
 
 def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> BevMatch:
     """Best yaw and shift of the query's raised points ``[M, 2]`` onto each candidate grid ``[N, cells,
     cells]`` (``occupancy``): for each of ``config.yaw_steps`` turns of the query, one FFT correlation with
-    all candidates at once, searched over the shifts within ``max_shift_m``. Ties keep the first yaw."""
+    all candidates at once, searched over the shifts within ``max_shift_m``. Ties keep the first yaw, and
+    within a yaw the first shift in ``searched_shifts``' order (its ties are exact: ``yaw_correlations``)."""
     import torch
 
     candidate_grids = np.asarray(candidate_grids)
     count = len(candidate_grids)
     if count == 0:
         return BevMatch(np.zeros(0), np.zeros(0), np.zeros((0, 2)))
-    values = torch.empty(config.yaw_steps, count)
+    values = torch.empty(config.yaw_steps, count, dtype=torch.float64)
     peaks = torch.empty(config.yaw_steps, count, dtype=torch.int64)
     for k, corr in enumerate(yaw_correlations(query_xy, candidate_grids, config)):
         values[k], peaks[k] = corr.max(dim=1)

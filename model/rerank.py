@@ -107,9 +107,11 @@ def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: in
     cols = column_pool if column_pool >= 1 and width % column_pool == 0 else 1
     if rows == 1 and cols == 1:
         return images
-    bands = height // rows
-    blocks = images[..., : bands * rows, :].reshape(*images.shape[:-2], bands, rows, width // cols, cols)
-    return blocks.mean(axis=(-3, -1)).astype(np.float32)
+    # Summed one axis at a time: numpy's mean over two strided axes at once took 3 times as long (session 33).
+    bands, lead = height // rows, images.shape[:-2]
+    summed = images[..., : bands * rows, :].reshape(*lead, bands, rows, width).sum(axis=-2)
+    summed = summed.reshape(*lead, bands, width // cols, cols).sum(axis=-1)
+    return (summed / np.float32(rows * cols)).astype(np.float32)
 
 
 def align(query_range: np.ndarray, candidate_ranges: np.ndarray, row_pool: int = ROW_POOL,

@@ -322,3 +322,16 @@ def test_rerank_bench_times_other_bev_reaches_against_the_service_s(tmp_path) ->
     assert rows[0]["over_service"] == 1.0
     for row in rows[1:]:
         assert row["over_service"] == pytest.approx(row["register_p50_ms"] / rows[0]["register_p50_ms"])
+
+
+def test_rerank_bench_times_other_bev_fft_sides_against_the_service_s(tmp_path) -> None:
+    from bench import rerank
+    from model.bev import BevConfig
+
+    out = tmp_path / "rerank.json"
+    rerank.main(["--candidates", "2", "--repeats", "2", "--bev-fft-sides", "96,100", "--out", str(out)])
+    rows = json.loads(out.read_text())["bev_fft_sides"]
+    assert [(r["label"], r["fft_size"]) for r in rows] == [("service", BevConfig().fft_size), ("side 96", 96),
+                                                           ("side 100", 100)]
+    assert rows[0]["over_service"] == 1.0
+    assert rows[2]["over_service"] == pytest.approx(rows[2]["register_p50_ms"] / rows[0]["register_p50_ms"])

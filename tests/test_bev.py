@@ -222,14 +222,64 @@ def test_the_reach_study_reads_the_yaw_steps_a_pools_file_records() -> None:
 def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
     from model.bev import fast_fft_size
 
-    fast = sorted({f * 2 ** a for f in (1, 3, 9) for a in range(12)})
+    fast = sorted({f * 2 ** a for f in (1, 3, 5, 9) for a in range(12)})
     for need in range(1, 400):
         assert fast_fft_size(need) == next(n for n in fast if n >= need)
     assert BevConfig(radius_m=40.0, max_shift_m=30.0).fft_size == 64  # session 12's 40 + 15 cells
     assert BevConfig(radius_m=40.0, max_shift_m=50.0).fft_size == 72
-    assert BevConfig(radius_m=60.0, max_shift_m=40.0).fft_size == 96  # session 15's 60 + 20, not 128
+    assert BevConfig(radius_m=60.0, max_shift_m=40.0).fft_size == 80  # session 15's 60 + 20: not 96 or 128
+    assert BevConfig(fft_side=96).fft_size == 96
     with pytest.raises(ValueError, match="FFT side"):
         fast_fft_size(0)
+    with pytest.raises(ValueError, match="wraps shifts"):
+        BevConfig(fft_side=79)  # 60 cells + 20 of shift
+
+
+def _brute_force_score(query: np.ndarray, candidate: np.ndarray, config: BevConfig) -> tuple[float, tuple]:
+    """Best normalised count of shared cells over the searched shifts, by explicit shifting (no FFT):
+    sum over x of query[x] * candidate[x + d], the first best d in ``searched_shifts``' order."""
+    from model.bev import searched_shifts
+
+    n = config.cells
+    best, best_shift = -1.0, None
+    for dx, dy in searched_shifts(config):
+        shared = 0.0
+        for x in range(max(0, -dx), min(n, n - dx)):
+            ys = slice(max(0, -dy), min(n, n - dy))
+            ys_shifted = slice(ys.start + dy, ys.stop + dy)
+            shared += float(query[x, ys] @ candidate[x + dx, ys_shifted])
+        value = shared / np.sqrt(float(query.sum()) * float(candidate.sum()))
+        if value > best:
+            best, best_shift = value, (int(dx), int(dy))
+    return best, best_shift
+
+
+def test_register_equals_explicit_shifting_and_does_not_depend_on_the_fft_side() -> None:
+    config = BevConfig(cell_m=2.0, radius_m=16.0, max_shift_m=8.0, yaw_steps=1)  # 16 cells, 4-cell shifts
+    rng = np.random.default_rng(3)
+    query_xy = rng.uniform(-16.0, 16.0, (60, 2))
+    # a wall along x gives many equally good shifts: the tie must go to the first searched one
+    wall = np.stack([np.linspace(-10, 10, 11), np.full(11, 3.0)], axis=1)
+    query_xy = np.concatenate([query_xy, wall])
+    candidates = [occupancy(query_xy + shift, config) for shift in ((4.0, -2.0), (0.0, 0.0))]
+    candidates.append(occupancy(wall + (0.0, 2.0), config))
+    candidates.append((rng.random((config.cells, config.cells)) < 0.2).astype(np.float32))
+    query = occupancy(query_xy, config)
+    match = register(query_xy, np.stack(candidates), config)
+    for i, candidate in enumerate(candidates):
+        score, shift = _brute_force_score(query, candidate, config)
+        assert match.score[i] == pytest.approx(score, abs=1e-12)
+        assert tuple(match.shift_m[i] / config.cell_m) == shift
+    for side in (config.needed_fft_side, 32, 50):
+        other = register(query_xy, np.stack(candidates), BevConfig(**{**config.__dict__, "fft_side": side}))
+        np.testing.assert_array_equal(other.score, match.score)
+        np.testing.assert_array_equal(other.shift_m, match.shift_m)
+
+
+def test_register_refuses_grids_that_are_not_occupancy() -> None:
+    config = BevConfig(cell_m=2.0, radius_m=16.0, max_shift_m=8.0, yaw_steps=4)
+    with pytest.raises(ValueError, match="0 or 1"):
+        register(np.zeros((3, 2)), np.full((1, config.cells, config.cells), 0.5, dtype=np.float32), config)
 
 
 @pytest.mark.parametrize(("yaw", "position"), [(50.0, (7.0, -5.0)), (-150.0, (-12.0, 18.0))])
