@@ -17,7 +17,12 @@ each against the service's own search in the same run (``over_service``), with t
 
 Usage::
 
-    python -m bench.rerank [--candidates 25,50,100] [--repeats 20] [--bev-reaches 40/30,60/40/36] [--out PATH]
+    python -m bench.rerank [--candidates 25,50,100] [--repeats 20] [--bev-reaches 40/30,60/40/36]
+                           [--bev-fft-sides 96] [--out PATH]
+
+``--bev-fft-sides S,...`` (session 33) times ``model.bev.register`` at the service's reach with its FFTs
+padded to other sides (the same results, bit for bit) against the side the service takes. Since session 33
+the configs of ``--bev-reaches`` and ``--bev-fft-sides`` are timed interleaved, one call each per round.
 
 The images are simulated HDL-64E scans projected to 64 x 900 and stored with the service's codec, so the
 decode step is the service's own. The ratios (unpooled / pooled alignment, decode share) are the figures to
@@ -95,10 +100,8 @@ def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, 
     service = BevConfig()
     configs = {f"{r:g}/{s:g}/{y}": replace(service, radius_m=r, max_shift_m=s, yaw_steps=y)
                for r, s, y in [(service.radius_m, service.max_shift_m, service.yaw_steps), *reaches]}
-    rows = _time_register(candidates, configs, repeats)
-    for row in rows:
-        row["reach"] = row.pop("label")
-    return rows
+    return [{"candidates": row.pop("candidates"), "reach": row.pop("label"), **row}
+            for row in _time_register(candidates, configs, repeats)]
 
 
 def measure_bev_fft_sides(candidates: tuple[int, ...], sides: list[int],

@@ -72,8 +72,8 @@ class BevConfig:
     max_shift_m: float = MAX_SHIFT_M
     yaw_steps: int = YAW_STEPS
     raised_m: float = RAISED_M
-    # The padded FFT side; None = ``fast_fft_size`` of the side the search needs. Any side that fits gives
-    # the same correlations up to float rounding (tests/test_bev.py); bench.rerank times the sides.
+    # The padded FFT side; None = ``fast_fft_size`` of the side the search needs. Every side that fits gives
+    # bit-identical results (whole counts, ``yaw_correlations``; tests/test_bev.py); bench.rerank times them.
     fft_side: int | None = None
 
     def __post_init__(self) -> None:
@@ -90,13 +90,15 @@ class BevConfig:
 
     @property
     def max_shift_cells(self) -> int:
-        return int(np.ceil(self.max_shift_m / self.cell_m))
+        """The largest whole-cell lag searched along one axis (``searched_shifts``)."""
+        return int(np.floor(self.max_shift_m / self.cell_m))
 
     @property
     def needed_fft_side(self) -> int:
-        """The least padded side at which a shift up to ``max_shift_m`` never wraps content onto content: the
-        circular correlation at lag d then holds only the linear one at d, as the one at d -+ side would need
-        grids wider than ``cells``."""
+        """The least padded side at which no searched shift wraps content onto content: the circular
+        correlation at a lag d with |d| <= ``max_shift_cells`` then holds only the linear one at d, as the
+        one at d -+ side would need grids wider than ``cells``. (Before session 33 the shift was rounded up
+        here, which asked one cell more where ``max_shift_m`` is not a whole number of cells.)"""
         return self.cells + self.max_shift_cells
 
     @property
@@ -246,8 +248,9 @@ def yaw_correlations(query_xy: np.ndarray, candidate_grids: np.ndarray, config: 
 def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> BevMatch:
     """Best yaw and shift of the query's raised points ``[M, 2]`` onto each candidate grid ``[N, cells,
     cells]`` (``occupancy``): for each of ``config.yaw_steps`` turns of the query, one FFT correlation with
-    all candidates at once, searched over the shifts within ``max_shift_m``. Ties keep the first yaw, and
-    within a yaw the first shift in ``searched_shifts``' order (its ties are exact: ``yaw_correlations``)."""
+    all candidates at once, searched over the shifts within ``max_shift_m``. Ties keep the first shift in
+    ``searched_shifts``' order within a yaw (equal counts tie exactly: ``yaw_correlations``), then the first
+    yaw among equal float64 scores."""
     import torch
 
     candidate_grids = np.asarray(candidate_grids)

@@ -235,45 +235,61 @@ def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
         BevConfig(fft_side=79)  # 60 cells + 20 of shift
 
 
-def _brute_force_score(query: np.ndarray, candidate: np.ndarray, config: BevConfig) -> tuple[float, tuple]:
-    """Best normalised count of shared cells over the searched shifts, by explicit shifting (no FFT):
-    sum over x of query[x] * candidate[x + d], the first best d in ``searched_shifts``' order."""
+def _brute_force_correlations(query: np.ndarray, candidate: np.ndarray, config: BevConfig) -> np.ndarray:
+    """Normalised counts of shared cells at every searched shift d, in ``searched_shifts``' order, by
+    explicit shifting (no FFT): the sum over x of query[x] * candidate[x + d]."""
     from model.bev import searched_shifts
 
     n = config.cells
-    best, best_shift = -1.0, None
+    norm = np.sqrt(float(query.sum()) * float(candidate.sum()))
+    values = []
     for dx, dy in searched_shifts(config):
         shared = 0.0
         for x in range(max(0, -dx), min(n, n - dx)):
             ys = slice(max(0, -dy), min(n, n - dy))
-            ys_shifted = slice(ys.start + dy, ys.stop + dy)
-            shared += float(query[x, ys] @ candidate[x + dx, ys_shifted])
-        value = shared / np.sqrt(float(query.sum()) * float(candidate.sum()))
-        if value > best:
-            best, best_shift = value, (int(dx), int(dy))
-    return best, best_shift
+            shared += float(query[x, ys] @ candidate[x + dx, ys.start + dy:ys.stop + dy])
+        values.append(shared / norm)
+    return np.array(values)
 
 
 def test_register_equals_explicit_shifting_and_does_not_depend_on_the_fft_side() -> None:
-    config = BevConfig(cell_m=2.0, radius_m=16.0, max_shift_m=8.0, yaw_steps=1)  # 16 cells, 4-cell shifts
+    from model.bev import searched_shifts, yaw_correlations
+
+    config = BevConfig(cell_m=2.0, radius_m=16.0, max_shift_m=8.0, yaw_steps=4)  # 16 cells, 4-cell shifts
     rng = np.random.default_rng(3)
     query_xy = rng.uniform(-16.0, 16.0, (60, 2))
-    # a wall along x gives many equally good shifts: the tie must go to the first searched one
-    wall = np.stack([np.linspace(-10, 10, 11), np.full(11, 3.0)], axis=1)
-    query_xy = np.concatenate([query_xy, wall])
     candidates = [occupancy(query_xy + shift, config) for shift in ((4.0, -2.0), (0.0, 0.0))]
-    candidates.append(occupancy(wall + (0.0, 2.0), config))
+    candidates.append(np.ones((config.cells, config.cells), dtype=np.float32))  # wraps if the side is short
     candidates.append((rng.random((config.cells, config.cells)) < 0.2).astype(np.float32))
-    query = occupancy(query_xy, config)
+    # one query cell, two candidate cells at (+2, +1) and (-3, -2) cells from it: a tie that the first
+    # searched shift, (2, 1), must win (rows run 0, 1, .., then the negative lags)
+    lone_xy = np.array([[1.0, 1.0]])
+    lone = occupancy(lone_xy, config)
+    (qx,), (qy,) = np.nonzero(lone)
+    pair = np.zeros_like(lone)
+    pair[qx + 2, qy + 1] = pair[qx - 3, qy - 2] = 1.0
+    assert tuple(register(lone_xy, pair[None], config).shift_m[0] / config.cell_m) == (2, 1)
+
     match = register(query_xy, np.stack(candidates), config)
-    for i, candidate in enumerate(candidates):
-        score, shift = _brute_force_score(query, candidate, config)
-        assert match.score[i] == pytest.approx(score, abs=1e-12)
-        assert tuple(match.shift_m[i] / config.cell_m) == shift
-    for side in (config.needed_fft_side, 32, 50):
+    expected = [[_brute_force_correlations(occupancy(rotated(query_xy, yaw), config), c, config)
+                 for c in candidates] for yaw in config.yaws_rad]
+    for k, corr in enumerate(yaw_correlations(query_xy, np.stack(candidates), config)):
+        np.testing.assert_allclose(corr.numpy(), np.array(expected[k]), rtol=0, atol=1e-12)
+    best = np.array(expected).max(axis=2)  # [yaw, candidate]
+    for i in range(len(candidates)):
+        k = int(np.argmax(best[:, i]))
+        assert match.score[i] == pytest.approx(best[k, i], abs=1e-12)
+        assert match.yaw_deg[i] == pytest.approx(np.degrees(config.yaws_rad[k]))
+        shift = searched_shifts(config)[int(np.argmax(expected[k][i]))]
+        assert tuple(match.shift_m[i] / config.cell_m) == tuple(shift)
+    assert config.needed_fft_side == 20 and config.fft_size == 20
+    for side in (20, 27, 50):
         other = register(query_xy, np.stack(candidates), BevConfig(**{**config.__dict__, "fft_side": side}))
         np.testing.assert_array_equal(other.score, match.score)
         np.testing.assert_array_equal(other.shift_m, match.shift_m)
+        np.testing.assert_array_equal(other.yaw_deg, match.yaw_deg)
+    with pytest.raises(ValueError, match="wraps shifts"):
+        BevConfig(**{**config.__dict__, "fft_side": 19})
 
 
 def test_register_refuses_grids_that_are_not_occupancy() -> None:
