@@ -239,6 +239,20 @@ def lower_envelope(rss: list[tuple[float, int]],
     return [(w * window_s, round(k / KIB_PER_MIB, 1)) for w, k in sorted(floors.items())]
 
 
+def idle_drift_mib_per_min(rss: list[tuple[float, int]]) -> float:
+    """RSS growth between the first sample (taken as the load starts, before its requests are under way) and
+    the last (taken after every client has stopped), MiB per minute of load. Why: under today's default
+    request (re-ranking on) 16 concurrent queries hold tens of MiB each for a moment, so samples taken under
+    load swing by +-40 MiB, and even the per-minute floor moved by 30 MiB between minutes of a 6-minute run
+    that did not grow (session 33, docs/reliability.md). Idle, with the deployment's fixed mmap threshold
+    (``service.process.DEPLOYMENT_MALLOC_ENV``), the in-flight blocks are back with the kernel, so what is
+    left is what the load kept: new keyframes, caches, leaks."""
+    if len(rss) < 2 or rss[-1][0] <= rss[0][0]:
+        return 0.0
+    (t0, k0), (t1, k1) = rss[0], rss[-1]
+    return float((k1 - k0) / KIB_PER_MIB / ((t1 - t0) / S_PER_MIN))
+
+
 def second_half(rss: list[tuple[float, int]]) -> list[tuple[float, int]]:
     end = rss[-1][0] if rss else 0.0
     return [(t, k) for t, k in rss if t >= end / 2]
@@ -248,8 +262,11 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
              insert_fraction: float = DEFAULT_INSERT_FRACTION, checkpoint: Path | None = None,
              seed_keyframes: int = DEFAULT_SEED_KEYFRAMES, n_scans: int = DEFAULT_SCANS,
              sample_s: float = DEFAULT_SAMPLE_S, workdir: Path | None = None,
-             warmup_s: float = DEFAULT_WARMUP_S, trim: bool = False, stats: bool = False) -> dict[str, Any]:
-    """Start a service, seed a map, run the load; return the figures (also what ``main`` writes)."""
+             warmup_s: float = DEFAULT_WARMUP_S, trim: bool = False, stats: bool = False,
+             server_env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Start a service, seed a map, run the load; return the figures (also what ``main`` writes).
+    ``server_env``: variables set for the server process on top of this one's (e.g.
+    ``service.process.DEPLOYMENT_MALLOC_ENV``, what the Docker image runs with)."""
     import httpx
 
     from bench.service_load import ensure_checkpoint
@@ -260,7 +277,7 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
         root = Path(workdir or tmp)
         model, model_note = ensure_checkpoint(checkpoint, root)
         scans = [np.ascontiguousarray(s, dtype="<f4").tobytes() for s in sim_scans(n_scans)]
-        with ServiceProcess(root / "data", model) as svc:
+        with ServiceProcess(root / "data", model, extra_env=server_env) as svc:
             with httpx.Client(base_url=svc.url, timeout=REQUEST_TIMEOUT_S) as c:
                 r = c.post("/v1/maps", json={"name": MAP_NAME})
                 if r.status_code != 201:
@@ -292,8 +309,8 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
         "config": {"clients": clients, "duration_s": duration_s, "warmup_s": warmup_s,
                    "insert_fraction": insert_fraction,
                    "seed_keyframes": seed_keyframes, "model": model_note, "query_k": QUERY_K,
-                   "malloc_arena_max": os.environ.get(ARENA_ENV),
-                   "malloc_env": {k: v for k, v in sorted(os.environ.items())
+                   "malloc_arena_max": (server_env or {}).get(ARENA_ENV, os.environ.get(ARENA_ENV)),
+                   "malloc_env": {k: v for k, v in sorted({**os.environ, **(server_env or {})}.items())
                                   if k.startswith("MALLOC_") or k == "GLIBC_TUNABLES"},
                    "encoder_backend": Settings().encoder_backend,
                    "onnx_memory_arena": Settings().onnx_memory_arena,
@@ -311,6 +328,7 @@ def run_load(clients: int = DEFAULT_CLIENTS, duration_s: float = DEFAULT_DURATIO
                     "drift_mib_per_min": rss_drift_mib_per_min(tally.rss),
                     "drift_second_half_mib_per_min": rss_drift_mib_per_min(second_half(tally.rss)),
                     "lower_envelope": lower_envelope(tally.rss),
+                    "idle_drift_mib_per_min": idle_drift_mib_per_min(tally.rss),
                     "samples": [(round(t, 1), round(k / KIB_PER_MIB, 1)) for t, k in tally.rss],
                     # (s, RssAnon, RssFile, RssShmem MiB, keyframes in the map)
                     "split_samples": [(round(t, 1), round(a / KIB_PER_MIB, 1), round(f / KIB_PER_MIB, 1),

@@ -335,3 +335,16 @@ def test_rerank_bench_times_other_bev_fft_sides_against_the_service_s(tmp_path) 
                                                            ("side 100", 100)]
     assert rows[0]["over_service"] == 1.0
     assert rows[2]["over_service"] == pytest.approx(rows[2]["register_p50_ms"] / rows[0]["register_p50_ms"])
+
+
+def test_the_idle_drift_compares_the_rss_before_and_after_the_load_only() -> None:
+    from bench.load import idle_drift_mib_per_min, rss_drift_mib_per_min
+
+    mib = 1024
+    # 4 minutes of 5 s samples: idle at 400 MiB, under load 500-650 MiB with growing spikes (what tilts an
+    # all-sample slope), idle again at 404 MiB after the load: 1 MiB a minute kept
+    rss = [(0.0, 400 * mib)] + [(t, (500 + (100 + t / 2 if t >= 120 and t % 20 else 0)) * mib)
+                                for t in range(5, 240, 5)] + [(240.0, 404 * mib)]
+    assert rss_drift_mib_per_min(rss) > 8.0
+    assert idle_drift_mib_per_min(rss) == pytest.approx(1.0)
+    assert idle_drift_mib_per_min(rss[:1]) == idle_drift_mib_per_min([]) == 0.0

@@ -226,26 +226,37 @@ def test_map_deleted_under_traffic_answers_404_not_5xx(service):
 
 
 LOAD_CLIENTS = 16
-LOAD_DURATION_S = 120.0
+# Since session 33: a 60 s warm-up, then 3 minutes, and the limit is on the RSS growth from the idle moment
+# before the measured load to the idle moment after it (bench.load.idle_drift_mib_per_min). With re-ranking
+# on, samples under load swing by +-40 MiB; the old test (30 s + 2 min, all-sample slope) failed at 2f88502
+# with 55 MiB/min (14 with the deployment's malloc settings) while a 6-minute run kept its per-minute floor
+# at 531-560 MiB and grew 388 -> 402 MiB idle to idle (docs/reliability.md, "Session 33").
+LOAD_WARMUP_S = 60.0
+LOAD_DURATION_S = 180.0
 RSS_DRIFT_LIMIT_MIB_PER_MIN = 8.0  # after the warm-up; the index itself grows ~1 KiB per insert
 REBUILD_ROW_DELAY_S = 0.002
 SEARCH_PAUSE_S = 0.0002
 
 
 @pytest.mark.slow
-def test_sixteen_clients_two_minutes_of_mixed_load(tmp_path):
-    """bench/load.py on the tiny model: zero errors, RSS flat after the warm-up."""
+def test_sixteen_clients_three_minutes_of_mixed_load(tmp_path):
+    """bench/load.py on the tiny model, the server with the Docker image's malloc settings: zero errors, the
+    RSS when idle again after the load within the bound of the RSS before it."""
     from bench.load import run_load
+    from service.process import DEPLOYMENT_MALLOC_ENV
 
-    result = run_load(clients=LOAD_CLIENTS, duration_s=LOAD_DURATION_S,
-                      checkpoint=make_checkpoint(tmp_path / "tiny.pt"), workdir=tmp_path)
+    result = run_load(clients=LOAD_CLIENTS, duration_s=LOAD_DURATION_S, warmup_s=LOAD_WARMUP_S,
+                      checkpoint=make_checkpoint(tmp_path / "tiny.pt"), workdir=tmp_path,
+                      server_env=DEPLOYMENT_MALLOC_ENV)
     assert result["errors"] == 0, result["error_samples"]
     assert result["server_alive_after"]
     assert result["latency"]["query"]["n"] > 0 and result["latency"]["insert"]["n"] > 0
-    assert result["rss_mib"]["drift_mib_per_min"] < RSS_DRIFT_LIMIT_MIB_PER_MIN, result["rss_mib"]
+    rss = {k: v for k, v in result["rss_mib"].items() if k not in ("samples", "split_samples")}
+    assert result["rss_mib"]["idle_drift_mib_per_min"] < RSS_DRIFT_LIMIT_MIB_PER_MIN, rss
     p99 = result["latency"]["query"]["p99_ms"]
-    print(f"\nload: {result['requests']} requests, 0 errors, query p99 {p99:.0f} ms, "
-          f"RSS end {result['rss_mib']['end']:.0f} MiB")
+    print(f"\nload: {result['requests']} requests, 0 errors, query p99 {p99:.0f} ms, RSS idle "
+          f"{rss['after_warmup']:.1f} -> {rss['end']:.1f} MiB "
+          f"({rss['idle_drift_mib_per_min']:+.2f} MiB/min), max {rss['max']:.0f} MiB")
 
 
 # ------------------------------------------------------------------------------------------------- the index

@@ -73,3 +73,14 @@ def test_makefile_torch_pin_is_pyproject_pin():
     pyproject = re.search(r'"(torch==[^"]+)"', (ROOT / "pyproject.toml").read_text()).group(1)
     makefile = re.search(r"^TORCH_PIN\s*:=\s*(\S+)$", (ROOT / "Makefile").read_text(), re.M).group(1)
     assert makefile == pyproject
+
+
+def test_the_image_compose_and_the_load_test_run_with_the_same_malloc_settings():
+    """service.process.DEPLOYMENT_MALLOC_ENV is what tests/test_concurrency.py's load test gives its server,
+    so that it measures the memory of the service as deployed."""
+    from service.process import DEPLOYMENT_MALLOC_ENV
+
+    dockerfile, compose = DOCKERFILE.read_text(), COMPOSE.read_text()
+    for name, value in DEPLOYMENT_MALLOC_ENV.items():
+        assert re.search(rf"^\s+{name}={value}\b", dockerfile, re.M), f"Dockerfile: {name}={value}"
+        assert re.search(rf'^\s+{name}: "{value}"$', compose, re.M), f"docker-compose.yml: {name}: {value}"
