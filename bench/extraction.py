@@ -47,7 +47,7 @@ MS_PER_S = 1e3
 
 def model_configs(height: int, width: int) -> dict[str, Any]:
     """Full-size configurations of every benchmarked model."""
-    from model.cctnet import ARCH_OVERLAP_TRANSFORMER, CCTNetConfig
+    from model.net_config import ARCH_OVERLAP_TRANSFORMER, CCTNetConfig
 
     base = CCTNetConfig(height=height, width=width)
     return {

@@ -1,4 +1,6 @@
-"""Building blocks of CCTNet: circular convolution (Eq. 3-6) and the RTM attention re-weighting (Eq. 7).
+"""Building blocks of CCTNet: circular convolution (Eq. 3-6) and the RTM attention re-weighting (Eq. 7), and
+the pieces CCTNet and the OverlapTransformer-style baseline share (the CCM stack, the encoder layer, the
+input check), so that neither network module depends on the other.
 
 Every layer here is *column-shift equivariant* when ``circular=True``: rolling the input by k columns rolls
 the output by k columns, exactly (horizontal strides are 1 in the network, so no column is ever dropped).
@@ -13,6 +15,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from model.net_config import CCTNetConfig, ccm_kernels, vertical_strides
 
 # ECA-Net's rule for the 1-D kernel across channels: k = |log2(C)/gamma + b/gamma|, rounded up to odd.
 ECA_GAMMA: float = 2.0
@@ -184,3 +188,28 @@ class RangeAttention(nn.Module):
             raise ValueError(f"expected [B, C, H, W], got {tuple(x.shape)}")
         x = x * self.channel(x)
         return x * self.spatial(x)
+
+
+def build_ccm(config: CCTNetConfig, single_column: bool = False) -> nn.Sequential:
+    """The convolution stack ``[B, 1, H, W] -> [B, ccm_channels[-1], 1, W]``."""
+    blocks = []
+    in_ch = 1
+    for kernel, stride_h, out_ch in zip(
+        ccm_kernels(single_column), vertical_strides(config.height), config.ccm_channels, strict=True
+    ):
+        blocks.append(ConvBlock(in_ch, out_ch, kernel, (stride_h, 1), circular=config.circular))
+        in_ch = out_ch
+    return nn.Sequential(*blocks)
+
+
+def transformer_layer(config: CCTNetConfig) -> nn.TransformerEncoderLayer:
+    """One post-norm transformer encoder layer over column tokens (no positional encoding anywhere)."""
+    return nn.TransformerEncoderLayer(
+        config.d_model, config.heads, config.ffn_dim, config.dropout, batch_first=True
+    )
+
+
+def check_input(x: torch.Tensor, height: int) -> None:
+    """Raise ValueError unless ``x`` is a network input ``[B, 1, height, W]``."""
+    if x.ndim != 4 or x.shape[1] != 1 or x.shape[2] != height:
+        raise ValueError(f"expected input [B, 1, {height}, W], got {tuple(x.shape)}")

@@ -167,7 +167,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        from model.cctnet import known_fields
+        from model.net_config import known_fields
 
         return cls(**known_fields(cls, data, "training config keys"))
 

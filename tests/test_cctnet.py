@@ -5,16 +5,10 @@ import pytest
 import torch
 
 from model.baselines.overlap_transformer import OverlapTransformerNet
-from model.cctnet import (
-    CCTNet,
-    CCTNetConfig,
-    build_ccm,
-    build_model,
-    count_parameters,
-    prepare_input,
-    vertical_strides,
-)
+from model.cctnet import CCTNet, CCTNetConfig, build_model, count_parameters, prepare_input
+from model.layers import build_ccm
 from model.losses import overlap_regression_loss
+from model.net_config import vertical_strides
 
 WIDTH = 48  # test images are narrow: equivariance does not depend on W
 TINY = CCTNetConfig(

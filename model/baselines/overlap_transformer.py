@@ -12,7 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from model.cctnet import CCTNetConfig, build_ccm, check_input, transformer_layer
+from model.layers import build_ccm, check_input, transformer_layer
+from model.net_config import CCTNetConfig
 from model.netvlad import DescriptorHead
 
 
