@@ -143,7 +143,7 @@ def sim_scans(n: int, seed: int = 0, preset: str = "tiny") -> list[np.ndarray]:
     Real-looking input for timing and for numerical comparisons (empty pixels, range spread), without
     needing a dataset on disk. Returns the sensor's LidarSpec alongside via ``sim_spec``.
     """
-    from sim.generate import plan_sequence, scan_frame
+    from sim.plan import plan_sequence, scan_frame
     from sim.presets import get_sim_preset
     from sim.sensor import Lidar
 

@@ -33,7 +33,7 @@ def scan_stats(points: np.ndarray, spec) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> None:
     from model.formats import read_kitti_bin
     from model.range_image import get_preset
-    from sim.generate import plan_sequence, scan_frame
+    from sim.plan import plan_sequence, scan_frame
     from sim.plots import plot_real_vs_sim
     from sim.presets import get_sim_preset
     from sim.sensor import Lidar

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.generate import SequencePlan
 from sim.movables import Movables
+from sim.plan import SequencePlan
 from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS, SequenceConfig
 from sim.trajectory import Trajectory, revisits
 from sim.world import ROAD_SAMPLE_STEP, RoadGraph, Town, _resample, polyline_frames, populate

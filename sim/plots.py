@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.generate import SequencePlan, scan_frame
 from sim.materials import mid
+from sim.plan import SequencePlan, scan_frame
 from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS
 from sim.sensor import Lidar
 from sim.trajectory import revisits

@@ -21,7 +21,7 @@ SEQUENCE_FRAMES: int = 2000
 
 
 def main(argv: list[str] | None = None) -> None:
-    from sim.generate import plan_sequence, scan_frame
+    from sim.plan import plan_sequence, scan_frame
     from sim.presets import get_sim_preset
     from sim.sensor import Lidar
     from sim.writer import SequenceWriter

@@ -10,8 +10,8 @@ from typer.testing import CliRunner
 
 from model.datasets import KittiSequence
 from model.range_image import project
-from sim.generate import plan_sequence, scan_frame
 from sim.movables import MovablesConfig
+from sim.plan import plan_sequence, scan_frame
 from sim.presets import (
     PRESET_NAMES,
     REVISIT_EXCLUDE_M,
@@ -103,7 +103,7 @@ def test_sparse_train_preset_is_the_train_split_at_a_third_of_the_rate():
                            np.array(d.movables.agents_per_100_frames) / d.route.frame_dt)
         assert sp.movables.density == d.movables.density
     # Different towns from every benchmark split (and from each other), whatever the seed: a town's seed
-    # is town_seed + 1000 * seed (sim.generate.plan_sequence), so town_seed mod 1000 must differ.
+    # is town_seed + 1000 * seed (sim.plan.plan_sequence), so town_seed mod 1000 must differ.
     seeds = {c.town_seed % 1000 for p in ("train", "val", "test") for c in get_sim_preset(p)}
     assert not seeds & {c.town_seed % 1000 for c in sparse}
     assert len({c.town_seed % 1000 for c in sparse}) == len(sparse)
