@@ -26,12 +26,10 @@ def source_modules() -> dict[str, Path]:
     return {module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))}
 
 
-def imported_names(module: str, path: Path) -> set[str]:
-    """Every module name an import statement anywhere in the file asks for, relative imports resolved.
-
-    ``from a import b`` yields both ``a.b`` (in case ``b`` is a submodule) and ``a``; the caller keeps
-    only the names that are modules of the project.
-    """
+def imported_modules(module: str, path: Path, known: set[str]) -> set[str]:
+    """The modules of ``known`` that an import statement anywhere in the file (function bodies included)
+    asks for, relative imports resolved. ``import a.b`` depends on ``a.b``; ``from a import b`` on ``a.b``
+    when that is a module, else on ``a`` (``b`` is a name defined in ``a/__init__.py`` or ``a.py``)."""
     is_package = path.name == "__init__.py"
     names: set[str] = set()
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
@@ -45,21 +43,19 @@ def imported_names(module: str, path: Path) -> set[str]:
                 if drop > len(base_parts):
                     raise AssertionError(f"{path}: relative import beyond the top-level package")
                 base = ".".join(base_parts[: len(base_parts) - drop])
-                target = f"{base}.{node.module}" if node.module else base
+                target = f"{base}.{node.module}" if node.module and base else (node.module or base)
             else:
                 target = node.module or ""
-            names.add(target)
-            names.update(f"{target}.{alias.name}" for alias in node.names)
-    return names
+            for alias in node.names:
+                sub = f"{target}.{alias.name}"
+                names.add(sub if sub in known else target)
+    return (names & known) - {module}
 
 
 def import_graph() -> dict[str, set[str]]:
     """module -> the project modules it imports (itself excluded)."""
     modules = source_modules()
-    return {
-        name: {dep for dep in imported_names(name, path) if dep in modules and dep != name}
-        for name, path in modules.items()
-    }
+    return {name: imported_modules(name, path, set(modules)) for name, path in modules.items()}
 
 
 def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -114,12 +110,16 @@ def _reachable(graph: dict[str, set[str]], start: str) -> set[str]:
 def test_resolves_relative_and_deferred_imports(tmp_path: Path) -> None:
     pkg = tmp_path / "pkg"
     (pkg / "sub").mkdir(parents=True)
-    (pkg / "__init__.py").write_text("from . import a\n")
+    (pkg / "__init__.py").write_text("from . import a\nfrom .a import thing\n")
+    (pkg / "a.py").write_text("import pkg.sub.c\nthing = 1\n")
     (pkg / "sub" / "__init__.py").write_text("")
-    (pkg / "sub" / "b.py").write_text("def f():\n    from ..a import thing\n    from . import c\n")
-    b = imported_names("pkg.sub.b", pkg / "sub" / "b.py")
-    assert {"pkg.a", "pkg.a.thing", "pkg.sub", "pkg.sub.c"} <= b
-    assert imported_names("pkg", pkg / "__init__.py") >= {"pkg", "pkg.a"}
+    (pkg / "sub" / "c.py").write_text("")
+    (pkg / "sub" / "b.py").write_text("def f():\n    from ..a import thing\n    from . import c\n"
+                                      "    from .. import VERSION\n")
+    known = {"pkg", "pkg.a", "pkg.sub", "pkg.sub.b", "pkg.sub.c"}
+    assert imported_modules("pkg.sub.b", pkg / "sub" / "b.py", known) == {"pkg", "pkg.a", "pkg.sub.c"}
+    assert imported_modules("pkg", pkg / "__init__.py", known) == {"pkg.a"}
+    assert imported_modules("pkg.a", pkg / "a.py", known) == {"pkg.sub.c"}
 
 
 def test_find_cycle_reports_the_loop() -> None:
