@@ -7,7 +7,6 @@ import logging
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
 from typing import Any
 
 from fastapi import FastAPI, Request, Response
@@ -15,6 +14,7 @@ from fastapi import FastAPI, Request, Response
 from service.config import Settings
 from service.errors import install_error_handlers
 from service.metrics import Metrics
+from service.state import ServiceState
 
 log = logging.getLogger("cctnet.service")
 
@@ -27,25 +27,12 @@ class ModelFileMissing(FileNotFoundError):
     """The configured checkpoint does not exist."""
 
 
-@dataclass
-class ServiceState:
-    """What the routers reach through ``request.app.state.service``."""
-
-    settings: Settings
-    metrics: Metrics
-    store: Any = None  # service.store.MapStore
-    model: Any = None  # model.checkpoint.LoadedModel
-    encoder: Any = None  # service.encoder.BatchEncoder
-    indexes: Any = None  # service.index.IndexRegistry
-    ready: bool = False
-
-
 def load_state(state: ServiceState) -> None:
     """Open the store, load the model, start the encoder, rebuild the indexes (blocking)."""
     from model.checkpoint import load_model
     from service.encoder import BatchEncoder
     from service.index import IndexRegistry
-    from service.operations import index_map
+    from service.indexing import index_map
     from service.store.sqlite import SqliteMapStore
 
     settings = state.settings

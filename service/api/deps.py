@@ -1,4 +1,7 @@
-"""Dependencies shared by the routers: the service state and role checks."""
+"""Dependencies shared by the routers: the service state (``request.app.state.service``) and role checks.
+
+Routers reach the service only through these ``Annotated`` aliases, never by importing the app.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +11,10 @@ from typing import Annotated
 from fastapi import Depends, Path, Request
 from fastapi.security import APIKeyHeader
 
-from service.app import ServiceState
 from service.auth import hash_key, role_allows
 from service.errors import ApiError
 from service.schemas import ErrorOut
+from service.state import ServiceState
 
 API_KEY_HEADER = "X-API-Key"
 # SQLite rowids are signed 64-bit: a larger id in a path would overflow the driver (500) instead of a 404.
@@ -27,13 +30,20 @@ class Principal:
     role: str
 
 
-def get_state(request: Request) -> ServiceState:
+def get_any_state(request: Request) -> ServiceState:
+    """The service state, ready or not (for the readiness probe)."""
     state: ServiceState = request.app.state.service
+    return state
+
+
+def get_state(state: Annotated[ServiceState, Depends(get_any_state)]) -> ServiceState:
+    """The service state, or 503 ``not_ready`` while the service is starting or stopping."""
     if not state.ready:
         raise ApiError(503, "not_ready", "the service is starting or stopping")
     return state
 
 
+AnyState = Annotated[ServiceState, Depends(get_any_state)]
 State = Annotated[ServiceState, Depends(get_state)]
 
 
@@ -56,7 +66,6 @@ def _require(role: str):  # noqa: ANN202 - returns a FastAPI dependency
 ReadAccess = Annotated[Principal, Depends(_require("read"))]
 WriteAccess = Annotated[Principal, Depends(_require("write"))]
 AdminAccess = Annotated[Principal, Depends(_require("admin"))]
-
 
 
 def errors(*statuses: int) -> dict[int | str, dict[str, object]]:

@@ -7,10 +7,11 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from service import operations as ops
+from service import embedding, keyframes, maps
 from service.api.bodies import scan_endpoint
 from service.api.deps import MAX_ROW_ID, ReadAccess, RowId, State, WriteAccess, errors
 from service.api.pagination import decode_cursor, encode_cursor
+from service.clock import Clock
 from service.decode import parse_request
 from service.errors import ApiError
 from service.schemas import (
@@ -29,36 +30,36 @@ SCAN_ERRORS = errors(400, 404, 409, 413, 415, 422)
              responses=SCAN_ERRORS, openapi_extra=scan_endpoint(KeyframeCreate))
 async def add_keyframe(map_name: str, request: Request, state: State, _: WriteAccess) -> KeyframePublic:
     """Add one scan with its pose. Durable when answered."""
-    record = ops.get_map(state, map_name)
-    ops.require_current(state, record)
+    record = maps.get_map(state, map_name)
+    maps.require_current(state, record)
     meta, scans = await parse_request(request, KeyframeCreate, state.settings)
-    clock = ops.Clock()
-    embedded = await ops.embed(state, ops.spec_of(record), scans, clock)
-    added = await ops.add_keyframes(state, record, [meta], embedded)
-    return ops.keyframe_public(record, added[0])
+    clock = Clock()
+    embedded = await embedding.embed(state, maps.spec_of(record), scans, clock)
+    added = await keyframes.add_keyframes(state, record, [meta], embedded)
+    return keyframes.keyframe_public(record, added[0])
 
 
 @router.post("/batch", operation_id="add_keyframes", status_code=201, response_model=KeyframeBatchOut,
              responses=SCAN_ERRORS, openapi_extra=scan_endpoint(KeyframeBatchCreate, batch=True))
 async def add_keyframes(map_name: str, request: Request, state: State, _: WriteAccess) -> KeyframeBatchOut:
     """Add several scans in one all-or-nothing transaction (multipart: one ``scan`` part per entry)."""
-    record = ops.get_map(state, map_name)
-    ops.require_current(state, record)
+    record = maps.get_map(state, map_name)
+    maps.require_current(state, record)
     meta, scans = await parse_request(request, KeyframeBatchCreate, state.settings, batch_field="keyframes")
     if len(scans) > state.settings.max_batch_scans:
         raise ApiError(413, "batch_too_large",
                        f"{len(scans)} scans, the limit is {state.settings.max_batch_scans}")
-    clock = ops.Clock()
-    embedded = await ops.embed(state, ops.spec_of(record), scans, clock)
-    added = await ops.add_keyframes(state, record, meta.keyframes, embedded)
-    return KeyframeBatchOut(items=[ops.keyframe_public(record, kf) for kf in added])
+    clock = Clock()
+    embedded = await embedding.embed(state, maps.spec_of(record), scans, clock)
+    added = await keyframes.add_keyframes(state, record, meta.keyframes, embedded)
+    return KeyframeBatchOut(items=[keyframes.keyframe_public(record, kf) for kf in added])
 
 
 @router.get("", operation_id="list_keyframes", response_model=KeyframeList, responses=errors(400, 404))
 async def list_keyframes(map_name: str, state: State, _: ReadAccess, cursor: str | None = None,
                          limit: Annotated[int, Query(gt=0)] = 100) -> KeyframeList:
     """Keyframes in insertion order, ``limit`` per page; follow ``next_cursor``."""
-    record = ops.get_map(state, map_name)
+    record = maps.get_map(state, map_name)
     limit = min(limit, state.settings.max_page)
     after = decode_cursor("kf", cursor)
     if after is not None and not (after.isascii() and after.isdigit() and int(after) <= MAX_ROW_ID):
@@ -66,25 +67,25 @@ async def list_keyframes(map_name: str, state: State, _: ReadAccess, cursor: str
     page = state.store.list_keyframes(record.id, int(after or 0), limit + 1)
     more = len(page) > limit
     page = page[:limit]
-    return KeyframeList(items=[ops.keyframe_public(record, kf) for kf in page],
+    return KeyframeList(items=[keyframes.keyframe_public(record, kf) for kf in page],
                         next_cursor=encode_cursor("kf", page[-1].id) if more else None)
 
 
 @router.get("/{keyframe_id}", operation_id="get_keyframe", response_model=KeyframePublic,
             responses=errors(404))
 async def get_keyframe(map_name: str, keyframe_id: RowId, state: State, _: ReadAccess) -> KeyframePublic:
-    record = ops.get_map(state, map_name)
+    record = maps.get_map(state, map_name)
     kf = state.store.get_keyframe(record.id, keyframe_id)
     if kf is None:
         raise ApiError(404, "keyframe_not_found", f"map {map_name!r} has no keyframe {keyframe_id}")
-    return ops.keyframe_public(record, kf)
+    return keyframes.keyframe_public(record, kf)
 
 
 @router.delete("/{keyframe_id}", operation_id="delete_keyframe", status_code=204, responses=errors(404))
 async def delete_keyframe(map_name: str, keyframe_id: RowId, state: State, _: WriteAccess) -> Response:
-    record = ops.get_map(state, map_name)
+    record = maps.get_map(state, map_name)
     if not await run_in_threadpool(state.store.delete_keyframe, record.id, keyframe_id):
         raise ApiError(404, "keyframe_not_found", f"map {map_name!r} has no keyframe {keyframe_id}")
-    ops.get_index(state, record).remove([keyframe_id])
+    maps.get_index(state, record).remove([keyframe_id])
     state.metrics.keyframes.labels(record.name).dec()
     return Response(status_code=204)

@@ -7,32 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
 
-from model.range_image import LidarSpec, get_preset
-from service import operations as ops
+from service import indexing, maps, reembed
 from service.api.deps import AdminAccess, ReadAccess, State, WriteAccess, errors
 from service.api.pagination import decode_cursor, encode_cursor
 from service.errors import ApiError
-from service.schemas import LidarGeometry, MapCreate, MapList, MapPublic, ReembedOut
+from service.schemas import MapCreate, MapList, MapPublic, ReembedOut
 from service.store.base import MapExists
 
 router = APIRouter(prefix="/v1/maps", tags=["maps"])
-
-
-def spec_from(sensor: str | None, geometry: LidarGeometry | None, default: LidarSpec) -> LidarSpec:
-    """A preset, an explicit geometry, or ``default``."""
-    if sensor is not None and geometry is not None:
-        raise ApiError(422, "validation_error", "give either sensor (a preset) or geometry, not both")
-    if geometry is not None:
-        try:
-            return LidarSpec(**geometry.model_dump())
-        except ValueError as exc:
-            raise ApiError(422, "bad_geometry", str(exc)) from exc
-    if sensor is not None:
-        try:
-            return get_preset(sensor)
-        except KeyError as exc:
-            raise ApiError(422, "unknown_sensor", str(exc.args[0])) from exc
-    return default
 
 
 @router.post("", operation_id="create_map", status_code=201, response_model=MapPublic,
@@ -41,16 +23,16 @@ async def create_map(body: MapCreate, state: State, _: WriteAccess) -> MapPublic
     """Create an empty map. The sensor geometry (a preset, explicit geometry, or by default the model's own)
     must make range images of the model's input size (422 ``geometry_mismatch`` otherwise). 404
     ``map_not_found`` when an admin deleted the new map before this request finished."""
-    spec = spec_from(body.sensor, body.geometry, state.model.spec)
-    ops.check_geometry(state, spec)
+    spec = maps.spec_from(body.sensor, body.geometry, state.model.spec)
+    maps.check_geometry(state, spec)
     try:
         record = await run_in_threadpool(state.store.create_map, body.name, spec.to_dict(), body.index_kind,
                                          body.description, body.keep_range_images, state.model.checksum,
                                          body.store_column_features)
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {body.name!r} exists") from exc
-    ops.index_new_map(state, record)
-    return ops.map_public(state, record)
+    indexing.index_new_map(state, record)
+    return maps.map_public(state, record)
 
 
 @router.get("", operation_id="list_maps", response_model=MapList, responses=errors(400))
@@ -61,19 +43,19 @@ async def list_maps(state: State, _: ReadAccess, cursor: str | None = None,
     page = state.store.list_maps(decode_cursor("map", cursor), limit + 1)
     more = len(page) > limit
     page = page[:limit]
-    return MapList(items=[ops.map_public(state, r) for r in page],
+    return MapList(items=[maps.map_public(state, r) for r in page],
                    next_cursor=encode_cursor("map", page[-1].name) if more else None)
 
 
 @router.get("/{map_name}", operation_id="get_map", response_model=MapPublic, responses=errors(404))
 async def get_map(map_name: str, state: State, _: ReadAccess) -> MapPublic:
-    return ops.map_public(state, ops.get_map(state, map_name))
+    return maps.map_public(state, maps.get_map(state, map_name))
 
 
 @router.delete("/{map_name}", operation_id="delete_map", status_code=204, responses=errors(404))
 async def delete_map(map_name: str, state: State, _: AdminAccess) -> Response:
     """Delete the map and all its keyframes (admin)."""
-    record = ops.get_map(state, map_name)
+    record = maps.get_map(state, map_name)
     await run_in_threadpool(state.store.delete_map, record.id)
     state.indexes.drop(record.id)
     state.metrics.keyframes.remove(record.name)
@@ -85,6 +67,6 @@ async def delete_map(map_name: str, state: State, _: AdminAccess) -> Response:
 async def reembed_map(map_name: str, state: State, _: AdminAccess) -> ReembedOut:
     """Recompute every descriptor with the loaded model from the stored range images (admin); one transaction.
     409 ``range_images_missing`` when the map did not keep them."""
-    record = ops.get_map(state, map_name)
-    count = await ops.reembed(state, record)
+    record = maps.get_map(state, map_name)
+    count = await reembed.reembed(state, record)
     return ReembedOut(map=record.name, reembedded=count, model_checksum=state.model.checksum)

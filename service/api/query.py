@@ -6,13 +6,14 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 
+from service import embedding, keyframes, maps
 from service import operations as ops
 from service.api.bodies import scan_endpoint
 from service.api.deps import ReadAccess, State, WriteAccess, errors
-from service.api.maps import spec_from
-from service.app import ServiceState
+from service.clock import Clock
 from service.decode import parse_request
 from service.schemas import DescriptorIn, DescriptorOut, LocalizeIn, LocalizeOut, QueryIn, QueryOut
+from service.state import ServiceState
 
 router = APIRouter(tags=["query"])
 SCAN_ERRORS = errors(400, 404, 409, 413, 415, 422)
@@ -29,14 +30,14 @@ async def query_map(map_name: str, request: Request, state: State, _: ReadAccess
 
 async def _query_scan(map_name: str, request: Request, state: ServiceState,
                       model: type[QueryIn] | type[LocalizeIn]
-                      ) -> tuple[Any, Any, Any, ops.SearchResult, ops.Clock]:
+                      ) -> tuple[Any, Any, Any, ops.SearchResult, Clock]:
     """Shared by query and localize: parse, embed, search (timed)."""
-    record = ops.get_map(state, map_name)
-    ops.require_current(state, record)
+    record = maps.get_map(state, map_name)
+    maps.require_current(state, record)
     meta, scans = await parse_request(request, model, state.settings)
     ops.check_k(state, meta.k)
-    clock = ops.Clock()
-    (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
+    clock = Clock()
+    (query,) = await embedding.embed(state, maps.spec_of(record), scans, clock)
     found = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp,
                              clock, rerank=meta.rerank, min_separation_m=meta.min_separation_m)
     clock.lap("search")
@@ -52,8 +53,8 @@ async def localize(map_name: str, request: Request, state: State, _: WriteAccess
     record, meta, query, found, clock = await _query_scan(map_name, request, state, LocalizeIn)
     keyframe = None
     if add:
-        (added,) = await ops.add_keyframes(state, record, [meta], [query])
-        keyframe = ops.keyframe_public(record, added)
+        (added,) = await keyframes.add_keyframes(state, record, [meta], [query])
+        keyframe = keyframes.keyframe_public(record, added)
     return LocalizeOut(map=record.name, hits=found.hits, ranking=found.ranking, keyframe=keyframe,
                        timings=clock.timings())
 
@@ -64,9 +65,9 @@ async def describe(request: Request, state: State, _: ReadAccess) -> DescriptorO
     """A scan's global descriptor, for clients with their own index. Projected with ``sensor``/``geometry``
     or the model's own sensor."""
     meta, scans = await parse_request(request, DescriptorIn, state.settings)
-    spec = spec_from(meta.sensor, meta.geometry, state.model.spec)
-    ops.check_geometry(state, spec)
-    clock = ops.Clock()
-    (emb,) = await ops.embed(state, spec, scans, clock)
+    spec = maps.spec_from(meta.sensor, meta.geometry, state.model.spec)
+    maps.check_geometry(state, spec)
+    clock = Clock()
+    (emb,) = await embedding.embed(state, spec, scans, clock)
     return DescriptorOut(descriptor=[float(v) for v in emb.descriptor], dim=len(emb.descriptor),
                          model_checksum=state.model.checksum, timings=clock.timings())

@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
 from model.range_image import LidarSpec
-from service import operations as ops
+from service import indexing, maps
 from service.api.deps import AdminAccess, ReadAccess, State, errors
 from service.decode import read_body
 from service.errors import ApiError
@@ -26,7 +26,7 @@ ARCHIVE_MEDIA_TYPE = "application/gzip"
                 "schema": {"type": "string", "format": "binary"}}}}})
 async def snapshot_map(map_name: str, state: State, _: ReadAccess) -> Response:
     """The map's rows (descriptors, features, range images, poses, metadata) as a .tar.gz."""
-    record = ops.get_map(state, map_name)
+    record = maps.get_map(state, map_name)
     rows = await run_in_threadpool(state.store.snapshot_rows, record.id)
     data = await run_in_threadpool(build_snapshot, rows)
     return Response(data, media_type=ARCHIVE_MEDIA_TYPE,
@@ -55,7 +55,7 @@ async def import_map(request: Request, state: State, _: AdminAccess,
         spec = LidarSpec.from_dict(dict(imported.map["geometry"]))
     except (TypeError, ValueError) as exc:
         raise ApiError(400, "bad_snapshot", f"invalid geometry: {exc}") from exc
-    ops.check_geometry(state, spec)
+    maps.check_geometry(state, spec)
     same_model = m_checksum == state.model.checksum
     feature_shape = (int(state.model.config.d_model), spec.width) if same_model else None
     check_blob_shapes(imported, spec.shape, feature_shape)
@@ -71,5 +71,5 @@ async def import_map(request: Request, state: State, _: AdminAccess,
     except MapExists as exc:
         raise ApiError(409, "map_exists", f"a map named {target!r} exists; pass ?name=") from exc
     # off the event loop: indexing an imported map computes its keyframes' ring keys from their images
-    await run_in_threadpool(ops.index_new_map, state, record)
-    return ops.map_public(state, record)
+    await run_in_threadpool(indexing.index_new_map, state, record)
+    return maps.map_public(state, record)

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from service.api.deps import ReadAccess, State, errors
-from service.app import ServiceState
+from service.api.deps import AnyState, ReadAccess, State, errors
 from service.schemas import HealthOut, LidarGeometry, ModelInfo, ReadyOut
 
 router = APIRouter(tags=["system"])
@@ -19,9 +18,8 @@ async def health() -> HealthOut:
 
 
 @router.get("/readyz", operation_id="ready", response_model=ReadyOut, responses={503: {"model": ReadyOut}})
-async def ready(request: Request, response: Response) -> ReadyOut:
+async def ready(response: Response, state: AnyState) -> ReadyOut:
     """Readiness: model loaded and indexes rebuilt. Open (no API key); 503 until ready."""
-    state: ServiceState = request.app.state.service
     if not state.ready:
         response.status_code = 503
         return ReadyOut(ready=False, model_loaded=state.model is not None, maps=0)
