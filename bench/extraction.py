@@ -4,7 +4,7 @@ Usage::
 
     python -m bench.extraction                      # full-size models, 64x900, batches 1 and 16
     python -m bench.extraction --batches 1 --repeats 2 --models cctnet
-    python -m bench.extraction --models overlap_transformer --training-config configs/cctnet.json
+    python -m bench.extraction --models cctnet_18towns_ft --training-config configs/cctnet_18towns_ft.json
     python -m bench.extraction --pipeline           # issue 6: from points, + Scan Context, 1 and 2 threads
 
 For each model: parameter count, FLOPs per scan (``torch.utils.flop_counter.FlopCounterMode`` on one

@@ -244,7 +244,7 @@ def idle_drift_mib_per_min(rss: list[tuple[float, int]]) -> float:
     the last (taken after every client has stopped), MiB per minute of load. Why: under today's default
     request (re-ranking on) 16 concurrent queries hold tens of MiB each for a moment, so samples taken under
     load swing by +-40 MiB, and even the per-minute floor moved by 30 MiB between minutes of a 6-minute run
-    that did not grow (session 33, docs/reliability.md). Idle, with the deployment's fixed mmap threshold
+    that did not grow (docs/reliability.md). Idle, with the deployment's fixed mmap threshold
     (``service.process.DEPLOYMENT_MALLOC_ENV``), the in-flight blocks are back with the kernel, so what is
     left is what the load kept: new keyframes, caches, leaks."""
     if len(rss) < 2 or rss[-1][0] <= rss[0][0]:

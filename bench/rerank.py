@@ -1,18 +1,18 @@
 """Cost of the service's re-ranking stage per query: decoding the candidates' stored range images and
 aligning the query with them (model/rerank.py), pooled (the default) against unpooled, same run; and the
 ring-key term: the query's key (every query) and the candidates' keys (computed once per keyframe, at
-insert; the map's index holds them since session 11), so a query's stage costs ``stage_warm``;
+insert; the map's index holds them), so a query's stage costs ``stage_warm``;
 ``stage_cold`` is what it would cost to compute every candidate's key as well. The lateral views
-(``model.rerank.align_lateral`` with the service's default offsets, session 10) are timed beside the plain
-alignment: ``lateral_over_plain`` is their ratio. The bird's-eye-view term (session 12,
-``service.operations.bev_match``: the candidates' grids built from their decoded images, then
+(``model.rerank.align_lateral`` with the service's default offsets) are timed beside the plain
+alignment: ``lateral_over_plain`` is their ratio. The bird's-eye-view term
+(``service.operations.bev_match``: the candidates' grids built from their decoded images, then
 ``model.bev.register``) is timed too: ``bev_over_lateral`` is its cost against the lateral alignment's, and
-``stage_bev_p50_ms`` the stage with it. Since session 13 a map holds its keyframes' grids between queries
+``stage_bev_p50_ms`` the stage with it. A map holds its keyframes' grids between queries
 (service/bev_cache.py): ``bev_p50_ms`` builds every grid (an empty cache, each query), ``bev_held_p50_ms``
 finds them all held, and ``bev_held_over_built`` is the ratio.
 
-``--bev-reaches R/S[/Y],...`` (session 15) also times ``model.bev.register`` alone on held grids at other grid
-radii ``R`` and shift limits ``S`` (metres), and ``Y`` yaw steps (session 20; the service's when left out),
+``--bev-reaches R/S[/Y],...`` also times ``model.bev.register`` alone on held grids at other grid
+radii ``R`` and shift limits ``S`` (metres), and ``Y`` yaw steps (the service's when left out),
 each against the service's own search in the same run (``over_service``), with the FFT side each needs.
 
 Usage::
@@ -20,9 +20,9 @@ Usage::
     python -m bench.rerank [--candidates 25,50,100] [--repeats 20] [--bev-reaches 40/30,60/40/36]
                            [--bev-fft-sides 96] [--out PATH]
 
-``--bev-fft-sides S,...`` (session 33) times ``model.bev.register`` at the service's reach with its FFTs
-padded to other sides (the same results, bit for bit) against the side the service takes. Since session 33
-the configs of ``--bev-reaches`` and ``--bev-fft-sides`` are timed interleaved, one call each per round.
+``--bev-fft-sides S,...`` times ``model.bev.register`` at the service's reach with its FFTs
+padded to other sides (the same results, bit for bit) against the side the service takes. The
+configs of ``--bev-reaches`` and ``--bev-fft-sides`` are timed interleaved, one call each per round.
 
 The images are simulated HDL-64E scans projected to 64 x 900 and stored with the service's codec, so the
 decode step is the service's own. The ratios (unpooled / pooled alignment, decode share) are the figures to
@@ -88,6 +88,21 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
                      "decode_share": decode.p50_ms / (decode.p50_ms + lateral.p50_ms),
                      "blob_kib": float(np.mean([len(b) for b in chosen]) / 1024)})
     return {"repeats": repeats, "rows": rows}
+
+
+def parse_reaches(text: str) -> list[tuple[float, float, int]]:
+    """``R/S[/Y],...``: grid radius and largest shift, metres, and the yaw steps (``model.bev.YAW_STEPS``
+    when left out)."""
+    from model.bev import YAW_STEPS
+
+    reaches = []
+    for item in text.split(","):
+        values = item.split("/")
+        if len(values) not in (2, 3):
+            raise ValueError(f"a reach is R/S or R/S/Y, got {item!r}")
+        yaw_steps = int(values[2]) if len(values) == 3 else YAW_STEPS
+        reaches.append((float(values[0]), float(values[1]), yaw_steps))
+    return reaches
 
 
 def measure_bev_reaches(candidates: tuple[int, ...], reaches: list[tuple[float, float, int]],
@@ -158,8 +173,6 @@ def main(argv: list[str] | None = None) -> None:
     result = measure(candidates, args.repeats)
     print(format_table(result["rows"]))
     if args.bev_reaches:
-        from scripts.bev_reach_study import parse_reaches
-
         reaches = parse_reaches(args.bev_reaches)
         result["bev_reaches"] = measure_bev_reaches(candidates, reaches, args.repeats)
         print(format_table(result["bev_reaches"]))

@@ -1,7 +1,7 @@
 """Ship a val-selected training checkpoint as the bundled model, with its test metrics in the metadata.
 
-    python scripts/ship_model.py runs/v4_cctnet_b24_12towns/best.pt \
-        --test-results results/test_v4/00/results.json --method "CCTNet v4, 12 towns"
+    python scripts/ship_model.py runs/cctnet_18towns_ft/best.pt \
+        --test-results results/eval/00/results.json --method "CCTNet, 18 towns"
 
 Stores fp16 when every descriptor of ``--check-scans`` validation scans stays within cosine
 ``model.train.FP16_MIN_COSINE`` of the fp32 source (``model.train.ship_checkpoint``), else fp32. The

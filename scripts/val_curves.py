@@ -1,7 +1,7 @@
 """Validation Recall@1 against the training step for several runs, on one plot.
 
-    python -m scripts.val_curves --log "overlap 40 m s0=runs/v12_ablation_overlap_lr1e4/log.csv" \
-        --log "overlap 80 m s0=runs/v17_narrow_overlap_d80_s0/log.csv" --png val_curves.png
+    python -m scripts.val_curves --log "baseline=runs/ablation_baseline/log.csv" \
+        --log "+ CCM=runs/ablation_ccm/log.csv" --png val_curves.png
 
 Each ``--log`` is ``LABEL=CSV`` with a run's CSV log (``cctnet train`` writes it as ``log.csv``). The runs
 must have been validated at the same steps, so that the curves share one axis; the values are also printed.

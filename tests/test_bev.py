@@ -159,64 +159,15 @@ def test_rerank_scorer_adds_the_weighted_bev_score_to_the_fused_score() -> None:
         RerankScorer(base, candidates=4, bev_weight=-1.0)
 
 
-def test_the_reach_study_reads_every_shift_limit_off_one_correlation_as_register_would() -> None:
-    from scripts.bev_reach_study import peaks_by_reach
-
-    points = scene_points(SPEC, seed=0)
-    query = raised_points(_image(points), SPEC)
-    moved = [_moved(points, 30.0, (18.0, 12.0)), _moved(points, -90.0, (4.0, 0.0)),
-             _moved(scene_points(SPEC, seed=2), 10.0, (0.0, 0.0))]
-    widest = BevConfig(radius_m=40.0, max_shift_m=50.0)  # a 72-point FFT
-    limits = [10.0, 30.0, 50.0]
-    grids = np.stack([occupancy(raised_points(_image(p), SPEC), widest) for p in moved])
-    got = peaks_by_reach(query, grids, widest, limits)
-    assert got.shape == (3, 3)
-    for limit, row in zip(limits, got, strict=True):
-        own = BevConfig(radius_m=40.0, max_shift_m=limit)  # its own, smaller FFT where the limit allows
-        np.testing.assert_allclose(row, register(query, grids, own).score, atol=1e-5)
-    assert got[0, 0] < got[1, 0] - 0.1  # the 21.6 m shift is found only by the limits that reach it
-    with pytest.raises(ValueError, match="exceed"):
-        peaks_by_reach(query, grids, BevConfig(radius_m=40.0, max_shift_m=30.0), [40.0])
-
-
-def test_the_reach_study_scores_other_yaw_steps_and_rolled_queries_as_register_would() -> None:
-    from types import SimpleNamespace
-
+def test_bench_rerank_parses_reaches_with_the_service_yaw_steps_by_default() -> None:
+    from bench.rerank import parse_reaches
     from model.bev import YAW_STEPS
-    from scripts.bev_reach_study import bev_terms, parse_reaches
 
-    coarse = YAW_STEPS // 2  # half the service's yaw steps
-    points = scene_points(SPEC, seed=0)
-    # frame 0 is turned by one of the service's yaw steps: halfway between two of the coarse search's
-    frames = [_moved(points, 360.0 / YAW_STEPS, (6.0, 2.0)),
-              _moved(scene_points(SPEC, seed=2), 0.0, (0.0, 0.0)), points]
-    seq = SimpleNamespace(ranges=np.stack([_image(p) for p in frames]), spec=SPEC)
-    reaches = parse_reaches(f"40/30,40/30/{coarse}")
-    assert reaches == [(40.0, 30.0, YAW_STEPS), (40.0, 30.0, coarse)]
-    pools = {2: np.array([0, 1])}
-    columns = np.array([0, 0, 7])  # 2.8 deg: not a whole number of yaw steps, which BEV could not tell
-    for query_columns, roll in ((None, 0), (columns, 7)):
-        got = bev_terms(seq, pools, reaches, query_columns)
-        query = raised_points(np.roll(seq.ranges[2], roll, axis=1), SPEC)
-        for label, steps in (("40/30", YAW_STEPS), (f"40/30/{coarse}", coarse)):
-            config = BevConfig(radius_m=40.0, max_shift_m=30.0, yaw_steps=steps)
-            grids = np.stack([occupancy(raised_points(seq.ranges[f], SPEC), config) for f in (0, 1)])
-            np.testing.assert_allclose(got[label][2], register(query, grids, config).score, atol=1e-5)
-    # the unrolled query's turn onto frame 0 is met by the service's steps, not by half as many
-    unrolled = bev_terms(seq, pools, reaches)
-    assert unrolled["40/30"][2][0] > unrolled[f"40/30/{coarse}"][2][0] + 0.1
+    assert parse_reaches("40/30,60/40/36") == [(40.0, 30.0, YAW_STEPS), (60.0, 40.0, 36)]
     with pytest.raises(ValueError, match="R/S"):
         parse_reaches("40")
-
-
-def test_the_reach_study_reads_the_yaw_steps_a_pools_file_records() -> None:
-    from model.bev import YAW_STEPS
-    from scripts.bev_reach_study import stored_reach_label
-
-    assert stored_reach_label(np.array([60.0, 40.0, YAW_STEPS])) == "60/40"
-    assert stored_reach_label(np.array([60.0, 40.0, 18])) == "60/40/18"
-    # files written before session 20 record the reach only; their BEV terms used 36 yaw steps
-    assert stored_reach_label(np.array([60.0, 40.0])) == ("60/40" if YAW_STEPS == 36 else "60/40/36")
+    with pytest.raises(ValueError, match="R/S"):
+        parse_reaches("40/30/36/1")
 
 
 def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
@@ -225,9 +176,9 @@ def test_fft_sides_are_the_smallest_fast_size_that_fits() -> None:
     fast = sorted({f * 2 ** a for f in (1, 3, 5, 9) for a in range(12)})
     for need in range(1, 400):
         assert fast_fft_size(need) == next(n for n in fast if n >= need)
-    assert BevConfig(radius_m=40.0, max_shift_m=30.0).fft_size == 64  # session 12's 40 + 15 cells
+    assert BevConfig(radius_m=40.0, max_shift_m=30.0).fft_size == 64  # 40 + 15 cells
     assert BevConfig(radius_m=40.0, max_shift_m=50.0).fft_size == 72
-    assert BevConfig(radius_m=60.0, max_shift_m=40.0).fft_size == 80  # session 15's 60 + 20: not 96 or 128
+    assert BevConfig(radius_m=60.0, max_shift_m=40.0).fft_size == 80  # 60 + 20 cells: not 96 or 128
     assert BevConfig(fft_side=96).fft_size == 96
     with pytest.raises(ValueError, match="FFT side"):
         fast_fft_size(0)

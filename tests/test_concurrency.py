@@ -226,12 +226,11 @@ def test_map_deleted_under_traffic_answers_404_not_5xx(service):
 
 
 LOAD_CLIENTS = 16
-# Since session 33: a 60 s warm-up, then 3 minutes, and the limit is on the RSS growth from the idle moment
-# before the measured load to the idle moment after it (bench.load.idle_drift_mib_per_min). With re-ranking
-# on, samples under load swing by +-40 MiB; the old test (30 s + 2 min, all-sample slope) failed with 55
-# MiB/min at 2f88502, and on session 33's code with 43 (glibc defaults) and 14 (the deployment's malloc
-# settings), while a 6-minute run kept its per-minute floor at 531-560 MiB and grew 388 -> 402 MiB idle to
-# idle (docs/reliability.md, "Session 33").
+# A 60 s warm-up, then 3 minutes, and the limit is on the RSS growth from the idle moment before the
+# measured load to the idle moment after it (bench.load.idle_drift_mib_per_min). With re-ranking on, samples
+# under load swing by +-40 MiB, so a slope over every sample measures the swing, not a leak; idle to idle,
+# with the deployment's malloc settings, a 6-minute run grew 388 -> 402 MiB while its per-minute floor stayed
+# at 531-560 MiB (docs/reliability.md, the slow load test).
 LOAD_WARMUP_S = 60.0
 LOAD_DURATION_S = 180.0
 RSS_DRIFT_LIMIT_MIB_PER_MIN = 8.0  # after the warm-up; the index itself grows ~1 KiB per insert

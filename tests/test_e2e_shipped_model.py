@@ -17,16 +17,10 @@ from service.demo import DEFAULT_MODEL_PATH, run_demo
 
 pytestmark = pytest.mark.e2e
 
-# Measured (`cctnet demo`, seed 0, default re-ranking): with the ring-key candidates and the lateral views
-# (session 10) the session-6 model found the right place first for 266 of 268 revisits (99.3%), median yaw
-# error 0.20 deg; with the lateral views alone 260 (97.0%); by
-# alignment + ring key alone it found 249 (92.9%), median yaw error 0.45 deg; the session-5 model
-# 241 (89.9%); the session-2 file 211 (78.7%), 193 (72.0%) with the alignment alone, 30 (11%) in
-# descriptor order. With the descriptor term (session 11) 263 (98.1%); with the BEV term as well (session
-# 12's default) 255 (95.1%, median yaw error 0.20 deg), against 263 without it in the same session; with
-# session 13's distinct places and candidates 255 again; with session 15's wider BEV reach 244 (every top hit
-# a true match by Over(), 24 of them 5-15 m away); with session 16's nearest agreeing frame first 267.
-# 0.85 fails if the shipped file falls back to the session-2 model.
+# Measured (`cctnet demo`, seed 0, the service's defaults): the shipped model finds the right place first
+# (within 5 m) for 267 of 268 revisits, median yaw error 0.22 deg (docs/results/demo.txt). A weaker
+# checkpoint of the same architecture found 211 (78.7%) through the same second stage, so 0.85 fails if the
+# bundled file regresses that far.
 MIN_CORRECT_FIRST = 0.85
 MAX_MEDIAN_YAW_ERROR_DEG = 5.0
 

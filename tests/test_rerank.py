@@ -422,7 +422,7 @@ def test_distinct_ring_key_candidates_reach_past_near_copies_by_ring_key() -> No
 
 
 def test_candidate_scores_depend_on_each_candidate_alone() -> None:
-    """What scripts/candidate_pool_study.py relies on: scoring candidates together or in parts agrees."""
+    """A candidate's score depends on it and the query alone: scored together or in parts, it agrees."""
     n = 7
     images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(n - 1)]
                       + [project(rotate_z(scene_points(SPEC, seed=2), 20.0), SPEC).range])
@@ -439,46 +439,6 @@ def test_candidate_scores_depend_on_each_candidate_alone() -> None:
                             scorer.candidate_scores(n - 1, database, database[[0, 2, 3, 5]], descriptor)])
     np.testing.assert_allclose(parts, every[[4, 1, 0, 2, 3, 5]], rtol=0, atol=1e-9)
     assert len(np.unique(np.round(every, 6))) == len(every)  # the check compares distinct values
-
-
-def test_candidate_pool_study_rebuilds_the_scorers_order_exactly() -> None:
-    from model.rerank import RING_KEY_WEIGHT
-    from scripts.candidate_pool_study import PoolScorer, parse_configs
-
-    n = 10
-    images = np.stack([project(scene_points(SPEC, seed=s), SPEC).range for s in range(n)])
-    angles = np.radians(np.arange(n) * 4.0)
-    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
-    poses = np.stack([np.eye(4)] * n)
-    poses[:, 0, 3] = [0.0, 1.0, 20.0, 21.0, 50.0, 51.0, 90.0, 91.0, 130.0, 0.0]
-    seq = CachedSequence("toy", images.astype(np.float16), poses, SPEC)
-    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
-    database, query = np.arange(n - 1), n - 1
-    configs = parse_configs("2/2/0,4/2/5")
-    assert [c.label for c in configs] == ["2/2/0", "4/2/5"]
-    scorers = [RerankScorer(base, c.descriptor, ring_key=True, ring_key_candidates=c.ring_key,
-                            descriptor_weight=0.3, bev_weight=2.0, candidate_separation_m=2.0,
-                            place_separation_m=10.0, ring_key_separation_m=c.ring_key_separation_m)
-               for c in configs]
-    descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
-    tops = [s.candidate_positions(query, database, descriptor) for s in scorers]
-    assert len(tops[0]) != len(tops[1])  # two different candidate sets
-    union = np.unique(np.concatenate(tops))
-    terms = scorers[0].candidate_terms(query, database, union, descriptor)
-    assert sorted(terms) == ["alignment", "bev", "bev_shift_m", "bev_yaw_deg", "descriptor",
-                            "ring_key_distance"]
-    weights = (RING_KEY_WEIGHT, 0.3, 2.0)
-    for scorer, top in zip(scorers, tops, strict=True):
-        stored = {query: (descriptor, union, terms, top)}
-        rebuilt = PoolScorer("x", stored, poses, 10.0, weights).scores(query, database)
-        np.testing.assert_allclose(rebuilt, scorer.scores(query, database), rtol=0, atol=1e-9)
-    # other weights rebuild the order of a scorer built with them
-    other = RerankScorer(base, 4, ring_key=True, ring_key_candidates=2, descriptor_weight=1.0, bev_weight=0.5,
-                         candidate_separation_m=2.0, place_separation_m=10.0, ring_key_separation_m=5.0)
-    rebuilt = PoolScorer("x", {query: (descriptor, union, terms, tops[1])}, poses, 10.0,
-                         (RING_KEY_WEIGHT, 1.0, 0.5)).scores(query, database)
-    np.testing.assert_allclose(rebuilt, other.scores(query, database), rtol=0, atol=1e-9)
-    assert not np.allclose(rebuilt, scorers[1].scores(query, database))  # the weights do change the scores
 
 
 def test_nearest_agreeing_hands_the_top_to_the_nearest_frame_that_places_the_query_alike() -> None:
@@ -504,10 +464,8 @@ def test_nearest_agreeing_hands_the_top_to_the_nearest_frame_that_places_the_que
         nearest_agreeing(0, candidates, placed, 8.0, heading_tolerance_deg=20.0)
 
 
-def test_rerank_scorer_hands_the_top_to_the_nearest_agreeing_frame_as_the_study_rebuilds_it() -> None:
+def test_rerank_scorer_hands_the_top_to_the_nearest_agreeing_frame() -> None:
     from model.evaluate import nearest_swapped
-    from model.rerank import RING_KEY_WEIGHT
-    from scripts.bev_nearest_study import NearestScorer
 
     # one yard (the query's, taken at x = 1 m) seen from 0.5 m ahead (a noisier scan), 4 m and 8 m ahead;
     # three other yards far away
@@ -546,47 +504,5 @@ def test_rerank_scorer_hands_the_top_to_the_nearest_agreeing_frame_as_the_study_
     np.testing.assert_array_equal(turned.scores(query, database), nearest_swapped(
         before, top, poses[database[top]], terms["bev_shift_m"], 8.0, terms["bev_yaw_deg"], 20.0))
     assert int(np.argmax(turned.scores(query, database))) == 0
-    # the study rebuilds the same scores from the stored candidates and their registrations' shifts
-    union = np.sort(top)
-    stored_terms = plain.candidate_terms(query, database, union, descriptor)
-    stored = {query: (descriptor, union, stored_terms, top)}
-    rebuilt = NearestScorer("x", stored, poses, 0.0, (RING_KEY_WEIGHT, 0.0, 2.0),
-                            {query: stored_terms["bev_shift_m"]}, 8.0).scores(query, database)
-    np.testing.assert_allclose(rebuilt, after, rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="BEV"):
         RerankScorer(base, 6, nearest_tolerance_m=8.0)
-
-
-def test_nearest_study_registers_rotated_queries_as_the_eval_does() -> None:
-    """``bev_nearest_study --rotate-queries`` must recompute the BEV terms that the eval stored for queries
-    turned by its random yaw; registering the unturned query instead gives other terms."""
-    from model.evaluate import query_shifts
-    from scripts.bev_nearest_study import bev_matches
-
-    yard = scene_points(SPEC, seed=0)
-    frames = [yard - np.array([ahead, 0.0, 0.0]) for ahead in (0.5, 4.0)]
-    frames += [scene_points(SPEC, seed=s) for s in (1, 2, 3)] + [yard]
-    n = len(frames)
-    poses = np.stack([np.eye(4)] * n)
-    poses[:, 0, 3] = [1.5, 5.0, 100.0, 200.0, 300.0, 1.0]
-    seq = CachedSequence("toy", np.stack([project(p, SPEC).range for p in frames]).astype(np.float16), poses,
-                         SPEC)
-    config = EvalConfig(exclusion=0, rotate_queries=True)
-    columns = query_shifts(seq, config)
-    assert columns[n - 1] % SPEC.width != 0  # the query is turned
-    angles = np.radians(np.arange(n) * 4.0)
-    descriptors = np.stack([np.cos(angles), np.sin(angles)], axis=1).astype(np.float32)
-    # the eval encodes the database, then the turned queries
-    encoder = FixedEncoder(np.concatenate([descriptors, descriptors]))
-    base = NetworkScorer(encoder, seq, config, progress=False)
-    scorer = RerankScorer(base, 5, bev_weight=2.0)
-    database, query = np.arange(n - 1), n - 1
-    descriptor = np.asarray(base.scores(query, database), dtype=np.float64)
-    union = np.sort(scorer.candidate_positions(query, database, descriptor))
-    terms = scorer.candidate_terms(query, database, union, descriptor)
-    scores, shifts, yaws = bev_matches(seq, {query: database[union]}, columns)
-    np.testing.assert_allclose(scores[query], terms["bev"], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(shifts[query], terms["bev_shift_m"], rtol=0, atol=1e-6)
-    np.testing.assert_allclose(yaws[query], terms["bev_yaw_deg"], rtol=0, atol=1e-6)
-    _, _, unturned_yaws = bev_matches(seq, {query: database[union]})
-    assert not np.allclose(unturned_yaws[query], terms["bev_yaw_deg"])

@@ -32,7 +32,7 @@ def test_writer_tmp_names_are_unique_and_keep_the_suffix(tmp_path: Path) -> None
 
 def test_two_concurrent_builders_of_one_cache_both_succeed(tiny_sequence: Path, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
-    # Session 5 lost an eval to this: both builders wrote ranges.npy.tmp and the slower one's rename failed.
+    # Two builders writing one ranges.npy.tmp made the slower one's rename fail: each needs its own temp.
     from model import scan_cache
 
     both_writing = threading.Barrier(2, timeout=60)

@@ -42,7 +42,7 @@ def test_shipped_descriptors_are_unit_and_yaw_invariant(shipped) -> None:
     assert float((desc * rolled).sum(1).min()) > 1.0 - 1e-4
     assert features.shape == (2, shipped.config.d_model, shipped.spec.width)
     # different scenes, different descriptors (two noise images are one "place" to a trained net:
-    # the session-5 model gives them cosine 0.99993)
+    # a trained model can give them cosine 0.9999)
     assert float(desc[0] @ desc[1]) < 1.0 - 1e-4
 
 

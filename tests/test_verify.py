@@ -68,12 +68,9 @@ def test_bad_input_is_refused() -> None:
                              BevMatch(np.zeros(0), np.zeros(0), np.zeros((0, 2))), SPEC).shape == (0,)
 
 
-def test_the_eval_adds_the_weighted_verified_overlap_and_the_study_rebuilds_its_order() -> None:
+def test_the_eval_adds_the_weighted_verified_overlap() -> None:
     from model.evaluate import EvalConfig, NetworkScorer, RerankScorer
-    from model.rerank import RING_KEY_WEIGHT
     from model.scan_cache import CachedSequence
-    from scripts.bev_nearest_study import NearestScorer
-    from scripts.candidate_pool_study import PoolScorer
     from tests.test_rerank import FixedEncoder
 
     # the query's yard seen from 5 m aside and turned, then three yards of other sizes
@@ -98,17 +95,5 @@ def test_the_eval_adds_the_weighted_verified_overlap_and_the_study_rebuilds_its_
     np.testing.assert_allclose(verified.candidate_scores(query, database, database, descriptor),
                                plain.candidate_scores(query, database, database, descriptor)
                                + 4.0 * terms["verified"], rtol=0, atol=1e-9)
-    # the study's rebuild: the stored terms with the verified overlap among them, and a fourth weight
-    stored = {query: (descriptor, database, terms, database)}
-    weights = (RING_KEY_WEIGHT, 0.3, 2.0, 4.0)
-    rebuilt = PoolScorer("x", stored, poses, 0.0, weights).scores(query, database)
-    np.testing.assert_allclose(rebuilt, verified.scores(query, database), rtol=0, atol=1e-9)
-    assert not np.allclose(rebuilt, PoolScorer("x", stored, poses, 0.0, weights[:3]).scores(query, database))
-    # and with the top spot handed to the nearest agreeing frame, as the service's full order does
-    full = RerankScorer(base, 4, ring_key=True, descriptor_weight=0.3, bev_weight=2.0, verify_weight=4.0,
-                        nearest_tolerance_m=8.0, nearest_heading_tolerance_deg=20.0)
-    rebuilt = NearestScorer("x", stored, poses, 0.0, weights, {query: terms["bev_shift_m"]}, 8.0,
-                            {query: terms["bev_yaw_deg"]}, 20.0).scores(query, database)
-    np.testing.assert_allclose(rebuilt, full.scores(query, database), rtol=0, atol=1e-9)
     with pytest.raises(ValueError, match="verify_weight"):
         RerankScorer(base, 4, verify_weight=1.0)  # no BEV term, no pose
