@@ -88,17 +88,61 @@ class LidarSpec:
         return cls(**data)
 
 
-PRESETS: dict[str, LidarSpec] = {
-    # KITTI's Velodyne HDL-64E as used by OverlapNet / OverlapTransformer / CCTNet: 64x900, +3/-25 deg.
-    "HDL-64E": LidarSpec("HDL-64E", beams=64, width=900, fov_up_deg=3.0, fov_down_deg=25.0, max_range=80.0),
-    "HDL-32E": LidarSpec("HDL-32E", beams=32, width=900, fov_up_deg=10.67, fov_down_deg=30.67,
-                         max_range=80.0),
-    "VLP-16": LidarSpec("VLP-16", beams=16, width=900, fov_up_deg=15.0, fov_down_deg=15.0, max_range=80.0),
-    "OS1-64": LidarSpec("OS1-64", beams=64, width=1024, fov_up_deg=22.5, fov_down_deg=22.5,
-                        max_range=120.0),
-    "OS1-128": LidarSpec("OS1-128", beams=128, width=1024, fov_up_deg=22.5, fov_down_deg=22.5,
-                         max_range=120.0),
+def _uniform_beams(top_deg: float, bottom_deg: float, n: int) -> tuple[float, ...]:
+    return tuple(float(v) for v in np.linspace(top_deg, bottom_deg, n))
+
+
+# Published beam elevations (degrees, top first) of the presets' sensors, from the manufacturers' documents
+# (nominal values: each unit's calibration differs by a few hundredths of a degree). Facts only:
+# * Velodyne HDL-64E S2 (KITTI's sensor), "HDL-64E S2 User's Manual and Programming Guide" and datasheet:
+#   +2.0 to -24.9 deg in two blocks of 32 lasers, the upper block +2.0 to -8.33 deg (~1/3 deg apart), the
+#   lower block -8.87 to -24.87 deg (~1/2 deg apart). The beams are not evenly spaced, so the evenly spaced
+#   rows of the 64-row image leave some rows empty.
+# * Velodyne HDL-32E, "HDL-32E User's Manual" (laser elevation table): +10.67 to -30.67 deg, 1.33 deg apart.
+# * Velodyne VLP-16, "VLP-16 User Manual" (vertical angles table): +15 to -15 deg, 2 deg apart.
+# * Ouster OS1-64 / OS1-128 (Rev 6), "OS1 Mid-Range High-Resolution Imaging Lidar" datasheet: 45 deg
+#   vertical field of view (+22.5 to -22.5 deg), uniform beam spacing.
+# * Ouster OS0-64 / OS0-128 (Rev 6), "OS0 Ultra-Wide View High-Resolution Imaging Lidar" datasheet: 90 deg
+#   vertical field of view (+45 to -45 deg), uniform beam spacing.
+BEAM_ELEVATIONS_DEG: dict[str, tuple[float, ...]] = {
+    "HDL-64E": _uniform_beams(2.0, -8.33, 32) + _uniform_beams(-8.87, -24.87, 32),
+    "HDL-32E": _uniform_beams(10.67, -30.67, 32),
+    "VLP-16": _uniform_beams(15.0, -15.0, 16),
+    "OS1-64": _uniform_beams(22.5, -22.5, 64),
+    "OS1-128": _uniform_beams(22.5, -22.5, 128),
+    "OS0-64": _uniform_beams(45.0, -45.0, 64),
+    "OS0-128": _uniform_beams(45.0, -45.0, 128),
 }
+
+
+def _evenly_spaced_preset(name: str, width: int, max_range: float) -> LidarSpec:
+    """A preset whose image rows are centred on the sensor's evenly spaced beams: the field of view
+    reaches half a beam spacing beyond the outermost beams, so that no beam lies on the image's edge."""
+    table = BEAM_ELEVATIONS_DEG[name]
+    half = 0.5 * (table[0] - table[-1]) / (len(table) - 1)
+    return LidarSpec(name, beams=len(table), width=width, fov_up_deg=round(table[0] + half, 4),
+                     fov_down_deg=round(-table[-1] + half, 4), max_range=max_range)
+
+
+PRESETS: dict[str, LidarSpec] = {
+    # KITTI's Velodyne HDL-64E as used by OverlapNet / OverlapTransformer / CCTNet: 64x900, +3/-25 deg,
+    # evenly spaced rows (the shipped model's input; see model.canonical).
+    "HDL-64E": LidarSpec("HDL-64E", beams=64, width=900, fov_up_deg=3.0, fov_down_deg=25.0, max_range=80.0),
+    "HDL-32E": _evenly_spaced_preset("HDL-32E", 900, 80.0),
+    "VLP-16": _evenly_spaced_preset("VLP-16", 900, 80.0),
+    "OS1-64": _evenly_spaced_preset("OS1-64", 1024, 120.0),
+    "OS1-128": _evenly_spaced_preset("OS1-128", 1024, 120.0),
+    "OS0-64": _evenly_spaced_preset("OS0-64", 1024, 100.0),
+    "OS0-128": _evenly_spaced_preset("OS0-128", 1024, 100.0),
+}
+
+
+def datasheet_elevations_deg(name: str) -> np.ndarray:
+    """The published beam elevations (degrees, top first) of a preset's sensor; KeyError if unknown."""
+    for key, table in BEAM_ELEVATIONS_DEG.items():
+        if key.lower() == name.lower():
+            return np.array(table, dtype=np.float64)
+    raise KeyError(f"no published beam table for {name!r}; known: {', '.join(BEAM_ELEVATIONS_DEG)}")
 
 
 def get_preset(name: str) -> LidarSpec:

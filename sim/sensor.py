@@ -1,10 +1,22 @@
 """A spinning LiDAR: the ray fan of a ``LidarSpec`` preset, and what turns exact hits into a scan.
 
-The beams sit at the preset's row centres (so the projection fills every row) with a small fixed
-per-beam calibration jitter in elevation and azimuth, as real units have. A scan applies, in order:
-the ego vehicle's own body (rays hitting it return nothing, as the bottom rows of a KITTI scan show),
-Gaussian range noise, random dropouts, extra dropouts on dark surfaces at grazing incidence and at long
-range, and an intensity from the surface albedo and the incidence angle.
+The beams sit at the preset's row centres (layout ``preset``), at the HDL-64E block layout the shipped
+model was trained on (``hdl64e``) or at the sensor's published beam table (``datasheet``, see
+``model.range_image.BEAM_ELEVATIONS_DEG``), with a small fixed per-beam calibration jitter in elevation
+and azimuth, as real units have. A scan applies, in order: the ego vehicle's own body (rays hitting it
+return nothing, as the bottom rows of a KITTI scan show), the loss of returns, range noise, and an
+intensity from the surface albedo and the incidence angle.
+
+Two loss models: ``uniform`` (a fixed share of random dropouts plus a loss growing with range) and
+``power``, closer to a real receiver: a return is detected with a probability that rises with its
+received power, albedo x cos(incidence) x beam gain / range^2, against the sensor's threshold (the range
+at which a 10 % Lambertian target at normal incidence is seen half of the time). Dark, grazing and far
+surfaces fade out first, and each beam has a fixed gain (real units have weaker and stronger lasers), so
+losses cluster by surface, range and ring instead of falling like salt and pepper. Range noise grows with
+range (``range_noise_std + range_noise_per_m * r``).
+
+``realistic_sensor(preset)`` gives each preset's sensor with its datasheet figures (firings per
+revolution at 10 Hz, maximum range, precision, detection range).
 """
 
 from __future__ import annotations
@@ -14,13 +26,16 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from model.range_image import LidarSpec, get_preset
+from model.range_image import LidarSpec, datasheet_elevations_deg, get_preset
 from sim.materials import ALBEDO, DARK, POROUS
 from sim.raycast import NO_HIT, Hits, RayPattern, cast
 from sim.scene import Ground, PrimitiveBuilder, Scene
 
 EGO_OBJECT: int = -2
-BEAM_LAYOUTS: tuple[str, ...] = ("preset", "hdl64e")
+BEAM_LAYOUTS: tuple[str, ...] = ("preset", "hdl64e", "datasheet")
+DETECTION_MODELS: tuple[str, ...] = ("uniform", "power")
+# Albedo of the reference target of a datasheet's detection range (10 % Lambertian).
+REFERENCE_ALBEDO: float = 0.1
 # Velodyne HDL-64E laser blocks: (top, bottom, count) elevations in degrees.
 HDL64E_BLOCKS: tuple[tuple[float, float, int], ...] = ((2.0, -8.33, 32), (-8.83, -24.33, 32))
 
@@ -33,6 +48,11 @@ def beam_elevations_deg(spec: LidarSpec, layout: str) -> np.ndarray:
         if spec.beams != sum(b[2] for b in HDL64E_BLOCKS):
             raise ValueError(f"the hdl64e layout has 64 beams, the preset {spec.name} has {spec.beams}")
         return np.concatenate([np.linspace(top, bottom, n) for top, bottom, n in HDL64E_BLOCKS])
+    if layout == "datasheet":
+        table = datasheet_elevations_deg(spec.name)
+        if len(table) != spec.beams:
+            raise ValueError(f"the {spec.name} beam table has {len(table)} beams, the preset {spec.beams}")
+        return table
     raise ValueError(f"unknown beam layout {layout!r}; known: {', '.join(BEAM_LAYOUTS)}")
 
 
@@ -47,11 +67,20 @@ class SensorConfig:
             "hdl64e" uses the real HDL-64E's two blocks of 32 lasers (+2 to -8.33 deg every 1/3 deg,
             -8.83 to -24.33 deg every 1/2 deg), which leaves some rows empty as in KITTI.
         columns: firings per revolution (rays per beam); 2000 gives 128,000 rays for 64 beams.
+            "datasheet" uses the sensor's published beam table (``model.range_image.BEAM_ELEVATIONS_DEG``).
         max_range: farthest return, metres (the projection may clip closer).
         mount_height: sensor height above the ground, metres.
-        range_noise_std: Gaussian range noise, metres.
+        range_noise_std: Gaussian range noise at zero range, metres.
+        range_noise_per_m: growth of the range noise's standard deviation per metre of range.
+        detection: "uniform" (``dropout`` + ``far_dropout``) or "power" (``dropout`` + received power
+            against ``detection_range_10pct``, see the module docstring).
         dropout: probability that any return is lost.
-        far_dropout: extra loss probability reached at ``max_range`` (grows with (r/max_range)^2).
+        far_dropout: uniform model: extra loss probability reached at ``max_range`` (grows with
+            (r/max_range)^2).
+        detection_range_10pct: power model: range (m) at which a 10 % target at normal incidence is
+            detected with probability 1/2.
+        detection_softness: power model: width of the detection curve in natural-log units of power.
+        beam_gain_spread: power model: standard deviation of the fixed per-beam log gain.
         dark_grazing_cos: dark surfaces (glass, dark paint) lose returns below this incidence cosine.
         intensity_noise_std: additive intensity noise.
         intensity_floor: weaker returns read as intensity 0 (KITTI has ~10% zeros); values are
@@ -70,8 +99,13 @@ class SensorConfig:
     max_range: float = 100.0
     mount_height: float = 1.73
     range_noise_std: float = 0.02
+    range_noise_per_m: float = 0.0
+    detection: str = "uniform"
     dropout: float = 0.03
     far_dropout: float = 0.35
+    detection_range_10pct: float = 50.0
+    detection_softness: float = 0.35
+    beam_gain_spread: float = 0.0
     dark_grazing_cos: float = 0.35
     intensity_noise_std: float = 0.07
     intensity_floor: float = 0.1
@@ -105,6 +139,11 @@ class Lidar:
             config.elevation_jitter_rows * row_deg)
         column_rad = 2 * math.pi / config.columns
         az_off = calib.uniform(-1, 1, self.spec.beams) * config.azimuth_jitter_cols * column_rad
+        # Drawn after the jitters, so that adding it left every earlier layout unchanged.
+        self.beam_log_gain = calib.normal(0.0, 1.0, self.spec.beams) * config.beam_gain_spread
+        if config.detection not in DETECTION_MODELS:
+            raise ValueError(f"unknown detection model {config.detection!r}; "
+                             f"known: {', '.join(DETECTION_MODELS)}")
         self.pattern = RayPattern(np.radians(elev), az_off, config.columns)
         self.directions = self.pattern.directions()
         # The ego body does not move relative to the sensor: its hits are the same in every frame.
@@ -139,14 +178,19 @@ class Lidar:
         keep = np.isfinite(hits.t) & (hits.obj != EGO_OBJECT)
         n = len(hits.t)
         u = rng.random(n)
-        far = c.far_dropout * np.square(np.minimum(np.where(keep, hits.t, 0.0) / c.max_range, 1.0))
-        keep &= u >= c.dropout + far
+        if c.detection == "uniform":
+            far = c.far_dropout * np.square(np.minimum(np.where(keep, hits.t, 0.0) / c.max_range, 1.0))
+            keep &= u >= c.dropout + far
+        else:
+            keep &= u >= c.dropout
+            keep &= rng.random(n) < self.detection_probability(hits)
         dark = DARK[hits.material] & (hits.cos_incidence < c.dark_grazing_cos)
         keep &= ~dark
         porous = POROUS[hits.material]
         keep &= ~(porous & (rng.random(n) < c.foliage_pass))
         ids = np.nonzero(keep)[0]
-        r = hits.t[ids] + rng.normal(0.0, c.range_noise_std, len(ids))
+        sigma = c.range_noise_std + c.range_noise_per_m * hits.t[ids]
+        r = hits.t[ids] + rng.normal(0.0, 1.0, len(ids)) * sigma
         r += np.where(porous[ids], rng.exponential(c.foliage_depth, len(ids)), 0.0)
         albedo = ALBEDO[hits.material[ids]]
         intensity = albedo * (0.5 + 0.5 * hits.cos_incidence[ids])
@@ -156,6 +200,64 @@ class Lidar:
         xyz = self.directions[ids] * r[:, None]
         points = np.concatenate([xyz, intensity[:, None]], axis=1).astype(np.float32)
         return points, hits.obj[ids]
+
+
+    def detection_probability(self, hits: Hits) -> np.ndarray:
+        """Power model: probability that each ray's return is detected (0 where there is no hit)."""
+        c = self.config
+        t = np.where(np.isfinite(hits.t), np.maximum(hits.t, 1e-3), np.inf)
+        gain = np.repeat(self.beam_log_gain, self.pattern.columns)
+        with np.errstate(divide="ignore"):
+            log_power = (np.log(ALBEDO[hits.material] * np.maximum(hits.cos_incidence, 1e-6)) + gain
+                         - 2.0 * np.log(t))
+        threshold = math.log(REFERENCE_ALBEDO) - 2.0 * math.log(c.detection_range_10pct)
+        z = np.clip((log_power - threshold) / c.detection_softness, -50.0, 50.0)
+        return 1.0 / (1.0 + np.exp(-z))
+
+
+@dataclass(frozen=True)
+class Datasheet:
+    """A sensor's published figures that the simulator uses (10 Hz rotation)."""
+
+    columns: int
+    max_range: float
+    range_noise_std: float
+    range_noise_per_m: float
+    detection_range_10pct: float
+
+
+# Firings per revolution at 10 Hz, maximum range (m), range precision (1 sigma, m, plus its growth per
+# metre) and the range at which a 10 % target is detected, from the documents cited at
+# model.range_image.BEAM_ELEVATIONS_DEG: HDL-64E S2 0.17 deg azimuth resolution at 10 Hz, 120 m,
+# < 2 cm, 50 m on 10 % targets (pavement); HDL-32E 0.16 deg, 80-100 m, 2 cm; VLP-16 0.2 deg, 100 m, 3 cm;
+# OS1 (Rev 6) 1024 columns, 120 m at 80 % / ~45 m at 10 %, 1-3 cm; OS0 (Rev 6) 1024 columns, 50 m at
+# 80 % / ~20 m at 10 %, 1.5-5 cm.
+DATASHEETS: dict[str, Datasheet] = {
+    "HDL-64E": Datasheet(2083, 120.0, 0.015, 0.0002, 50.0),
+    "HDL-32E": Datasheet(2250, 100.0, 0.015, 0.0002, 35.0),
+    "VLP-16": Datasheet(1800, 100.0, 0.02, 0.0002, 35.0),
+    "OS1-64": Datasheet(1024, 120.0, 0.01, 0.0003, 45.0),
+    "OS1-128": Datasheet(1024, 120.0, 0.01, 0.0003, 45.0),
+    "OS0-64": Datasheet(1024, 75.0, 0.015, 0.0005, 20.0),
+    "OS0-128": Datasheet(1024, 75.0, 0.015, 0.0005, 20.0),
+}
+# The realistic sensor's loss model: a small residual of random losses, a per-beam gain spread.
+REALISTIC_DROPOUT: float = 0.003
+REALISTIC_BEAM_GAIN_SPREAD: float = 0.25
+
+
+def realistic_sensor(preset: str, **overrides: object) -> SensorConfig:
+    """A preset's sensor with its published beam table, density, range, precision and the power loss
+    model (``overrides`` replace any field, e.g. ``columns=900`` for fast tests)."""
+    spec = get_preset(preset)
+    sheet = DATASHEETS[spec.name]
+    fields = {"preset": spec.name, "beam_layout": "datasheet", "columns": sheet.columns,
+              "max_range": sheet.max_range, "range_noise_std": sheet.range_noise_std,
+              "range_noise_per_m": sheet.range_noise_per_m, "detection": "power",
+              "dropout": REALISTIC_DROPOUT, "detection_range_10pct": sheet.detection_range_10pct,
+              "beam_gain_spread": REALISTIC_BEAM_GAIN_SPREAD}
+    fields.update(overrides)
+    return SensorConfig(**fields)  # type: ignore[arg-type]
 
 
 def cast_local(scene: Scene, pattern: RayPattern, directions: np.ndarray) -> Hits:
