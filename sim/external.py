@@ -2,9 +2,11 @@
 
 The driven path, shifted from the right-hand lane to the road's centreline, becomes the road network:
 it is cut into pieces, and the pieces that drive over a road already laid (a revisit) are dropped, so a
-street driven twice gets one frontage. The ground is the plane fitted to the sensor heights minus the mount
-height. Poses are used as given (6-DoF); visits (for the parked cars) change each time the trajectory
-comes back to a place it has seen.
+street driven twice gets one frontage. The ground follows the trajectory's hills: the plane fitted to the
+points one mount height below the sensor (along each pose's own z axis), plus a smooth raster of what that
+plane misses, interpolated from the nearest of those points, so that the sensor stays at its mount height
+above the ground on a hilly route. Poses are used as given (6-DoF); visits (for the parked cars) change
+each time the trajectory comes back to a place it has seen.
 """
 
 from __future__ import annotations
@@ -23,6 +25,12 @@ from sim.world import ROAD_SAMPLE_STEP, RoadGraph, Town, _resample, polyline_fra
 PIECE_LENGTH: float = 20.0
 # Shortest stretch of new road worth a frontage, metres.
 MIN_ROAD_LENGTH: float = 15.0
+# Terrain raster: node spacing and margin beyond the path (metres), and the ground points (nearest first)
+# that each node's height is interpolated from, by inverse squared distance (+ TERRAIN_SOFTENING m^2).
+TERRAIN_CELL: float = 2.0
+TERRAIN_MARGIN: float = 120.0
+TERRAIN_NEIGHBOURS: int = 8
+TERRAIN_SOFTENING: float = 1.0
 
 
 def _euler_zyx(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -73,6 +81,29 @@ def road_graph_along(xy: np.ndarray, lane_offset: float,
     return RoadGraph(np.array(nodes), edges, polylines), centre
 
 
+def terrain_from_poses(poses: np.ndarray, mount_height: float
+                       ) -> tuple[tuple[float, float, float], tuple[np.ndarray, tuple[float, float], float]]:
+    """Ground under a trajectory: the points ``mount_height`` below each sensor along its own z axis, as a
+    fitted plane ``(g0, gx, gy)`` plus a raster ``(height_map, origin, cell)`` of the residual heights."""
+    from scipy.spatial import cKDTree
+
+    below = poses[:, :3, 3] - mount_height * poses[:, :3, 2]
+    design = np.c_[np.ones(len(below)), below[:, :2]]
+    g0, gx, gy = np.linalg.lstsq(design, below[:, 2], rcond=None)[0]
+    residual = below[:, 2] - design @ np.array([g0, gx, gy])
+    lo = below[:, :2].min(axis=0) - TERRAIN_MARGIN
+    hi = below[:, :2].max(axis=0) + TERRAIN_MARGIN
+    nx, ny = (np.ceil((hi - lo) / TERRAIN_CELL).astype(int) + 1).tolist()
+    gxs, gys = np.meshgrid(lo[0] + TERRAIN_CELL * np.arange(nx), lo[1] + TERRAIN_CELL * np.arange(ny))
+    k = min(TERRAIN_NEIGHBOURS, len(below))
+    dist, idx = cKDTree(below[:, :2]).query(np.c_[gxs.ravel(), gys.ravel()], k=k)
+    dist, idx = dist.reshape(len(dist), -1), idx.reshape(len(idx), -1)
+    w = 1.0 / (np.square(dist) + TERRAIN_SOFTENING)
+    heights = (w * residual[idx]).sum(axis=1) / w.sum(axis=1)
+    plane = (float(g0), float(gx), float(gy))
+    return plane, (heights.reshape(ny, nx), (float(lo[0]), float(lo[1])), TERRAIN_CELL)
+
+
 def plan_external(lidar_poses: np.ndarray, cfg: SequenceConfig, seed: int,
                   frame_dt: float = 0.1) -> SequencePlan:
     """A ``SequencePlan`` whose town is built along ``lidar_poses`` (N, 4, 4), one frame per pose."""
@@ -83,10 +114,9 @@ def plan_external(lidar_poses: np.ndarray, cfg: SequenceConfig, seed: int,
     yaw, pitch, roll = _euler_zyx(poses)
     tc = cfg.town
     graph, centre = road_graph_along(xy, cfg.route.lane_offset, tc.road_half_width)
-    design = np.c_[np.ones(len(xy)), xy]
-    g0, gx, gy = np.linalg.lstsq(design, z - cfg.sensor.mount_height, rcond=None)[0]
+    plane, height = terrain_from_poses(poses, cfg.sensor.mount_height)
     rng = np.random.default_rng([seed, cfg.town_seed, 17])
-    town: Town = populate(tc, seed, rng, graph, (float(g0), float(gx), float(gy)), road_points=centre)
+    town: Town = populate(tc, seed, rng, graph, plane, road_points=centre, height=height)
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     of, _ = revisits(xy, yaw, s, REVISIT_RADIUS, REVISIT_EXCLUDE_M)
     is_revisit = of >= 0

@@ -1,5 +1,8 @@
 """Named simulator presets: ``tiny`` (unit tests), ``demo`` (under a minute), benchmark splits
-``train`` (and ``train_sparse``) / ``val`` (and ``val_city``) / ``test``. A preset is a list of sequences;
+``train`` (and ``train_sparse``) / ``val`` (and ``val_city``) / ``test``, and the realistic worlds and
+sensors ``kitti_like`` (HDL-64E), ``os0_like`` (OS0-64) and ``tiny_real`` (unit tests): irregular facades,
+clustered tree crowns, bushes, more poles and parked cars, each sensor's published beam table, density and
+power-based losses (``sim.sensor.realistic_sensor``). A preset is a list of sequences;
 each names its town, route, movables and sensor configuration and a seed offset, so ``--seed`` changes every
 random draw of a preset at once.
 """
@@ -9,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 from sim.movables import MovablesConfig
-from sim.sensor import SensorConfig
+from sim.sensor import SensorConfig, realistic_sensor
 from sim.trajectory import RouteConfig
 from sim.world import TownConfig
 
@@ -41,6 +44,15 @@ SMALL_TOWN = TownConfig(blocks_x=3, blocks_y=3, block_size=70.0, boundary_dead_e
                         building_width=(6.0, 18.0), building_depth=(6.0, 14.0), dead_end_length=(25.0, 40.0))
 CITY = TownConfig()
 VAL_TOWN = TownConfig(block_size=80.0)
+# Street furniture closer to a real street's (KITTI's residential streets: poles every ~10-25 m, most
+# parking taken), irregular facades, clustered crowns, bushes.
+REALISM = {"facade_prob": 0.7, "irregular_trees": True, "bush_prob": 0.6, "tree_prob": 0.8,
+           "static_parked_prob": 0.6, "pole_spacing": (10.0, 25.0)}
+REALISTIC_CITY = replace(CITY, **REALISM)
+REALISTIC_SMALL_TOWN = replace(SMALL_TOWN, **REALISM)
+# Towns of the realistic presets (+ 1000 per seed), apart from every other preset's.
+KITTI_LIKE_TOWN: int = 600
+OS0_LIKE_TOWN: int = 700
 
 
 def _sparse(c: SequenceConfig) -> SequenceConfig:
@@ -87,10 +99,19 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
         # Validation drawn like the test split (the town kind, route and traffic of ``test``) in towns of
         # its own (250, plus 1000 per seed). ``val``'s smaller-block towns did not predict test well.
         "val_city": [replace(test, town_seed=VAL_CITY_TOWN, seed_offset=VAL_CITY_SEED_OFFSET)],
+        "tiny_real": [SequenceConfig("00", REALISTIC_SMALL_TOWN, tiny_route,
+                                     sensor=realistic_sensor("HDL-64E", columns=900), town_seed=3)],
+        "kitti_like": [SequenceConfig("00", REALISTIC_CITY, RouteConfig(legs=("loop", "loop_rev")),
+                                      sensor=realistic_sensor("HDL-64E"), town_seed=KITTI_LIKE_TOWN,
+                                      seed_offset=40)],
+        "os0_like": [SequenceConfig("00", REALISTIC_CITY, RouteConfig(legs=("loop", "loop_rev")),
+                                    sensor=realistic_sensor("OS0-64"), town_seed=OS0_LIKE_TOWN,
+                                    seed_offset=50)],
     }
 
 
-PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "train_sparse", "val", "val_city", "test")
+PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "train_sparse", "val", "val_city", "test",
+                                 "tiny_real", "kitti_like", "os0_like")
 
 
 def get_sim_preset(name: str) -> list[SequenceConfig]:

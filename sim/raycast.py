@@ -29,6 +29,10 @@ COLUMN_MARGIN: int = 1
 TILT_AZIMUTH_PAD: float = 2.0
 # Directions with a component smaller than this are treated as parallel to a slab or plane.
 PARALLEL_EPS: float = 1e-12
+# Ground with a height raster: Newton steps from the tangent plane, and the largest height error (metres)
+# of a converged hit.
+GROUND_NEWTON_STEPS: int = 6
+GROUND_TOLERANCE: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -260,18 +264,29 @@ _HITTERS = {BOX_FIELDS: _hit_boxes, CYLINDER_FIELDS: _hit_cylinders, SPHEROID_FI
 
 def _hit_ground(ground: Ground, dirs: np.ndarray, sensor_xyz: tuple[float, float, float],
                 rot: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Intersect every ray with the ground plane; returns t, cos incidence and ground material."""
+    """Intersect every ray with the ground; returns t, cos incidence and ground material.
+
+    A plane is intersected exactly. With a height raster, the ground's tangent plane at the sensor gives a
+    first range, refined by Newton steps on ``z(t) - height(x(t), y(t))``; rays that do not converge onto
+    the terrain within ``GROUND_TOLERANCE`` have no ground hit (the terrain is smooth: road grades).
+    """
     x0, y0, z0 = sensor_xyz
-    gx, gy = ground.gx, ground.gy
+    if ground.height_map is None:
+        gx, gy, h0 = ground.gx, ground.gy, float(ground.height(x0, y0))
+    else:
+        h_arr, gx_arr, gy_arr = ground.height_and_slope(np.array([x0]), np.array([y0]))
+        gx, gy, h0 = float(gx_arr[0]), float(gy_arr[0]), float(h_arr[0])
     # Plane in the sensor frame: p_z - a p_x - b p_y = h.
     a = gx * rot[0, 0] + gy * rot[1, 0]
     b = gx * rot[0, 1] + gy * rot[1, 1]
-    h = float(ground.height(x0, y0)) - z0
+    h = h0 - z0
     denom = dirs[:, 2] - a * dirs[:, 0] - b * dirs[:, 1]
     with np.errstate(divide="ignore", invalid="ignore"):
         t = h / denom
     t = np.where((t > 0) & np.isfinite(t), t, NO_HIT)
     cos_inc = np.abs(denom) / math.sqrt(1.0 + a * a + b * b)
+    if ground.height_map is not None:
+        t, cos_inc = _refine_on_terrain(ground, dirs, sensor_xyz, rot, t)
     hit = np.isfinite(t)
     material = np.full(len(dirs), ground.default_material, dtype=np.int16)
     if hit.any():
@@ -279,6 +294,34 @@ def _hit_ground(ground: Ground, dirs: np.ndarray, sensor_xyz: tuple[float, float
         world = local @ rot.T
         material[hit] = ground.material_at(world[:, 0] + x0, world[:, 1] + y0)
     return t, cos_inc, material
+
+
+def _refine_on_terrain(ground: Ground, dirs: np.ndarray, sensor_xyz: tuple[float, float, float],
+                       rot: np.ndarray, t_plane: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Newton steps from the tangent-plane ranges onto the height raster (see ``_hit_ground``)."""
+    x0, y0, z0 = sensor_xyz
+    t_out = np.full(len(dirs), NO_HIT)
+    cos_out = np.zeros(len(dirs))
+    ids = np.nonzero(np.isfinite(t_plane))[0]
+    if len(ids) == 0:
+        return t_out, cos_out
+    horizontal = dirs[ids, :2] @ rot.T
+    dx, dy, dz = horizontal[:, 0], horizontal[:, 1], dirs[ids, 2]
+    t = t_plane[ids].copy()
+    for _ in range(GROUND_NEWTON_STEPS):
+        h, hx, hy = ground.height_and_slope(x0 + t * dx, y0 + t * dy)
+        f = z0 + t * dz - h
+        slope = dz - hx * dx - hy * dy
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(slope < -PARALLEL_EPS, f / slope, 0.0)
+        t = np.maximum(t - step, 0.0)
+    h, hx, hy = ground.height_and_slope(x0 + t * dx, y0 + t * dy)
+    ok = (np.abs(z0 + t * dz - h) < GROUND_TOLERANCE) & (t > 0)
+    normal = np.stack([-hx, -hy, np.ones_like(hx)], axis=1)
+    cos = np.abs(normal[:, 0] * dx + normal[:, 1] * dy + normal[:, 2] * dz) / np.linalg.norm(normal, axis=1)
+    t_out[ids[ok]] = t[ok]
+    cos_out[ids[ok]] = cos[ok]
+    return t_out, cos_out
 
 
 def cast(scene: Scene, pattern: RayPattern, x: float, y: float, z: float, yaw: float,

@@ -7,7 +7,8 @@ Every solid is one of three exact shapes, all upright (the z axis is "up" everyw
 * vertical cylinders: axis ``(cx, cy)``, radius ``r``, span ``[z0, z1]`` (trunks, poles, pedestrians);
 * spheroids: centre ``(cx, cy, cz)``, horizontal radius ``r``, vertical radius ``rz`` (tree crowns).
 
-plus the ground, an inclined plane ``z = g0 + gx * x + gy * y``. Upright shapes stay upright when the
+plus the ground, an inclined plane ``z = g0 + gx * x + gy * y``, optionally plus a smooth height raster
+(terrain that follows a real trajectory's hills). Upright shapes stay upright when the
 sensor yaws, which keeps every intersection routine exact and cheap.
 
 Each primitive carries a material id (see ``sim.materials``) and an object id: ``-1`` for the static
@@ -100,10 +101,12 @@ class PrimitiveBuilder:
 
 @dataclass(frozen=True)
 class Ground:
-    """Inclined ground plane ``z = g0 + gx*x + gy*y`` and an optional material raster.
+    """Ground ``z = g0 + gx*x + gy*y (+ height raster)`` and an optional material raster.
 
     ``material_map`` (H, W) int16 holds the ground material per cell of ``cell`` metres, cell (0, 0) at
-    world ``origin``; outside the raster the ground is ``default_material``.
+    world ``origin``; outside the raster the ground is ``default_material``. ``height_map`` (H', W')
+    float64, if given, holds heights added to the plane at the nodes of a grid of ``height_cell`` metres,
+    node (0, 0) at ``height_origin``, interpolated bilinearly (clamped at the raster's edges).
     """
 
     g0: float
@@ -113,9 +116,38 @@ class Ground:
     material_map: np.ndarray | None = None
     origin: tuple[float, float] = (0.0, 0.0)
     cell: float = 1.0
+    height_map: np.ndarray | None = None
+    height_origin: tuple[float, float] = (0.0, 0.0)
+    height_cell: float = 1.0
 
     def height(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray | float:
-        return self.g0 + self.gx * x + self.gy * y
+        plane = self.g0 + self.gx * x + self.gy * y
+        if self.height_map is None:
+            return plane
+        offset, _, _ = self._raster(self.height_map, x, y)
+        return plane + (offset if np.ndim(offset) else float(offset))
+
+    def height_and_slope(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Height and its derivatives d/dx, d/dy at points (arrays)."""
+        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        plane = self.g0 + self.gx * x + self.gy * y
+        if self.height_map is None:
+            return plane, np.full(x.shape, self.gx), np.full(x.shape, self.gy)
+        h, hx, hy = self._raster(self.height_map, x, y)
+        return plane + h, self.gx + hx, self.gy + hy
+
+    def _raster(self, hm: np.ndarray, x: np.ndarray | float, y: np.ndarray | float) -> tuple[np.ndarray, ...]:
+        fx = np.clip((np.asarray(x, dtype=np.float64) - self.height_origin[0]) / self.height_cell,
+                     0.0, hm.shape[1] - 1.000001)
+        fy = np.clip((np.asarray(y, dtype=np.float64) - self.height_origin[1]) / self.height_cell,
+                     0.0, hm.shape[0] - 1.000001)
+        j, i = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+        ax, ay = fx - j, fy - i
+        h00, h01, h10, h11 = hm[i, j], hm[i, j + 1], hm[i + 1, j], hm[i + 1, j + 1]
+        h = (h00 * (1 - ax) + h01 * ax) * (1 - ay) + (h10 * (1 - ax) + h11 * ax) * ay
+        hx = ((h01 - h00) * (1 - ay) + (h11 - h10) * ay) / self.height_cell
+        hy = ((h10 - h00) * (1 - ax) + (h11 - h01) * ax) / self.height_cell
+        return h, hx, hy
 
     def material_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         out = np.full(np.shape(x), self.default_material, dtype=np.int16)

@@ -16,7 +16,7 @@ Free parking slots are kept for ``sim.movables``, which fills them differently o
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -74,6 +74,13 @@ class TownConfig:
     static_parked_prob: float = 0.3
     sign_prob: float = 0.5
     max_slope: float = 0.02
+    # Realism (all off by default, which leaves the benchmark towns and the demo's world unchanged):
+    # irregular facades (street face in segments of their own setback and height, balconies, a set-back
+    # top storey), tree crowns as clusters of spheroids, bushes and hedges in front of the buildings.
+    facade_prob: float = 0.0
+    irregular_trees: bool = False
+    bush_prob: float = 0.0
+    bush_spacing: tuple[float, float] = (3.0, 7.0)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -233,6 +240,7 @@ class Frontage:
     fence_height: float | None
     wall: bool
     parked_prob: float
+    bush_spacing: float | None = None
 
 
 def _random_frontage(cfg: TownConfig, rng: np.random.Generator) -> Frontage:
@@ -244,12 +252,15 @@ def _random_frontage(cfg: TownConfig, rng: np.random.Generator) -> Frontage:
                           rng.uniform(*cfg.gap) if rng.random() > cfg.empty_lot_prob else 25.0,
                           int(rng.choice(mats, p=BUILDING_MATERIAL_WEIGHTS)),
                           bool(rng.random() < cfg.annex_prob)))
-    return Frontage(tuple(buildings),
-                    rng.uniform(*cfg.tree_spacing) if rng.random() < cfg.tree_prob else None,
-                    rng.uniform(*cfg.pole_spacing),
-                    rng.uniform(1.0, 2.2) if rng.random() < cfg.fence_prob else None,
-                    bool(rng.random() < cfg.wall_prob),
-                    cfg.static_parked_prob * rng.uniform(0.3, 1.7))
+    fr = Frontage(tuple(buildings),
+                  rng.uniform(*cfg.tree_spacing) if rng.random() < cfg.tree_prob else None,
+                  rng.uniform(*cfg.pole_spacing),
+                  rng.uniform(1.0, 2.2) if rng.random() < cfg.fence_prob else None,
+                  bool(rng.random() < cfg.wall_prob),
+                  cfg.static_parked_prob * rng.uniform(0.3, 1.7))
+    if cfg.bush_prob > 0 and rng.random() < cfg.bush_prob:  # no draw when off: default towns unchanged
+        fr = replace(fr, bush_spacing=float(rng.uniform(*cfg.bush_spacing)))
+    return fr
 
 
 class _Placer:
@@ -284,6 +295,53 @@ def add_car(b: PrimitiveBuilder, x: float, y: float, yaw: float, ground_z: float
     c, s = math.cos(yaw), math.sin(yaw)
     b.box(x + back * c, y + back * s, ground_z + body_top, ground_z + body_top + rng.uniform(0.4, 0.6),
           0.28 * length, 0.45 * width, yaw, mid("car_glass"), obj)
+
+
+def add_irregular_building(b: PrimitiveBuilder, c: np.ndarray, yaw: float, n: np.ndarray, w: float, d: float,
+                           h: float, z: float, mat: int, rng: np.random.Generator) -> None:
+    """A building of ``w`` x ``d`` x ``h`` at ``c`` (street side towards ``-n``) whose street face is not a
+    plane: 2-4 segments, each with its own setback (0-2 m) and height, balconies on some floors and a
+    set-back top storey on some segments."""
+    along = np.array([math.cos(yaw), math.sin(yaw)])
+    segments = int(rng.integers(2, 5))
+    seg_w = w / segments
+    for k in range(segments):
+        back = rng.uniform(0.0, min(2.0, 0.4 * d))
+        depth = d - back
+        hk = h * rng.uniform(0.75, 1.15)
+        centre = c + along * (-0.5 * w + (k + 0.5) * seg_w) + n * (0.5 * back)
+        b.box(centre[0], centre[1], z - 0.5, z + hk, 0.5 * seg_w, 0.5 * depth, yaw, mat)
+        face = centre - n * (0.5 * depth)
+        if hk > 6.0 and rng.random() < 0.5:  # balconies: slabs with a railing, one per floor
+            width = seg_w * rng.uniform(0.4, 0.8)
+            out = rng.uniform(0.8, 1.5)
+            slab = face - n * (0.5 * out)
+            for floor in np.arange(3.0, hk - 2.0, 3.0):
+                b.box(slab[0], slab[1], z + floor, z + floor + 1.0, 0.5 * width, 0.5 * out, yaw,
+                      mid("concrete_wall"))
+        if hk > 8.0 and rng.random() < 0.4:  # a top storey set back from the street face
+            top = centre + n * 1.5
+            b.box(top[0], top[1], z + hk, z + hk + rng.uniform(2.5, 3.2), 0.45 * seg_w, 0.5 * depth - 1.5,
+                  yaw, mat)
+
+
+def add_crown_cluster(b: PrimitiveBuilder, x: float, y: float, cz: float, r: float, rz: float,
+                      rng: np.random.Generator) -> None:
+    """An irregular tree crown: 3-6 overlapping foliage spheroids around ``(x, y, cz)``."""
+    for _ in range(int(rng.integers(3, 7))):
+        ox, oy = rng.normal(0.0, 0.35 * r, 2)
+        oz = rng.normal(0.0, 0.3 * rz)
+        b.spheroid(x + ox, y + oy, cz + oz, r * rng.uniform(0.45, 0.8), rz * rng.uniform(0.5, 0.85),
+                   mid("foliage"))
+
+
+def add_bush(b: PrimitiveBuilder, x: float, y: float, ground_z: float, rng: np.random.Generator) -> None:
+    """A bush: 2-5 small foliage spheroids resting on the ground, an irregular clump 0.5-1.8 m high."""
+    for _ in range(int(rng.integers(2, 6))):
+        r = rng.uniform(0.35, 0.9)
+        rz = r * rng.uniform(0.6, 1.1)
+        ox, oy = rng.normal(0.0, 0.5, 2)
+        b.spheroid(x + ox, y + oy, ground_z + rz * rng.uniform(0.4, 0.9), r, rz, mid("foliage"))
 
 
 def _place_side(pl: _Placer, poly: np.ndarray, side: float, fr: Frontage, rng: np.random.Generator,
@@ -323,7 +381,10 @@ def _place_side(pl: _Placer, poly: np.ndarray, side: float, fr: Frontage, rng: n
             c = p + n * (lot + setback + 0.5 * d)
             if pl.clear_of_roads(pl.footprint(c[0], c[1], 0.5 * w, 0.5 * d, yaw), lot - 0.5):
                 z = float(g.height(*c))
-                b.box(c[0], c[1], z - 0.5, z + h, 0.5 * w, 0.5 * d, yaw, mat)
+                if cfg.facade_prob > 0 and rng.random() < cfg.facade_prob:
+                    add_irregular_building(b, c, yaw, n, w, d, h, z, mat, rng)
+                else:
+                    b.box(c[0], c[1], z - 0.5, z + h, 0.5 * w, 0.5 * d, yaw, mat)
                 if annex:
                     a = c + n * (0.5 * d + 4.0) + np.array([math.cos(yaw), math.sin(yaw)]) * 0.25 * w
                     if pl.clear_of_roads(pl.footprint(a[0], a[1], 0.25 * w, 4.0, yaw), lot - 0.5):
@@ -345,8 +406,20 @@ def _place_side(pl: _Placer, poly: np.ndarray, side: float, fr: Frontage, rng: n
                 trunk = rng.uniform(2.0, 3.5)
                 rz = rng.uniform(1.3, 2.6)
                 b.cylinder(c[0], c[1], z, z + trunk, rng.uniform(0.15, 0.3), mid("bark"))
-                b.spheroid(c[0], c[1], z + trunk + 0.6 * rz, rng.uniform(1.5, 3.2), rz, mid("foliage"))
+                if cfg.irregular_trees:
+                    add_crown_cluster(b, c[0], c[1], z + trunk + 0.6 * rz, rng.uniform(1.5, 3.2), rz, rng)
+                else:
+                    b.spheroid(c[0], c[1], z + trunk + 0.6 * rz, rng.uniform(1.5, 3.2), rz, mid("foliage"))
             u += fr.tree_spacing
+    # Bushes and hedges in the front yards, between the sidewalk and the buildings.
+    if fr.bush_spacing is not None:
+        u = clear
+        while u < length - clear:
+            p, _, n = at(u)
+            c = p + n * (lot + rng.uniform(0.4, 1.2))
+            if pl.clear_of_roads(c[None], lot):
+                add_bush(b, c[0], c[1], float(g.height(*c)), rng)
+            u += fr.bush_spacing * rng.uniform(0.6, 1.4)
     # Street lights at the curb, a sign near the start of the street.
     u = clear + 0.5 * fr.pole_spacing
     while u < length - clear:
@@ -418,15 +491,19 @@ def generate_town(cfg: TownConfig, seed: int) -> Town:
 
 
 def populate(cfg: TownConfig, seed: int, rng: np.random.Generator, graph: RoadGraph,
-             plane: tuple[float, float, float], road_points: np.ndarray | None = None) -> Town:
+             plane: tuple[float, float, float], road_points: np.ndarray | None = None,
+             height: tuple[np.ndarray, tuple[float, float], float] | None = None) -> Town:
     """Ground, frontage and parking along the links of ``graph``.
 
     Args:
         plane: ground ``(g0, gx, gy)``: ``z = g0 + gx x + gy y``.
         road_points: (n, 2) points that count as road when rejecting objects (default: the links).
+        height: optional ``(height_map, origin, cell)`` raster added to the plane (see ``Ground``).
     """
     mat, origin = _ground_materials(graph, cfg)
-    ground = Ground(plane[0], plane[1], plane[2], mid("terrain"), mat, origin, GROUND_CELL)
+    raster = {} if height is None else {"height_map": height[0], "height_origin": height[1],
+                                        "height_cell": height[2]}
+    ground = Ground(plane[0], plane[1], plane[2], mid("terrain"), mat, origin, GROUND_CELL, **raster)
     placer = _Placer(cfg, np.concatenate(graph.polylines) if road_points is None else road_points, ground)
     templates = [_random_frontage(cfg, rng) for _ in range(cfg.templates)]
     slots: list[tuple[float, float, float]] = []
