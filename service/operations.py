@@ -124,7 +124,7 @@ def with_ring_keys(state: ServiceState, record: MapRecord,
     missing = [kf.id for kf in frames if kf.ring_key is None and kf.has_range_image]
     if not missing:
         return frames
-    spec = spec_of(record)
+    spec = image_spec(state, spec_of(record))
     keys: dict[int, np.ndarray] = {}
     for start in range(0, len(missing), RING_KEY_CHUNK):
         blobs = state.store.get_range_images(missing[start:start + RING_KEY_CHUNK])
@@ -193,16 +193,35 @@ def map_public(state: ServiceState, record: MapRecord) -> MapPublic:
 
 
 def check_geometry(state: ServiceState, spec: LidarSpec) -> None:
-    want = (int(state.model.config.height), int(state.model.config.width))
-    if spec.shape != want:
+    """Refuse a geometry none of whose elevations the model sees. A geometry of another image size is
+    resampled onto the model's rows and columns (``model.canonical``, see ``image_spec``)."""
+    from model.canonical import shares_rows
+
+    if spec.shape != state.model.spec.shape and not shares_rows(spec, state.model.spec):
         raise ApiError(422, "geometry_mismatch",
-                       f"the sensor makes {spec.beams}x{spec.width} range images, the model takes "
-                       f"{want[0]}x{want[1]}; pick a matching geometry")
+                       f"the sensor's field of view (+{spec.fov_up_deg} to -{spec.fov_down_deg} deg) misses "
+                       f"every row of the model's input (+{state.model.spec.fov_up_deg} to "
+                       f"-{state.model.spec.fov_down_deg} deg); pick a matching geometry")
+
+
+def image_spec(state: ServiceState, spec: LidarSpec) -> LidarSpec:
+    """Geometry of the range images kept and compared for a map of sensor ``spec``: its own when it makes
+    the model's image size (projected as given), else the model's (resampled by ``model.canonical``)."""
+    return spec if spec.shape == state.model.spec.shape else state.model.spec
+
+
+def model_image(state: ServiceState, img: np.ndarray, spec: LidarSpec) -> np.ndarray:
+    """A sensor's range image as the model's input (unchanged when it has the model's size)."""
+    if spec.shape == state.model.spec.shape:
+        return img
+    from model.canonical import resample_range_image
+
+    return resample_range_image(img, spec, state.model.spec)
 
 
 # ------------------------------------------------------------------------------------------------- embedding
 def _decode_all(state: ServiceState, spec: LidarSpec, scans: list[RawScan]) -> list[np.ndarray]:
-    return [to_range_image(decode_scan(s, state.settings), spec) for s in scans]
+    return [model_image(state, to_range_image(decode_scan(s, state.settings), spec), spec) for s in scans]
 
 
 async def embed(state: ServiceState, spec: LidarSpec, scans: list[RawScan], clock: Clock) -> list[Embedded]:
@@ -236,7 +255,7 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
               for m, e in zip(metas, embedded, strict=True)]
     if record.keep_range_images and frames:  # the key of the image as stored (after the codec)
         stored = np.stack([codec.decode_range_image(f.range_image) for f in frames])
-        keys = await run_in_threadpool(ring_keys_of, stored, spec_of(record))
+        keys = await run_in_threadpool(ring_keys_of, stored, image_spec(state, spec_of(record)))
         frames = [replace(f, ring_key=key) for f, key in zip(frames, keys, strict=True)]
     try:
         added = await run_in_threadpool(state.store.add_keyframes, record.id, frames)
@@ -414,7 +433,7 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         from service.ring_keys import query_ring_key
 
         skip = {kid for kid, _ in ranked}
-        query_key = await run_in_threadpool(query_ring_key, query.image, spec_of(record))
+        query_key = await run_in_threadpool(query_ring_key, query.image, image_spec(state, spec_of(record)))
         ranked += await run_in_threadpool(
             ring_key_candidates, index, query_key, query.descriptor,
             state.settings.rerank_ring_key_candidates, state.settings.rerank_ring_key_separation_m, skip,
@@ -437,7 +456,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     if candidates:
         clock.lap("search")
-        aligned = await run_in_threadpool(range_alignment, state, index, spec_of(record), query.image,
+        aligned = await run_in_threadpool(range_alignment, state, index, image_spec(state, spec_of(record)),
+                                          query.image,
                                           [kid for kid, _ in ranked], similarity, query_key)
         clock.lap("rerank")
         if aligned is not None:

@@ -116,7 +116,9 @@ def test_map_lifecycle_and_pagination(client):
     [
         ({"name": "Bad Name", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
         ({"name": "../x", "geometry": TINY_GEOMETRY}, 422, "validation_error"),
-        ({"name": "hdl", "sensor": "HDL-64E"}, 422, "geometry_mismatch"),  # 64x900 vs the 16x64 model
+        # +30 to +60 deg: no row of the 16x64 model's +10 to -20 deg input (other image sizes are resampled)
+        ({"name": "sky", "geometry": {**TINY_GEOMETRY, "width": 90, "fov_up_deg": 60.0, "fov_down_deg": -30.0}},
+         422, "geometry_mismatch"),
         ({"name": "nope", "sensor": "NOPE-1"}, 422, "unknown_sensor"),
         ({"name": "x", "geometry": {**TINY_GEOMETRY, "fov_up_deg": -30.0}}, 422, "bad_geometry"),
         ({"name": "x", "geometry": TINY_GEOMETRY, "index_kind": "ivf"}, 422, "validation_error"),
@@ -136,6 +138,28 @@ def test_map_lifecycle_and_pagination(client):
 def test_map_create_errors(client, body, status, code):
     _err(client.post("/v1/maps", json=body), status, code)
     assert client.get("/v1/maps").json()["items"] == []  # nothing written
+
+
+def test_a_sensor_of_another_image_size_is_resampled_onto_the_models_input(client):
+    """An HDL-64E map on the 16x64 model: scans are projected 64x900, resampled to 16x64, kept and found."""
+    from model.canonical import canonical_range_image
+    from model.range_image import PRESETS
+
+    hdl = PRESETS["HDL-64E"]
+    assert client.post("/v1/maps", json={"name": "hdl", "sensor": "HDL-64E"}).status_code == 201
+    scans = [synthetic_scan(seed, spec=hdl) for seed in (1, 2)]
+    for k, pts in enumerate(scans):
+        r = client.post("/v1/maps/hdl/keyframes", files=scan_files(pts),
+                        data=meta_form(pose=pose_at(10.0 * k, 0.0), session_id="s", timestamp=float(k)))
+        assert r.status_code == 201, r.text
+    # The descriptor of a resampled scan is that of its canonical image uploaded as a 16x64 range image.
+    direct = client.post("/v1/descriptors", files={"scan": ("u.npy", write_npy(
+        canonical_range_image(scans[1], hdl, TINY_SPEC)))}).json()["descriptor"]
+    via = client.post("/v1/descriptors", files=scan_files(scans[1]), data=meta_form(sensor="HDL-64E"))
+    assert via.status_code == 200, via.text
+    np.testing.assert_allclose(via.json()["descriptor"], direct, atol=1e-5)
+    hits = _query(client, scans[1], name="hdl", k=2).json()["hits"]
+    assert hits[0]["pose"]["position"][0] == pytest.approx(10.0)
 
 
 def test_map_defaults_to_the_models_sensor(client):

@@ -39,7 +39,8 @@ def spec_from(sensor: str | None, geometry: LidarGeometry | None, default: Lidar
              responses=errors(400, 404, 409, 422))
 async def create_map(body: MapCreate, state: State, _: WriteAccess) -> MapPublic:
     """Create an empty map. The sensor geometry (a preset, explicit geometry, or by default the model's own)
-    must make range images of the model's input size (422 ``geometry_mismatch`` otherwise). 404
+    is projected as given when it makes range images of the model's input size, else resampled onto the
+    model's rows (by elevation) and columns; 422 ``geometry_mismatch`` when it sees none of them. 404
     ``map_not_found`` when an admin deleted the new map before this request finished."""
     spec = spec_from(body.sensor, body.geometry, state.model.spec)
     ops.check_geometry(state, spec)

@@ -57,8 +57,9 @@ async def import_map(request: Request, state: State, _: AdminAccess,
         raise ApiError(400, "bad_snapshot", f"invalid geometry: {exc}") from exc
     ops.check_geometry(state, spec)
     same_model = m_checksum == state.model.checksum
-    feature_shape = (int(state.model.config.d_model), spec.width) if same_model else None
-    check_blob_shapes(imported, spec.shape, feature_shape)
+    stored = ops.image_spec(state, spec)
+    feature_shape = (int(state.model.config.d_model), stored.width) if same_model else None
+    check_blob_shapes(imported, stored.shape, feature_shape)
     kind = str(imported.map["index_kind"])
     if kind not in ("flat", "hnsw"):
         raise ApiError(400, "bad_snapshot", f"unknown index kind {kind!r}")
