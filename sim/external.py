@@ -25,12 +25,14 @@ from sim.world import ROAD_SAMPLE_STEP, RoadGraph, Town, _resample, polyline_fra
 PIECE_LENGTH: float = 20.0
 # Shortest stretch of new road worth a frontage, metres.
 MIN_ROAD_LENGTH: float = 15.0
-# Terrain raster: node spacing and margin beyond the path (metres), and the ground points (nearest first)
-# that each node's height is interpolated from, by inverse squared distance (+ TERRAIN_SOFTENING m^2).
+# Terrain raster: node spacing and margin beyond the path (metres); each node's height comes from a local
+# plane through its nearest ground points, weighted by inverse squared distance (+ TERRAIN_SOFTENING m^2),
+# with a small ridge penalty on the slopes so that a line of points (a path) gives no sideways slope.
 TERRAIN_CELL: float = 2.0
 TERRAIN_MARGIN: float = 120.0
-TERRAIN_NEIGHBOURS: int = 8
+TERRAIN_NEIGHBOURS: int = 12
 TERRAIN_SOFTENING: float = 1.0
+TERRAIN_RIDGE: float = 0.1
 
 
 def _euler_zyx(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -96,10 +98,16 @@ def terrain_from_poses(poses: np.ndarray, mount_height: float
     nx, ny = (np.ceil((hi - lo) / TERRAIN_CELL).astype(int) + 1).tolist()
     gxs, gys = np.meshgrid(lo[0] + TERRAIN_CELL * np.arange(nx), lo[1] + TERRAIN_CELL * np.arange(ny))
     k = min(TERRAIN_NEIGHBOURS, len(below))
-    dist, idx = cKDTree(below[:, :2]).query(np.c_[gxs.ravel(), gys.ravel()], k=k)
+    nodes = np.c_[gxs.ravel(), gys.ravel()]
+    dist, idx = cKDTree(below[:, :2]).query(nodes, k=k)
     dist, idx = dist.reshape(len(dist), -1), idx.reshape(len(idx), -1)
     w = 1.0 / (np.square(dist) + TERRAIN_SOFTENING)
-    heights = (w * residual[idx]).sum(axis=1) / w.sum(axis=1)
+    # Weighted least squares of h = c + bx dx + by dy around each node (dx, dy: neighbour - node).
+    d = below[idx, :2] - nodes[:, None, :]
+    design = np.concatenate([np.ones(idx.shape + (1,)), d], axis=2)
+    normal = np.einsum("nk,nki,nkj->nij", w, design, design) + np.diag([0.0, TERRAIN_RIDGE, TERRAIN_RIDGE])
+    rhs = np.einsum("nk,nki,nk->ni", w, design, residual[idx])
+    heights = np.linalg.solve(normal, rhs[..., None])[:, 0, 0]
     plane = (float(g0), float(gx), float(gy))
     return plane, (heights.reshape(ny, nx), (float(lo[0]), float(lo[1])), TERRAIN_CELL)
 
