@@ -1,5 +1,5 @@
 """PNG plots of the simulator (matplotlib, Agg backend): the world with the trajectory and its revisits,
-range images of one frame with and without movables, and the comparison with a real KITTI scan."""
+range images of one frame with and without movables (``sim.compare`` draws the comparison with real scans)."""
 
 from __future__ import annotations
 
@@ -97,46 +97,3 @@ def plot_frame_movables(plan: SequencePlan, lidar: Lidar, i: int, path: Path | s
     fig.savefig(path)
     plt.close(fig)
     return Path(path)
-
-
-def plot_real_vs_sim(real: np.ndarray, sim: np.ndarray, spec, path: Path | str) -> dict[str, float]:
-    """Range images, per-row fill and range / intensity histograms of a real and a simulated scan."""
-    from model.range_image import project
-
-    plt = _pyplot()
-    fig = plt.figure(figsize=(14, 9), dpi=110)
-    grid = fig.add_gridspec(3, 3, height_ratios=[1, 1, 1.4])
-    stats: dict[str, float] = {}
-    for row, (pts, name) in enumerate(((real, "real KITTI 000015"), (sim, "simulated"))):
-        img = project(pts, spec).range
-        ax = fig.add_subplot(grid[row, :])
-        ax.imshow(np.where(img > 0, img, np.nan), cmap="viridis", vmin=0, vmax=50, aspect="auto",
-                  interpolation="nearest")
-        ax.set_title(f"{name}: {len(pts)} points, {np.mean(img > 0):.0%} of pixels filled", fontsize=9)
-        stats[f"{name}:points"] = float(len(pts))
-        stats[f"{name}:fill"] = float(np.mean(img > 0))
-    r_real, r_sim = np.linalg.norm(real[:, :3], axis=1), np.linalg.norm(sim[:, :3], axis=1)
-    ax = fig.add_subplot(grid[2, 0])
-    bins = np.linspace(0, 80, 81)
-    ax.hist(r_real, bins, density=True, histtype="step", label="real")
-    ax.hist(r_sim, bins, density=True, histtype="step", label="sim")
-    ax.set_xlabel("range [m]")
-    ax.legend()
-    ax = fig.add_subplot(grid[2, 1])
-    bins = np.linspace(0, 1, 51)
-    ax.hist(real[:, 3], bins, density=True, histtype="step", label="real")
-    ax.hist(sim[:, 3], bins, density=True, histtype="step", label="sim")
-    ax.set_xlabel("intensity")
-    ax = fig.add_subplot(grid[2, 2])
-    ax.plot(np.mean(project(real, spec).range > 0, axis=1), label="real")
-    ax.plot(np.mean(project(sim, spec).range > 0, axis=1), label="sim")
-    ax.set_xlabel("row")
-    ax.set_ylabel("filled share")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    for name, pts, r in (("real", real, r_real), ("sim", sim, r_sim)):
-        stats[f"{name}:range_median"] = float(np.median(r))
-        stats[f"{name}:intensity_mean"] = float(pts[:, 3].mean())
-    return stats

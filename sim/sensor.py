@@ -81,6 +81,11 @@ class SensorConfig:
             detected with probability 1/2.
         detection_softness: power model: width of the detection curve in natural-log units of power.
         beam_gain_spread: power model: standard deviation of the fixed per-beam log gain.
+        laser_offsets: height (m, along the sensor's z axis) of each beam's laser above the optical centre,
+            top beam first; empty: every ray starts at the centre. Real heads hold their lasers at a few
+            heights, so a beam's apparent elevation seen from the centre shifts by ~offset / range: near
+            returns climb into the rows above, which fills the empty rows of uneven beam tables only
+            partly and depending on range, as in a real HDL-64E image.
         dark_grazing_cos: dark surfaces (glass, dark paint) lose returns below this incidence cosine.
         intensity_noise_std: additive intensity noise.
         intensity_floor: weaker returns read as intensity 0 (KITTI has ~10% zeros); values are
@@ -106,6 +111,7 @@ class SensorConfig:
     detection_range_10pct: float = 50.0
     detection_softness: float = 0.35
     beam_gain_spread: float = 0.0
+    laser_offsets: tuple[float, ...] = ()
     dark_grazing_cos: float = 0.35
     intensity_noise_std: float = 0.07
     intensity_floor: float = 0.1
@@ -146,27 +152,58 @@ class Lidar:
                              f"known: {', '.join(DETECTION_MODELS)}")
         self.pattern = RayPattern(np.radians(elev), az_off, config.columns)
         self.directions = self.pattern.directions()
-        # The ego body does not move relative to the sensor: its hits are the same in every frame.
-        self._ego_t = cast_local(self._ego_scene(), self.pattern, self.directions).t
+        offsets = np.asarray(config.laser_offsets, dtype=np.float64)
+        if len(offsets) not in (0, self.spec.beams):
+            raise ValueError(f"laser_offsets has {len(offsets)} values for {self.spec.beams} beams")
+        self.laser_offsets = offsets if len(offsets) else np.zeros(self.spec.beams)
+        # One cast per laser height: (height, ray ids, sub-pattern, its directions, ego-body ranges). The ego
+        # body does not move relative to the sensor: its hits are the same in every frame.
+        self._groups = []
+        for dz in np.unique(self.laser_offsets):
+            beams = np.nonzero(self.laser_offsets == dz)[0]
+            rays = (beams[:, None] * config.columns + np.arange(config.columns)[None, :]).ravel()
+            sub = RayPattern(self.pattern.elevations[beams], az_off[beams], config.columns)
+            dirs = sub.directions()
+            ego_t = cast_local(self._ego_scene(float(dz)), sub, dirs).t
+            self._groups.append((float(dz), rays, sub, dirs, ego_t))
 
-    def _ego_scene(self) -> Scene:
+    def _ego_scene(self, laser_height: float = 0.0) -> Scene:
         c = self.config
         b = PrimitiveBuilder()
-        # Sensor frame, z = 0 at the optical centre: the body spans from the ground up to ego_height.
+        # Laser frame, z = 0 at the laser (the optical centre + laser_height): the body spans from the
+        # ground up to ego_height.
         centre_x = 0.5 * c.ego_length - c.ego_rear
-        b.box(centre_x, 0.0, -c.mount_height, c.ego_height - c.mount_height, 0.5 * c.ego_length,
-              0.5 * c.ego_width, 0.0, 0, obj=EGO_OBJECT)
+        low = -c.mount_height - laser_height
+        b.box(centre_x, 0.0, low, low + c.ego_height, 0.5 * c.ego_length, 0.5 * c.ego_width, 0.0, 0,
+              obj=EGO_OBJECT)
         return b.scene(Ground(0.0, 0.0, 0.0, 0))
 
     def cast(self, world: Scene, x: float, y: float, z: float, yaw: float,
              movables: Scene | None = None, tilt: np.ndarray | None = None) -> Hits:
-        """Exact nearest hits; the ego body is placed around the sensor and hides what is behind it."""
-        hits = cast(world, self.pattern, x, y, z, yaw, self.config.max_range, self.directions, extra=movables,
-                    tilt=tilt)
-        hidden = self._ego_t < hits.t
-        hits.t[hidden] = self._ego_t[hidden]
-        hits.obj[hidden] = EGO_OBJECT
-        return hits
+        """Exact nearest hits from each laser's origin; the ego body hides what is behind it. ``t`` is the
+        range from the beam's laser (see ``laser_offsets``)."""
+        if len(self._groups) == 1 and self._groups[0][0] == 0.0:
+            _, _, _, _, ego_t = self._groups[0]
+            hits = cast(world, self.pattern, x, y, z, yaw, self.config.max_range, self.directions,
+                        extra=movables, tilt=tilt)
+            hidden = ego_t < hits.t
+            hits.t[hidden] = ego_t[hidden]
+            hits.obj[hidden] = EGO_OBJECT
+            return hits
+        n = self.pattern.n_rays
+        out = Hits(np.full(n, NO_HIT), np.zeros(n), np.zeros(n, np.int16), np.full(n, -1, np.int32))
+        c, s = math.cos(yaw), math.sin(yaw)
+        for dz, rays, sub, dirs, ego_t in self._groups:
+            up = (np.eye(3) if tilt is None else np.asarray(tilt)) @ np.array([0.0, 0.0, dz])
+            ox, oy = x + c * up[0] - s * up[1], y + s * up[0] + c * up[1]
+            hits = cast(world, sub, ox, oy, z + up[2], yaw, self.config.max_range, dirs, extra=movables,
+                        tilt=tilt)
+            hidden = ego_t < hits.t
+            hits.t[hidden] = ego_t[hidden]
+            hits.obj[hidden] = EGO_OBJECT
+            out.t[rays], out.cos_incidence[rays] = hits.t, hits.cos_incidence
+            out.material[rays], out.obj[rays] = hits.material, hits.obj
+        return out
 
     def measure(self, hits: Hits, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Turn exact hits into a noisy scan.
@@ -198,6 +235,7 @@ class Lidar:
         intensity = np.where(intensity < c.intensity_floor, 0.0, np.minimum(intensity, 1.0))
         intensity = np.round(intensity / c.intensity_step) * c.intensity_step
         xyz = self.directions[ids] * r[:, None]
+        xyz[:, 2] += np.repeat(self.laser_offsets, self.pattern.columns)[ids]
         points = np.concatenate([xyz, intensity[:, None]], axis=1).astype(np.float32)
         return points, hits.obj[ids]
 
@@ -224,6 +262,7 @@ class Datasheet:
     range_noise_std: float
     range_noise_per_m: float
     detection_range_10pct: float
+    laser_offsets: tuple[float, ...] = ()
 
 
 # Firings per revolution at 10 Hz, maximum range (m), range precision (1 sigma, m, plus its growth per
@@ -231,9 +270,12 @@ class Datasheet:
 # model.range_image.BEAM_ELEVATIONS_DEG: HDL-64E S2 0.17 deg azimuth resolution at 10 Hz, 120 m,
 # < 2 cm, 50 m on 10 % targets (pavement); HDL-32E 0.16 deg, 80-100 m, 2 cm; VLP-16 0.2 deg, 100 m, 3 cm;
 # OS1 (Rev 6) 1024 columns, 120 m at 80 % / ~45 m at 10 %, 1-3 cm; OS0 (Rev 6) 1024 columns, 50 m at
-# 80 % / ~20 m at 10 %, 1.5-5 cm.
+# 80 % / ~20 m at 10 %, 1.5-5 cm. Laser heights: the HDL-64E's per-laser calibration (its "vertical offset
+# correction") puts the upper block's lasers about 0.21 m and the lower block's about 0.16 m above the
+# optical centre (typical values; each unit differs); the others are taken as firing from the centre.
+HDL64E_LASER_OFFSETS: tuple[float, ...] = (0.215,) * 32 + (0.16,) * 32
 DATASHEETS: dict[str, Datasheet] = {
-    "HDL-64E": Datasheet(2083, 120.0, 0.015, 0.0002, 50.0),
+    "HDL-64E": Datasheet(2083, 120.0, 0.015, 0.0002, 50.0, HDL64E_LASER_OFFSETS),
     "HDL-32E": Datasheet(2250, 100.0, 0.015, 0.0002, 35.0),
     "VLP-16": Datasheet(1800, 100.0, 0.02, 0.0002, 35.0),
     "OS1-64": Datasheet(1024, 120.0, 0.01, 0.0003, 45.0),
@@ -255,7 +297,7 @@ def realistic_sensor(preset: str, **overrides: object) -> SensorConfig:
               "max_range": sheet.max_range, "range_noise_std": sheet.range_noise_std,
               "range_noise_per_m": sheet.range_noise_per_m, "detection": "power",
               "dropout": REALISTIC_DROPOUT, "detection_range_10pct": sheet.detection_range_10pct,
-              "beam_gain_spread": REALISTIC_BEAM_GAIN_SPREAD}
+              "beam_gain_spread": REALISTIC_BEAM_GAIN_SPREAD, "laser_offsets": sheet.laser_offsets}
     fields.update(overrides)
     return SensorConfig(**fields)  # type: ignore[arg-type]
 

@@ -46,7 +46,7 @@ def test_power_detection_fades_with_range_darkness_and_grazing_and_differs_by_be
 
 
 def test_range_noise_grows_with_range():
-    lidar = Lidar(realistic_sensor("HDL-64E", columns=200))
+    lidar = Lidar(realistic_sensor("HDL-64E", columns=200, laser_offsets=()))
     rng = np.random.default_rng(0)
     spread = {}
     for t in (10.0, 80.0):
@@ -121,3 +121,24 @@ def test_terrain_follows_a_hilly_real_trajectory():
         lane = points[(y < 1.0) & (x > 4.0) & (x < 8.0)]
         assert len(lane) > 500, i
         assert abs(float(np.median(lane[:, 2])) + mount) < 0.1, i
+
+
+def test_beams_fire_from_their_lasers_heights():
+    """With laser offsets, a wall's returns lie on each beam's elevation seen from its own laser."""
+    from sim.scene import Ground, PrimitiveBuilder
+
+    b = PrimitiveBuilder()
+    b.box(10.5, 0.0, -5.0, 20.0, 0.5, 30.0, 0.0, mid("plaster"))  # a wall whose face is at x = 10
+    wall = b.scene(Ground(-100.0, 0.0, 0.0, mid("asphalt")))
+    cfg = realistic_sensor("VLP-16", columns=360, elevation_jitter_rows=0.0, azimuth_jitter_cols=0.0,
+                           laser_offsets=(0.15,) * 16, range_noise_std=0.0, range_noise_per_m=0.0)
+    lidar = Lidar(cfg)
+    points, _ = lidar.measure(lidar.cast(wall, 0.0, 0.0, 0.0, 0.0), np.random.default_rng(0))
+    face = points[(np.abs(points[:, 0] - 10.0) < 1e-6) & (np.abs(points[:, 1]) < 3.0)]
+    assert len(face) > 100
+    rho = np.hypot(face[:, 0], face[:, 1])
+    from_laser = np.degrees(np.arctan2(face[:, 2] - 0.15, rho))
+    beams = np.array(BEAM_ELEVATIONS_DEG["VLP-16"])
+    assert np.abs(from_laser[:, None] - beams[None, :]).min(axis=1).max() < 1e-3
+    from_centre = np.degrees(np.arctan2(face[:, 2], rho))
+    assert np.abs(from_centre[:, None] - beams[None, :]).min(axis=1).min() > 0.5  # near: rows shift up
