@@ -193,7 +193,7 @@ def test_cli_rejects_unknown_preset(tmp_path):
 @pytest.mark.slow
 @pytest.mark.skipif(not REAL_SCAN.is_file(), reason="the real KITTI scan lives in ../shared, absent here")
 def test_benchmark_sensor_resembles_the_real_kitti_scan():
-    """Loose realism bounds against KITTI 000015 (numbers in docs/sim.md)."""
+    """Loose realism bounds of the benchmark sensor against KITTI 000015."""
     from model.formats import read_kitti_bin
 
     real = read_kitti_bin(REAL_SCAN)
