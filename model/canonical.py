@@ -21,6 +21,10 @@ import numpy as np
 
 from model.range_image import INVALID_RANGE, LidarSpec, range_image
 
+# Largest sensor image that callers should resample (pixels): 4x an OS1-128 at 2048 columns. Projecting a
+# scan allocates 12 bytes per pixel, so this bounds one scan's image at ~12 MB.
+MAX_SENSOR_PIXELS: int = 1 << 20
+
 
 def same_geometry(a: LidarSpec, b: LidarSpec) -> bool:
     """Whether two specs make the same image: rows, columns and vertical field of view."""

@@ -193,11 +193,18 @@ def map_public(state: ServiceState, record: MapRecord) -> MapPublic:
 
 
 def check_geometry(state: ServiceState, spec: LidarSpec) -> None:
-    """Refuse a geometry none of whose elevations the model sees. A geometry of another image size is
+    """Refuse a geometry that cannot be resampled onto the model's input: larger than
+    ``MAX_SENSOR_PIXELS`` or seeing none of the model's rows. A geometry of another image size is
     resampled onto the model's rows and columns (``model.canonical``, see ``image_spec``)."""
-    from model.canonical import shares_rows
+    from model.canonical import MAX_SENSOR_PIXELS, shares_rows
 
-    if spec.shape != state.model.spec.shape and not shares_rows(spec, state.model.spec):
+    if spec.shape == state.model.spec.shape:
+        return
+    if spec.beams * spec.width > MAX_SENSOR_PIXELS:
+        raise ApiError(422, "geometry_mismatch",
+                       f"the sensor makes {spec.beams}x{spec.width} range images, more than the "
+                       f"{MAX_SENSOR_PIXELS} pixels resampled onto the model's input")
+    if not shares_rows(spec, state.model.spec):
         raise ApiError(422, "geometry_mismatch",
                        f"the sensor's field of view (+{spec.fov_up_deg} to -{spec.fov_down_deg} deg) misses "
                        f"every row of the model's input (+{state.model.spec.fov_up_deg} to "

@@ -157,7 +157,7 @@ def _candidate_pairs(prims: Primitives, pattern: RayPattern,
 
     ``tilt_rad`` (the rotation angle of the sensor's roll and pitch) bounds how far a ray moves from its
     nominal elevation; in azimuth a ray at elevation e moves by at most ~tilt / cos(e), which the 2 x
-    padding covers for |e| < 60 deg (the fan of every preset stays within +-31 deg).
+    padding covers for |e| < 60 deg (the fan of every preset stays within +-46 deg).
     """
     if len(prims) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)

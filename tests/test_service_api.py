@@ -119,6 +119,9 @@ def test_map_lifecycle_and_pagination(client):
         # +30 to +60 deg: no row of the 16x64 model's +10 to -20 deg input (other image sizes are resampled)
         ({"name": "sky", "geometry": {**TINY_GEOMETRY, "width": 90, "fov_up_deg": 60.0,
                                       "fov_down_deg": -30.0}}, 422, "geometry_mismatch"),
+        # 1024 x 8192: more pixels than the service resamples
+        ({"name": "huge", "geometry": {**TINY_GEOMETRY, "beams": 1024, "width": 8192}}, 422,
+         "geometry_mismatch"),
         ({"name": "nope", "sensor": "NOPE-1"}, 422, "unknown_sensor"),
         ({"name": "x", "geometry": {**TINY_GEOMETRY, "fov_up_deg": -30.0}}, 422, "bad_geometry"),
         ({"name": "x", "geometry": TINY_GEOMETRY, "index_kind": "ivf"}, 422, "validation_error"),
