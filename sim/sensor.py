@@ -182,14 +182,6 @@ class Lidar:
              movables: Scene | None = None, tilt: np.ndarray | None = None) -> Hits:
         """Exact nearest hits from each laser's origin; the ego body hides what is behind it. ``t`` is the
         range from the beam's laser (see ``laser_offsets``)."""
-        if len(self._groups) == 1 and self._groups[0][0] == 0.0:
-            _, _, _, _, ego_t = self._groups[0]
-            hits = cast(world, self.pattern, x, y, z, yaw, self.config.max_range, self.directions,
-                        extra=movables, tilt=tilt)
-            hidden = ego_t < hits.t
-            hits.t[hidden] = ego_t[hidden]
-            hits.obj[hidden] = EGO_OBJECT
-            return hits
         n = self.pattern.n_rays
         out = Hits(np.full(n, NO_HIT), np.zeros(n), np.zeros(n, np.int16), np.full(n, -1, np.int32))
         c, s = math.cos(yaw), math.sin(yaw)
