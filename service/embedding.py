@@ -10,6 +10,7 @@ from starlette.concurrency import run_in_threadpool
 from model.range_image import LidarSpec
 from service.clock import Clock
 from service.decode import RawScan, decode_scan, to_range_image
+from service.maps import model_image
 from service.state import ServiceState
 
 
@@ -21,7 +22,7 @@ class Embedded:
 
 
 def _decode_all(state: ServiceState, spec: LidarSpec, scans: list[RawScan]) -> list[np.ndarray]:
-    return [to_range_image(decode_scan(s, state.settings), spec) for s in scans]
+    return [model_image(state, to_range_image(decode_scan(s, state.settings), spec), spec) for s in scans]
 
 
 async def embed(state: ServiceState, spec: LidarSpec, scans: list[RawScan], clock: Clock) -> list[Embedded]:

@@ -17,7 +17,7 @@ from service import codec
 from service.embedding import Embedded
 from service.errors import ApiError
 from service.indexing import entry_of
-from service.maps import get_index, spec_of
+from service.maps import get_index, image_spec, spec_of
 from service.operations import ring_keys_of
 from service.schemas import KeyframeCreate, KeyframePublic, PoseOut
 from service.state import ServiceState
@@ -44,7 +44,7 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
               for m, e in zip(metas, embedded, strict=True)]
     if record.keep_range_images and frames:  # the key of the image as stored (after the codec)
         stored = np.stack([codec.decode_range_image(f.range_image) for f in frames])
-        keys = await run_in_threadpool(ring_keys_of, stored, spec_of(record))
+        keys = await run_in_threadpool(ring_keys_of, stored, image_spec(state, spec_of(record)))
         frames = [replace(f, ring_key=key) for f, key in zip(frames, keys, strict=True)]
     try:
         added = await run_in_threadpool(state.store.add_keyframes, record.id, frames)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from model.range_image import LidarSpec, get_preset
 from service.errors import ApiError
 from service.index import MapIndex
@@ -50,11 +52,37 @@ def map_public(state: ServiceState, record: MapRecord) -> MapPublic:
 
 
 def check_geometry(state: ServiceState, spec: LidarSpec) -> None:
-    want = (int(state.model.config.height), int(state.model.config.width))
-    if spec.shape != want:
+    """Refuse a geometry that cannot be resampled onto the model's input: larger than
+    ``MAX_SENSOR_PIXELS`` or seeing none of the model's rows. A geometry of another image size is
+    resampled onto the model's rows and columns (``model.canonical``, see ``image_spec``)."""
+    from model.canonical import MAX_SENSOR_PIXELS, shares_rows
+
+    if spec.shape == state.model.spec.shape:
+        return
+    if spec.beams * spec.width > MAX_SENSOR_PIXELS:
         raise ApiError(422, "geometry_mismatch",
-                       f"the sensor makes {spec.beams}x{spec.width} range images, the model takes "
-                       f"{want[0]}x{want[1]}; pick a matching geometry")
+                       f"the sensor makes {spec.beams}x{spec.width} range images, more than the "
+                       f"{MAX_SENSOR_PIXELS} pixels resampled onto the model's input")
+    if not shares_rows(spec, state.model.spec):
+        raise ApiError(422, "geometry_mismatch",
+                       f"the sensor's field of view (+{spec.fov_up_deg} to -{spec.fov_down_deg} deg) misses "
+                       f"every row of the model's input (+{state.model.spec.fov_up_deg} to "
+                       f"-{state.model.spec.fov_down_deg} deg); pick a matching geometry")
+
+
+def image_spec(state: ServiceState, spec: LidarSpec) -> LidarSpec:
+    """Geometry of the range images kept and compared for a map of sensor ``spec``: its own when it makes
+    the model's image size (projected as given), else the model's (resampled by ``model.canonical``)."""
+    return spec if spec.shape == state.model.spec.shape else state.model.spec
+
+
+def model_image(state: ServiceState, img: np.ndarray, spec: LidarSpec) -> np.ndarray:
+    """A sensor's range image as the model's input (unchanged when it has the model's size)."""
+    if spec.shape == state.model.spec.shape:
+        return img
+    from model.canonical import resample_range_image
+
+    return resample_range_image(img, spec, state.model.spec)
 
 
 def spec_from(sensor: str | None, geometry: LidarGeometry | None, default: LidarSpec) -> LidarSpec:

@@ -34,7 +34,7 @@ from service.clock import Clock
 from service.embedding import Embedded
 from service.errors import ApiError
 from service.index import MapIndex
-from service.maps import get_index, spec_of
+from service.maps import get_index, image_spec, spec_of
 from service.schemas import Hit, PoseOut, QueryFilters, Ranking
 from service.state import ServiceState
 from service.store.base import KeyframeRecord, MapRecord
@@ -52,7 +52,7 @@ def with_ring_keys(state: ServiceState, record: MapRecord,
     missing = [kf.id for kf in frames if kf.ring_key is None and kf.has_range_image]
     if not missing:
         return frames
-    spec = spec_of(record)
+    spec = image_spec(state, spec_of(record))
     keys: dict[int, np.ndarray] = {}
     for start in range(0, len(missing), RING_KEY_CHUNK):
         blobs = state.store.get_range_images(missing[start:start + RING_KEY_CHUNK])
@@ -251,7 +251,7 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
         from service.ring_keys import query_ring_key
 
         skip = {kid for kid, _ in ranked}
-        query_key = await run_in_threadpool(query_ring_key, query.image, spec_of(record))
+        query_key = await run_in_threadpool(query_ring_key, query.image, image_spec(state, spec_of(record)))
         ranked += await run_in_threadpool(
             ring_key_candidates, index, query_key, query.descriptor,
             state.settings.rerank_ring_key_candidates, state.settings.rerank_ring_key_separation_m, skip,
@@ -274,7 +274,8 @@ async def search(state: ServiceState, record: MapRecord, query: Embedded, k: int
 
     if candidates:
         clock.lap("search")
-        aligned = await run_in_threadpool(range_alignment, state, index, spec_of(record), query.image,
+        aligned = await run_in_threadpool(range_alignment, state, index, image_spec(state, spec_of(record)),
+                                          query.image,
                                           [kid for kid, _ in ranked], similarity, query_key)
         clock.lap("rerank")
         if aligned is not None:
