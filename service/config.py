@@ -10,6 +10,7 @@ from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
+from model.recognition.config import RING_KEY_CANDIDATES, RecognizerConfig
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,
@@ -26,6 +27,25 @@ from model.rerank import (
     check_lateral_offsets,
 )
 
+# Settings field -> the recogniser's config field it overrides (model/recognition/config.py).
+RECOGNIZER_FIELDS: dict[str, str] = {
+    "rerank_candidates": "candidates",
+    "rerank_candidate_separation_m": "candidate_separation_m",
+    "rerank_ring_key_candidates": "ring_key_candidates",
+    "rerank_ring_key_separation_m": "ring_key_separation_m",
+    "rerank_lateral_offsets_m": "lateral_offsets_m",
+    "rerank_lateral_penalty_per_m": "lateral_penalty_per_m",
+    "rerank_ring_key_weight": "ring_key_weight",
+    "rerank_descriptor_weight": "descriptor_weight",
+    "rerank_bev_weight": "bev_weight",
+    "rerank_bev_radius_m": "bev_radius_m",
+    "rerank_bev_max_shift_m": "bev_max_shift_m",
+    "rerank_bev_yaw_steps": "bev_yaw_steps",
+    "rerank_bev_yaw_switch_deg": "bev_yaw_switch_deg",
+    "rerank_nearest_tolerance_m": "nearest_tolerance_m",
+    "rerank_nearest_heading_tolerance_deg": "nearest_heading_tolerance_deg",
+    "min_separation_m": "min_separation_m",
+}
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / "model" / "weights" / "cctnet.pt"
 LOOPBACK_NAMES = ("localhost",)
 
@@ -81,6 +101,12 @@ class Settings(BaseSettings):
         "keeps the buffers of earlier forward passes for reuse and grows when a batch does not fit what it "
         "holds (faster; the resident memory rose throughout 10 minutes of load); false returns every buffer "
         "to the process allocator after each pass (same outputs)")
+    # The query pipeline (model/recognition): a named profile, and the rerank_* / min_separation_m fields
+    # below as overrides. Those fields show the default profile's values; only the ones set (environment
+    # or keyword) override the chosen profile (RECOGNIZER_FIELDS, ``recognizer_config``).
+    recognizer_profile: str = Field(
+        "default", description="the recogniser's profile (model.recognition.PROFILES): default (the "
+        "re-ranked order), fast (the descriptor's order) or thorough (twice the candidates)")
     # docs/evaluation.md "Session 3" (val split, shipped model): re-ranking the descriptor's best 50 lifted
     # Recall@1 0.527 -> 0.650 (overlap criterion; unpooled 25: 0.591, 50: 0.647, 100: 0.658) and
     # 0.130 -> 0.540 (4 m criterion). "Session 14": 75, with the ring-key candidates as distinct places,
@@ -142,7 +168,7 @@ class Settings(BaseSettings):
     # 0.856 -> 0.917 with 25 (chosen on val_city seed 0 from 0 / 10 / 25, and against 100 descriptor
     # candidates).
     rerank_ring_key_candidates: int = Field(
-        25, ge=0, description="re-rank also this many keyframes nearest to the query by Scan Context ring "
+        RING_KEY_CANDIDATES, ge=0, description="re-rank also this many keyframes nearest to the query by Scan Context ring "
         "key (beside the descriptor's rerank_candidates; the same filters apply); 0 = the descriptor's only")
     # docs/evaluation.md "Session 14": the ring-key candidates as distinct places (with 75 by descriptor).
     rerank_ring_key_separation_m: float = Field(
@@ -170,14 +196,21 @@ class Settings(BaseSettings):
         return check_lateral_offsets(offsets)
 
     @model_validator(mode="after")
-    def _bev_config_is_valid(self) -> Settings:
-        self.bev_config()  # raises ValueError on a grid no larger than its cell
+    def _recognizer_config_is_valid(self) -> Settings:
+        self.recognizer_config()  # raises ValueError on an unknown profile or a BEV grid no larger than a cell
         return self
 
+    def recognizer_config(self) -> RecognizerConfig:
+        """The profile ``recognizer_profile`` with the rerank_* / min_separation_m fields that were set."""
+        from model.recognition.config import profile_config
+
+        overrides = {RECOGNIZER_FIELDS[name]: getattr(self, name)
+                     for name in self.model_fields_set if name in RECOGNIZER_FIELDS}
+        return profile_config(self.recognizer_profile, overrides)
+
     def bev_config(self) -> BevConfig:
-        """The BEV registration's geometry (model/bev.py) with the reach and yaw steps set here."""
-        return BevConfig(radius_m=self.rerank_bev_radius_m, max_shift_m=self.rerank_bev_max_shift_m,
-                         yaw_steps=self.rerank_bev_yaw_steps)
+        """The BEV registration's geometry (model/bev.py) of the recogniser's config."""
+        return self.recognizer_config().bev_config()
 
     @property
     def db_path(self) -> Path:

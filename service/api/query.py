@@ -7,6 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 
 from service import operations as ops
+from service import search as place_search
 from service.api.bodies import scan_endpoint
 from service.api.deps import ReadAccess, State, WriteAccess, errors
 from service.api.maps import spec_from
@@ -29,7 +30,7 @@ async def query_map(map_name: str, request: Request, state: State, _: ReadAccess
 
 async def _query_scan(map_name: str, request: Request, state: ServiceState,
                       model: type[QueryIn] | type[LocalizeIn]
-                      ) -> tuple[Any, Any, Any, ops.SearchResult, ops.Clock]:
+                      ) -> tuple[Any, Any, Any, place_search.SearchResult, ops.Clock]:
     """Shared by query and localize: parse, embed, search (timed)."""
     record = ops.get_map(state, map_name)
     ops.require_current(state, record)
@@ -37,9 +38,12 @@ async def _query_scan(map_name: str, request: Request, state: ServiceState,
     ops.check_k(state, meta.k)
     clock = ops.Clock()
     (query,) = await ops.embed(state, ops.spec_of(record), scans, clock)
-    found = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp,
-                             clock, rerank=meta.rerank, min_separation_m=meta.min_separation_m)
+    stages: dict[str, float] = {}
+    found = await place_search.search(state, record, query.image, query.descriptor, query.features, meta.k,
+                                      meta.filters, meta.session_id, meta.timestamp, stages,
+                                      rerank=meta.rerank, min_separation_m=meta.min_separation_m)
     clock.lap("search")
+    place_search.charge_rerank(clock, stages)
     return record, meta, query, found, clock
 
 

@@ -1,0 +1,127 @@
+"""The recogniser's one config, and its named profiles.
+
+Every field is one knob of one stage (``model.recognition.recognizer``); the values, and why they were
+chosen, are the constants of ``model.rerank`` and ``model.bev``. A profile is a named set of values:
+
+* ``default``: the service's order as chosen on the validation towns (docs/evaluation.md): 75 descriptor
+  candidates and 25 by ring key, each as distinct places, re-scored by range-image alignment over lateral
+  views, the ring-key distance, the descriptor similarity and BEV registration, the nearest agreeing frame
+  first, hits as distinct places 50 m apart.
+* ``fast``: the descriptor's order only (column-feature yaw), distinct places over its best 75.
+* ``thorough``: ``default`` with twice the candidates (150 + 50); not tuned, more of the same search.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
+from model.rerank import (
+    BEV_WEIGHT,
+    CANDIDATE_SEPARATION_M,
+    DESCRIPTOR_WEIGHT,
+    LATERAL_OFFSETS_M,
+    LATERAL_PENALTY_PER_M,
+    MIN_SEPARATION_M,
+    NEAREST_HEADING_TOLERANCE_DEG,
+    NEAREST_TOLERANCE_M,
+    RERANK_CANDIDATES,
+    RING_KEY_SEPARATION_M,
+    RING_KEY_WEIGHT,
+    YAW_SWITCH_DEG,
+    check_lateral_offsets,
+)
+
+RING_KEY_CANDIDATES: int = 25  # docs/evaluation.md "Session 10", chosen from 0 / 10 / 25 on val_city seed 0
+
+
+class RecognizerConfig(BaseModel):
+    """What the recogniser does, stage by stage. Frozen: a profile is a value."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    # candidate generation
+    rerank: bool = Field(True, description="re-score the candidates (false: the descriptor's order)")
+    candidates: int = Field(RERANK_CANDIDATES, ge=0, description="descriptor candidates re-scored (also "
+                            "the pool of the distinct places in the descriptor's order); 0 = no re-scoring")
+    candidate_separation_m: float = Field(CANDIDATE_SEPARATION_M, ge=0.0, allow_inf_nan=False,
+                                          description="the descriptor's candidates as distinct places of "
+                                          "this radius over its best 4 x candidates; 0 = its best")
+    ring_key_candidates: int = Field(RING_KEY_CANDIDATES, ge=0, description="also re-score this many "
+                                     "keyframes nearest by Scan Context ring key")
+    ring_key_separation_m: float = Field(RING_KEY_SEPARATION_M, ge=0.0, allow_inf_nan=False,
+                                         description="the ring-key candidates as distinct places")
+    # re-scoring
+    lateral_offsets_m: tuple[float, ...] = Field(LATERAL_OFFSETS_M, description="sideways views of the "
+                                                 "query aligned with each candidate (must include 0)")
+    lateral_penalty_per_m: float = Field(LATERAL_PENALTY_PER_M, ge=0.0)
+    ring_key_weight: float = Field(RING_KEY_WEIGHT, ge=0.0, description="weight of the ring-key distance")
+    descriptor_weight: float = Field(DESCRIPTOR_WEIGHT, ge=0.0, description="weight of the similarity")
+    bev_weight: float = Field(BEV_WEIGHT, ge=0.0, description="weight of the BEV registration; 0 = off")
+    bev_radius_m: float = Field(RADIUS_M, gt=0.0, allow_inf_nan=False)
+    bev_max_shift_m: float = Field(MAX_SHIFT_M, ge=0.0, allow_inf_nan=False)
+    bev_yaw_steps: int = Field(YAW_STEPS, ge=1, le=360)
+    bev_yaw_switch_deg: float = Field(YAW_SWITCH_DEG, ge=0.0, le=180.0)
+    # placement and distinct places
+    nearest_tolerance_m: float = Field(NEAREST_TOLERANCE_M, ge=0.0, allow_inf_nan=False)
+    nearest_heading_tolerance_deg: float = Field(NEAREST_HEADING_TOLERANCE_DEG, ge=0.0, le=180.0)
+    min_separation_m: float = Field(MIN_SEPARATION_M, ge=0.0, allow_inf_nan=False,
+                                    description="hits within this many metres of a better hit come after "
+                                    "every hit that is not; a query may set its own")
+
+    @field_validator("lateral_offsets_m")
+    @classmethod
+    def _offsets_include_zero(cls, offsets: tuple[float, ...]) -> tuple[float, ...]:
+        return check_lateral_offsets(offsets)
+
+    def bev_config(self) -> BevConfig:
+        """The BEV registration's geometry (model/bev.py); raises ValueError on a grid no larger than a cell."""
+        return BevConfig(radius_m=self.bev_radius_m, max_shift_m=self.bev_max_shift_m,
+                         yaw_steps=self.bev_yaw_steps)
+
+    @property
+    def reranks(self) -> bool:
+        return self.rerank and self.candidates > 0
+
+
+PROFILES: dict[str, RecognizerConfig] = {
+    "default": RecognizerConfig(),
+    "fast": RecognizerConfig(rerank=False),
+    "thorough": RecognizerConfig(candidates=2 * RERANK_CANDIDATES, ring_key_candidates=2 * RING_KEY_CANDIDATES),
+}
+DEFAULT_PROFILE = "default"
+
+
+def profile_config(name: str = DEFAULT_PROFILE, overrides: dict[str, Any] | None = None) -> RecognizerConfig:
+    """Profile ``name`` with ``overrides`` (field -> value, validated); ValueError naming the known ones."""
+    if name not in PROFILES:
+        raise ValueError(f"unknown recogniser profile {name!r}; known: {', '.join(PROFILES)}")
+    base = PROFILES[name]
+    if not overrides:
+        return base
+    unknown = sorted(set(overrides) - set(RecognizerConfig.model_fields))
+    if unknown:
+        raise ValueError(f"unknown recogniser field(s) {', '.join(unknown)}; known: "
+                         f"{', '.join(RecognizerConfig.model_fields)}")
+    config = RecognizerConfig.model_validate({**base.model_dump(), **overrides})
+    config.bev_config()
+    return config
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["candidates=50", "lateral_offsets_m=[0]"]`` -> {field: value}; values are JSON where they parse
+    as JSON, else strings (pydantic validates them against the field's type)."""
+    import json
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"expected key=value, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(text)
+        except json.JSONDecodeError:
+            out[key.strip()] = text
+    return out

@@ -1,0 +1,126 @@
+"""Re-scoring the candidates: range-image alignment over lateral views, fused with the ring-key distance,
+the descriptor similarity and the bird's-eye-view registration (model/rerank.py, model/bev.py).
+
+A candidate's fused score depends on it and the query alone: alignment peak of the best lateral view less
+its penalty, less ``ring_key_weight`` x the scaled ring-key distance, plus ``descriptor_weight`` x its
+similarity, plus ``bev_weight`` x its BEV score. Its yaw is the alignment's, or BEV's where the two differ by
+more than ``bev_yaw_switch_deg`` (``model.rerank.combined_yaw``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.bev import BevConfig, BevMatch
+from model.range_image import LidarSpec
+from model.recognition.candidates import query_ring_key, ring_keys_of
+from model.recognition.config import RecognizerConfig
+from model.recognition.interfaces import KeyframeSource, Match
+from model.rerank import align_lateral, combined_yaw, fused_score, penalised, rerank_order, with_bev, with_descriptor
+
+
+def bev_grid(image: np.ndarray, spec: LidarSpec, config: BevConfig) -> np.ndarray:
+    """The 0/1 occupancy grid ``[cells, cells]`` of a range image's raised points (``model.bev``)."""
+    from model.bev import occupancy, raised_points
+
+    return occupancy(raised_points(image, spec, config.raised_m), config)
+
+
+@dataclass
+class Rescored:
+    """The candidates best first, and the best fused score."""
+
+    matches: list[Match]
+    best_score: float
+
+
+class Rescorer:
+    """The second stage's score of each candidate, see the module docstring."""
+
+    def __init__(self, config: RecognizerConfig) -> None:
+        self.config = config
+        self.bev = config.bev_config() if config.bev_weight > 0 else None
+
+    def __call__(self, source: KeyframeSource, image: np.ndarray, spec: LidarSpec, ids: list[int],
+                 similarity: dict[int, float], query_key: np.ndarray | None,
+                 stages_ms: dict[str, float]) -> Rescored | None:
+        """The candidates ``ids`` (descriptor order) re-scored, best first (ties keep that order); None when
+        one of them has no stored range image of the query's shape. Deleted candidates are left out."""
+        import time
+
+        cfg = self.config
+        start = time.perf_counter()
+        stored = source.range_images(ids)
+        present = [kid for kid in ids if kid in stored]
+        if any(stored[kid] is None for kid in present):
+            return None
+        if not present:
+            return Rescored([], float("nan"))
+        images = [stored[kid] for kid in present]
+        if any(img.shape != image.shape for img in images):
+            return None
+        lap = Lap(stages_ms, start)
+        lap("read")
+        yaws, peaks, offsets = align_lateral(image, np.stack(images), spec, cfg.lateral_offsets_m,
+                                             cfg.lateral_penalty_per_m)
+        score = penalised(peaks, offsets, cfg.lateral_penalty_per_m)
+        lap("align")
+        if cfg.ring_key_weight > 0:
+            if query_key is None:
+                query_key = query_ring_key(image, spec)
+            keys = self._ring_keys(source, present, images, spec)
+            score = fused_score(score, np.linalg.norm(keys - query_key, axis=1), weight=cfg.ring_key_weight)
+        if cfg.descriptor_weight > 0:
+            score = with_descriptor(score, np.array([similarity[kid] for kid in present]),
+                                    cfg.descriptor_weight)
+        lap("fuse")
+        match: BevMatch | None = None
+        if self.bev is not None:
+            from model.bev import raised_points, register
+
+            grids = source.bev_grids(present, images, spec, self.bev)
+            lap("bev_grids")
+            match = register(raised_points(image, spec, self.bev.raised_m), grids, self.bev)
+            score = with_bev(score, match.score, cfg.bev_weight)
+            yaws = combined_yaw(yaws, match.relative_yaw_deg, cfg.bev_yaw_switch_deg)
+            lap("bev_register")
+        order = rerank_order(score)
+        if match is None:
+            matches = [Match(present[i], similarity[present[i]], float(score[i]), float(yaws[i]),
+                             float(peaks[i])) for i in order]
+        else:
+            bev_yaws = match.relative_yaw_deg
+            matches = [Match(present[i], similarity[present[i]], float(score[i]), float(yaws[i]),
+                             float(peaks[i]), float(match.score[i]),
+                             (float(match.shift_m[i, 0]), float(match.shift_m[i, 1])), float(bev_yaws[i]))
+                       for i in order]
+        return Rescored(matches, float(score[order[0]]))
+
+    @staticmethod
+    def _ring_keys(source: KeyframeSource, ids: list[int], images: list[np.ndarray],
+                   spec: LidarSpec) -> np.ndarray:
+        """The source's ring keys of the candidates; one it lacks is computed from the image."""
+        keys = source.ring_keys(ids)
+        if keys is None:
+            return ring_keys_of(np.stack(images), spec)
+        missing = np.nonzero(np.isnan(keys).any(axis=1))[0]
+        if len(missing):
+            keys[missing] = ring_keys_of(np.stack([images[i] for i in missing]), spec)
+        return keys
+
+
+class Lap:
+    """Adds the time since the last lap to ``stages_ms[stage]``."""
+
+    def __init__(self, stages_ms: dict[str, float], start: float) -> None:
+        self.stages_ms = stages_ms
+        self.last = start
+
+    def __call__(self, stage: str) -> None:
+        import time
+
+        now = time.perf_counter()
+        self.stages_ms[stage] = self.stages_ms.get(stage, 0.0) + (now - self.last) * 1000.0
+        self.last = now

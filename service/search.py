@@ -1,0 +1,163 @@
+"""The service's place search: the recogniser (model/recognition) over one map's FAISS index and store.
+
+``MapIndexAdapter`` binds one query's filters to the map's index; ``StoreSource`` reads keyframes from the
+store (range images and column features decoded, features missing from the store recomputed by the
+encoder) and poses, ring keys and BEV grids from the index (the grids in its ``bev_grids`` cache,
+service/bev_cache.py). ``search`` runs the recogniser in a worker thread and turns its matches into hits.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from starlette.concurrency import run_in_threadpool
+
+from model.bev import BevConfig
+from model.range_image import LidarSpec
+from model.recognition import Query, Recognizer, RecognizerConfig
+from model.recognition.rescoring import bev_grid
+from service import codec
+from service.app import ServiceState
+from service.errors import ApiError
+from service.index import MapIndex
+from service.schemas import Hit, PoseOut, QueryFilters, Ranking
+from service.store.base import KeyframeRecord, MapRecord
+
+# Stages of the recogniser (Recognition.stages_ms) timed as the request's ``search_ms``; the rest are its
+# ``rerank_ms``.
+SEARCH_STAGES = ("candidates",)
+
+
+@dataclass
+class SearchResult:
+    hits: list[Hit]
+    ranking: Ranking
+
+
+@lru_cache(maxsize=8)
+def recognizer_for(config: RecognizerConfig) -> Recognizer:
+    """One recogniser per config (they hold no per-query state)."""
+    return Recognizer(config)
+
+
+class MapIndexAdapter:
+    """``model.recognition.DescriptorIndex`` over a ``MapIndex`` with one query's filters.
+
+    ``excluded`` runs under the lock of each index call: keyframes can be added between the descriptor
+    search and the ring-key search, so each builds the mask for the rows the index then has."""
+
+    def __init__(self, index: MapIndex, excluded: Callable[[], np.ndarray], min_similarity: float) -> None:
+        self.index = index
+        self.excluded = excluded
+        self.min_similarity = min_similarity
+
+    def search(self, descriptor: np.ndarray, k: int) -> list[tuple[int, float]]:
+        return self.index.search(descriptor, k, self.excluded, self.min_similarity)
+
+    def ring_key_neighbours(self, query_key: np.ndarray, descriptor: np.ndarray, count: int,
+                            skip: set[int]) -> list[tuple[int, float]]:
+        return self.index.ring_key_neighbours(query_key, descriptor, count, skip, self.excluded,
+                                              self.min_similarity)
+
+
+class StoreSource:
+    """``model.recognition.KeyframeSource`` over the service's store and one map's index. Called from a
+    worker thread of the request (``search``), where the async encoder is reached through anyio."""
+
+    def __init__(self, state: ServiceState, index: MapIndex) -> None:
+        self.state = state
+        self.index = index
+
+    def range_images(self, ids: list[int]) -> dict[int, np.ndarray | None]:
+        blobs = self.state.store.get_range_images(ids)
+        return {kid: None if blob is None else codec.decode_range_image(blob) for kid, blob in blobs.items()}
+
+    def column_features(self, ids: list[int]) -> dict[int, np.ndarray]:
+        """Stored features decoded, the others recomputed from the range images (one forward pass)."""
+        from anyio import from_thread
+
+        blobs = self.state.store.get_column_features(ids)
+        out = {kid: codec.decode_features(b) for kid, b in blobs.items() if b}
+        missing = [kid for kid in ids if kid in blobs and not blobs[kid]]
+        if missing:
+            images = self.state.store.get_range_images(missing)
+            have = [kid for kid in missing if images.get(kid) is not None]
+            if have:
+                results = from_thread.run(self.state.encoder.encode_many,
+                                          [codec.decode_range_image(images[kid]) for kid in have])
+                out.update({kid: feat for kid, (_, feat) in zip(have, results, strict=True)})
+        return out
+
+    def ring_keys(self, ids: list[int]) -> np.ndarray | None:
+        return self.index.ring_keys_of(ids)
+
+    def planar_poses(self, ids: list[int]) -> np.ndarray:
+        return self.index.planar_poses_of(ids)
+
+    def bev_grids(self, ids: list[int], images: list[np.ndarray], spec: LidarSpec,
+                  config: BevConfig) -> np.ndarray:
+        cache = self.index.bev_grids
+        if config.cells != cache.cells:
+            raise ValueError(f"BEV grids of side {config.cells} asked of a cache of side {cache.cells}")
+        held = cache.get_many(ids)
+        built = {kid: bev_grid(image, spec, config)
+                 for kid, image in zip(ids, images, strict=True) if kid not in held}
+        cache.put_many(built)
+        return np.stack([held[kid] if kid in held else built[kid] for kid in ids])
+
+
+def charge_rerank(clock, stages_ms: dict[str, float]) -> None:  # noqa: ANN001 - operations.Clock
+    """Move the recogniser's re-scoring time out of the clock's ``search`` stage (just lapped, it holds the
+    whole search) into its ``rerank`` stage."""
+    rerank = min(stages_ms.get("rerank", 0.0), clock.stages["search"])
+    clock.stages["search"] -= rerank
+    clock.stages["rerank"] += rerank
+
+
+def get_index(state: ServiceState, record: MapRecord) -> MapIndex:
+    index = state.indexes.get(record.id)
+    if index is None:  # every map is indexed at start-up and creation: it was deleted under this request
+        raise ApiError(404, "map_not_found", f"map {record.name!r} was deleted")
+    return index
+
+
+async def search(state: ServiceState, record: MapRecord, image: np.ndarray, descriptor: np.ndarray,
+                 features: np.ndarray, k: int, filters: QueryFilters, session_id: str | None,
+                 timestamp: float | None, stages_ms: dict[str, float], rerank: bool = True,
+                 min_separation_m: float | None = None) -> SearchResult:
+    """The k best keyframes for the query after the filters (and ``min_similarity``), best first: the
+    recogniser of ``settings.recognizer_config()`` (model/recognition/recognizer.py says how), re-scoring
+    only where the request asks (``rerank``) and the map keeps range images. Each hit's similarity is the
+    descriptor's Eq. 11 value; its yaw and yaw_score come from the re-scoring (or the column features in
+    the descriptor's order). Keyframes deleted between the search and the store reads are dropped, so
+    fewer than k hits can come back. ``stages_ms`` gets the ``search`` and ``rerank`` times."""
+    index = get_index(state, record)
+    prior = filters.pose_prior.to_matrix()[:3, 3] if filters.pose_prior is not None else None
+
+    def excluded() -> np.ndarray:
+        return index.excluded_positions(session_id, timestamp, filters.exclude_session_within_s,
+                                        filters.exclude_session_last_n, filters.exclude_ids, prior,
+                                        filters.radius_m)
+
+    recognizer = recognizer_for(state.settings.recognizer_config())
+    query = Query(image, descriptor, LidarSpec.from_dict(record.geometry), features)
+    found = await run_in_threadpool(
+        recognizer.recognize, query, k, MapIndexAdapter(index, excluded, filters.min_similarity),
+        StoreSource(state, index), rerank=rerank and record.keep_range_images,
+        min_separation_m=min_separation_m)
+    for stage, ms in found.stages_ms.items():
+        key = "search" if stage in SEARCH_STAGES else "rerank"
+        stages_ms[key] = stages_ms.get(key, 0.0) + ms
+    frames: dict[int, KeyframeRecord] = await run_in_threadpool(
+        state.store.get_keyframes, record.id, [m.keyframe_id for m in found.matches])
+    hits = [Hit(keyframe_id=m.keyframe_id, similarity=m.similarity,
+                overlap_estimate=float(np.clip(m.similarity, 0.0, 1.0)), yaw_deg=m.yaw_deg,
+                yaw_score=m.yaw_score, bev_score=m.bev_score,
+                bev_offset_m=None if m.bev_offset_m is None else list(m.bev_offset_m),
+                pose=PoseOut.from_matrix(kf.pose), timestamp=kf.timestamp, robot_id=kf.robot_id,
+                session_id=kf.session_id, tags=kf.tags, metadata=kf.metadata)
+           for m in found.matches if (kf := frames.get(m.keyframe_id)) is not None]
+    return SearchResult(hits, found.ranking)  # type: ignore[arg-type]
