@@ -26,8 +26,8 @@ from service.index import MapIndex
 from service.schemas import Hit, PoseOut, QueryFilters, Ranking
 from service.store.base import KeyframeRecord, MapRecord
 
-# Stages of the recogniser (Recognition.stages_ms) timed as the request's ``search_ms``; the rest are its
-# ``rerank_ms``.
+# Stages of a re-scored query (Recognition.stages_ms) timed as the request's ``search_ms``; the rest are its
+# ``rerank_ms``. A query answered in the descriptor's order has no ``rerank_ms``.
 SEARCH_STAGES = ("candidates",)
 
 
@@ -149,7 +149,7 @@ async def search(state: ServiceState, record: MapRecord, image: np.ndarray, desc
         StoreSource(state, index), rerank=rerank and record.keep_range_images,
         min_separation_m=min_separation_m)
     for stage, ms in found.stages_ms.items():
-        key = "search" if stage in SEARCH_STAGES else "rerank"
+        key = "search" if stage in SEARCH_STAGES or found.ranking == "descriptor" else "rerank"
         stages_ms[key] = stages_ms.get(key, 0.0) + ms
     frames: dict[int, KeyframeRecord] = await run_in_threadpool(
         state.store.get_keyframes, record.id, [m.keyframe_id for m in found.matches])

@@ -545,7 +545,7 @@ def test_bev_grids_are_held_between_queries_and_give_the_same_scores(tmp_path, c
 
 def test_the_bev_reach_and_yaw_steps_are_settings_and_the_grids_follow_them(tmp_path, checkpoint):
     from model.bev import BevConfig
-    from service.operations import bev_match
+    from service.search import StoreSource
 
     query = rotate_z(synthetic_scan(3), 40.0)
     query[:, 0] += 6.0
@@ -565,7 +565,7 @@ def test_the_bev_reach_and_yaw_steps_are_settings_and_the_grids_follow_them(tmp_
             assert index.bev_grids.cells == config.cells
             if name == "near":  # grids of another side than the map's cache holds are refused
                 with pytest.raises(ValueError, match="cache of side"):
-                    bev_match(index, [], q_img, [], TINY_SPEC, BevConfig())
+                    StoreSource(state, index).bev_grids([], [], TINY_SPEC, BevConfig())
         scores[name] = [got[kid] for kid in ids]
         assert scores[name] == pytest.approx(_bev_match(q_img, _stored_places(), config).score, abs=1e-6)
     assert scores["near"][3] < scores["default"][3] - 0.05  # the settings changed the search
@@ -611,16 +611,16 @@ def test_candidate_separation_reranks_one_frame_per_place(tmp_path, checkpoint):
 
 
 def test_ring_key_separation_brings_in_one_frame_per_place(tmp_path, checkpoint, monkeypatch):
-    from service import operations
+    from model.recognition.rescoring import Rescorer
 
     seen: list[list[int]] = []
-    real = operations.range_alignment
+    real = Rescorer.__call__
 
-    def spy(state, index, spec, query_image, ids, *rest):
+    def spy(self, source, image, spec, ids, *rest):
         seen.append(list(ids))
-        return real(state, index, spec, query_image, ids, *rest)
+        return real(self, source, image, spec, ids, *rest)
 
-    monkeypatch.setattr(operations, "range_alignment", spy)
+    monkeypatch.setattr(Rescorer, "__call__", spy)
     query = rotate_z(synthetic_scan(3), 45.0)  # 8 whole columns: the ring key does not change
     brought = {}
     for spread in (0.0, 2.0):
