@@ -5,7 +5,7 @@ insert; the map's index holds them since session 11), so a query's stage costs `
 ``stage_cold`` is what it would cost to compute every candidate's key as well. The lateral views
 (``model.rerank.align_lateral`` with the service's default offsets, session 10) are timed beside the plain
 alignment: ``lateral_over_plain`` is their ratio. The bird's-eye-view term (session 12,
-``service.operations.bev_match``: the candidates' grids built from their decoded images, then
+``service.search.StoreSource.bev_grids``: the candidates' grids built from their decoded images, then
 ``model.bev.register``) is timed too: ``bev_over_lateral`` is its cost against the lateral alignment's, and
 ``stage_bev_p50_ms`` the stage with it. Since session 13 a map holds its keyframes' grids between queries
 (service/bev_cache.py): ``bev_p50_ms`` builds every grid (an empty cache, each query), ``bev_held_p50_ms``
@@ -50,7 +50,14 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
     from model.rerank import LATERAL_OFFSETS_M, LATERAL_PENALTY_PER_M, align, align_lateral
     from service import codec
     from service.index import MapIndex
-    from service.operations import bev_match
+    from service.search import StoreSource
+
+    def bev_match(index, ids, query, images, spec):  # noqa: ANN001, ANN202 - the service's BEV term
+        from model.bev import BevConfig, raised_points, register
+
+        config = BevConfig()
+        grids = StoreSource(None, index).bev_grids(ids, images, spec, config)
+        return register(raised_points(query, spec, config.raised_m), grids, config)
 
     spec = PRESETS["HDL-64E"]
     images = [range_image(scan[:, :3], spec) for scan in sim_scans(DISTINCT_SCANS, preset="train")]

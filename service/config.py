@@ -168,8 +168,9 @@ class Settings(BaseSettings):
     # 0.856 -> 0.917 with 25 (chosen on val_city seed 0 from 0 / 10 / 25, and against 100 descriptor
     # candidates).
     rerank_ring_key_candidates: int = Field(
-        RING_KEY_CANDIDATES, ge=0, description="re-rank also this many keyframes nearest to the query by Scan Context ring "
-        "key (beside the descriptor's rerank_candidates; the same filters apply); 0 = the descriptor's only")
+        RING_KEY_CANDIDATES, ge=0, description="re-rank also this many keyframes nearest to the query by "
+        "Scan Context ring key (beside the descriptor's rerank_candidates; the same filters apply); 0 = the "
+        "descriptor's only")
     # docs/evaluation.md "Session 14": the ring-key candidates as distinct places (with 75 by descriptor).
     rerank_ring_key_separation_m: float = Field(
         RING_KEY_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the ring-key candidates as distinct "
@@ -197,7 +198,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _recognizer_config_is_valid(self) -> Settings:
-        self.recognizer_config()  # raises ValueError on an unknown profile or a BEV grid no larger than a cell
+        self.recognizer_config()  # ValueError on an unknown profile or a BEV grid no larger than a cell
         return self
 
     def recognizer_config(self) -> RecognizerConfig:

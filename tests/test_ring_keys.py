@@ -1,10 +1,10 @@
-"""The query's ring key (service/ring_keys.py) is Scan Context's."""
+"""The query's ring key (model.recognition.candidates) is Scan Context's."""
 
 import numpy as np
 
 from model.baselines.scan_context import ScanContext
 from model.range_image import PRESETS, project
-from service.ring_keys import query_ring_key
+from model.recognition.candidates import query_ring_key
 from tests.scenes import scene_points
 
 SPEC = PRESETS["VLP-16"]

@@ -69,7 +69,8 @@ def test_index_remove_and_filters(kind):
 
 
 def test_ring_key_candidates_as_distinct_places():
-    from service.operations import ring_key_candidates
+    from model.recognition.candidates import RingKeyCandidates
+    from service.search import MapIndexAdapter, StoreSource
 
     xs = [0.0, 0.5, 1.0, 20.0, 20.5, 40.0, 60.0, 80.0]  # ids 100-102 one place, 103-104 another
     index = MapIndex(8)
@@ -80,8 +81,11 @@ def test_ring_key_candidates_as_distinct_places():
 
     def ids(count, separation, skip=frozenset(), excluded=None):
         excluded = excluded or (lambda: np.zeros(len(xs), dtype=bool))
-        hits = ring_key_candidates(index, key, q, count, separation, set(skip), excluded, 0.0)
-        return [kid for kid, _ in hits]
+        return [kid for kid, _ in _ring_key_candidates(count, separation, skip, excluded)]
+
+    def _ring_key_candidates(count, separation, skip, excluded):
+        return RingKeyCandidates(count, separation)(MapIndexAdapter(index, excluded, 0.0),
+                                                    StoreSource(None, index), key, q, set(skip))
 
     assert ids(3, 0.0) == [100, 101, 102]  # the nearest by key: one place three times
     assert ids(3, 5.0) == [100, 103, 105]  # one per place, nearest by key first
@@ -90,7 +94,7 @@ def test_ring_key_candidates_as_distinct_places():
     without_103 = np.array([False, False, False, True] + [False] * 4)
     assert ids(3, 5.0, excluded=lambda: without_103) == [100, 104, 105]
     assert ids(9, 200.0) == [100, 101, 102, 103, 104, 105, 106, 107]  # one place: the rest fill up in order
-    similarity = dict(ring_key_candidates(index, key, q, 3, 5.0, set(), lambda: np.zeros(8, bool), 0.0))
+    similarity = dict(_ring_key_candidates(3, 5.0, set(), lambda: np.zeros(8, bool)))
     assert similarity[100] == pytest.approx(1.0, abs=1e-6)  # Eq. 11 of the descriptor, as the index gives
 
 
@@ -349,7 +353,9 @@ def test_candidate_ring_keys_come_from_the_index_and_missing_ones_from_the_image
     from dataclasses import replace
 
     from model.range_image import PRESETS, project
-    from service.operations import candidate_ring_keys, ring_keys_of
+    from model.recognition.candidates import ring_keys_of
+    from model.recognition.rescoring import Rescorer
+    from service.search import StoreSource
     from tests.scenes import scene_points
 
     spec = PRESETS["VLP-16"]
@@ -358,6 +364,10 @@ def test_candidate_ring_keys_come_from_the_index_and_missing_ones_from_the_image
     rng = np.random.default_rng(6)
     entries = _entries(_unit(rng, 3))
     index = MapIndex(8)
+
+    def candidate_ring_keys(index, ids, images, spec):
+        return Rescorer._ring_keys(StoreSource(None, index), ids, images, spec)
+
     np.testing.assert_allclose(candidate_ring_keys(index, [100, 101], images[:2], spec), true_keys[:2])
     stored = np.full_like(true_keys[0], 7.0)  # what the index holds wins over the image
     index.add([replace(entries[0], ring_key=stored), entries[1], replace(entries[2], ring_key=true_keys[2])])
@@ -389,7 +399,15 @@ def test_store_adds_the_ring_key_column_to_an_older_keyframes_table(tmp_path):
 
 
 def test_nearest_first_hands_the_top_to_the_nearest_agreeing_keyframe_by_the_indexed_poses():
-    from service.operations import Aligned, nearest_first
+    from model.recognition.interfaces import Match
+    from model.recognition.places import NearestPlacement
+    from service.search import StoreSource
+
+    def Aligned(kid, yaw, score, bev_score=None, offset=None, bev_yaw=None):  # noqa: N802
+        return Match(kid, 0.0, score, yaw, score, bev_score, offset, bev_yaw)
+
+    def nearest_first(index, aligned, tolerance, heading=None):
+        return NearestPlacement(tolerance, heading)(StoreSource(None, index), aligned)
 
     def turned(deg: float) -> np.ndarray:
         a = np.radians(deg)

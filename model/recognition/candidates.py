@@ -13,8 +13,11 @@ from model.rerank import CANDIDATE_POOL_FACTOR
 
 
 def query_ring_key(image: np.ndarray, spec) -> np.ndarray:  # noqa: ANN001 - LidarSpec
-    """The Scan Context ring key of one range image ``[H, W]``."""
-    return ring_keys_of(image[None], spec)[0]
+    """The Scan Context ring key of one range image ``[H, W]`` (float64, as Scan Context computes it; the
+    keyframes' keys are held as float32)."""
+    from model.baselines.scan_context import ScanContext
+
+    return ScanContext(spec).ring_keys(image[None])[0]
 
 
 def ring_keys_of(images: np.ndarray, spec) -> np.ndarray:  # noqa: ANN001 - LidarSpec

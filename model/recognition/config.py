@@ -77,7 +77,7 @@ class RecognizerConfig(BaseModel):
         return check_lateral_offsets(offsets)
 
     def bev_config(self) -> BevConfig:
-        """The BEV registration's geometry (model/bev.py); raises ValueError on a grid no larger than a cell."""
+        """The BEV registration's geometry (model/bev.py); ValueError on a grid no larger than a cell."""
         return BevConfig(radius_m=self.bev_radius_m, max_shift_m=self.bev_max_shift_m,
                          yaw_steps=self.bev_yaw_steps)
 
@@ -89,7 +89,8 @@ class RecognizerConfig(BaseModel):
 PROFILES: dict[str, RecognizerConfig] = {
     "default": RecognizerConfig(),
     "fast": RecognizerConfig(rerank=False),
-    "thorough": RecognizerConfig(candidates=2 * RERANK_CANDIDATES, ring_key_candidates=2 * RING_KEY_CANDIDATES),
+    "thorough": RecognizerConfig(candidates=2 * RERANK_CANDIDATES,
+                                 ring_key_candidates=2 * RING_KEY_CANDIDATES),
 }
 DEFAULT_PROFILE = "default"
 

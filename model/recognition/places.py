@@ -44,7 +44,8 @@ class NearestPlacement:
         placed = placed_query_xy(poses, np.array([m.bev_offset_m for m in matches]))
         headings = None
         if self.heading_tolerance_deg is not None:
-            headings = placed_query_heading_deg(poses, np.array([m.bev_yaw_deg for m in matches], dtype=float))
+            yaws = np.array([m.bev_yaw_deg for m in matches], dtype=float)
+            headings = placed_query_heading_deg(poses, yaws)
         chosen = nearest_agreeing(0, poses[:, :2, 3], placed, self.tolerance_m, headings,
                                   self.heading_tolerance_deg)
         if chosen == 0:

@@ -38,7 +38,8 @@ class Recognizer:
         self.placement = NearestPlacement(config.nearest_tolerance_m, config.nearest_heading_tolerance_deg)
 
     def recognize(self, query: Query, k: int, index: DescriptorIndex, source: KeyframeSource, *,
-                  rerank: bool = True, min_separation_m: float | None = None, yaw: bool = True) -> Recognition:
+                  rerank: bool = True, min_separation_m: float | None = None,
+                  yaw: bool = True) -> Recognition:
         """The ``k`` best keyframes for ``query``, best first.
 
         Args:

@@ -18,7 +18,15 @@ from model.range_image import LidarSpec
 from model.recognition.candidates import query_ring_key, ring_keys_of
 from model.recognition.config import RecognizerConfig
 from model.recognition.interfaces import KeyframeSource, Match
-from model.rerank import align_lateral, combined_yaw, fused_score, penalised, rerank_order, with_bev, with_descriptor
+from model.rerank import (
+    align_lateral,
+    combined_yaw,
+    fused_score,
+    penalised,
+    rerank_order,
+    with_bev,
+    with_descriptor,
+)
 
 
 def bev_grid(image: np.ndarray, spec: LidarSpec, config: BevConfig) -> np.ndarray:
