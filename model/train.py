@@ -391,7 +391,8 @@ def subsample(seq: CachedSequence, max_frames: int) -> CachedSequence:
 
 def validate(encoder: NetEncoder, val: list[CachedSequence], config: TrainConfig) -> dict[str, float]:
     """Recall@1 / Recall@1% on the validation split (overlap criterion, cached ground truth)."""
-    from model.evaluate import EvalConfig, NetworkScorer, evaluate_scorer, ground_truth
+    from model.evaluation import EvalConfig, evaluate_scorer, ground_truth
+    from model.evaluation.scorers import NetworkScorer
 
     eval_cfg = EvalConfig(exclusion=config.val_exclusion, delta=config.delta)
     r1, r1p, count = 0.0, 0.0, 0

@@ -133,77 +133,25 @@ def train(config: str = typer.Option(..., "--config", help="training config JSON
 
 
 @app.command("eval")
-def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequences/NN) to evaluate on"),
-             checkpoint: list[str] = typer.Option(None, help="LABEL=PATH or PATH; repeatable "  # noqa: B008
-                                                  "[model/weights/cctnet.pt]"),
-             baselines: str = typer.Option("scan_context,fast_histogram",
-                                           help="comma list of scan_context, fast_histogram, m2dp, "
-                                                "map_closures[:WINDOW frames, default 5], or 'none'; m2dp "
-                                                "and map_closures need pip install -e '.[baselines]'"),
-             out: str = typer.Option("results/eval", help="directory for the tables and plots"),
-             exclusion: int = typer.Option(100, help="frames excluded before each query"),
-             criterion: str = typer.Option("overlap", help="overlap (> threshold) or distance (<= 4 m)"),
+def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequences/NN)"),
+             checkpoint: list[str] = typer.Option(None, help="LABEL=PATH, repeatable [packaged]"),  # noqa: B008
+             profile: list[str] = typer.Option(None, help="default, fast, thorough; repeatable"),  # noqa: B008
+             set_: list[str] = typer.Option(None, "--set", help="KEY=VALUE config override, repeatable"),  # noqa: B008
+             baselines: str = typer.Option("scan_context,fast_histogram", help="comma list, or 'none'"),
+             out: str = typer.Option("results/eval", help="output directory"),
+             exclusion: int = typer.Option(100, help="frames excluded before a query"),
+             exclude_path_m: float = typer.Option(0.0, min=0.0, help="and metres of path before it"),
+             criterion: str = typer.Option("overlap", help="overlap or distance"),
              overlap_threshold: float = typer.Option(0.3),
              distance_threshold: float = typer.Option(4.0),
-             rotate_queries: bool = typer.Option(False, help="roll each query by a random yaw"),
-             lidar: str = typer.Option(None, help="LiDAR preset of the data [the checkpoint's, or HDL-64E]"),
+             rotate_queries: bool = typer.Option(False, help="random query yaw"),
+             lidar: str = typer.Option(None, help="data's preset [checkpoint's]"),
              cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
              device: str = typer.Option("cpu", help="cpu or cuda"),
-             threads: int = typer.Option(0, help="torch CPU threads (0 = torch's default)"),
-             backend: str = typer.Option("torch", help="torch, or onnx (ONNX Runtime, as the service's "
-                                                       "CCTNET_ENCODER_BACKEND)"),
-             rerank: int = typer.Option(0, min=0, help="also score each checkpoint with its best N "
-                                        "candidates re-ranked by range-image alignment (model/rerank.py; the "
-                                        "service's CCTNET_RERANK_CANDIDATES); 0 = off"),
-             ring_key: bool = typer.Option(False, "--ring-key", help="with --rerank, one more row per "
-                                           "checkpoint: the alignment fused with Scan Context's ring-key "
-                                           "distance (model.rerank.fused_score)"),
-             lateral_offsets: str = typer.Option("0", help="with --rerank, one more row per checkpoint when "
-                                                 "this lists more than 0: the last row with the query "
-                                                 "also aligned as seen from these sideways offsets, comma-"
-                                                 "separated metres (model.rerank.align_lateral; the "
-                                                 "service's CCTNET_RERANK_LATERAL_OFFSETS_M)"),
-             lateral_penalty: float = typer.Option(0.0, min=0.0, help="alignment score taken off per metre "
-                                                   "of lateral offset"),
-             ring_key_candidates: int = typer.Option(
-                 0, min=0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
-                 "this many frames nearest by Scan Context ring key also re-ranked"),
-             descriptor_weight: float = typer.Option(
-                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
-                 "this weight times the descriptor similarity added to the fused score "
-                 "(model.rerank.with_descriptor; the service's CCTNET_RERANK_DESCRIPTOR_WEIGHT)"),
-             bev_weight: float = typer.Option(
-                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
-                 "this weight times the bird's-eye-view registration score added (model/bev.py; the "
-                 "service's CCTNET_RERANK_BEV_WEIGHT)"),
-             place_separation: float = typer.Option(
-                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
-                 "candidates within this many metres of a better one (database poses) moved after the "
-                 "others (model.rerank.distinct_places; the service's CCTNET_MIN_SEPARATION_M)"),
-             candidate_separation: float = typer.Option(
-                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
-                 "the descriptor's candidates chosen as distinct places with this radius over its best 4 x "
-                 "--rerank (the service's CCTNET_RERANK_CANDIDATE_SEPARATION_M)"),
-             ring_key_separation: float = typer.Option(
-                 0.0, min=0.0, help="with --rerank, one more row per checkpoint when > 0: the last row with "
-                 "the ring-key candidates chosen as distinct places with this radius over the 4 x "
-                 "--ring-key-candidates nearest by key (the service's CCTNET_RERANK_RING_KEY_SEPARATION_M)"),
-             nearest_tolerance: float = typer.Option(
-                 0.0, min=0.0, help="with --rerank and --bev-weight, one more row per checkpoint when > 0: "
-                 "the last row with the top spot handed to the candidate nearest where the top hit's BEV "
-                 "registration places the query, among those placing it within this many metres of there "
-                 "(the service's CCTNET_RERANK_NEAREST_TOLERANCE_M)"),
-             nearest_heading_tolerance: float = typer.Option(
-                 None, min=0.0, max=180.0, help="with --nearest-tolerance: a candidate must also turn the "
-                 "query to within this many degrees of the top hit's heading (the service's "
-                 "CCTNET_RERANK_NEAREST_HEADING_TOLERANCE_DEG); unset = the placement alone"),
-             verify_weight: float = typer.Option(
-                 0.0, min=0.0, help="with --rerank and --bev-weight, one more row per checkpoint when > 0: "
-                 "the last row with this weight times the verified overlap added (Over() of the raised "
-                 "pixels under the BEV pose, model/verify.py; not in the service: docs/evaluation.md, "
-                 "\"Session 21\")")
-             ) -> None:
-    """Evaluate checkpoints and baselines on a split: Recall@1, Recall@1%, AR@N, F1max, yaw error."""
+             threads: int = typer.Option(0, help="torch threads (0 = default)"),
+             backend: str = typer.Option("torch", help="torch or onnx")) -> None:
+    """Score recogniser profiles, CCTNet's descriptor and baselines on a split: Recall@1, Recall@1%, AR@N,
+    F1max, yaw error; one row per profile."""
     from pathlib import Path
 
     import torch
@@ -211,55 +159,43 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
     if threads > 0:
         torch.set_num_threads(threads)
 
-    from model.evaluate import EvalConfig, run_evaluation
+    from model import PACKAGED_CHECKPOINT
+    from model.evaluation import EvalConfig, check_baselines, run_evaluation
     from model.range_image import get_preset
+    from model.recognition import DEFAULT_PROFILE, profile_config
+    from model.recognition.config import parse_overrides
     from model.scan_cache import cache_sequence, find_sequences
 
     pairs = []
-    for item in checkpoint or ["CCTNet=model/weights/cctnet.pt"]:
+    for item in checkpoint or [f"CCTNet={PACKAGED_CHECKPOINT}"]:
         label, _, path = item.rpartition("=")
         pairs.append((label or Path(path).stem, Path(path)))
+    profiles = tuple(p for p in (profile or [DEFAULT_PROFILE]) if p.lower() != "none")
+    try:
+        overrides = parse_overrides(set_ or [])
+        for name in profiles:
+            profile_config(name, overrides)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--profile/--set") from exc
     if lidar is None and pairs:
         from model.checkpoint import load_model
 
         spec = load_model(pairs[0][1]).spec
     else:
         spec = get_preset(lidar or "HDL-64E")
-    from model.rerank import parse_lateral_offsets
-
-    try:
-        offsets = parse_lateral_offsets(lateral_offsets)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--lateral-offsets") from exc
-    if nearest_tolerance > 0 and not bev_weight:
-        raise typer.BadParameter("needs --bev-weight > 0 (the BEV registration places the query)",
-                                 param_hint="--nearest-tolerance")
-    if verify_weight > 0 and not bev_weight:
-        raise typer.BadParameter("needs --bev-weight > 0 (the BEV registration gives the pose)",
-                                 param_hint="--verify-weight")
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
-    from model.evaluate import check_baselines
-
     try:
         check_baselines(names)  # before the ground truth, which can take minutes
     except (ValueError, ImportError) as exc:
         raise typer.BadParameter(str(exc), param_hint="--baselines") from exc
     config = EvalConfig(exclusion=exclusion, criterion=criterion, overlap_threshold=overlap_threshold,
-                        distance_threshold=distance_threshold, rotate_queries=rotate_queries)
+                        distance_threshold=distance_threshold, rotate_queries=rotate_queries,
+                        exclude_path_m=exclude_path_m)
     for seq_dir in find_sequences(split):
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
-                                 backend=backend, rerank=rerank, ring_key=ring_key,
-                                 lateral_offsets_m=offsets, lateral_penalty=lateral_penalty,
-                                 ring_key_candidates=ring_key_candidates,
-                                 descriptor_weight=descriptor_weight, bev_weight=bev_weight,
-                                 place_separation_m=place_separation,
-                                 candidate_separation_m=candidate_separation,
-                                 ring_key_separation_m=ring_key_separation,
-                                 nearest_tolerance_m=nearest_tolerance,
-                                 nearest_heading_tolerance_deg=nearest_heading_tolerance,
-                                 verify_weight=verify_weight)
+                                 backend=backend, profiles=profiles, overrides=overrides)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

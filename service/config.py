@@ -9,6 +9,7 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from model import PACKAGED_CHECKPOINT
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
 from model.recognition.config import RING_KEY_CANDIDATES, RecognizerConfig
 from model.rerank import (
@@ -46,7 +47,7 @@ RECOGNIZER_FIELDS: dict[str, str] = {
     "rerank_nearest_heading_tolerance_deg": "nearest_heading_tolerance_deg",
     "min_separation_m": "min_separation_m",
 }
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / "model" / "weights" / "cctnet.pt"
+DEFAULT_MODEL_PATH = PACKAGED_CHECKPOINT
 LOOPBACK_NAMES = ("localhost",)
 
 

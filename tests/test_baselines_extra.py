@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from model.baselines.map_closures import LocalMapBuilder, pose_yaw_deg, transform_points, window_transforms
-from model.evaluate import EvalConfig, MapClosuresScorer, check_baselines
+from model.evaluation import EvalConfig, check_baselines
+from model.evaluation.baselines import MapClosuresScorer
 from model.range_image import LidarSpec, project, unproject
 from tests.scenes import rotate_z, scene_points
 

@@ -1,4 +1,4 @@
-"""Bird's-eye-view registration (model/bev.py) and its term in the eval's re-ranking (RerankScorer)."""
+"""Bird's-eye-view registration (model/bev.py)."""
 
 from __future__ import annotations
 
@@ -119,44 +119,6 @@ def test_relative_yaw_is_the_alignment_convention_and_combined_yaw_switches_past
 
 def test_rotated_turns_points_counter_clockwise() -> None:
     np.testing.assert_allclose(rotated(np.array([[1.0, 0.0]]), np.pi / 2), [[0.0, 1.0]], atol=1e-12)
-
-
-def test_rerank_scorer_adds_the_weighted_bev_score_to_the_fused_score() -> None:
-    from model.evaluate import RERANK_OFFSET, EvalConfig, NetworkScorer, RerankScorer
-    from model.rerank import with_bev
-    from model.scan_cache import CachedSequence
-    from tests.test_rerank import FixedEncoder
-
-    np.testing.assert_allclose(with_bev(np.array([0.5, 0.6]), np.array([0.9, 0.2]), 2.0), [2.3, 1.0])
-    points = scene_points(SPEC, seed=0)
-    images = np.stack([_image(scene_points(SPEC, seed=s)) for s in (1, 2)] + [_image(_moved(points, 90.0,
-                      (15.0, 0.0))), _image(scene_points(SPEC, seed=3)), _image(points)])
-    descriptors = np.tile(np.array([[1.0, 0.0]], dtype=np.float32), (5, 1))
-    seq = CachedSequence("toy", images.astype(np.float16), np.stack([np.eye(4)] * 5), SPEC)
-    base = NetworkScorer(FixedEncoder(descriptors), seq, EvalConfig(exclusion=0), progress=False)
-    database = np.arange(4)
-    config = BevConfig(cell_m=2.0)
-    plain = RerankScorer(base, candidates=4).scores(4, database)
-    scorer = RerankScorer(base, candidates=4, bev_weight=100.0, bev_config=config)
-    assert scorer.name == "fixed + align+bev 100@4"
-    query = raised_points(np.asarray(seq.ranges[4]), SPEC)
-    grids = np.stack([occupancy(raised_points(np.asarray(seq.ranges[i]), SPEC), config) for i in database])
-    bev = register(query, grids, config).score
-    np.testing.assert_allclose(scorer.scores(4, database), plain + 100.0 * bev, atol=1e-9)
-    assert int(np.argmax(scorer.scores(4, database))) == 2  # the same yard, turned and 15 m away
-    # the yaw: the alignment's, or BEV's where they differ by more than the switch (0: wherever they differ)
-    from model.rerank import combined_yaw
-
-    pairs = np.array([[4, f] for f in database])
-    alignment_yaw = RerankScorer(base, candidates=4).yaw_many(pairs)
-    bev_yaw = register(query, grids, config).relative_yaw_deg
-    always = RerankScorer(base, candidates=4, bev_weight=1.0, bev_config=config, yaw_switch_deg=0.0)
-    np.testing.assert_allclose(always.yaw_many(pairs), combined_yaw(alignment_yaw, bev_yaw, 0.0))
-    np.testing.assert_allclose(scorer.yaw_many(pairs), combined_yaw(alignment_yaw, bev_yaw))
-    assert not np.allclose(always.yaw_many(pairs), alignment_yaw)  # BEV's yaw was taken somewhere
-    assert (plain >= RERANK_OFFSET - 1.0).all()
-    with pytest.raises(ValueError, match="bev_weight"):
-        RerankScorer(base, candidates=4, bev_weight=-1.0)
 
 
 def test_the_reach_study_reads_every_shift_limit_off_one_correlation_as_register_would() -> None:

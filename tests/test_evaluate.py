@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.evaluate import EvalConfig, evaluate_scorer, ground_truth
+from model.evaluation import EvalConfig, evaluate_scorer, ground_truth
 from model.range_image import LidarSpec
 from model.scan_cache import CachedSequence
 
@@ -157,6 +157,7 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
 
     from model.cctnet import CCTNetConfig, build_model
     from model.checkpoint import save_checkpoint
+    from model.recognition import profile_config
     from service.cli import app
 
     torch.manual_seed(0)
@@ -166,33 +167,26 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
     out = tmp_path / "eval"
     args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
-            "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--rerank", "5", "--ring-key",
-            "--lateral-offsets", "0,-1.5,1.5", "--lateral-penalty", "0.01", "--ring-key-candidates", "3",
-            "--descriptor-weight", "0.3", "--bev-weight", "100", "--place-separation", "5",
-            "--candidate-separation", "2", "--ring-key-separation", "2", "--verify-weight", "1"]
+            "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--profile", "default",
+            "--profile", "fast", "--set", "candidates=5", "--set", "ring_key_candidates=3",
+            "--set", "lateral_offsets_m=[0,-1.5,1.5]", "--set", "min_separation_m=5"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     table = json.loads((out / "00" / "results.json").read_text())
     names = [m["name"] for m in table["methods"]]
-    assert names == ["Tiny", "Tiny + align@5", "Tiny + align+ring key@5", "Tiny + align+ring key+lateral@5",
-                     "Tiny + align+ring key+lateral@5+3 by ring key",
-                     "Tiny + align+ring key+lateral+descriptor 0.3@5+3 by ring key",
-                     "Tiny + align+ring key+lateral+descriptor 0.3+bev 100@5+3 by ring key",
-                     "Tiny + align+ring key+lateral+descriptor 0.3+bev 100+places 5 m@5+3 by ring key",
-                     "Tiny + align+ring key+lateral+descriptor 0.3+bev 100+places 5 m+distinct candidates 2 m"
-                     "@5+3 by ring key",
-                     "Tiny + align+ring key+lateral+descriptor 0.3+bev 100+places 5 m+distinct candidates 2 m"
-                     "+distinct ring-key candidates 2 m@5+3 by ring key",
-                     "Tiny + align+ring key+lateral+descriptor 0.3+bev 100+verified 1+places 5 m+distinct "
-                     "candidates 2 m+distinct ring-key candidates 2 m@5+3 by ring key",
-                     "Scan Context",
-                     "Fast Histogram"]
+    label = "candidates=5 ring_key_candidates=3 lateral_offsets_m=[0, -1.5, 1.5] min_separation_m=5"
+    assert names == ["Tiny", f"Tiny default {label}", f"Tiny fast {label}", "Scan Context", "Fast Histogram"]
+    overrides = {"candidates": 5, "ring_key_candidates": 3, "lateral_offsets_m": [0, -1.5, 1.5],
+                 "min_separation_m": 5}
+    resolved = table["recognizer_profiles"]
+    assert resolved[f"default {label}"] == json.loads(profile_config("default", overrides).model_dump_json())
+    assert resolved[f"fast {label}"]["rerank"] is False
     for m in table["methods"]:
         assert m["queries_with_match"] > 0
         assert 0.0 <= m["recall_at_1"] <= m["recall_at_1pct"] <= 1.0 or math.isclose(
             m["recall_at_1"], m["recall_at_1pct"])
         assert m["ar"] == sorted(m["ar"])
-    assert table["methods"][0]["yaw_error_mean_deg"] is not None
+    assert all(m["yaw_error_mean_deg"] is not None for m in table["methods"][:3])  # the network's rows
     sweep = table["movables"]
     assert sum(sweep["queries"]) == table["methods"][0]["queries_with_match"]
     assert sweep["edges_movable_share"] == sorted(sweep["edges_movable_share"])
@@ -201,19 +195,54 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     assert "R@1%" in result.output
 
 
-def test_cli_eval_refuses_lateral_offsets_without_zero(tmp_path: Path) -> None:
+def test_cli_eval_refuses_bad_profiles_and_overrides(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from service.cli import app
 
-    result = CliRunner().invoke(app, ["eval", "--split", str(tmp_path), "--rerank", "5",
-                                      "--lateral-offsets", "3.6"])
-    assert result.exit_code == 2
-    assert "lateral offsets must be" in result.output
-    result = CliRunner().invoke(app, ["eval", "--split", str(tmp_path), "--rerank", "5",
-                                      "--verify-weight", "1"])
-    assert result.exit_code == 2
-    assert "--bev-weight" in result.output
+    for args, message in ((["--set", "lateral_offsets_m=[3.6]"], "lateral offsets must"),
+                          (["--profile", "nope"], "unknown recogniser profile"),
+                          (["--set", "bogus=1"], "unknown recogniser field"),
+                          (["--set", "candidates"], "expected key=value"),
+                          (["--set", "bev_weight=0", "--set", "verify_weight=1"], "needs the BEV term")):
+        result = CliRunner().invoke(app, ["eval", "--split", str(tmp_path), *args])
+        assert result.exit_code == 2, (args, result.output)
+        assert message in result.output, (args, result.output)
+
+
+def test_cli_eval_help_fits_one_screen_and_the_default_checkpoint_is_the_packaged_one(tmp_path: Path,
+                                                                                      monkeypatch) -> None:
+    from typer.testing import CliRunner
+
+    from model import PACKAGED_CHECKPOINT
+    from service.cli import app
+
+    monkeypatch.chdir(tmp_path)  # any folder but the repository's
+    assert PACKAGED_CHECKPOINT.is_absolute() and PACKAGED_CHECKPOINT.is_file()
+    result = CliRunner().invoke(app, ["eval", "--help"], env={"COLUMNS": "120"}, terminal_width=120)
+    assert result.exit_code == 0 and len(result.output.splitlines()) <= 40, result.output
+    assert "--rerank" not in result.output and "--profile" in result.output and "--set" in result.output
+    result = CliRunner().invoke(app, ["eval", "--split", str(tmp_path / "none"), "--baselines", "none"])
+    assert "CheckpointError" not in repr(result.exception) and "file not found" not in result.output
+
+
+def test_path_exclusion_keeps_frames_more_than_that_much_path_before_the_query() -> None:
+    from model.evaluation import database_of, path_lengths
+
+    poses = np.stack([np.eye(4)] * 8)
+    poses[:, 0, 3] = [0.0, 1.0, 2.0, 2.0, 2.0, 2.0, 3.0, 10.0]  # stands still at x = 2 for four frames
+    path = path_lengths(poses)
+    assert path.tolist() == [0.0, 1.0, 2.0, 2.0, 2.0, 2.0, 3.0, 10.0]
+    frames = EvalConfig(exclusion=1)
+    assert database_of(6, frames, path).tolist() == [0, 1, 2, 3, 4]
+    both = EvalConfig(exclusion=1, exclude_path_m=1.5)
+    assert database_of(6, both, path).tolist() == [0, 1]  # path 3.0: frames with path < 1.5
+    assert database_of(5, both, path).tolist() == [0]  # path 2.0: frame 1 is only 1.0 m back
+    assert database_of(7, both, path).tolist() == [0, 1, 2, 3, 4, 5]  # the frame window binds
+    with pytest.raises(ValueError, match="path lengths"):
+        database_of(6, both)
+    with pytest.raises(ValueError):
+        EvalConfig(exclude_path_m=-1.0)
 
 
 def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_path: Path) -> None:
@@ -223,7 +252,7 @@ def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_p
 
     from model.cctnet import CCTNetConfig, build_model
     from model.checkpoint import save_checkpoint
-    from model.evaluate import build_scorers
+    from model.evaluation import build_scorers
     from model.scan_cache import cache_sequence, find_sequences
     from service.cli import app
 
@@ -237,7 +266,7 @@ def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_p
         out = tmp_path / backend
         args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
                 "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--baselines", "none",
-                "--backend", backend]
+                "--profile", "none", "--backend", backend]
         result = CliRunner().invoke(app, args)
         assert result.exit_code == 0, result.output
         (method,) = json.loads((out / "00" / "results.json").read_text())["methods"]

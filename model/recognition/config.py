@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
 from model.rerank import (
@@ -64,6 +64,9 @@ class RecognizerConfig(BaseModel):
     bev_max_shift_m: float = Field(MAX_SHIFT_M, ge=0.0, allow_inf_nan=False)
     bev_yaw_steps: int = Field(YAW_STEPS, ge=1, le=360)
     bev_yaw_switch_deg: float = Field(YAW_SWITCH_DEG, ge=0.0, le=180.0)
+    # geometric verification: + weight x Over() of the raised pixels under the BEV pose (model/verify.py);
+    # off in every profile (docs/evaluation.md "Session 21": it did not win), here for studies (--set)
+    verify_weight: float = Field(0.0, ge=0.0, description="weight of the verified overlap; needs BEV")
     # placement and distinct places
     nearest_tolerance_m: float = Field(NEAREST_TOLERANCE_M, ge=0.0, allow_inf_nan=False)
     nearest_heading_tolerance_deg: float = Field(NEAREST_HEADING_TOLERANCE_DEG, ge=0.0, le=180.0)
@@ -75,6 +78,12 @@ class RecognizerConfig(BaseModel):
     @classmethod
     def _offsets_include_zero(cls, offsets: tuple[float, ...]) -> tuple[float, ...]:
         return check_lateral_offsets(offsets)
+
+    @model_validator(mode="after")
+    def _verify_needs_bev(self) -> RecognizerConfig:
+        if self.verify_weight > 0 and self.bev_weight <= 0:
+            raise ValueError("verify_weight needs the BEV term (its pose): set bev_weight > 0")
+        return self
 
     def bev_config(self) -> BevConfig:
         """The BEV registration's geometry (model/bev.py); ValueError on a grid no larger than a cell."""

@@ -1,5 +1,6 @@
 """Re-scoring the candidates: range-image alignment over lateral views, fused with the ring-key distance,
-the descriptor similarity and the bird's-eye-view registration (model/rerank.py, model/bev.py).
+the descriptor similarity and the bird's-eye-view registration (model/rerank.py, model/bev.py), and
+optionally the verified overlap under BEV's pose (model/verify.py).
 
 A candidate's fused score depends on it and the query alone: alignment peak of the best lateral view less
 its penalty, less ``ring_key_weight`` x the scaled ring-key distance, plus ``descriptor_weight`` x its
@@ -94,6 +95,13 @@ class Rescorer:
             score = with_bev(score, match.score, cfg.bev_weight)
             yaws = combined_yaw(yaws, match.relative_yaw_deg, cfg.bev_yaw_switch_deg)
             lap("bev_register")
+            if cfg.verify_weight > 0:
+                from model.rerank import with_verified
+                from model.verify import verified_overlaps
+
+                verified = verified_overlaps(image, np.stack(images), match, spec)
+                score = with_verified(score, verified, cfg.verify_weight)
+                lap("verify")
         order = rerank_order(score)
         if match is None:
             matches = [Match(present[i], similarity[present[i]], float(score[i]), float(yaws[i]),

@@ -1,0 +1,126 @@
+"""Results of the protocol: one ``MethodResult`` per method, the table, the JSON and the plots."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.evaluation.protocol import EvalConfig
+from model.scan_cache import CachedSequence
+
+
+@dataclass
+class MethodResult:
+    """Everything one method scored on one evaluation (JSON-friendly via ``summary``)."""
+
+    name: str
+    recall_at_1: float
+    recall_at_1pct: float
+    ar: list[float]
+    f1_max: float
+    queries_with_match: int
+    queries_evaluated: int
+    recall_at_1pct_sequence: float = math.nan
+    yaw_error_mean_deg: float | None = None
+    yaw_error_median_deg: float | None = None
+    encode_ms_per_scan: float | None = None
+    search_ms_per_query: float | None = None
+    pr_precision: list[float] = field(default_factory=list)
+    pr_recall: list[float] = field(default_factory=list)
+    top1: list[dict[str, Any]] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        data = asdict(self)
+        for key in ("pr_precision", "pr_recall", "top1"):
+            data.pop(key)
+        return data
+
+
+MOVABLE_BINS: int = 3
+
+
+def movable_breakdown(results: list[MethodResult], seq: CachedSequence,
+                      bins: int = MOVABLE_BINS) -> dict[str, Any] | None:
+    """Recall@1 of each method over query groups of rising movable-object load (simulator sidecar).
+
+    The load of a query is the share of its points that hit movable objects (``movable_points / points``
+    of ``sim_meta.json``); the counted queries are split into ``bins`` equal-count groups. None without
+    the sidecar.
+    """
+    frames = seq.meta.get("frames", {}) if seq.meta else {}
+    if "movable_points" not in frames or "points" not in frames or not results:
+        return None
+    load = np.asarray(frames["movable_points"], dtype=np.float64) / np.maximum(
+        1.0, np.asarray(frames["points"], dtype=np.float64))
+    counted = [r for r in results[0].top1 if r["has_match"]]
+    if len(counted) < bins:
+        return None
+    queries = np.array([r["query"] for r in counted])
+    edges = np.quantile(load[queries], np.linspace(0, 1, bins + 1))
+    group = np.clip(np.searchsorted(edges, load[queries], side="right") - 1, 0, bins - 1)
+    out: dict[str, Any] = {"edges_movable_share": edges.tolist(),
+                           "queries": [int((group == g).sum()) for g in range(bins)], "recall_at_1": {}}
+    for res in results:
+        ok = {r["query"]: r["correct"] for r in res.top1 if r["has_match"]}
+        out["recall_at_1"][res.name] = [float(np.mean([ok[q] for q in queries[group == g]]))
+                                        if (group == g).any() else float("nan") for g in range(bins)]
+    return out
+
+
+def format_table(results: list[MethodResult], title: str = "") -> str:
+    """A plain-text table of the headline numbers."""
+    head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'R@1%seq':>7s} {'AR@5':>6s} {'AR@10':>6s} " \
+           f"{'F1max':>6s} {'yaw err':>8s} {'queries':>8s}"
+    lines = [title, head, "-" * len(head)] if title else [head, "-" * len(head)]
+    for r in results:
+        yaw = f"{r.yaw_error_mean_deg:7.2f}d" if r.yaw_error_mean_deg is not None else f"{'-':>8s}"
+        ar5 = r.ar[4] if len(r.ar) >= 5 else math.nan
+        ar10 = r.ar[9] if len(r.ar) >= 10 else math.nan
+        lines.append(f"{r.name:32s} {r.recall_at_1:6.3f} {r.recall_at_1pct:6.3f} "
+                     f"{r.recall_at_1pct_sequence:7.3f} {ar5:6.3f} {ar10:6.3f} "
+                     f"{r.f1_max:6.3f} {yaw} {r.queries_with_match:8d}")
+    return "\n".join(lines)
+
+
+def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig, extra: dict[str, Any],
+                  seq: CachedSequence, title: str) -> dict[str, Path]:
+    """Table (txt + json), per-method curves (json) and the PNG plots."""
+    from model import plots
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = format_table(results, title)
+    paths = {"table_txt": out_dir / "results.txt", "table_json": out_dir / "results.json",
+             "curves_json": out_dir / "curves.json"}
+    paths["table_txt"].write_text(table + "\n")
+    paths["table_json"].write_text(json.dumps({"config": asdict(config), **extra,
+                                               "methods": [r.summary() for r in results]}, indent=2))
+    paths["curves_json"].write_text(json.dumps({r.name: {"precision": r.pr_precision, "recall": r.pr_recall,
+                                                         "ar": r.ar} for r in results}))
+    paths["pr_png"] = plots.pr_curves(results, out_dir / "pr_curves.png", title)
+    paths["recall_png"] = plots.recall_curves(results, out_dir / "recall_at_n.png", title)
+    # the method with the best Recall@1 (the first on ties): the one whose remaining mistakes are worth a look
+    shown = max(results, key=lambda r: -1.0 if np.isnan(r.recall_at_1) else r.recall_at_1)
+    paths["trajectory_png"] = plots.trajectory(seq.poses, shown, out_dir / "trajectory.png",
+                                               f"{title} - {shown.name} top-1")
+    sweep = extra.get("movables")
+    if sweep:
+        centres = [0.5 * (a + b) for a, b in zip(sweep["edges_movable_share"][:-1],
+                                                  sweep["edges_movable_share"][1:], strict=True)]
+        paths["movables_png"] = plots.bar_sweep(centres, sweep["recall_at_1"],
+                                                out_dir / "recall_vs_movables.png",
+                                                "share of the query's points on movable objects",
+                                                title=f"Recall@1 vs movable objects {title}".strip())
+    return paths
+
+
+def method_row(table: dict[str, Any], method: str, source: object = "results.json") -> dict[str, Any]:
+    """The named method's row of a parsed ``results.json`` (``write_results``); KeyError if it is absent."""
+    rows = {m["name"]: m for m in table["methods"]}
+    if method not in rows:
+        raise KeyError(f"{source}: no method {method!r} (it has {', '.join(map(repr, rows))})")
+    return rows[method]
