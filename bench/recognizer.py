@@ -1,0 +1,165 @@
+"""The default profile's query against the descriptor-only query through the live service, and where the
+default query's time goes (the recogniser's stages).
+
+Usage::
+
+    python -m bench.recognizer [--keyframes 400] [--queries 20] [--scans 16] [--out PATH]
+
+A real uvicorn process (``service.process``) with the shipped model and the default settings holds a map of
+``--keyframes`` keyframes (``--scans`` simulated HDL-64E scans of the ``train`` preset, about 110k points
+each, posted as KITTI ``.bin`` bytes and reused cyclically, one metre apart along x). The client then posts
+each query scan twice, back to back, in alternating order: once re-ranked (the default profile) and once
+with ``rerank: false`` (the descriptor's order, as the ``fast`` profile), and reports the client-side p50 /
+p95 of each and their ratio, measured in the same run. Then, in this process, the same map is opened and
+the default query is answered by the recogniser directly, and its ``Recognition.stages_ms`` (plus the scan's
+decode and encode) are reported as the stage profile. The milliseconds describe this machine and its load
+(recorded); the ratio is the figure to compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import format_table, latency_stats, sim_scans, write_result
+
+DEFAULT_KEYFRAMES = 400
+DEFAULT_QUERIES = 20
+DEFAULT_SCANS = 16
+INSERT_CHUNK = 16
+QUERY_K = 10
+MAP_NAME = "bench"
+
+
+def _bin(points: np.ndarray) -> bytes:
+    return np.ascontiguousarray(points, dtype="<f4").tobytes()
+
+
+def live(url: str, scans: list[np.ndarray], queries: int) -> dict[str, Any]:
+    """Client-side latency of default and descriptor-only queries, interleaved, and the server's timings."""
+    from service.client import Client
+
+    times: dict[str, list[float]] = {"default": [], "descriptor": []}
+    server: dict[str, list[dict[str, float]]] = {"default": [], "descriptor": []}
+    with Client(url, timeout=120.0) as c:
+        for q in range(queries + 1):
+            scan = _bin(scans[(q * 7 + 3) % len(scans)])
+            order = ("default", "descriptor") if q % 2 == 0 else ("descriptor", "default")
+            for name in order:
+                start = time.perf_counter()
+                res = c.query(MAP_NAME, scan_bytes=scan, filename="scan.bin", k=QUERY_K,
+                              rerank=name == "default")
+                elapsed = (time.perf_counter() - start) * 1e3
+                if q == 0:
+                    continue  # warm-up round
+                times[name].append(elapsed)
+                server[name].append(res.timings)
+                assert res.ranking == ("range_alignment" if name == "default" else "descriptor")
+    out: dict[str, Any] = {}
+    for name in times:
+        stats = latency_stats(times[name])
+        out[name] = {"p50_ms": stats.p50_ms, "p95_ms": float(np.percentile(times[name], 95)),
+                     **{f"server_{k}": float(np.median([t[k] for t in server[name]]))
+                        for k in server[name][0]}}
+    out["p50_ratio"] = out["default"]["p50_ms"] / out["descriptor"]["p50_ms"]
+    out["p95_ratio"] = out["default"]["p95_ms"] / out["descriptor"]["p95_ms"]
+    return out
+
+
+def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray],
+                  queries: int) -> dict[str, float]:
+    """Median ms per stage of the default query, answered by the recogniser in this process."""
+    from fastapi.testclient import TestClient
+
+    from model.formats import read_scan
+    from model.range_image import LidarSpec, range_image
+    from model.recognition import Query
+    from service.app import create_app
+    from service.config import Settings
+    from service.schemas import QueryFilters
+    from service.search import MapIndexAdapter, StoreSource, recognizer_for
+
+    settings = Settings(data_dir=data_dir, model_path=checkpoint, auth_enabled=False)
+    stages: list[dict[str, float]] = []
+    with TestClient(create_app(settings)) as client:
+        state = client.app.state.service
+        record = state.store.get_map(MAP_NAME)
+        index = state.indexes.get(record.id)
+        spec = LidarSpec.from_dict(record.geometry)
+        recognizer = recognizer_for(settings.recognizer_config())
+        filters = QueryFilters()
+        for q in range(queries + 1):
+            points = scans[(q * 7 + 3) % len(scans)]
+            t0 = time.perf_counter()
+            scan = read_scan(_bin(points), None, "scan.bin", settings.max_points)
+            image = range_image(scan.points, spec)
+            t1 = time.perf_counter()
+            descriptor, features = state.model.encode(image[None])
+            t2 = time.perf_counter()
+            found = recognizer.recognize(Query(image, descriptor[0], spec, features[0]), QUERY_K,
+                                         MapIndexAdapter(index, lambda: np.zeros(len(index), bool),
+                                                         filters.min_similarity),
+                                         StoreSource(state, index))
+            if q:
+                stages.append({"decode": (t1 - t0) * 1e3, "encode (torch, in-process)": (t2 - t1) * 1e3,
+                               **found.stages_ms})
+    names = list(dict.fromkeys(k for s in stages for k in s))
+    return {k: float(np.median([s.get(k, 0.0) for s in stages])) for k in names}
+
+
+def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_scans: int = DEFAULT_SCANS,
+        out: Path | None = None) -> dict[str, Any]:
+    from model import PACKAGED_CHECKPOINT
+    from model.checkpoint import load_model
+    from service.client import Client
+    from service.process import ServiceProcess
+
+    scans = sim_scans(n_scans, preset="train")
+    spec = load_model(PACKAGED_CHECKPOINT).spec
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data"
+        with ServiceProcess(data, PACKAGED_CHECKPOINT) as svc:
+            with Client(svc.url, timeout=300.0) as c:
+                c.create_map(MAP_NAME, geometry=spec.to_dict())
+                for start in range(0, keyframes, INSERT_CHUNK):
+                    c.add_keyframes(MAP_NAME, [
+                        {"points": scans[i % len(scans)], "timestamp": float(i), "session_id": "map",
+                         "pose": {"position": [float(i), 0.0, 0.0], "quaternion": [0.0, 0.0, 0.0, 1.0]}}
+                        for i in range(start, min(keyframes, start + INSERT_CHUNK))])
+            measured = live(svc.url, scans, queries)
+        profile = stage_profile(data, PACKAGED_CHECKPOINT, scans, queries)
+    doc = {"config": {"keyframes": keyframes, "queries": queries, "scans": n_scans, "k": QUERY_K,
+                      "points_per_scan_mean": float(np.mean([len(s) for s in scans])),
+                      "loadavg_1m_end": os.getloadavg()[0]},
+           "live": measured, "stage_profile_ms": profile}
+    path = write_result("recognizer", doc, out)
+    rows = [{"query": name, "p50_ms": measured[name]["p50_ms"], "p95_ms": measured[name]["p95_ms"],
+             "server_rerank_ms": measured[name]["server_rerank_ms"],
+             "server_search_ms": measured[name]["server_search_ms"],
+             "server_decode_ms": measured[name]["server_decode_ms"],
+             "server_encode_ms": measured[name]["server_encode_ms"]} for name in ("default", "descriptor")]
+    print(format_table(rows))
+    print(f"default / descriptor-only: p50 {measured['p50_ratio']:.2f}x, p95 {measured['p95_ratio']:.2f}x")
+    print(format_table([{"stage": k, "ms": v} for k, v in profile.items()]))
+    print(f"wrote {path}")
+    return doc
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--keyframes", type=int, default=DEFAULT_KEYFRAMES)
+    p.add_argument("--queries", type=int, default=DEFAULT_QUERIES)
+    p.add_argument("--scans", type=int, default=DEFAULT_SCANS)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    run(args.keyframes, args.queries, args.scans, args.out)
+
+
+if __name__ == "__main__":
+    main()
