@@ -75,6 +75,7 @@ def live(url: str, scans: list[np.ndarray], queries: int) -> dict[str, Any]:
 def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray],
                   queries: int) -> dict[str, float]:
     """Median ms per stage of the default query, answered by the recogniser in this process."""
+    import torch
     from fastapi.testclient import TestClient
 
     from model.formats import read_scan
@@ -86,6 +87,7 @@ def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray],
     from service.search import MapIndexAdapter, StoreSource, recognizer_for
 
     settings = Settings(data_dir=data_dir, model_path=checkpoint, auth_enabled=False)
+    torch.set_num_threads(settings.torch_threads or torch.get_num_threads())  # the service's torch threads
     stages: list[dict[str, float]] = []
     with TestClient(create_app(settings)) as client:
         state = client.app.state.service

@@ -227,6 +227,13 @@ def yaw_correlations(query_xy: np.ndarray, candidate_grids: np.ndarray, config: 
     depend on the FFT side or on rounding (session 33; until then the ties between shifts that share as many
     cells fell to float rounding). The inverse 2-D FFT is taken one axis at a time, the second pass (along
     y) only over the rows whose x lag lies within the shift limit (41 of 80 at the defaults)."""
+    for shared, norm in _shared_counts(query_xy, candidate_grids, config):
+        yield shared.double() / norm[:, None]
+
+
+def _shared_counts(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> Iterator[Any]:
+    """Per yaw of ``config.yaws_rad``: (the whole counts of shared cells ``[N, S]``, float32, and the norms
+    ``[N]``, float64) whose quotient is ``yaw_correlations``' value."""
     import torch
 
     grids = _binary(candidate_grids)
@@ -241,8 +248,7 @@ def yaw_correlations(query_xy: np.ndarray, candidate_grids: np.ndarray, config: 
     for k in range(len(queries)):
         along_x = torch.fft.ifft(query_spectra[k][None] * spectra, dim=-2)[:, rows_t]
         shared = torch.fft.irfft(along_x, n=size, dim=-1).reshape(count, -1)[:, flat_t].round()
-        norm = torch.as_tensor(np.sqrt(query_cells[k] * candidate_cells)).clamp_min(_TINY)
-        yield shared.double() / norm[:, None]
+        yield shared, torch.as_tensor(np.sqrt(query_cells[k] * candidate_cells)).clamp_min(_TINY)
 
 
 def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfig) -> BevMatch:
@@ -259,8 +265,11 @@ def register(query_xy: np.ndarray, candidate_grids: np.ndarray, config: BevConfi
         return BevMatch(np.zeros(0), np.zeros(0), np.zeros((0, 2)))
     values = torch.empty(config.yaw_steps, count, dtype=torch.float64)
     peaks = torch.empty(config.yaw_steps, count, dtype=torch.int64)
-    for k, corr in enumerate(yaw_correlations(query_xy, candidate_grids, config)):
-        values[k], peaks[k] = corr.max(dim=1)
+    for k, (shared, norm) in enumerate(_shared_counts(query_xy, candidate_grids, config)):
+        # the norm is one number per candidate and yaw, so the peak of the counts is the peak of the
+        # normalised correlation (same first index among ties): divide only the peaks
+        best, peaks[k] = shared.max(dim=1)
+        values[k] = best.double() / norm
     best_k = values.argmax(dim=0).numpy()
     columns = np.arange(count)
     score = values.numpy()[best_k, columns].astype(np.float64)

@@ -289,16 +289,20 @@ def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: L
     candidate_ranges = np.asarray(candidate_ranges)
     if len(candidate_ranges) == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0)
+    from model.yaw import Spectra, correlate, yaw_of_correlation
+
     views = lateral_views(query_range, spec, offsets_m)
-    pooled_candidates = alignment_input(candidate_ranges, row_pool, column_pool)
+    if views.shape[1:] != candidate_ranges.shape[1:]:
+        raise ValueError(f"expected candidates [N, {views.shape[1]}, {views.shape[2]}], got "
+                         f"{candidate_ranges.shape}")
+    # the candidates' spectra once for every view (``model.yaw.Spectra``; the same values as
+    # ``estimate_yaw_batch`` view by view)
+    candidates = Spectra.of(alignment_input(candidate_ranges, row_pool, column_pool))
     yaws = np.empty((len(offsets_m), len(candidate_ranges)))
     scores = np.empty_like(yaws)
     for k, view in enumerate(views):
-        if view.shape != candidate_ranges.shape[1:]:
-            raise ValueError(f"expected candidates [N, {view.shape[0]}, {view.shape[1]}], got "
-                             f"{candidate_ranges.shape}")
-        pooled_view = alignment_input(view, row_pool, column_pool)
-        yaws[k], scores[k] = estimate_yaw_batch(pooled_view, pooled_candidates)
+        corr = correlate(Spectra.of(alignment_input(view, row_pool, column_pool), query=True), candidates)
+        yaws[k], scores[k] = yaw_of_correlation(np.atleast_2d(corr))
     offsets = np.asarray(offsets_m, dtype=np.float64)
     best = np.argmax(penalised(scores, offsets[:, None], penalty_per_m), axis=0)
     columns = np.arange(len(candidate_ranges))

@@ -36,18 +36,43 @@ def circular_correlation(feat_query: np.ndarray, feat_ref: np.ndarray) -> np.nda
     r = np.asarray(feat_ref, dtype=np.float64)
     if q.ndim != 2 or r.ndim not in (2, 3) or r.shape[-2:] != q.shape:
         raise ValueError(f"expected query [C, W] and reference [C, W] or [N, C, W], got {q.shape}, {r.shape}")
-    q = q - q.mean(axis=-1, keepdims=True)
-    r = r - r.mean(axis=-1, keepdims=True)
-    width = q.shape[-1]
-    spectrum = np.conj(np.fft.rfft(q, axis=-1)) * np.fft.rfft(r, axis=-1)
-    corr = np.fft.irfft(spectrum.sum(axis=-2), n=width, axis=-1)
-    norm = np.linalg.norm(q) * np.linalg.norm(r, axis=(-2, -1))
+    return correlate(Spectra.of(q, query=True), Spectra.of(r))
+
+
+class Spectra:
+    """Feature maps ``[..., C, W]`` prepared for ``correlate``: each channel's mean over W removed, their
+    real FFTs along W and their norms. Preparing the references once serves any number of queries (the
+    lateral views of ``model.rerank.align_lateral``) with results identical to ``circular_correlation``'s."""
+
+    def __init__(self, spectrum: np.ndarray, norm: np.ndarray, width: int) -> None:
+        self.spectrum, self.norm, self.width = spectrum, norm, width
+
+    @classmethod
+    def of(cls, features: np.ndarray, query: bool = False) -> Spectra:
+        """``query``: one map ``[C, W]`` whose norm is taken as ``np.linalg.norm`` of the whole map (the
+        references' per map over its two axes: the two sum in different orders)."""
+        x = np.asarray(features, dtype=np.float64)
+        x = x - x.mean(axis=-1, keepdims=True)
+        norm = np.linalg.norm(x) if query else np.linalg.norm(x, axis=(-2, -1))
+        return cls(np.fft.rfft(x, axis=-1), norm, x.shape[-1])
+
+
+def correlate(query: Spectra, refs: Spectra) -> np.ndarray:
+    """``circular_correlation`` of a prepared query ``[C, W]`` with prepared references."""
+    spectrum = np.conj(query.spectrum) * refs.spectrum
+    corr = np.fft.irfft(spectrum.sum(axis=-2), n=query.width, axis=-1)
+    norm = query.norm * refs.norm
     return corr / np.maximum(norm, _TINY)[..., None]
 
 
 def estimate_yaw_batch(feat_query: np.ndarray, feat_refs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``estimate_yaw`` against N references ``[N, C, W]``; returns (yaw_deg ``[N]``, score ``[N]``)."""
-    corr = np.atleast_2d(circular_correlation(feat_query, feat_refs))
+    return yaw_of_correlation(np.atleast_2d(circular_correlation(feat_query, feat_refs)))
+
+
+def yaw_of_correlation(corr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(yaw_deg ``[N]``, score ``[N]``) of correlations ``[N, W]``: the peak, refined by the parabola
+    through it and its two neighbours."""
     width = corr.shape[-1]
     rows = np.arange(corr.shape[0])
     peak = corr.argmax(axis=-1)

@@ -281,3 +281,25 @@ def test_the_registration_places_the_query_where_it_stands_on_the_map(yaw: float
     moved = pose.copy()
     moved[:2, 3] += (100.0, -40.0)
     np.testing.assert_allclose(placed_query_xy(moved[None], match.shift_m)[0], placed[0] + (100.0, -40.0))
+
+
+def test_register_takes_the_peak_of_yaw_correlations_bit_for_bit() -> None:
+    """``register`` divides only each yaw's peak count by its norm; the scores, yaws and shifts are those
+    of the full normalised correlations of ``yaw_correlations``."""
+    import torch
+
+    from model.bev import searched_shifts, yaw_correlations
+
+    config = BevConfig(radius_m=30.0, max_shift_m=10.0, yaw_steps=12)
+    rng = np.random.default_rng(5)
+    grids = (rng.uniform(size=(6, config.cells, config.cells)) < 0.2).astype(np.float32)
+    grids[2] = 0.0  # an empty grid: every correlation 0, the first shift and yaw win
+    query = rng.uniform(-25, 25, (300, 2))
+    values, peaks = zip(*(corr.max(dim=1) for corr in yaw_correlations(query, grids, config)), strict=True)
+    values, peaks = torch.stack(values), torch.stack(peaks)
+    best = values.argmax(dim=0).numpy()
+    columns = np.arange(len(grids))
+    match = register(query, grids, config)
+    np.testing.assert_array_equal(match.score, np.maximum(values.numpy()[best, columns], 0.0))
+    np.testing.assert_array_equal(match.yaw_deg, np.degrees(config.yaws_rad[best]))
+    np.testing.assert_array_equal(match.shift_m, searched_shifts(config)[peaks.numpy()[best, columns]] * config.cell_m)

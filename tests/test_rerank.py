@@ -184,3 +184,24 @@ def test_nearest_agreeing_hands_the_top_to_the_nearest_frame_that_places_the_que
     with pytest.raises(ValueError, match="heading"):
         nearest_agreeing(0, candidates, placed, 8.0, heading_tolerance_deg=20.0)
 
+
+
+def test_align_lateral_equals_estimate_yaw_batch_view_by_view_bit_for_bit() -> None:
+    """The candidates' spectra are computed once for every view; the values are those of one
+    ``estimate_yaw_batch`` per view (the peak of the penalised score chosen per candidate)."""
+    from model.rerank import COLUMN_POOL, ROW_POOL, align_lateral, lateral_views, penalised
+    from model.yaw import estimate_yaw_batch
+
+    images = np.stack([project(rotate_z(scene_points(SPEC, seed=s % 3), 11.0 * s), SPEC).range
+                       for s in range(5)])
+    query = project(rotate_z(scene_points(SPEC, seed=1), 40.0), SPEC).range
+    offsets = (0.0, -3.6, 3.6)
+    pooled = alignment_input(images, ROW_POOL, COLUMN_POOL)
+    per_view = [estimate_yaw_batch(alignment_input(v, ROW_POOL, COLUMN_POOL), pooled)
+                for v in lateral_views(query, SPEC, offsets)]
+    yaws, scores, chosen = align_lateral(query, images, SPEC, offsets, 0.01)
+    best = np.argmax(penalised(np.stack([s for _, s in per_view]), np.array(offsets)[:, None], 0.01), axis=0)
+    columns = np.arange(len(images))
+    np.testing.assert_array_equal(yaws, np.stack([y for y, _ in per_view])[best, columns])
+    np.testing.assert_array_equal(scores, np.stack([s for _, s in per_view])[best, columns])
+    np.testing.assert_array_equal(chosen, np.array(offsets)[best])
