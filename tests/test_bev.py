@@ -302,4 +302,5 @@ def test_register_takes_the_peak_of_yaw_correlations_bit_for_bit() -> None:
     match = register(query, grids, config)
     np.testing.assert_array_equal(match.score, np.maximum(values.numpy()[best, columns], 0.0))
     np.testing.assert_array_equal(match.yaw_deg, np.degrees(config.yaws_rad[best]))
-    np.testing.assert_array_equal(match.shift_m, searched_shifts(config)[peaks.numpy()[best, columns]] * config.cell_m)
+    shifts = searched_shifts(config)[peaks.numpy()[best, columns]] * config.cell_m
+    np.testing.assert_array_equal(match.shift_m, shifts)
