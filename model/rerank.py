@@ -14,7 +14,7 @@ On the validation split (the only split used to choose the service's default of 
 ``CCTNET_RERANK_CANDIDATES``, and the pooling below), with the shipped model: Recall@1 0.527 -> 0.650 with 50
 candidates (overlap criterion) and 0.130 -> 0.540 (4 m criterion); aligning against every database frame
 instead of the descriptor's top 50 (unpooled) gave 0.596, so the two stages do better together than
-either alone. Measured with ``cctnet eval --rerank 50``; the table of choices and the test-split figures
+either alone; the table of choices and the test-split figures
 are in docs/evaluation.md ("Session 3").
 """
 
