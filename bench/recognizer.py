@@ -116,17 +116,21 @@ def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray],
 
 
 def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_scans: int = DEFAULT_SCANS,
-        out: Path | None = None) -> dict[str, Any]:
+        out: Path | None = None, checkpoint: Path | None = None,
+        scans: list[np.ndarray] | None = None) -> dict[str, Any]:
+    """Args: checkpoint: the model (the packaged one if None); scans: (N, 4) float32 clouds to post (else
+    ``n_scans`` simulated HDL-64E scans)."""
     from model import PACKAGED_CHECKPOINT
     from model.checkpoint import load_model
     from service.client import Client
     from service.process import ServiceProcess
 
-    scans = sim_scans(n_scans, preset="train")
-    spec = load_model(PACKAGED_CHECKPOINT).spec
+    checkpoint = checkpoint or PACKAGED_CHECKPOINT
+    scans = scans if scans is not None else sim_scans(n_scans, preset="train")
+    spec = load_model(checkpoint).spec
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
-        with ServiceProcess(data, PACKAGED_CHECKPOINT) as svc:
+        with ServiceProcess(data, checkpoint) as svc:
             with Client(svc.url, timeout=300.0) as c:
                 c.create_map(MAP_NAME, geometry=spec.to_dict())
                 for start in range(0, keyframes, INSERT_CHUNK):
@@ -135,8 +139,8 @@ def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_sc
                          "pose": {"position": [float(i), 0.0, 0.0], "quaternion": [0.0, 0.0, 0.0, 1.0]}}
                         for i in range(start, min(keyframes, start + INSERT_CHUNK))])
             measured = live(svc.url, scans, queries)
-        profile = stage_profile(data, PACKAGED_CHECKPOINT, scans, queries)
-    doc = {"config": {"keyframes": keyframes, "queries": queries, "scans": n_scans, "k": QUERY_K,
+        profile = stage_profile(data, checkpoint, scans, queries)
+    doc = {"config": {"keyframes": keyframes, "queries": queries, "scans": len(scans), "k": QUERY_K,
                       "points_per_scan_mean": float(np.mean([len(s) for s in scans])),
                       "loadavg_1m_end": os.getloadavg()[0]},
            "live": measured, "stage_profile_ms": profile}

@@ -219,6 +219,23 @@ def test_service_load_tiny_run(tmp_path) -> None:
         assert r["overhead"] == pytest.approx(1e3 / r["rps"] / r["raw_ms_per_scan"] - 1.0)
 
 
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_recognizer_bench_tiny_run(tmp_path) -> None:
+    from bench import recognizer
+    from tests.service_util import make_checkpoint, synthetic_scan
+
+    ckpt = make_checkpoint(tmp_path / "tiny.pt")
+    doc = recognizer.run(keyframes=6, queries=2, checkpoint=ckpt, scans=[synthetic_scan(i) for i in range(3)],
+                         out=tmp_path / "r.json")
+    live = doc["live"]
+    assert live["p50_ratio"] == pytest.approx(live["default"]["p50_ms"] / live["descriptor"]["p50_ms"])
+    assert live["descriptor"]["server_rerank_ms"] == 0.0 < live["default"]["server_rerank_ms"]
+    stages = doc["stage_profile_ms"]
+    assert {"decode", "candidates", "read", "align", "bev_register", "places"} <= set(stages)
+    assert json.loads((tmp_path / "r.json").read_text())["config"]["keyframes"] == 6
+
+
 def test_nearest_batch_on_ratio_scale() -> None:
     from bench.service_load import nearest_batch
 
