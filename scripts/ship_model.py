@@ -23,7 +23,7 @@ CHECK_SCANS = 24
 
 def test_row(results: Path, method: str) -> dict[str, object]:
     """The named method's row of a ``cctnet eval`` results.json, reduced to the headline metrics."""
-    from model.evaluate import method_row
+    from model.evaluation import method_row
 
     data = json.loads(results.read_text())
     try:

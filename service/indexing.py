@@ -2,7 +2,7 @@
 
 The store is the source of truth; the index holds, per keyframe, what search filters and ranks by
 (``entry_of``). Keyframes' ring keys missing from the store are filled in from their range images
-(``service.operations.with_ring_keys``).
+(``service.ring_keys.with_ring_keys``).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 from service.errors import ApiError
 from service.index import Entry
 from service.maps import needs_reembed
-from service.operations import with_ring_keys
+from service.ring_keys import with_ring_keys
 from service.state import ServiceState
 from service.store.base import KeyframeRecord, MapRecord
 

@@ -13,12 +13,12 @@ from dataclasses import replace
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
+from model.recognition.candidates import ring_keys_of
 from service import codec
 from service.embedding import Embedded
 from service.errors import ApiError
 from service.indexing import entry_of
 from service.maps import get_index, image_spec, spec_of
-from service.operations import ring_keys_of
 from service.schemas import KeyframeCreate, KeyframePublic, PoseOut
 from service.state import ServiceState
 from service.store.base import KeyframeRecord, MapGone, MapRecord, NewKeyframe

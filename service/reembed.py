@@ -9,7 +9,7 @@ from service import codec
 from service.errors import ApiError
 from service.indexing import entry_of
 from service.maps import check_geometry, get_index, spec_of
-from service.operations import with_ring_keys
+from service.ring_keys import with_ring_keys
 from service.state import ServiceState
 from service.store.base import Embedding, MapRecord
 

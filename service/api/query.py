@@ -7,7 +7,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 
 from service import embedding, keyframes, maps
-from service import operations as ops
+from service import search as place_search
 from service.api.bodies import scan_endpoint
 from service.api.deps import ReadAccess, State, WriteAccess, errors
 from service.clock import Clock
@@ -30,17 +30,20 @@ async def query_map(map_name: str, request: Request, state: State, _: ReadAccess
 
 async def _query_scan(map_name: str, request: Request, state: ServiceState,
                       model: type[QueryIn] | type[LocalizeIn]
-                      ) -> tuple[Any, Any, Any, ops.SearchResult, Clock]:
+                      ) -> tuple[Any, Any, Any, place_search.SearchResult, Clock]:
     """Shared by query and localize: parse, embed, search (timed)."""
     record = maps.get_map(state, map_name)
     maps.require_current(state, record)
     meta, scans = await parse_request(request, model, state.settings)
-    ops.check_k(state, meta.k)
+    place_search.check_k(state, meta.k)
     clock = Clock()
     (query,) = await embedding.embed(state, maps.spec_of(record), scans, clock)
-    found = await ops.search(state, record, query, meta.k, meta.filters, meta.session_id, meta.timestamp,
-                             clock, rerank=meta.rerank, min_separation_m=meta.min_separation_m)
+    stages: dict[str, float] = {}
+    found = await place_search.search(state, record, query.image, query.descriptor, query.features, meta.k,
+                                      meta.filters, meta.session_id, meta.timestamp, stages,
+                                      rerank=meta.rerank, min_separation_m=meta.min_separation_m)
     clock.lap("search")
+    place_search.charge_rerank(clock, stages)
     return record, meta, query, found, clock
 
 
