@@ -1,13 +1,13 @@
-"""Bird's-eye-view registration of two scans over yaw and translation (beyond the paper; session 12).
+"""Bird's-eye-view registration of two scans over yaw and translation (beyond the paper).
 
 The range-image alignment of ``model.rerank`` compares what two scans see from one point. It cannot tell
 that a scan 20 m before a junction and a scan taken on the junction by a pass across it see the same
-buildings: the near facades differ, and a longitudinal move of the viewpoint did not help (docs/evaluation.md,
-"Session 11"). From above the buildings are the same after a rotation and a shift. So each scan becomes a
-top-down occupancy grid of its raised points (walls, poles, trees, cars; the ground is left out), and a
-candidate is scored by the best normalised cross-correlation of the query's grid with the candidate's
-over a set of yaw angles (the query's points rotated) and all shifts up to ``max_shift_m`` (the FFT). The
-peak gives the score in [0, 1] and the relative pose (yaw, x, y) that achieves it.
+buildings: the near facades differ, and a longitudinal move of the viewpoint does not help. From above
+the buildings are the same after a rotation and a shift. So each scan becomes a top-down occupancy grid of
+its raised points (walls, poles, trees, cars; the ground is left out), and a candidate is scored by the
+best normalised cross-correlation of the query's grid with the candidate's over a set of yaw angles (the
+query's points rotated) and all shifts up to ``max_shift_m`` (the FFT). The peak
+gives the score in [0, 1] and the relative pose (yaw, x, y) that achieves it.
 
 Grids are built from range images (the pixel rays of ``model.range_image.unproject``), so the service,
 the eval and real KITTI-layout data share this code.
@@ -25,18 +25,17 @@ import numpy as np
 from model.range_image import LidarSpec
 
 # Cells of CELL_M metres over a square of +-RADIUS_M around the sensor, and shifts up to MAX_SHIFT_M searched
-# (the FFT size keeps them free of wrap-around). Session 12 chose 2 m cells on +-40 m with shifts to 30 m
-# (a 64 x 64 FFT; 1 m cells cost 15 times as much). Session 15 chose 60 / 40 m from R in 40 / 60 / 80 and S
-# in 30 / 40 / 50 by the mean Recall@1% over val_city seeds 0-2 (0.9558 -> 0.9575; 80 / 40 had 0.9579 but
-# lost to 60 / 40 on the deciding seeds 3 and 4) and kept it because it won there (0.9582 -> 0.9631, mean
-# Recall@1 0.9177 -> 0.9211): a 96 x 96 FFT then, 80 x 80 since session 33; docs/evaluation.md, "Session 15".
+# (the FFT size keeps them free of wrap-around). 2 m cells, as 1 m cells cost 15 times as much (on +-40 m
+# with shifts to 30 m, a 64 x 64 FFT). 60 / 40 m were chosen from R in 40 / 60 / 80 and S in 30 / 40 / 50 by
+# the mean Recall@1% over val_city seeds 0-2 (0.9558 -> 0.9575; 80 / 40 had 0.9579 but lost to 60 / 40 on
+# the deciding seeds 3 and 4) and kept because they won there (0.9582 -> 0.9631, mean Recall@1
+# 0.9177 -> 0.9211), measured with a 96 x 96 FFT (the side is 80 here: ``fast_fft_size``).
 CELL_M: float = 2.0
 RADIUS_M: float = 60.0
 MAX_SHIFT_M: float = 40.0
-# Yaw angles tried, evenly over the full turn. 36 (10 deg) until session 20, which chose 72 (5 deg) by a rule
-# written beforehand: with the queries turned by a random yaw Recall@1 rose on val_city seeds 0 and 1
-# (0.9192 -> 0.9346, 0.8844 -> 0.9094) and unturned it fell nowhere; one FFT per step, so twice the cost
-# (docs/evaluation.md, "Session 20").
+# Yaw angles tried, evenly over the full turn: 72 (5 deg) rather than 36 (10 deg), by a rule fixed in
+# advance: with the queries turned by a random yaw Recall@1 rose on val_city seeds 0 and 1
+# (0.9192 -> 0.9346, 0.8844 -> 0.9094) and unturned it fell nowhere; one FFT per step, so twice the cost.
 YAW_STEPS: int = 72
 # A point is raised when it stands RAISED_M above the scan's ground level, taken as the GROUND_PERCENTILE-th
 # percentile of the heights of the points within GROUND_RADIUS_M (a spinning LiDAR sees mostly road there).
@@ -48,15 +47,15 @@ _TINY: float = 1e-12
 
 # Odd factors of the FFT sides tried (times a power of two). pocketfft (torch.fft) is fast on these; on 1
 # thread an inverse 2-D FFT of 100 grids took 1.04 / 1.61 / 2.19 / 3.44 ms at sides 64 / 72 / 80 / 96 and
-# 3.16 / 4.03 / 3.35 ms at 75 / 81 / 90 (interleaved, best of 7; session 33), so 80 = 5 x 16 is worth having
+# 3.16 / 4.03 / 3.35 ms at 75 / 81 / 90 (interleaved, best of 7), so 80 = 5 x 16 is worth having
 # and odd parts such as 25, 27 or 45 are not.
 FFT_ODD_FACTORS: tuple[int, ...] = (1, 3, 5, 9)
 
 
 def fast_fft_size(need: int) -> int:
-    """The smallest side >= ``need`` of the form 2^a f, f in ``FFT_ODD_FACTORS``. Session 15 chose 2^a 3^b
-    with b <= 2 over the next power of two (for 60 + 20 cells: 96, not 128); session 33 added 5 (80, not 96:
-    the BEV term's FFTs cost 0.64 of 96's)."""
+    """The smallest side >= ``need`` of the form 2^a f, f in ``FFT_ODD_FACTORS``. The factors 3 and 9
+    give sides between the powers of two (for 60 + 20 cells: 96, not 128), and 5 a closer one still (80, not
+    96: the BEV term's FFTs cost 0.64 of 96's)."""
     if need < 1:
         raise ValueError(f"an FFT side must be >= 1, got {need}")
     sizes = [factor * 2 ** max(0, int(np.ceil(np.log2(need / factor)))) for factor in FFT_ODD_FACTORS]
@@ -97,8 +96,9 @@ class BevConfig:
     def needed_fft_side(self) -> int:
         """The least padded side at which no searched shift wraps content onto content: the circular
         correlation at a lag d with |d| <= ``max_shift_cells`` then holds only the linear one at d, as the
-        one at d -+ side would need grids wider than ``cells``. (Before session 33 the shift was rounded up
-        here, which asked one cell more where ``max_shift_m`` is not a whole number of cells.)"""
+        one at d -+ side would need grids wider than ``cells``. The shift is rounded down, as searched
+        (``max_shift_cells``), so a ``max_shift_m`` that is not a whole number of cells asks for no more side
+        than the search needs."""
         return self.cells + self.max_shift_cells
 
     @property
@@ -224,8 +224,8 @@ def yaw_correlations(query_xy: np.ndarray, candidate_grids: np.ndarray, config: 
     Both grids are 0/1, so a correlation is a whole number of shared cells over the two grids' norms (the
     square roots of their occupied cells). The FFT's sum is rounded to that whole number before the division
     (its float error is far below 0.5 cell at these sizes), so equal counts tie exactly and the values do not
-    depend on the FFT side or on rounding (session 33; until then the ties between shifts that share as many
-    cells fell to float rounding). The inverse 2-D FFT is taken one axis at a time, the second pass (along
+    depend on the FFT side or on rounding (unrounded, the ties between shifts that share as many cells would
+    fall to float rounding). The inverse 2-D FFT is taken one axis at a time, the second pass (along
     y) only over the rows whose x lag lies within the shift limit (41 of 80 at the defaults)."""
     for shared, norm in _shared_counts(query_xy, candidate_grids, config):
         yield shared.double() / norm[:, None]

@@ -8,7 +8,7 @@ Conventions:
 * Recall@N is the share of those queries with a true match among the top N (AR@N in the paper's Table 4
   is the same quantity). Two Recall@1% are kept:
   - ``recall_at_percent``: N = max(1, round(1% of that query's own database size)), so early queries
-    (small databases) get fewer slots. This is the one reported since session 1.
+    (small databases) get fewer slots. This is the eval's ``recall_at_1pct``.
   - ``recall_at_sequence_percent``: one N for every query, max(1, round(1% of the sequence's frame
     count)). This is how OverlapTransformer's KITTI 00 script counts its top 1% (one N for every query: it
     scores up to the top 45 for the 4,541 frames of sequence 00), the protocol the paper's Recall@1% values

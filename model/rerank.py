@@ -10,12 +10,12 @@ better than two scans 20 m apart. The stage:
    (``model.yaw.estimate_yaw_batch`` on the images themselves, rows as channels, FFT, O(H W log W) each);
 3. order the candidates by the correlation peak; the peak's shift is the relative yaw.
 
-On the validation split (the only split used to choose the service's default of 50 candidates,
-``CCTNET_RERANK_CANDIDATES``, and the pooling below), with the shipped model: Recall@1 0.527 -> 0.650 with 50
-candidates (overlap criterion) and 0.130 -> 0.540 (4 m criterion); aligning against every database frame
-instead of the descriptor's top 50 (unpooled) gave 0.596, so the two stages do better together than
-either alone; the table of choices and the test-split figures
-are in docs/evaluation.md ("Session 3").
+On the validation split (where the pooling below was chosen), with the shipped model and 50 candidates:
+Recall@1 0.527 -> 0.650 (overlap criterion) and 0.130 -> 0.540 (4 m criterion); aligning against every
+database frame instead of the descriptor's top 50 (unpooled) gave 0.596, so the two stages do better
+together than either alone. The service re-ranks ``RERANK_CANDIDATES`` (``CCTNET_RERANK_CANDIDATES``,
+chosen on the val_city towns) with the further terms below; docs/evaluation.md has the test-split figures
+of that order ("Results on the simulated test split").
 """
 
 from __future__ import annotations
@@ -36,63 +36,62 @@ EMPTY_AS: float = 0.0
 # alignment took 28.6 instead of 75.7 ms per query (python -m bench.rerank, 2 busy cores); 8 x 2 gave 0.634.
 ROW_POOL: int = 4
 COLUMN_POOL: int = 2
-# Optional ring-key term (session 4): fused score = alignment - RING_KEY_WEIGHT * d / RING_KEY_SCALE,
+# Optional ring-key term: fused score = alignment - RING_KEY_WEIGHT * d / RING_KEY_SCALE,
 # where d is the Euclidean distance of Scan Context ring keys (ScanContext.ring_keys, the mean over
 # azimuth of each 4 m ring's maximum height: order-free). RING_KEY_SCALE is the median d between val
 # queries and their 50 candidates (shipped model); the weight was picked on val from 0.25 / 0.5 / 1.0
-# (Recall@1 0.684 / 0.711 / 0.703, against 0.650 for the alignment alone; docs/evaluation.md, "Session 4").
+# (Recall@1 0.684 / 0.711 / 0.703, against 0.650 for the alignment alone).
 RING_KEY_WEIGHT: float = 0.5
 RING_KEY_SCALE: float = 1.15
-# Descriptor term (session 11): the fused score gains DESCRIPTOR_WEIGHT * s, s the candidate's descriptor
+# Descriptor term: the fused score gains DESCRIPTOR_WEIGHT * s, s the candidate's descriptor
 # similarity (Eq. 11). The ring-key candidates bring in frames that align well but that the network finds
 # unlike the query; on val_city seed 0 many of the remaining reverse misses were such a frame beating a true
 # match of similarity 0.8-0.97 by a few hundredths of alignment. Chosen there from 0 / 0.05 / ... / 0.5 at
 # ring-key weights 0.25 / 0.5 / 0.75 (Recall@1 0.8821 -> 0.8923), and kept because it won on the two
-# deciding towns (docs/evaluation.md, "Session 11").
+# deciding towns.
 DESCRIPTOR_WEIGHT: float = 0.3
-# BEV term (session 12): the fused score gains BEV_WEIGHT * b, b the bird's-eye-view registration score of
+# BEV term: the fused score gains BEV_WEIGHT * b, b the bird's-eye-view registration score of
 # query and candidate (model/bev.py, in [0, 1]). It sees crossing revisits 20 m from the earlier pass, which
 # range-image alignment cannot; alone it confuses junctions of a grid town, which all look alike from above.
 # Chosen from 0.25 / 0.5 / 1 / 2 / 4 / 100 by the mean Recall@1 over val_city seeds 0-2 (0.8840 -> 0.9053)
-# and kept because it won on two fresh towns (seeds 3 and 4: mean 0.8787 -> 0.9138); docs/evaluation.md,
-# "Session 12".
+# and kept because it won on two fresh towns (seeds 3 and 4: mean 0.8787 -> 0.9138).
 BEV_WEIGHT: float = 2.0
-# Where the BEV term is computed, a hit's yaw is the alignment's unless BEV's own yaw (model/bev.py, 10 deg
+# Where the BEV term is computed, a hit's yaw is the alignment's unless BEV's own yaw (model/bev.py, 5 deg
 # steps) differs from it by more than YAW_SWITCH_DEG; then it is BEV's: on crossing revisits the range
-# images do not align and the alignment's yaw is noise. Chosen on val_city seeds 0-2 from 5 / 10 / 15 / 20 /
-# 30 / 45 / 90 (mean yaw error of correct matches 4.71 -> 0.97 deg); docs/evaluation.md, "Session 12".
+# images do not align and the alignment's yaw is noise. Chosen on val_city seeds 0-2, with BEV's yaw in
+# 10 deg steps, from 5 / 10 / 15 / 20 / 30 / 45 / 90 (mean yaw error of correct matches 4.71 -> 0.97 deg).
 YAW_SWITCH_DEG: float = 5.0
-# Distinct places first (session 13, ``distinct_places``): a hit within MIN_SEPARATION_M of a better kept hit
-# moves behind every kept one. Chosen from 2 / 5 / 10 / 15 / 20 / 30 / 50 (then 70 / 100) m by the mean
+# Distinct places first (``distinct_places``): a hit within MIN_SEPARATION_M of a better kept hit moves
+# behind every kept one. Chosen from 2 / 5 / 10 / 15 / 20 / 30 / 50 / 70 / 100 m by the mean
 # Recall@1% over val_city seeds 0-2 in the service order (0.9191 -> 0.9517) and kept because it won on the
-# fresh seeds 3 and 4 (0.9230 -> 0.9441, AR@5 0.9248 -> 0.9510); docs/evaluation.md, "Session 13".
+# fresh seeds 3 and 4 (0.9230 -> 0.9441, AR@5 0.9248 -> 0.9510).
 MIN_SEPARATION_M: float = 50.0
-# Distinct candidates (session 13): with a candidate separation, the descriptor's candidates are the first of
+# Distinct candidates: with a candidate separation, the descriptor's candidates are the first of
 # ``distinct_places`` over its best CANDIDATE_POOL_FACTOR times as many frames. 4 x 50 = 200 covers the
 # descriptor rank (59th-224th) of most true matches that its top 50 missed on val_city seed 0.
 CANDIDATE_POOL_FACTOR: int = 4
 # Chosen from 2 / 5 / 10 m at the 50 m final separation by the mean Recall@1% over val_city seeds 0-2
 # (0.9517 -> 0.9522, tied with 5 m) and kept because it won on seeds 3 and 4 (0.9441 -> 0.9573, mean Recall@1
-# 0.9138 -> 0.9161); docs/evaluation.md, "Session 13".
+# 0.9138 -> 0.9161).
 CANDIDATE_SEPARATION_M: float = 2.0
-# How many candidates the descriptor gives the second stage (the service's CCTNET_RERANK_CANDIDATES; 50
-# from session 3 to 13), and the ring-key candidates as distinct places too: the first of
+# How many candidates the descriptor gives the second stage (the service's CCTNET_RERANK_CANDIDATES), and
+# the ring-key candidates as distinct places too: the first of
 # ``distinct_places`` over the CANDIDATE_POOL_FACTOR times as many nearest by ring key. Chosen together
 # (N / M / S grid) by the mean Recall@1% over val_city seeds 0-2 (0.9522 -> 0.9558) and kept because they
-# won on seeds 3 and 4 (0.9573 -> 0.9583, mean Recall@1 0.9161 -> 0.9177); docs/evaluation.md, "Session 14".
+# won on seeds 3 and 4 (0.9573 -> 0.9583, mean Recall@1 0.9161 -> 0.9177).
 RERANK_CANDIDATES: int = 75
 RING_KEY_SEPARATION_M: float = 2.0
-# The nearest agreeing frame first (session 16, ``nearest_agreeing``): the top spot goes to the candidate
+# The nearest agreeing frame first (``nearest_agreeing``): the top spot goes to the candidate
 # standing nearest where the top hit's BEV registration places the query, among those whose registrations
 # place it within NEAREST_TOLERANCE_M of there. Chosen from 2 / 4 / 8 m by Recall@1 with the 4 m criterion on
 # val_city seed 0 (0.9032 -> 0.9810; the overlap criterion's metrics unchanged) and kept because it won on
-# seed 1 too (0.8267 -> 0.9574, the overlap criterion's unchanged); docs/evaluation.md, "Session 16".
+# seed 1 too (0.8267 -> 0.9574, the overlap criterion's unchanged).
 NEAREST_TOLERANCE_M: float = 8.0
-# Round 2 (session 16): a candidate agrees only if its registration also turns the query to within this many
-# degrees of the top hit's heading (two of BEV's 10 deg yaw steps then, four of its 5 deg steps since session
-# 20); 180 = the placement alone. With the placement alone the mean yaw error of the correct top-1s rose on
-# seed 1 (0.93 -> 1.11 deg); with the heading checked it fell on both seeds (0.40 -> 0.34, 0.93 -> 0.87 deg)
-# and the 4 m Recall@1 kept its gain (0.9810, 0.9560).
+# The heading check: a candidate agrees only if its registration also turns the query to within this many
+# degrees of the top hit's heading (four of BEV's 5 deg yaw steps; the figures that follow were measured
+# with 10 deg steps); 180 = the placement alone. With the placement alone the mean yaw error of the correct
+# top-1s rose on seed 1 (0.93 -> 1.11 deg); with the heading checked it fell on both seeds (0.40 -> 0.34,
+# 0.93 -> 0.87 deg) and the 4 m Recall@1 kept its gain (0.9810, 0.9560).
 NEAREST_HEADING_TOLERANCE_DEG: float = 20.0
 
 
@@ -107,7 +106,7 @@ def alignment_input(range_images: np.ndarray, row_pool: int = 1, column_pool: in
     cols = column_pool if column_pool >= 1 and width % column_pool == 0 else 1
     if rows == 1 and cols == 1:
         return images
-    # Summed one axis at a time: numpy's mean over two strided axes at once took 3 times as long (session 33).
+    # Summed one axis at a time: numpy's mean over two strided axes at once took 3 times as long.
     bands, lead = height // rows, images.shape[:-2]
     summed = images[..., : bands * rows, :].reshape(*lead, bands, rows, width).sum(axis=-2)
     summed = summed.reshape(*lead, bands, width // cols, cols).sum(axis=-1)
@@ -201,19 +200,18 @@ def rerank_order(scores: np.ndarray) -> np.ndarray:
     return np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable")
 
 
-# Lateral views (session 10). Two passes along one street in opposite directions run in opposite lanes, so
+# Lateral views. Two passes along one street in opposite directions run in opposite lanes, so
 # the scans are taken metres apart across the street, and a street looks nearly the same from either lane
-# at either heading: docs/evaluation.md ("Session 9") found the alignment choosing a 0 deg shift for reverse
-# revisits whose true yaw is 180 deg. The query is therefore also seen from sensor positions moved sideways
+# at either heading, so the alignment alone can choose a 0 deg shift for a reverse revisit whose true yaw is
+# 180 deg. The query is therefore also seen from sensor positions moved sideways
 # (``lateral_views``) and each candidate keeps its best alignment over those views, minus a penalty per
 # metre of shift so that a large shift has to earn its place. Empty pixels that the moved viewpoint opens
 # up between the reprojected points are filled from their neighbours (``fill_holes``).
 HOLE_FILL_PASSES: int = 2
 # The service's defaults (service/config.py), chosen on val_city seed 0 out of 17 variants (service-order
 # Recall@1 0.8167 -> 0.8410) and kept because they beat the order without them on the two deciding towns:
-# mean Recall@1 0.7911 -> 0.8326 (val_city_s1 0.757 -> 0.809, val_city_s2 0.825 -> 0.856), rule and
-# table in docs/evaluation.md "Session 10". 3.6 m is twice the simulator's lane offset, and about one
-# lane of a real road.
+# mean Recall@1 0.7911 -> 0.8326 (val_city_s1 0.757 -> 0.809, val_city_s2 0.825 -> 0.856). 3.6 m is twice
+# the simulator's lane offset, and about one lane of a real road.
 LATERAL_OFFSETS_M: tuple[float, ...] = (0.0, -3.6, 3.6)
 LATERAL_PENALTY_PER_M: float = 0.005
 

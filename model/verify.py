@@ -1,4 +1,4 @@
-"""Verified overlap (beyond the paper; session 21): Over() of Eq. (10) under a registration's pose.
+"""Verified overlap (beyond the paper): Over() of Eq. (10) under a registration's pose.
 
 The eval calls a database frame a true match when Over() of Eq. (10) exceeds 0.3, and in the simulated towns
 that holds for frames up to ~40 m away (docs/evaluation.md, "Ground truth"). Over() needs the relative pose
@@ -11,11 +11,11 @@ Only the raised pixels take part (``model.bev.raised_mask``: 0.5 m above each sc
 the grids). Flat ground looks the same from anywhere, so under a pose that is wrong Over() of whole images
 stays high: on val_city seed 0 frames 148-164 m from the query (true Over() 0) scored 0.33-0.55 under their
 registered poses, above the true matches 30 m away (0.12-0.45); with the ground left out they scored
-0.05-0.15 (docs/evaluation.md, "Session 21").
+0.05-0.15.
 
-Not part of the service's order: as a term of the fused score (``cctnet eval --verify-weight``,
-``scripts/overlap_verify_study.py``) it raised Recall@1% on some validation towns and lowered Recall@1 on
-others, and failed both of its rules (docs/evaluation.md, "Session 21").
+Not part of the service's order: as a term of the fused score (``verify_weight`` of
+``model.recognition.config``; ``cctnet eval --set verify_weight=...``) it raised Recall@1% on some validation
+towns and lowered Recall@1 on others, and failed both of its selection rules.
 """
 
 from __future__ import annotations

@@ -68,7 +68,7 @@ class KeyframeRecord:
     created_at: float
     has_range_image: bool
     model_checksum: str
-    ring_key: np.ndarray | None = None  # None: not computed yet (a store written before session 10)
+    ring_key: np.ndarray | None = None  # None: not computed yet (service/ring_keys.py fills it in)
 
 
 @dataclass(frozen=True)
