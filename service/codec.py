@@ -14,6 +14,7 @@ import numpy as np
 
 CM_PER_M = 100.0
 _MAX_CM = np.iinfo(np.uint16).max - 1
+MAX_RANGE_M = _MAX_CM / CM_PER_M  # the farthest range a stored image can hold (655.34 m)
 _EMPTY = 0
 _ZLIB_LEVEL = 6
 _HEADER = struct.Struct("<II")  # rows, columns

@@ -25,6 +25,7 @@ from model.rerank import (
     YAW_SWITCH_DEG,
     check_lateral_offsets,
 )
+from service.validation import RowLimits
 
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent.parent / "model" / "weights" / "cctnet.pt"
 LOOPBACK_NAMES = ("localhost",)
@@ -54,6 +55,32 @@ class Settings(BaseSettings):
     )
     max_snapshot_bytes: int = Field(2 * 1024**3, gt=0, description="most uncompressed bytes in an import")
     max_snapshot_ratio: float = Field(200.0, gt=1, description="largest compression ratio of an import")
+    # Keyframe rows (service/validation.py; the API and snapshot import alike). A row's metadata comes back
+    # in every list and query answer that holds it, so its size bounds those answers: 100 hits of 16 KiB.
+    max_tags: int = Field(RowLimits.max_tags, ge=0, description="most tags on one keyframe")
+    max_id_length: int = Field(RowLimits.max_id_length, gt=0,
+                               description="longest robot_id, session_id or tag, in characters")
+    max_metadata_bytes: int = Field(RowLimits.max_metadata_bytes, gt=0,
+                                    description="largest keyframe metadata, as compact UTF-8 JSON")
+
+    # Slow and stalled clients (service/middleware.py, service/server.py). A client must finish sending
+    # its request line and headers within header_timeout_s of connecting (or of its previous answer), and
+    # its body within body_timeout_s of the headers; otherwise 408 and the connection is closed. The
+    # default body deadline carries a max_import_bytes (1 GiB) archive at about 2 MB/s.
+    header_timeout_s: float = Field(10.0, gt=0, allow_inf_nan=False,
+                                    description="longest time to receive a request's headers")
+    body_timeout_s: float = Field(600.0, gt=0, allow_inf_nan=False,
+                                  description="longest time to receive a request's body")
+
+    # Per-key request quotas (service/quotas.py): a token bucket per API key, quota_burst deep, refilled
+    # at quota_per_s; past it 429 with Retry-After. The default lets a 10 Hz robot query and add every
+    # scan (20 requests/s) without ever waiting, and holds a client stuck in a retry loop to that rate, so
+    # one key cannot take the service from the rest of a fleet. Quotas apply to keys: with auth off
+    # (loopback only) there are none.
+    quota_per_s: float = Field(20.0, ge=0, allow_inf_nan=False,
+                               description="requests per second per API key; 0 = no quota")
+    quota_burst: int = Field(100, gt=0, description="requests a key may send at once before the rate "
+                                                    "applies")
 
     batch_max_size: int = Field(16, gt=0, description="micro-batching: most scans in one forward pass")
     batch_max_wait_ms: float = Field(5.0, ge=0, description="micro-batching: wait for more scans this long")
@@ -178,6 +205,10 @@ class Settings(BaseSettings):
         """The BEV registration's geometry (model/bev.py) with the reach and yaw steps set here."""
         return BevConfig(radius_m=self.rerank_bev_radius_m, max_shift_m=self.rerank_bev_max_shift_m,
                          yaw_steps=self.rerank_bev_yaw_steps)
+
+    def row_limits(self) -> RowLimits:
+        return RowLimits(max_tags=self.max_tags, max_id_length=self.max_id_length,
+                         max_metadata_bytes=self.max_metadata_bytes)
 
     @property
     def db_path(self) -> Path:

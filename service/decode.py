@@ -25,6 +25,7 @@ from model.formats import FORMATS, FormatError, Scan, read_scan
 from model.range_image import LidarSpec, range_image
 from service.config import Settings
 from service.errors import ApiError
+from service.validation import CONTEXT_KEY, InvalidRow, check_range_image
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -68,9 +69,9 @@ def _media_type(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
-def _validate(schema: type[M], raw: bytes | str) -> M:
+def _validate(schema: type[M], raw: bytes | str, settings: Settings) -> M:
     try:
-        return schema.model_validate_json(raw or b"{}")
+        return schema.model_validate_json(raw or b"{}", context={CONTEXT_KEY: settings.row_limits()})
     except ValidationError:
         raise
     except ValueError as exc:  # pragma: no cover - pydantic reports JSON errors as ValidationError
@@ -87,7 +88,7 @@ async def parse_request(request: Request, schema: type[M], settings: Settings,
     body = await read_body(request, settings.max_body_bytes)
     media = _media_type(request)
     if media == "application/json":
-        meta = _validate(schema, body)
+        meta = _validate(schema, body, settings)
         entries = getattr(meta, batch_field) if batch_field else [meta]
         scans = [RawScan(points=e.points, fmt=e.format) for e in entries]
         missing = [i for i, s in enumerate(scans) if s.points is None]
@@ -106,7 +107,7 @@ async def parse_request(request: Request, schema: type[M], settings: Settings,
             meta_raw: bytes | str = await meta_part.read()
         else:
             meta_raw = meta_part or "{}"
-        meta = _validate(schema, meta_raw)
+        meta = _validate(schema, meta_raw, settings)
         files = [f for f in form.getlist("scan") if isinstance(f, UploadFile)]
         if not files:
             raise ApiError(400, "missing_scan", "the multipart body has no 'scan' file part")
@@ -119,7 +120,7 @@ async def parse_request(request: Request, schema: type[M], settings: Settings,
         return meta, scans
     if batch_field:
         raise ApiError(415, "unsupported_media_type", "batch requests are multipart/form-data or JSON")
-    meta = _validate(schema, request.query_params.get("meta", "{}"))
+    meta = _validate(schema, request.query_params.get("meta", "{}"), settings)
     fmt = (request.query_params.get("format") or getattr(meta, "format", None)
            or CONTENT_TYPE_FORMATS.get(media))
     return meta, [RawScan(data=body, fmt=fmt)]
@@ -152,6 +153,10 @@ def to_range_image(scan: Scan, spec: LidarSpec) -> np.ndarray:
                                                      f"{scan.range_image.shape[1]}, the map's sensor "
                                                      f"makes {spec.beams}x{spec.width}")
         img = scan.range_image
+        try:
+            check_range_image(img, spec.shape, spec.max_range)
+        except InvalidRow as exc:
+            raise ApiError(422, "range_out_of_bounds", str(exc)) from exc
     else:
         if scan.points is None:  # pragma: no cover - Scan always holds one of the two
             raise FormatError("bad_scan", "no points and no range image")

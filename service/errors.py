@@ -32,7 +32,7 @@ def _json(status: int, code: str, detail: str) -> JSONResponse:
     return JSONResponse(status_code=status, content={"code": code, "detail": detail})
 
 
-def _validation_detail(exc: RequestValidationError | ValidationError) -> str:
+def validation_detail(exc: RequestValidationError | ValidationError) -> str:
     parts = []
     for err in exc.errors()[:5]:
         loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body")
@@ -51,11 +51,11 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
-        return _json(422, "validation_error", _validation_detail(exc))
+        return _json(422, "validation_error", validation_detail(exc))
 
     @app.exception_handler(ValidationError)
     async def _pydantic(_: Request, exc: ValidationError) -> JSONResponse:
-        return _json(422, "validation_error", _validation_detail(exc))
+        return _json(422, "validation_error", validation_detail(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:

@@ -7,22 +7,30 @@ query parameter). See docs/api.md.
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
+
+from service.codec import MAX_RANGE_M
+from service.validation import ROTATION_TOLERANCE, check_id, check_pose, check_row, limits_from_context
 
 MAP_NAME_PATTERN = r"^[a-z0-9][a-z0-9_.-]{0,62}$"
-ROTATION_TOLERANCE = 1e-3
-MAX_TAGS = 32
-MAX_ID_LEN = 128
+MAX_ID_LEN = 128  # API key names; keyframe ids and tags are bounded by the settings (service/validation.py)
+MAX_DESCRIPTION_LEN = 1000
 
 Role = Literal["read", "write", "admin"]
 IndexKind = Literal["flat", "hnsw"]
 
 _POSE_EXAMPLE = {"position": [12.5, -3.0, 0.0], "quaternion": [0.0, 0.0, 0.3826834, 0.9238795]}
+
+
+class RequestModel(BaseModel):
+    """Base of every request model: an unknown field is a 422 naming it, never silently ignored (a
+    misspelt filter would otherwise be no filter)."""
+
+    model_config = ConfigDict(extra="forbid")
 
 
 class ErrorOut(BaseModel):
@@ -31,7 +39,7 @@ class ErrorOut(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------------- sensors
-class LidarGeometry(BaseModel):
+class LidarGeometry(RequestModel):
     """Explicit range-image geometry (model.range_image.LidarSpec)."""
 
     name: str = Field("custom", max_length=64)
@@ -39,7 +47,8 @@ class LidarGeometry(BaseModel):
     width: int = Field(gt=0, le=8192, description="image width (columns per revolution)")
     fov_up_deg: float = Field(ge=-90, le=90)
     fov_down_deg: float = Field(ge=-90, le=90, description="magnitude of the lowest elevation")
-    max_range: float = Field(gt=0, allow_inf_nan=False)
+    max_range: float = Field(gt=0, le=MAX_RANGE_M, allow_inf_nan=False,
+                             description="metres; at most the store's range encoding (1 cm steps in uint16)")
     min_range: float = Field(0.5, ge=0, allow_inf_nan=False)
 
     model_config = ConfigDict(json_schema_extra={"examples": [
@@ -48,7 +57,7 @@ class LidarGeometry(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------------- poses
-class PoseIn(BaseModel):
+class PoseIn(RequestModel):
     """A LiDAR-to-world pose: either a 4x4 ``matrix`` or ``position`` + ``quaternion`` (qx, qy, qz, qw)."""
 
     matrix: list[list[float]] | None = Field(None, description="4x4 row-major homogeneous transform")
@@ -62,14 +71,9 @@ class PoseIn(BaseModel):
         if self.matrix is not None:
             if self.position is not None or self.quaternion is not None:
                 raise ValueError("give either matrix or position+quaternion, not both")
-            m = np.asarray(self.matrix, dtype=np.float64)
-            if m.shape != (4, 4) or not np.isfinite(m).all():
+            if len(self.matrix) != 4 or any(len(row) != 4 for row in self.matrix):
                 raise ValueError("matrix must be 4x4 finite numbers")
-            if not np.allclose(m[3], [0, 0, 0, 1]):
-                raise ValueError("the last row of the matrix must be [0, 0, 0, 1]")
-            r = m[:3, :3]
-            if not np.allclose(r @ r.T, np.eye(3), atol=ROTATION_TOLERANCE) or np.linalg.det(r) < 0:
-                raise ValueError("the upper-left 3x3 block must be a rotation matrix")
+            check_pose(self.matrix, "matrix")
         else:
             if self.position is None:
                 raise ValueError("give a matrix, or position (and optionally quaternion)")
@@ -106,12 +110,12 @@ class PoseOut(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------------- maps
-class MapCreate(BaseModel):
+class MapCreate(RequestModel):
     name: str = Field(pattern=MAP_NAME_PATTERN, description="lower-case letters, digits, '_', '.', '-'")
     sensor: str | None = Field(None, description="a LiDAR preset name (GET /v1/model lists the model's own)")
     geometry: LidarGeometry | None = Field(None, description="explicit geometry instead of a preset")
     index_kind: IndexKind = "flat"
-    description: str = Field("", max_length=1000)
+    description: str = Field("", max_length=MAX_DESCRIPTION_LEN)
     keep_range_images: bool = Field(True, description="store each scan's compressed range image so the map "
                                                       "can be re-embedded when the model changes")
     store_column_features: bool = Field(
@@ -157,7 +161,7 @@ class MapList(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------------- keyframes
-class ScanFields(BaseModel):
+class ScanFields(RequestModel):
     """How the scan travels when it is not a multipart file or a raw body."""
 
     points: list[list[float]] | None = Field(
@@ -168,28 +172,26 @@ class ScanFields(BaseModel):
 class KeyframeCreate(ScanFields):
     pose: PoseIn
     timestamp: float = Field(0.0, allow_inf_nan=False, description="sensor time, seconds")
-    robot_id: str = Field("", max_length=MAX_ID_LEN)
-    session_id: str = Field("", max_length=MAX_ID_LEN)
-    tags: list[str] = Field(default_factory=list, max_length=MAX_TAGS)
-    metadata: dict[str, Any] = Field(default_factory=dict)
+    robot_id: str = Field("", description="at most CCTNET_MAX_ID_LENGTH characters")
+    session_id: str = Field("", description="at most CCTNET_MAX_ID_LENGTH characters")
+    tags: list[str] = Field(default_factory=list, description="at most CCTNET_MAX_TAGS tags of at most "
+                                                              "CCTNET_MAX_ID_LENGTH characters each")
+    metadata: dict[str, Any] = Field(default_factory=dict, description="finite JSON, at most "
+                                                                       "CCTNET_MAX_METADATA_BYTES as JSON")
 
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"pose": _POSE_EXAMPLE, "timestamp": 12.3, "robot_id": "r1", "session_id": "2026-12-12a",
          "tags": ["depot"], "metadata": {"frame": 120}}]})
 
-    @field_validator("metadata")
-    @classmethod
-    def _finite_metadata(cls, v: dict[str, Any]) -> dict[str, Any]:
-        # NaN / Infinity parse (pydantic accepts the tokens) but JSON cannot carry them back: responses
-        # would show null in their place, so refuse them at the door.
-        try:
-            json.dumps(v, allow_nan=False)
-        except ValueError as exc:
-            raise ValueError("metadata must hold finite numbers only (no NaN or Infinity)") from exc
-        return v
+    @model_validator(mode="after")
+    def _row_rules(self, info: ValidationInfo) -> KeyframeCreate:
+        # The same rules as snapshot import (service/validation.py), with the server's limits as context.
+        check_row(self.pose.to_matrix(), self.timestamp, self.robot_id, self.session_id, self.tags,
+                  self.metadata, limits_from_context(info.context))
+        return self
 
 
-class KeyframeBatchCreate(BaseModel):
+class KeyframeBatchCreate(RequestModel):
     keyframes: list[KeyframeCreate] = Field(min_length=1, description="one entry per scan, in part order")
 
 
@@ -217,7 +219,7 @@ class KeyframeBatchOut(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------------- queries
-class QueryFilters(BaseModel):
+class QueryFilters(RequestModel):
     exclude_session_within_s: float | None = Field(
         None, ge=0, description="skip keyframes of the query's session_id closer than this in time")
     exclude_session_last_n: int | None = Field(
@@ -249,7 +251,8 @@ SEPARATION_DESCRIPTION = (
 
 class QueryIn(ScanFields):
     k: int = Field(5, gt=0)
-    session_id: str | None = Field(None, max_length=MAX_ID_LEN, description="the querying session")
+    session_id: str | None = Field(None, description="the querying session (at most "
+                                                     "CCTNET_MAX_ID_LENGTH characters)")
     timestamp: float | None = Field(None, allow_inf_nan=False,
                                     description="the query's time (for exclude_session_within_s)")
     filters: QueryFilters = Field(default_factory=QueryFilters)
@@ -262,7 +265,9 @@ class QueryIn(ScanFields):
          "filters": {"exclude_session_within_s": 30.0, "min_similarity": 0.5}}]})
 
     @model_validator(mode="after")
-    def _session_filters(self) -> QueryIn:
+    def _session_filters(self, info: ValidationInfo) -> QueryIn:
+        if self.session_id is not None:
+            check_id(self.session_id, "session_id", limits_from_context(info.context))
         f = self.filters
         if (f.exclude_session_within_s is not None or f.exclude_session_last_n is not None) \
                 and self.session_id is None:
@@ -398,7 +403,7 @@ class ModelInfo(BaseModel):
 
 
 # ------------------------------------------------------------------------------------------------- api keys
-class ApiKeyCreate(BaseModel):
+class ApiKeyCreate(RequestModel):
     name: str = Field(min_length=1, max_length=MAX_ID_LEN)
     role: Role
 

@@ -3,7 +3,8 @@
 Import reads the archive as a stream and trusts nothing: only those two member names, regular files
 only (no links, devices, directories), no absolute or ``..`` paths, a cap on the total uncompressed size
 and on the ratio to the compressed size (decompression bombs), and every row is validated before the
-first write.
+first write, by the API's own rules (service/validation.py, ``MapCreate``): an import never writes what
+the API would refuse.
 """
 
 from __future__ import annotations
@@ -12,16 +13,30 @@ import base64
 import binascii
 import io
 import json
+import re
 import tarfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import PurePosixPath
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
+from model.range_image import LidarSpec
 from service import codec
-from service.errors import ApiError
+from service.config import Settings
+from service.errors import ApiError, validation_detail
+from service.schemas import MAP_NAME_PATTERN, MapCreate
 from service.store.base import KeyframeRecord, MapSnapshotRows, NewKeyframe
+from service.validation import (
+    InvalidRow,
+    RowLimits,
+    check_descriptor,
+    check_pose,
+    check_range_image,
+    check_row,
+)
 
 SNAPSHOT_FORMAT = "cctnet-map-snapshot"
 SNAPSHOT_VERSION = 1
@@ -29,6 +44,9 @@ MANIFEST = "manifest.json"
 ROWS = "keyframes.jsonl"
 MEMBERS = (MANIFEST, ROWS)
 _MAP_FIELDS = ("name", "geometry", "index_kind", "description", "keep_range_images", "model_checksum")
+_ROW_FIELDS = frozenset({"pose", "timestamp", "robot_id", "session_id", "tags", "metadata", "descriptor",
+                         "column_features", "range_image", "model_checksum"})
+CHECKSUM_PATTERN = r"^[0-9a-f]{64}$"
 
 
 def _b64(data: bytes | None) -> str | None:
@@ -110,33 +128,93 @@ def read_members(archive: bytes, max_bytes: int, max_ratio: float) -> dict[str, 
     return out
 
 
-def _blob(value: Any, field: str, line: int, optional: bool = False) -> bytes | None:
+def _blob(value: Any, field: str, optional: bool = False) -> bytes | None:
     if value is None and optional:
         return None
     if not isinstance(value, str):
-        raise _bad(f"row {line}: {field} must be a base64 string")
+        raise InvalidRow(field, "must be a base64 string")
     try:
         return base64.b64decode(value, validate=True)
     except (binascii.Error, ValueError) as exc:
-        raise _bad(f"row {line}: {field} is not valid base64") from exc
+        raise InvalidRow(field, "is not valid base64") from exc
 
 
-def check_blob_shapes(imported: ImportedMap, image_shape: tuple[int, int],
-                      feature_shape: tuple[int, int] | None) -> None:
-    """Refuse rows whose range image does not match the map's geometry, or whose column features do not
-    match the loaded model (``feature_shape`` None: another model, the map is re-embedded before use)."""
-    for line, frame in enumerate(imported.keyframes):
-        if frame.range_image is not None and codec.blob_shape(frame.range_image) != image_shape:
-            raise _bad(f"row {line}: range image is {codec.blob_shape(frame.range_image)}, the map's "
-                       f"geometry makes {image_shape}")
-        if feature_shape is not None and frame.column_features and \
-                codec.blob_shape(frame.column_features) != feature_shape:
-            raise _bad(f"row {line}: column features are {codec.blob_shape(frame.column_features)}, the "
-                       f"model makes {feature_shape}")
+@dataclass(frozen=True)
+class ImportTarget:
+    """What an import is checked against: the server's limits and loaded model."""
+
+    settings: Settings
+    model_checksum: str
+    descriptor_dim: int
+    feature_channels: int  # rows of a keyframe's column features (the model's d_model)
+    check_geometry: Callable[[LidarSpec], None]  # raises ApiError when the model cannot take the sensor
 
 
-def parse_snapshot(members: dict[str, bytes], descriptor_dim: int | None) -> ImportedMap:
-    """Validate the manifest and every row. ``descriptor_dim`` is checked when the model matches."""
+@dataclass(frozen=True)
+class ImportPlan:
+    """A validated snapshot, ready for one ``MapStore.create_map`` call."""
+
+    name: str
+    spec: LidarSpec
+    index_kind: str
+    description: str
+    keep_range_images: bool
+    store_column_features: bool
+    model_checksum: str
+    keyframes: list[NewKeyframe]
+
+
+def prepare_import(archive: bytes, name: str | None, target: ImportTarget) -> ImportPlan:
+    """Unpack and validate a whole snapshot (CPU-bound: run it in a thread). Raises ApiError (4xx)."""
+    settings = target.settings
+    members = read_members(archive, settings.max_snapshot_bytes, settings.max_snapshot_ratio)
+    manifest = _manifest(members)
+    m = manifest["map"]
+    map_name = name or m["name"]
+    if not isinstance(map_name, str) or not re.fullmatch(MAP_NAME_PATTERN, map_name):
+        raise ApiError(422, "bad_map_name", f"map name {map_name!r} is not valid; pass ?name=")
+    try:  # the rules of POST /v1/maps
+        fields = MapCreate.model_validate({
+            "name": map_name, "geometry": m["geometry"], "index_kind": m["index_kind"],
+            "description": m["description"], "keep_range_images": m["keep_range_images"],
+            "store_column_features": m.get("store_column_features", True)})
+        if fields.geometry is None:
+            raise ValueError("geometry: must be an object")
+        spec = LidarSpec(**fields.geometry.model_dump())
+    except ValidationError as exc:
+        raise _bad(f"manifest.json map: {validation_detail(exc)}") from exc
+    except (TypeError, ValueError) as exc:
+        raise _bad(f"invalid geometry: {exc}") from exc
+    target.check_geometry(spec)
+    checksum = m["model_checksum"]
+    if not isinstance(checksum, str) or not re.fullmatch(CHECKSUM_PATTERN, checksum):
+        raise _bad("manifest.json map: model_checksum must be a sha256 in hex")
+    same_model = checksum == target.model_checksum
+    rows = _RowReader(settings.row_limits(), spec, fields.keep_range_images, checksum,
+                      target.descriptor_dim if same_model else None,
+                      (target.feature_channels, spec.width) if same_model else None)
+    try:
+        lines = members[ROWS].decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise _bad("keyframes.jsonl is not UTF-8") from exc
+    frames = []
+    for line, text in enumerate(lines):
+        if not text.strip():
+            continue
+        try:
+            frames.append(rows.read(text))
+        except InvalidRow as exc:
+            raise _bad(f"row {line} of keyframes.jsonl: {exc}") from exc
+    if manifest.get("keyframes") != len(frames):
+        raise _bad(f"manifest.json promises {manifest.get('keyframes')} keyframes, "
+                   f"the archive has {len(frames)}")
+    return ImportPlan(name=map_name, spec=spec, index_kind=fields.index_kind, description=fields.description,
+                      keep_range_images=fields.keep_range_images,
+                      store_column_features=fields.store_column_features, model_checksum=checksum,
+                      keyframes=frames)
+
+
+def _manifest(members: dict[str, bytes]) -> dict[str, Any]:
     try:
         manifest = json.loads(members[MANIFEST])
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -148,42 +226,63 @@ def parse_snapshot(members: dict[str, bytes], descriptor_dim: int | None) -> Imp
     m = manifest.get("map")
     if not isinstance(m, dict) or any(f not in m for f in _MAP_FIELDS):
         raise _bad(f"manifest.json map needs {', '.join(_MAP_FIELDS)}")
-    try:
-        lines = members[ROWS].decode("utf-8").splitlines()
-    except UnicodeDecodeError as exc:
-        raise _bad("keyframes.jsonl is not UTF-8") from exc
-    frames = []
-    for line, text in enumerate(lines):
-        if not text.strip():
-            continue
+    return manifest
+
+
+@dataclass
+class _RowReader:
+    """One keyframes.jsonl row -> NewKeyframe, by service/validation.py's rules (raises InvalidRow)."""
+
+    limits: RowLimits
+    spec: LidarSpec
+    keep_range_images: bool
+    model_checksum: str
+    descriptor_dim: int | None  # None: another model's map; its rows must agree with each other
+    feature_shape: tuple[int, int] | None  # None: another model's features, replaced by the re-embed
+
+    def read(self, text: str) -> NewKeyframe:
         try:
             row = json.loads(text)
-            pose = np.asarray(row["pose"], dtype=np.float64)
-            descriptor = np.frombuffer(_blob(row["descriptor"], "descriptor", line) or b"", dtype="<f4")
-            features = _blob(row["column_features"], "column_features", line) or b""
-            image = _blob(row.get("range_image"), "range_image", line, optional=True)
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise InvalidRow("row", f"is not JSON: {exc}") from exc
+        if not isinstance(row, dict):
+            raise InvalidRow("row", "must be a JSON object")
+        missing = sorted(_ROW_FIELDS - {"range_image"} - set(row))
+        unknown = sorted(set(row) - _ROW_FIELDS)
+        if missing or unknown:
+            raise InvalidRow("row", f"missing fields {missing}, unknown fields {unknown}")
+        pose = check_pose(row["pose"])
+        check_row(pose, row["timestamp"], row["robot_id"], row["session_id"], row["tags"], row["metadata"],
+                  self.limits)
+        if row["model_checksum"] != self.model_checksum:
+            raise InvalidRow("model_checksum", "differs from the manifest's")
+        raw = _blob(row["descriptor"], "descriptor") or b""
+        if len(raw) % 4:
+            raise InvalidRow("descriptor", "is not float32 data")
+        descriptor = np.frombuffer(raw, dtype="<f4").copy()
+        check_descriptor(descriptor, self.descriptor_dim)
+        self.descriptor_dim = len(descriptor)
+        features = _blob(row["column_features"], "column_features") or b""
+        image = _blob(row.get("range_image"), "range_image", optional=True)
+        if image is not None and not self.keep_range_images:
+            raise InvalidRow("range_image", "the map keeps no range images")
+        if image is None and self.keep_range_images:
+            raise InvalidRow("range_image", "missing; the map keeps one per keyframe")
+        if not features and image is None:
+            raise InvalidRow("column_features", "empty, and there is no range image to recompute them")
+        try:
             if features:
-                codec.decode_features(features)
-            elif image is None:
-                raise _bad(f"row {line}: neither column features nor a range image")
+                feat = codec.decode_features(features)
+                if not np.isfinite(feat).all():
+                    raise InvalidRow("column_features", "must be finite")
+                if self.feature_shape is not None and feat.shape != self.feature_shape:
+                    raise InvalidRow("column_features", f"are {feat.shape}, the model makes "
+                                                        f"{self.feature_shape}")
             if image is not None:
-                codec.decode_range_image(image)
-            frame = NewKeyframe(pose=pose.reshape(4, 4), timestamp=float(row["timestamp"]),
-                                robot_id=str(row["robot_id"]), session_id=str(row["session_id"]),
-                                tags=[str(t) for t in row["tags"]], metadata=dict(row["metadata"]),
-                                descriptor=descriptor.copy(), column_features=features, range_image=image,
-                                model_checksum=str(row["model_checksum"]))
-        except ApiError:
-            raise
-        except (KeyError, TypeError, ValueError, codec.CodecError) as exc:
-            raise _bad(f"row {line} of keyframes.jsonl is invalid: {exc}") from exc
-        if not np.isfinite(frame.pose).all() or not np.isfinite(frame.descriptor).all():
-            raise _bad(f"row {line}: non-finite pose or descriptor")
-        if descriptor_dim is not None and len(frame.descriptor) != descriptor_dim:
-            raise _bad(f"row {line}: descriptor has {len(frame.descriptor)} values, the model makes "
-                       f"{descriptor_dim}")
-        frames.append(frame)
-    if manifest.get("keyframes") != len(frames):
-        raise _bad(f"manifest.json promises {manifest.get('keyframes')} keyframes, "
-                   f"the archive has {len(frames)}")
-    return ImportedMap(map=m, keyframes=frames)
+                check_range_image(codec.decode_range_image(image), self.spec.shape, self.spec.max_range)
+        except codec.CodecError as exc:
+            raise InvalidRow("column_features" if features else "range_image", str(exc)) from exc
+        return NewKeyframe(pose=pose, timestamp=float(row["timestamp"]), robot_id=row["robot_id"],
+                           session_id=row["session_id"], tags=list(row["tags"]), metadata=row["metadata"],
+                           descriptor=descriptor, column_features=features, range_image=image,
+                           model_checksum=row["model_checksum"])

@@ -2,19 +2,17 @@
 
 from __future__ import annotations
 
-import re
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from model.range_image import LidarSpec
 from service import operations as ops
 from service.api.deps import AdminAccess, ReadAccess, State, errors
 from service.decode import read_body
 from service.errors import ApiError
 from service.schemas import MAP_NAME_PATTERN, MapPublic
-from service.snapshot import build_snapshot, check_blob_shapes, parse_snapshot, read_members
+from service.snapshot import ImportTarget, build_snapshot, prepare_import
 from service.store.base import MapExists
 
 router = APIRouter(tags=["snapshots"])
@@ -43,33 +41,15 @@ async def import_map(request: Request, state: State, _: AdminAccess,
     the whole archive is valid. A snapshot of another model is imported with ``needs_reembed``. 404
     ``map_not_found`` when an admin deleted the new map before the import finished."""
     archive = await read_body(request, state.settings.max_import_bytes)
-    members = read_members(archive, state.settings.max_snapshot_bytes, state.settings.max_snapshot_ratio)
-    imported = parse_snapshot(members, None)
-    m_checksum = str(imported.map["model_checksum"])
-    if m_checksum == state.model.checksum:
-        imported = parse_snapshot(members, int(state.model.config.descriptor_dim))
-    target = name or str(imported.map["name"])
-    if not re.fullmatch(MAP_NAME_PATTERN, target):
-        raise ApiError(422, "bad_map_name", f"map name {target!r} is not valid; pass ?name=")
+    target = ImportTarget(state.settings, state.model.checksum, int(state.model.config.descriptor_dim),
+                          int(state.model.config.d_model), lambda spec: ops.check_geometry(state, spec))
+    plan = await run_in_threadpool(prepare_import, archive, name, target)  # CPU-bound: off the event loop
     try:
-        spec = LidarSpec.from_dict(dict(imported.map["geometry"]))
-    except (TypeError, ValueError) as exc:
-        raise ApiError(400, "bad_snapshot", f"invalid geometry: {exc}") from exc
-    ops.check_geometry(state, spec)
-    same_model = m_checksum == state.model.checksum
-    feature_shape = (int(state.model.config.d_model), spec.width) if same_model else None
-    check_blob_shapes(imported, spec.shape, feature_shape)
-    kind = str(imported.map["index_kind"])
-    if kind not in ("flat", "hnsw"):
-        raise ApiError(400, "bad_snapshot", f"unknown index kind {kind!r}")
-    try:
-        record = await run_in_threadpool(state.store.create_map, target, spec.to_dict(), kind,
-                                         str(imported.map["description"]),
-                                         bool(imported.map["keep_range_images"]), m_checksum,
-                                         bool(imported.map.get("store_column_features", True)),
-                                         imported.keyframes)
+        record = await run_in_threadpool(state.store.create_map, plan.name, plan.spec.to_dict(),
+                                         plan.index_kind, plan.description, plan.keep_range_images,
+                                         plan.model_checksum, plan.store_column_features, plan.keyframes)
     except MapExists as exc:
-        raise ApiError(409, "map_exists", f"a map named {target!r} exists; pass ?name=") from exc
+        raise ApiError(409, "map_exists", f"a map named {plan.name!r} exists; pass ?name=") from exc
     # off the event loop: indexing an imported map computes its keyframes' ring keys from their images
     await run_in_threadpool(ops.index_new_map, state, record)
     return ops.map_public(state, record)
