@@ -88,6 +88,7 @@ def close_state(state: ServiceState) -> None:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app. Nothing heavy happens until the lifespan starts (so ``cctnet openapi`` is cheap)."""
     from service.api import keyframes, keys, maps, query, snapshots, system
+    from service.middleware import RequestGuard
     from service.openapi import build_openapi
 
     settings = settings or Settings()
@@ -110,6 +111,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
     for router in (system.router, keys.router, maps.router, keyframes.router, query.router, snapshots.router):
         app.include_router(router)
+    app.add_middleware(RequestGuard, state=state)  # key, quota and body limits before any body is read
 
     @app.middleware("http")
     async def _metrics(request: Request, call_next: Any) -> Response:

@@ -68,11 +68,10 @@ def serve(host: str = typer.Option(None, help="bind address [CCTNET_HOST, 127.0.
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
-    import uvicorn
-
     from service.app import create_app
+    from service.server import serve
 
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    serve(create_app(settings), settings)
 
 
 @app.command("create-key")

@@ -1,7 +1,7 @@
 """Start the real service many times quickly, for crash tests: import the heavy modules (torch, faiss, the
 app) once, then fork one server process per ``start`` line read on stdin and print its pid.
 
-Each child runs exactly what ``cctnet serve`` runs (``uvicorn.run(create_app(settings))``) in a fresh
+Each child runs exactly what ``cctnet serve`` runs (``service.server.serve(create_app(settings))``) in a fresh
 process, so a SIGKILL of the printed pid kills a real server mid-flight; only the ~3 s of imports are
 shared. Nothing but imports runs before a fork (no torch op, no thread), so forking is safe.
 
@@ -20,16 +20,15 @@ HOST = "127.0.0.1"
 
 
 def _serve(data_dir: Path, model: Path, port: int, log_path: Path) -> None:
-    import uvicorn
-
     from service.app import create_app
     from service.config import Settings
+    from service.server import serve
 
     log = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(log, 1)
     os.dup2(log, 2)
     settings = Settings(host=HOST, port=port, data_dir=data_dir, model_path=model, auth_enabled=False)
-    uvicorn.run(create_app(settings), host=HOST, port=port, log_level="warning")
+    serve(create_app(settings), settings, log_level="warning")
 
 
 def main(argv: list[str]) -> int:
@@ -42,6 +41,7 @@ def main(argv: list[str]) -> int:
     import service.api.keyframes  # noqa: F401
     import service.api.query  # noqa: F401
     import service.app  # noqa: F401
+    import service.server  # noqa: F401
     import service.store.sqlite  # noqa: F401
 
     signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # the kernel reaps killed servers: no zombies

@@ -50,6 +50,7 @@ def _require(role: str):  # noqa: ANN202 - returns a FastAPI dependency
             raise ApiError(403, "forbidden", f"this needs the {role} role; the key has {record.role}")
         return Principal(record.name, record.role)
 
+    check.required_role = role  # type: ignore[attr-defined]  # read by service/middleware.py
     return check
 
 
@@ -60,5 +61,6 @@ AdminAccess = Annotated[Principal, Depends(_require("admin"))]
 
 
 def errors(*statuses: int) -> dict[int | str, dict[str, object]]:
-    """OpenAPI ``responses``: each listed status (and always 401, 403, 422) answers with ErrorOut."""
-    return {s: {"model": ErrorOut} for s in sorted({401, 403, 422, *statuses})}
+    """OpenAPI ``responses``: each listed status, and those service/middleware.py may give any keyed route
+    (401, 403, 408, 413, 429) and 422, answers with ErrorOut."""
+    return {s: {"model": ErrorOut} for s in sorted({401, 403, 408, 413, 422, 429, *statuses})}
