@@ -8,6 +8,7 @@ from service.api.deps import AdminAccess, RowId, State, errors
 from service.auth import generate_key, hash_key
 from service.errors import ApiError
 from service.schemas import ApiKeyCreate, ApiKeyCreated, ApiKeyList, ApiKeyPublic
+from service.store.base import LastAdminKey
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"])
 
@@ -26,8 +27,13 @@ async def list_keys(state: State, _: AdminAccess) -> ApiKeyList:
                              for k in state.store.list_api_keys()])
 
 
-@router.delete("/{key_id}", operation_id="delete_api_key", status_code=204, responses=errors(404))
+@router.delete("/{key_id}", operation_id="delete_api_key", status_code=204, responses=errors(404, 409))
 async def delete_key(key_id: RowId, state: State, _: AdminAccess) -> Response:
-    if not state.store.delete_api_key(key_id):
+    """Revoke a key at once. 409 ``last_admin_key`` for the only admin key (mint another first)."""
+    try:
+        deleted = state.store.delete_api_key(key_id)
+    except LastAdminKey as exc:
+        raise ApiError(409, "last_admin_key", f"{exc}; create another admin key before deleting it") from exc
+    if not deleted:
         raise ApiError(404, "api_key_not_found", f"no API key with id {key_id}")
     return Response(status_code=204)

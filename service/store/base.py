@@ -26,6 +26,10 @@ class MapGone(StoreError):
     """The map was deleted (by a concurrent request) before the write could happen."""
 
 
+class LastAdminKey(StoreError):
+    """Deleting this key would leave no admin key, and with it no way to manage keys or maps."""
+
+
 @dataclass(frozen=True)
 class MapRecord:
     id: int
@@ -176,7 +180,8 @@ class MapStore(ABC):
     def list_api_keys(self) -> list[ApiKeyRecord]: ...
 
     @abstractmethod
-    def delete_api_key(self, key_id: int) -> bool: ...
+    def delete_api_key(self, key_id: int) -> bool:
+        """False when there is no such key; raises LastAdminKey (nothing deleted) for the only admin key."""
 
     @abstractmethod
     def close(self) -> None: ...

@@ -9,6 +9,7 @@ serialises writers anyway.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import time
@@ -22,6 +23,7 @@ from service.store.base import (
     ApiKeyRecord,
     Embedding,
     KeyframeRecord,
+    LastAdminKey,
     MapExists,
     MapGone,
     MapRecord,
@@ -33,6 +35,10 @@ from service.store.base import (
 SCHEMA_VERSION = 1
 BUSY_TIMEOUT_S = 30.0
 ITER_CHUNK = 512
+# The store holds the API key hashes and every map: only its owner may read it.
+PRIVATE_DIR_MODE = 0o700
+PRIVATE_FILE_MODE = 0o600
+SIDE_FILES = ("-wal", "-shm", "-journal")  # SQLite gives these the main file's permissions
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -101,7 +107,7 @@ def _key(row: tuple[Any, ...]) -> ApiKeyRecord:
 class SqliteMapStore(MapStore):
     def __init__(self, path: Path | str) -> None:
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        _private_file(path)
         self._lock = threading.RLock()
         self._db = sqlite3.connect(str(path), timeout=BUSY_TIMEOUT_S, check_same_thread=False,
                                    isolation_level=None)
@@ -312,12 +318,31 @@ class SqliteMapStore(MapStore):
 
     def delete_api_key(self, key_id: int) -> bool:
         with self._tx() as cur:
+            row = cur.execute("SELECT role FROM api_keys WHERE id = ?", (key_id,)).fetchone()
+            if row is None:
+                return False
+            if row[0] == "admin" and cur.execute(
+                    "SELECT COUNT(*) FROM api_keys WHERE role = 'admin'").fetchone()[0] <= 1:
+                raise LastAdminKey(f"key {key_id} is the only admin key")
             cur.execute("DELETE FROM api_keys WHERE id = ?", (key_id,))
-            return cur.rowcount > 0
+            return True
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
+
+
+def _private_file(path: Path) -> None:
+    """Create the store's folders (0700) and file (0600), and hold an existing file and its side files to
+    0600. Folders that exist already are left as they are (the data dir may be a shared mount point)."""
+    missing = [p for p in (path.parent, *path.parent.parents) if not p.exists()]
+    for folder in reversed(missing):
+        folder.mkdir(mode=PRIVATE_DIR_MODE, exist_ok=True)
+        os.chmod(folder, PRIVATE_DIR_MODE)  # mkdir's mode is filtered by the umask
+    os.close(os.open(path, os.O_RDWR | os.O_CREAT, PRIVATE_FILE_MODE))
+    for file in (path, *(path.with_name(path.name + s) for s in SIDE_FILES)):
+        if file.exists():
+            os.chmod(file, PRIVATE_FILE_MODE)
 
 
 class _Transaction:
