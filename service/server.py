@@ -51,11 +51,13 @@ def header_deadline_protocol(header_timeout_s: float) -> type[asyncio.Protocol]:
         def _expired(self) -> None:
             self._header_timer = None
             # IDLE: the client has not completed a request's line and headers (h11 moves past IDLE then)
-            if self.conn.their_state is h11.IDLE and not self.transport.is_closing():
+            if self.conn.their_state is not h11.IDLE or self.transport.is_closing():
+                return
+            if self.conn.trailing_data[0]:  # part of a request came, then too little: a slow client
                 client = f"{self.client[0]}:{self.client[1]}" if self.client else "a client"
                 log.warning("closing the connection of %s: no complete request headers within %g s", client,
                             header_timeout_s)
-                self.transport.close()
+            self.transport.close()  # otherwise an idle keep-alive connection
 
     return HeaderDeadlineProtocol
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from service import codec
 from tests.service_util import pose_at, synthetic_scan
 
 MAP = "town"
@@ -27,7 +28,12 @@ LIMITS = {
     "max_import_bytes": 1 << 20,
     "max_snapshot_bytes": 4 << 20,
     "max_snapshot_ratio": 50.0,
+    "header_timeout_s": 2.0,  # tests/test_hostile_input.py's slow clients
+    "body_timeout_s": 4.0,
+    "quota_per_s": 0,  # the corpus is sent as fast as the server answers; quotas are tested in-process
 }
+ADMIN_KEY_ID = 3  # tests.reliability_util.seed_keys adds read, write, admin in that order
+NO_KEY = {"X-API-Key": ""}  # replaces the client's key: an empty key is a missing one
 HEADER_BLOAT = 70 * 1024  # past model.formats.MAX_HEADER_BYTES (64 KiB)
 ABSURD_COUNT = 10**12
 BOMB_BYTES = 3 << 20  # zeros: under max_snapshot_bytes, far over the ratio
@@ -50,6 +56,10 @@ def _meta(**extra: Any) -> str:
 
 def _kf_raw(body: bytes, content_type: str = "application/octet-stream", **params: str) -> dict[str, Any]:
     return {"content": body, "headers": {"Content-Type": content_type}, "params": {"meta": _meta(), **params}}
+
+
+def _query_raw(body: bytes, content_type: str = "application/octet-stream") -> dict[str, Any]:
+    return {"content": body, "headers": {"Content-Type": content_type}, "params": {"meta": "{}"}}
 
 
 def _kf_file(body: bytes, filename: str = "scan.bin") -> dict[str, Any]:
@@ -146,6 +156,89 @@ def _multipart(body: bytes, boundary: str | None = "XyZ") -> dict[str, Any]:
     return {"content": body, "headers": {"Content-Type": ctype}}
 
 
+def _row(**overrides: Any) -> dict[str, Any]:
+    """A snapshot row that :func:`_manifest`'s map (another model, no range images) would import."""
+    descriptor = np.ones(32, "<f4") / np.sqrt(np.float32(32))
+    row = {"pose": np.eye(4).reshape(-1).tolist(), "timestamp": 1.0, "robot_id": "r", "session_id": "s",
+           "tags": [], "metadata": {}, "descriptor": base64.b64encode(descriptor.tobytes()).decode(),
+           "column_features": base64.b64encode(codec.encode_features(np.zeros((4, 64)))).decode(),
+           "range_image": None, "model_checksum": "0" * 64}
+    row.update(overrides)
+    return row
+
+
+def _row_archive(row: dict[str, Any], **map_fields: Any) -> dict[str, Any]:
+    manifest = _manifest(**map_fields).replace(b'"keyframes": 0', b'"keyframes": 1')
+    rows = (json.dumps(row) + "\n").encode()  # NaN becomes the NaN token, as a hand-made archive may hold
+    return _import(_tar_gz([_member("manifest.json", manifest), _member("keyframes.jsonl", rows)]))
+
+
+def _incompressible(n: int) -> str:
+    """``n`` random letters: a long string that gzip cannot shrink past the corpus's ratio limit."""
+    return "".join(np.random.default_rng(n).choice(list("abcdefghijklmnopqrstuvwxyz"), n))
+
+
+def _kf_meta(**meta: Any) -> dict[str, Any]:
+    return {"files": {"scan": ("a.bin", _kitti(synthetic_scan(1, n=500)))},
+            "data": {"meta": json.dumps({"pose": pose_at(0.0, 0.0), **meta})}}
+
+
+def _hardening_cases(kf: str, query: str) -> list[Hostile]:
+    """Authentication before the body, unknown fields, row limits, import by the API's rules."""
+    bad_json = {"content": b"{not json", "headers": {"Content-Type": "application/json"}}
+    no_key_json = {**bad_json, "headers": {**bad_json["headers"], **NO_KEY}}
+    invalid = frozenset({422})
+    far = np.full((16, 64), 10.0, np.float32)
+    far[2, 3] = 1e30
+    rotation_x2 = (np.eye(4) * 2).reshape(-1).tolist()
+    rotation_x2[-1] = 1.0
+    return [
+        Hostile("malformed JSON without a key on create_map", "POST", "/v1/maps",
+                no_key_json, frozenset({401}), "missing_api_key"),
+        Hostile("malformed JSON without a key on create_api_key", "POST", "/v1/keys",
+                no_key_json, frozenset({401}), "missing_api_key"),
+        Hostile("malformed JSON with an unknown key", "POST", "/v1/maps",
+                {**bad_json, "headers": {**bad_json["headers"], "X-API-Key": "cct_" + "x" * 43}},
+                frozenset({401}), "invalid_api_key"),
+        Hostile("unknown field on create_map", "POST", "/v1/maps", {"json": {"name": "y", "colour": "red"}},
+                frozenset({422}), "validation_error"),
+        Hostile("misspelt query filter", "POST", query,
+                {"files": {"scan": ("a.bin", _kitti(synthetic_scan(1, n=500)))},
+                 "data": {"meta": json.dumps({"filters": {"min_similarty": 0.5}})}},
+                frozenset({422}), "validation_error"),
+        Hostile("unknown keyframe field", "POST", kf, _kf_meta(robot="r1"), invalid, "validation_error"),
+        Hostile("33 tags", "POST", kf, _kf_meta(tags=["t"] * 33), frozenset({422}), "validation_error"),
+        Hostile("robot id of 100k characters", "POST", kf, _kf_meta(robot_id="r" * 100_000),
+                frozenset({422}), "validation_error"),
+        Hostile("metadata over the size limit", "POST", kf, _kf_meta(metadata={"a": "z" * 20_000}),
+                frozenset({422}), "validation_error"),
+        Hostile("range image of 1e30 m", "POST", kf, _kf_raw(_npy(far)), invalid, "range_out_of_bounds"),
+        Hostile("geometry past the stored range encoding", "POST", "/v1/maps",
+                {"json": {"name": "far", "geometry": {"beams": 16, "width": 64, "fov_up_deg": 10,
+                                                      "fov_down_deg": 20, "max_range": 1e4}}},
+                frozenset({422}), "validation_error"),
+        Hostile("delete the last admin key", "DELETE", f"/v1/keys/{ADMIN_KEY_ID}", status=frozenset({409}),
+                code="last_admin_key"),
+        Hostile("snapshot row NaN timestamp", "POST", "/v1/maps/import",
+                _row_archive(_row(timestamp=float("nan"))), code="bad_snapshot"),
+        Hostile("snapshot row not a rotation", "POST", "/v1/maps/import",
+                _row_archive(_row(pose=rotation_x2)), code="bad_snapshot"),
+        Hostile("snapshot row 1000 tags", "POST", "/v1/maps/import", _row_archive(_row(tags=["t"] * 1000)),
+                code="bad_snapshot"),
+        Hostile("snapshot row robot id of 100k characters", "POST", "/v1/maps/import",
+                _row_archive(_row(robot_id=_incompressible(100_000))), code="bad_snapshot"),
+        Hostile("snapshot row NaN metadata", "POST", "/v1/maps/import",
+                _row_archive(_row(metadata={"a": float("nan")})), code="bad_snapshot"),
+        Hostile("snapshot row descriptor not unit length", "POST", "/v1/maps/import",
+                _row_archive(_row(descriptor=base64.b64encode(np.ones(32, "<f4").tobytes()).decode())),
+                code="bad_snapshot"),
+        Hostile("snapshot row unknown field", "POST", "/v1/maps/import", _row_archive(_row(colour="red")),
+                code="bad_snapshot"),
+        Hostile("snapshot description of 100k characters", "POST", "/v1/maps/import",
+                _row_archive(_row(), description=_incompressible(100_000)), code="bad_snapshot"),
+    ]
+
+
 def build_corpus() -> list[Hostile]:
     kf = f"/v1/maps/{MAP}/keyframes"
     query = f"/v1/maps/{MAP}/query"
@@ -169,7 +262,7 @@ def build_corpus() -> list[Hostile]:
             "kitti float32 max",
             "POST",
             query,
-            _kf_raw(_kitti(np.full((64, 4), 3.4e38, np.float32))),
+            _query_raw(_kitti(np.full((64, 4), 3.4e38, np.float32))),
             code="empty_scan",
         ),
         Hostile("kitti over max_points", "POST", kf, _kf_raw(_kitti(too_many)), code="too_many_points"),
@@ -206,7 +299,7 @@ def build_corpus() -> list[Hostile]:
             "npy absurd claimed range image",
             "POST",
             query,
-            _kf_raw(_npy_header("<f4", (1 << 20, 1 << 20)) + b"\0" * 64),
+            _query_raw(_npy_header("<f4", (1 << 20, 1 << 20)) + b"\0" * 64),
         ),
         Hostile("npy truncated data", "POST", kf, _kf_raw(_npy(good)[:-7]), code="bad_npy"),
         Hostile(
@@ -436,7 +529,7 @@ def build_corpus() -> list[Hostile]:
             {"content": b'{"name": "x"}', "headers": {"Content-Type": "text/plain"}},
         ),
         Hostile(
-            "xml on a scan route", "POST", query, _kf_raw(b"<?xml version='1.0'?><scan/>", "application/xml")
+            "xml on a scan route", "POST", query, _query_raw(b"<?xml version='1.0'?><scan/>", "application/xml")
         ),
         Hostile("unknown ?format", "POST", kf, _kf_raw(_kitti(good), format="exe"), code="unknown_format"),
         Hostile(
@@ -705,6 +798,7 @@ def build_corpus() -> list[Hostile]:
             _import(b"\x1f\x8b" + b"\0" * LIMITS["max_import_bytes"]),
             code="body_too_large",
         ),
+        *_hardening_cases(kf, query),
     ]
     names = [c.name for c in cases]
     if len(set(names)) != len(names):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 from urllib.parse import urlsplit
 
 import httpx
@@ -26,12 +27,14 @@ RSS_GROWTH_LIMIT_KIB = 48 * 1024
 TIMEOUT_S = 60.0
 HUGE_HEADER_BYTES = 1 << 20
 SEEN: dict[str, int] = {}
+KEYS: dict[str, str] = {}  # role -> key of the module's server
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     env = {f"CCTNET_{k.upper()}": str(v) for k, v in LIMITS.items()}
     svc, keys = keyed_service(tmp_path_factory.mktemp("hostile"), extra_env=env)
+    KEYS.update(keys)
     with svc, httpx.Client(base_url=svc.url, timeout=TIMEOUT_S, headers={KEY_HEADER: keys["admin"]}) as c:
         create_map(c, MAP, keys["admin"])
         files, data = keyframe_form(7)
@@ -115,6 +118,102 @@ def test_scan_with_some_nan_points_is_used_without_them(server):
     assert r.status_code == 200 and np.isfinite(r.json()["descriptor"]).all()
     r = client.post(f"/v1/maps/{MAP}/query", files={"scan": ("m.bin", mixed.tobytes())}, data={"meta": "{}"})
     assert r.status_code == 200 and r.json()["hits"][0]["similarity"] == pytest.approx(1.0, abs=1e-4)
+
+
+def _connect(url: str) -> socket.socket:
+    parts = urlsplit(url)
+    return socket.create_connection((parts.hostname, parts.port), timeout=TIMEOUT_S)
+
+
+def _status(sock: socket.socket) -> bytes:
+    return sock.recv(4096).split(b"\r\n", 1)[0]
+
+
+HUNDRED_MIB = 100 << 20
+SENT_BODY = 64 << 10  # what the client sends of a body it declares far larger
+
+
+@pytest.mark.parametrize("path", ["/v1/maps", "/v1/keys"])
+def test_a_100_mib_body_is_answered_from_its_headers(server, path):
+    """No key, a read key, an admin key: 401, 403, 413 with 64 KiB of a declared 100 MiB sent, so the
+    server answered without waiting for (or reading) the rest."""
+    svc, client = server
+    for key, want in ((b"", b" 401 "), (b"cct_" + b"x" * 43, b" 401 "), (KEYS["read"].encode(), b" 403 "),
+                      (KEYS["admin"].encode(), b" 413 ")):
+        head = (f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {HUNDRED_MIB}\r\n").encode() + b"X-API-Key: " + key + b"\r\n\r\n"
+        with _connect(svc.url) as s:
+            s.sendall(head + b"{" * SENT_BODY)
+            status = _status(s)
+        assert want in status, (path, key[:8], status)
+    assert client.get("/healthz").status_code == 200
+
+
+def test_a_chunked_body_is_cut_off_at_the_limit(server):
+    """No Content-Length: the guard counts the body as it streams and answers 413 at the limit."""
+    svc, client = server
+    key = client.headers[KEY_HEADER].encode()
+    chunk = 64 << 10
+    head = (b"POST /v1/maps HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b"Transfer-Encoding: chunked\r\nX-API-Key: " + key + b"\r\n\r\n")
+    with _connect(svc.url) as s:
+        s.sendall(head)
+        for _ in range(LIMITS["max_body_bytes"] // chunk + 1):
+            s.sendall(f"{chunk:x}\r\n".encode() + b" " * chunk + b"\r\n")
+        status = _status(s)
+    assert b" 413 " in status, status
+    assert client.get("/healthz").status_code == 200
+
+
+def test_a_client_dripping_its_headers_is_disconnected(server):
+    """Slowloris: a header line every half second never completes a request. The server closes the
+    connection once header_timeout_s (2 s here) has passed; without the deadline it would wait for ever
+    (the drip runs for up to TIMEOUT_S)."""
+    svc, client = server
+    closed = False
+    with _connect(svc.url) as s:
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        s.settimeout(0.5)
+        deadline = time.monotonic() + TIMEOUT_S
+        while time.monotonic() < deadline and not closed:
+            try:
+                s.sendall(b"X-Drip: 1\r\n")
+                closed = s.recv(1024) == b""
+            except TimeoutError:
+                continue
+            except (ConnectionResetError, BrokenPipeError):
+                closed = True
+    assert closed
+    assert client.get("/healthz").status_code == 200
+
+
+def test_a_stalled_body_gets_408(server):
+    """Headers complete, 10 of 1000 body bytes, then nothing: 408 once body_timeout_s (4 s) has passed."""
+    svc, client = server
+    key = client.headers[KEY_HEADER].encode()
+    head = (b"POST /v1/maps/" + MAP.encode() + b"/keyframes HTTP/1.1\r\nHost: x\r\nX-API-Key: " + key
+            + b"\r\nContent-Type: application/octet-stream\r\nContent-Length: 1000\r\n\r\n")
+    with _connect(svc.url) as s:
+        s.sendall(head + b"\0" * 10)
+        status = _status(s)
+    assert b" 408 " in status, status
+    assert client.get("/healthz").status_code == 200
+
+
+def test_a_client_gone_mid_upload_is_logged_in_one_line(server):
+    svc, client = server
+    key = client.headers[KEY_HEADER].encode()
+    head = (b"POST /v1/maps/" + MAP.encode() + b"/keyframes HTTP/1.1\r\nHost: x\r\nX-API-Key: " + key
+            + b"\r\nContent-Type: application/octet-stream\r\nContent-Length: 500000\r\n\r\n")
+    with _connect(svc.url) as s:
+        s.sendall(head + b"\0" * 1000)
+    deadline = time.monotonic() + TIMEOUT_S
+    while "client went away" not in svc.log_tail(1 << 20) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    log = svc.log_tail(1 << 20)
+    assert log.count("client went away after") == 1, log[-3000:]
+    assert "Traceback" not in log, log[-3000:]
+    assert client.get("/healthz").status_code == 200
 
 
 def test_memory_stayed_bounded_over_the_corpus(server):
