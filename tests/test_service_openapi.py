@@ -37,3 +37,21 @@ def test_operation_ids_are_stable_and_scan_bodies_documented():
     assert "Eq. 11" in doc["components"]["schemas"]["Hit"]["properties"]["similarity"]["description"]
     assert ops["query_map"]["responses"]["404"]["content"]["application/json"]["schema"]["$ref"].endswith(
         "/ErrorOut")
+
+
+def test_limits_and_closed_request_models_are_in_the_schema():
+    schemas = json.loads(openapi_json(create_app(Settings(auth_enabled=True, max_tags=7, max_id_length=9,
+                                                          max_metadata_bytes=99))))["components"]["schemas"]
+    for name in ("KeyframeCreate", "LocalizeIn"):
+        props = schemas[name]["properties"]
+        assert props["tags"]["maxItems"] == 7 and props["tags"]["items"]["maxLength"] == 9
+        assert props["robot_id"]["maxLength"] == props["session_id"]["maxLength"] == 9
+        assert props["metadata"]["x-max-bytes"] == 99
+    for name in ("KeyframeCreate", "QueryIn", "QueryFilters", "MapCreate", "PoseIn", "ApiKeyCreate",
+                 "LidarGeometry"):
+        assert schemas[name]["additionalProperties"] is False, name
+    doc = json.loads(_current())
+    for path in doc["paths"].values():
+        for op in path.values():
+            if op["operationId"] not in ("health", "ready"):
+                assert {"401", "403", "408", "413", "429"} <= set(op["responses"]), op["operationId"]
