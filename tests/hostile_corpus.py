@@ -529,7 +529,8 @@ def build_corpus() -> list[Hostile]:
             {"content": b'{"name": "x"}', "headers": {"Content-Type": "text/plain"}},
         ),
         Hostile(
-            "xml on a scan route", "POST", query, _query_raw(b"<?xml version='1.0'?><scan/>", "application/xml")
+            "xml on a scan route", "POST", query,
+            _query_raw(b"<?xml version='1.0'?><scan/>", "application/xml")
         ),
         Hostile("unknown ?format", "POST", kf, _kf_raw(_kitti(good), format="exe"), code="unknown_format"),
         Hostile(
