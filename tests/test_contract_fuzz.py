@@ -101,7 +101,8 @@ schemathesis.openapi.media_type("application/gzip", archives)
 # ------------------------------------------------------------------------------------------------- server
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    svc, keys = keyed_service(tmp_path_factory.mktemp("fuzz"))
+    # quotas off: the fuzzer sends its cases as fast as the server answers (quotas: test_service_hardening)
+    svc, keys = keyed_service(tmp_path_factory.mktemp("fuzz"), extra_env={"CCTNET_QUOTA_PER_S": "0"})
     with svc:
         with httpx.Client(base_url=svc.url, timeout=REQUEST_TIMEOUT_S) as c:
             create_map(c, MAP, keys["admin"])
