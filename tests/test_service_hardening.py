@@ -348,3 +348,16 @@ def test_store_files_and_folders_are_private(tmp_path):
     path.chmod(0o644)
     SqliteMapStore(path).close()  # an existing store is held to 0600 when opened
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
+
+
+def test_a_route_that_declares_no_role_stops_the_guard(tmp_path, checkpoint):
+    """The guard learns each route's role from its dependency; a keyed-looking route without one (not in
+    OPEN_OPERATIONS) is a mistake it refuses to guess about."""
+    app = create_app(Settings(data_dir=tmp_path / "data", model_path=checkpoint, auth_enabled=True))
+
+    @app.get("/v1/forgotten", operation_id="forgotten")
+    async def forgotten() -> dict:
+        return {}
+
+    with TestClient(app) as client, pytest.raises(RuntimeError, match="forgotten"):
+        client.get("/v1/forgotten")
