@@ -199,7 +199,7 @@ def test_map_deleted_under_traffic_answers_404_not_5xx(service):
                 r = _insert(c, name, seed)
             else:
                 path = f"/v1/maps/{name}/" + ("query" if kind == 1 else "localize")
-                meta = {"k": 3, "pose": pose_at(0.0, 0.0)}
+                meta = {"k": 3} if kind == 1 else {"k": 3, "pose": pose_at(0.0, 0.0)}
                 r = c.post(path, files={"scan": ("q.bin", _scan(seed))}, data={"meta": json.dumps(meta)})
             if r.status_code not in OK or (r.status_code == 404 and r.json()["code"] != "map_not_found"):
                 with log.lock:
