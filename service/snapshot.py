@@ -266,8 +266,6 @@ class _RowReader:
         image = _blob(row.get("range_image"), "range_image", optional=True)
         if image is not None and not self.keep_range_images:
             raise InvalidRow("range_image", "the map keeps no range images")
-        if image is None and self.keep_range_images:
-            raise InvalidRow("range_image", "missing; the map keeps one per keyframe")
         if not features and image is None:
             raise InvalidRow("column_features", "empty, and there is no range image to recompute them")
         try:
