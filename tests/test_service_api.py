@@ -163,6 +163,14 @@ def test_a_sensor_of_another_image_size_is_resampled_onto_the_models_input(clien
     np.testing.assert_allclose(via.json()["descriptor"], direct, atol=1e-5)
     hits = _query(client, scans[1], name="hdl", k=2).json()["hits"]
     assert hits[0]["pose"]["position"][0] == pytest.approx(10.0)
+    # its snapshot keeps the resampled 16x64 images, and the import takes them back under the same rules
+    archive = client.get("/v1/maps/hdl/snapshot")
+    assert archive.status_code == 200
+    r = client.post("/v1/maps/import", params={"name": "hdl_copy"}, content=archive.content,
+                    headers={"content-type": "application/gzip"})
+    assert r.status_code == 201, r.text
+    copied = _query(client, scans[1], name="hdl_copy", k=2).json()["hits"]
+    assert [h["timestamp"] for h in copied] == [h["timestamp"] for h in hits]
 
 
 def test_map_defaults_to_the_models_sensor(client):
