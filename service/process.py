@@ -16,7 +16,7 @@ POLL_S = 0.2
 STOP_TIMEOUT_S = 15.0
 LOOPBACK = "127.0.0.1"
 # The glibc heap settings the Docker image and docker-compose.yml run the service with (docs/reliability.md,
-# runs H / I and M / O); tests/test_service_docker.py holds the three places to the same values.
+# "Figures: memory under load"); tests/test_service_docker.py holds the three places to the same values.
 DEPLOYMENT_MALLOC_ENV: dict[str, str] = {"MALLOC_ARENA_MAX": "2", "MALLOC_MMAP_THRESHOLD_": "131072"}
 
 
