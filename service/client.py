@@ -152,7 +152,7 @@ class Keyframe:
 class Hit:
     keyframe_id: int
     similarity: float
-    overlap_estimate: float
+    overlap_estimate: float | None
     yaw_deg: float
     yaw_score: float
     pose: Pose

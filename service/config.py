@@ -12,6 +12,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from model import PACKAGED_CHECKPOINT
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
 from model.recognition.config import RING_KEY_CANDIDATES, RecognizerConfig
+from model.recognition.verification import ACCEPT_MIN_OVERLAP, VERIFY_TOP
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,
@@ -46,6 +47,8 @@ RECOGNIZER_FIELDS: dict[str, str] = {
     "rerank_nearest_tolerance_m": "nearest_tolerance_m",
     "rerank_nearest_heading_tolerance_deg": "nearest_heading_tolerance_deg",
     "min_separation_m": "min_separation_m",
+    "verify_top": "verify_top",
+    "accept_min_overlap": "accept_min_overlap",
 }
 DEFAULT_MODEL_PATH = PACKAGED_CHECKPOINT
 LOOPBACK_NAMES = ("localhost",)
@@ -132,6 +135,12 @@ class Settings(BaseSettings):
         MIN_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="default of a query's min_separation_m: "
         "hits within this many metres (keyframe poses) of a better hit come after every hit that is not; "
         "0 = off")
+    # Geometric verification (model/recognition/verification.py) and its loop-closure threshold, calibrated
+    # for precision 1.0 on validation worlds (model/evaluation/calibration.py, docs/api.md "Verified hits").
+    verify_top: int = Field(VERIFY_TOP, ge=0, description="register the query's scan to the best this many "
+                            "hits' keyframe scans (relative pose, verified overlap, accepted); 0 = off")
+    accept_min_overlap: float = Field(ACCEPT_MIN_OVERLAP, ge=0.0, le=1.0, description="a verified hit is "
+                                      "accepted as a loop closure at this verified overlap and above")
     bev_grid_cache_per_map: int = Field(
         20_000, ge=0, description="BEV grids of recently re-ranked keyframes held per map between queries "
         "(service/bev_cache.py; 450 bytes each); 0 = build every candidate's grid on every query")

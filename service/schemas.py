@@ -196,6 +196,13 @@ class KeyframeBatchCreate(BaseModel):
 class KeyframePublic(BaseModel):
     id: int
     map: str
+    verified: bool = Field(False, description="the query's scan was registered to this keyframe's scan (the "
+                           "best CCTNET_VERIFY_TOP hits, default 5, of a map that keeps range images)")
+    accepted: bool = Field(False, description="verified and accepted as a loop closure: the registration "
+                           "converged and its verified overlap reached CCTNET_ACCEPT_MIN_OVERLAP (calibrated "
+                           "for precision 1.0 on validation worlds); false for unverified hits")
+    relative_pose: RelativePose | None = Field(None, description="the registration's result; null when not "
+                                               "verified")
     pose: PoseOut
     timestamp: float
     robot_id: str
@@ -226,6 +233,9 @@ class QueryFilters(BaseModel):
     pose_prior: PoseIn | None = Field(None, description="keep only keyframes within radius_m of this pose")
     radius_m: float | None = Field(None, gt=0)
     min_similarity: float = Field(0.0, ge=0, le=1)
+    accepted_only: bool = Field(
+        False, description="return only the hits whose geometric verification accepted them as a loop "
+        "closure (Hit.accepted); the others are dropped, so fewer than k (or no) hits can come back")
 
     @model_validator(mode="after")
     def _prior_needs_radius(self) -> QueryFilters:
@@ -282,6 +292,27 @@ class LocalizeIn(KeyframeCreate):
                                            description=SEPARATION_DESCRIPTION)
 
 
+class RelativePose(BaseModel):
+    """Where the query's sensor stands in the keyframe's sensor frame, by registration of the two scans
+    (small_gicp GICP from the re-scoring's yaw and BEV offset): a point p of the query's scan lies at
+    matrix @ p in the keyframe's frame. This is a pose-graph edge from the keyframe to the query."""
+
+    matrix: list[list[float]] = Field(description="4x4 row-major keyframe_T_query")
+    position: list[float] = Field(min_length=3, max_length=3, description="x, y, z metres")
+    quaternion: list[float] = Field(min_length=4, max_length=4, description="rotation x, y, z, w")
+    yaw_deg: float = Field(description="the rotation about z, degrees: the query's heading in the keyframe's "
+                                       "frame (minus the hit's yaw_deg convention)")
+    information: list[list[float]] = Field(
+        description="6x6 information matrix of the pose, order tx, ty, tz, rx, ry, rz (a right perturbation, "
+                    "g2o EDGE_SE3's order): the registration's Gauss-Newton Hessian, symmetric positive "
+                    "semi-definite; it treats every correspondence as independent, so scale it down for a "
+                    "back-end that needs calibrated uncertainty")
+    fitness_rmse_m: float | None = Field(description="RMSE (m) of the correspondences within 0.4 m after "
+                                                     "registration; null when there were none")
+    verified_overlap: float = Field(ge=0.0, le=1.0, description="as overlap_estimate")
+    converged: bool
+
+
 class Hit(BaseModel):
     keyframe_id: int
     similarity: float = Field(
@@ -291,10 +322,11 @@ class Hit(BaseModel):
                     "the top one may be swapped for a nearer frame), and "
                     "with a separation distinct places come first, so similarities need not decrease down "
                     "the list")
-    overlap_estimate: float = Field(
-        description="estimated scan overlap (Eq. 10) in [0, 1]. The model is trained so that the "
-                    "similarity regresses the overlap (Eq. 9), so this is the similarity clipped to [0, 1]; "
-                    "it is only as good as the model's training")
+    overlap_estimate: float | None = Field(
+        description="for a verified hit (verified: true) its verified overlap in [0, 1]: after registering "
+                    "the query's scan to the keyframe's (relative_pose), the share of the query's raised "
+                    "points (0.5 m above its ground, in 0.5 m voxels) with a keyframe point within "
+                    "0.4 m (docs/api.md, 'Verified hits'); null for a hit that was not verified")
     yaw_deg: float = Field(description="relative yaw of the query against the keyframe, degrees in "
                                        "(-180, 180]: the query is the keyframe rotated by yaw_deg about z. "
                                        "From the range-image alignment when the ranking is "
@@ -317,6 +349,13 @@ class Hit(BaseModel):
                     "model.bev.placed_query_xy carries it onto the map with the keyframe's pose). With "
                     "yaw_deg it is the query's planar pose relative to the keyframe, e.g. a loop-closure "
                     "constraint's first guess. Null when the BEV term is off")
+    verified: bool = Field(False, description="the query's scan was registered to this keyframe's scan (the "
+                           "best CCTNET_VERIFY_TOP hits, default 5, of a map that keeps range images)")
+    accepted: bool = Field(False, description="verified and accepted as a loop closure: the registration "
+                           "converged and its verified overlap reached CCTNET_ACCEPT_MIN_OVERLAP (calibrated "
+                           "for precision 1.0 on validation worlds); false for unverified hits")
+    relative_pose: RelativePose | None = Field(None, description="the registration's result; null when not "
+                                               "verified")
     pose: PoseOut
     timestamp: float
     robot_id: str

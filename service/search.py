@@ -18,12 +18,13 @@ from starlette.concurrency import run_in_threadpool
 from model.bev import BevConfig
 from model.range_image import LidarSpec
 from model.recognition import Query, Recognizer, RecognizerConfig
+from model.recognition.interfaces import Verification
 from model.recognition.rescoring import bev_grid
 from service import codec
 from service.app import ServiceState
 from service.errors import ApiError
 from service.index import MapIndex
-from service.schemas import Hit, PoseOut, QueryFilters, Ranking
+from service.schemas import Hit, PoseOut, QueryFilters, Ranking, RelativePose
 from service.store.base import KeyframeRecord, MapRecord
 
 # Stages of a re-scored query (Recognition.stages_ms) timed as the request's ``search_ms``; the rest are its
@@ -109,6 +110,18 @@ class StoreSource:
         return np.stack([held[kid] if kid in held else built[kid] for kid in ids])
 
 
+def relative_pose_of(verification: Verification | None) -> RelativePose | None:
+    """The response's shape of a hit's verification (None when it was not verified)."""
+    if verification is None:
+        return None
+    rmse = verification.fitness_rmse_m
+    return RelativePose(matrix=verification.pose.tolist(), position=list(verification.position),
+                        quaternion=list(verification.quaternion_xyzw), yaw_deg=verification.yaw_deg,
+                        information=verification.information.tolist(),
+                        fitness_rmse_m=rmse if np.isfinite(rmse) else None,
+                        verified_overlap=verification.overlap, converged=verification.converged)
+
+
 def charge_rerank(clock, stages_ms: dict[str, float]) -> None:  # noqa: ANN001 - operations.Clock
     """Move the recogniser's re-scoring time out of the clock's ``search`` stage (just lapped, it holds the
     whole search) into its ``rerank`` stage."""
@@ -147,17 +160,22 @@ async def search(state: ServiceState, record: MapRecord, image: np.ndarray, desc
     found = await run_in_threadpool(
         recognizer.recognize, query, k, MapIndexAdapter(index, excluded, filters.min_similarity),
         StoreSource(state, index), rerank=rerank and record.keep_range_images,
-        min_separation_m=min_separation_m)
+        min_separation_m=min_separation_m, verify=record.keep_range_images)
     for stage, ms in found.stages_ms.items():
         key = "search" if stage in SEARCH_STAGES or found.ranking == "descriptor" else "rerank"
         stages_ms[key] = stages_ms.get(key, 0.0) + ms
     frames: dict[int, KeyframeRecord] = await run_in_threadpool(
         state.store.get_keyframes, record.id, [m.keyframe_id for m in found.matches])
+    matches = [m for m in found.matches if not filters.accepted_only
+               or (m.verification is not None and m.verification.accepted)]
     hits = [Hit(keyframe_id=m.keyframe_id, similarity=m.similarity,
-                overlap_estimate=float(np.clip(m.similarity, 0.0, 1.0)), yaw_deg=m.yaw_deg,
-                yaw_score=m.yaw_score, bev_score=m.bev_score,
+                overlap_estimate=None if m.verification is None else m.verification.overlap,
+                yaw_deg=m.yaw_deg, yaw_score=m.yaw_score, bev_score=m.bev_score,
                 bev_offset_m=None if m.bev_offset_m is None else list(m.bev_offset_m),
+                verified=m.verification is not None,
+                accepted=m.verification is not None and m.verification.accepted,
+                relative_pose=relative_pose_of(m.verification),
                 pose=PoseOut.from_matrix(kf.pose), timestamp=kf.timestamp, robot_id=kf.robot_id,
                 session_id=kf.session_id, tags=kf.tags, metadata=kf.metadata)
-           for m in found.matches if (kf := frames.get(m.keyframe_id)) is not None]
+           for m in matches if (kf := frames.get(m.keyframe_id)) is not None]
     return SearchResult(hits, found.ranking)  # type: ignore[arg-type]

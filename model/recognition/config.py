@@ -6,8 +6,9 @@ chosen, are the constants of ``model.rerank`` and ``model.bev``. A profile is a 
 * ``default``: the service's order as chosen on the validation towns (docs/evaluation.md): 75 descriptor
   candidates and 25 by ring key, each as distinct places, re-scored by range-image alignment over lateral
   views, the ring-key distance, the descriptor similarity and BEV registration, the nearest agreeing frame
-  first, hits as distinct places 50 m apart.
-* ``fast``: the descriptor's order only (column-feature yaw), distinct places over its best 75.
+  first, hits as distinct places 50 m apart, the best 5 verified by registration (verification.py).
+* ``fast``: the descriptor's order only (column-feature yaw), distinct places over its best 75, no
+  verification.
 * ``thorough``: ``default`` with twice the candidates (150 + 50); not tuned, more of the same search.
 """
 
@@ -18,6 +19,17 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
+from model.recognition.verification import (
+    ACCEPT_MIN_OVERLAP,
+    COARSE_CORRESPONDENCE_M,
+    COARSE_VOXEL_M,
+    CORRESPONDENCE_M,
+    INLIER_M,
+    MAX_ITERATIONS,
+    MIN_POINTS,
+    VERIFY_TOP,
+    VOXEL_M,
+)
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,
@@ -74,6 +86,20 @@ class RecognizerConfig(BaseModel):
                                     description="hits within this many metres of a better hit come after "
                                     "every hit that is not; a query may set its own")
 
+    # geometric verification of the best hits and the loop-closure decision (model/recognition/verification.py
+    # says why each default)
+    verify_top: int = Field(VERIFY_TOP, ge=0, description="register the query to the first this many hits' "
+                            "keyframes; 0 = off")
+    verify_voxel_m: float = Field(VOXEL_M, gt=0.0, allow_inf_nan=False)
+    verify_coarse_voxel_m: float = Field(COARSE_VOXEL_M, gt=0.0, allow_inf_nan=False)
+    verify_coarse_correspondence_m: float = Field(COARSE_CORRESPONDENCE_M, gt=0.0, allow_inf_nan=False)
+    verify_correspondence_m: float = Field(CORRESPONDENCE_M, gt=0.0, allow_inf_nan=False)
+    verify_max_iterations: int = Field(MAX_ITERATIONS, ge=1)
+    verify_inlier_m: float = Field(INLIER_M, gt=0.0, allow_inf_nan=False)
+    verify_min_points: int = Field(MIN_POINTS, ge=1)
+    accept_min_overlap: float = Field(ACCEPT_MIN_OVERLAP, ge=0.0, le=1.0, description="a verified hit is "
+                                      "accepted as a loop closure at this verified overlap and above")
+
     @field_validator("lateral_offsets_m")
     @classmethod
     def _offsets_include_zero(cls, offsets: tuple[float, ...]) -> tuple[float, ...]:
@@ -97,7 +123,7 @@ class RecognizerConfig(BaseModel):
 
 PROFILES: dict[str, RecognizerConfig] = {
     "default": RecognizerConfig(),
-    "fast": RecognizerConfig(rerank=False),
+    "fast": RecognizerConfig(rerank=False, verify_top=0),
     "thorough": RecognizerConfig(candidates=2 * RERANK_CANDIDATES,
                                  ring_key_candidates=2 * RING_KEY_CANDIDATES),
 }

@@ -70,10 +70,48 @@ class Query:
 
 
 @dataclass(frozen=True)
+class Verification:
+    """A hit's geometric verification (``model.recognition.verification``).
+
+    ``pose`` ``[4, 4]`` is keyframe_T_query: the query's sensor in the keyframe's sensor frame (a point of
+    the query's scan ``p`` lies at ``pose @ p`` in the keyframe's). ``information`` ``[6, 6]`` is the
+    registration's Gauss-Newton Hessian in the order tx, ty, tz, rx, ry, rz (a right perturbation of
+    ``pose``); it counts every correspondence as independent, so it is confident rather than calibrated.
+    ``fitness_rmse_m`` is the RMSE (m) of the inlier correspondences, ``overlap`` the share of the query's
+    ``points`` raised points with a keyframe point within the inlier distance (``inliers`` of them)."""
+
+    pose: np.ndarray
+    information: np.ndarray
+    fitness_rmse_m: float
+    overlap: float
+    inliers: int
+    points: int
+    converged: bool
+    accepted: bool
+
+    @property
+    def position(self) -> tuple[float, float, float]:
+        return tuple(float(v) for v in self.pose[:3, 3])  # type: ignore[return-value]
+
+    @property
+    def quaternion_xyzw(self) -> tuple[float, float, float, float]:
+        from scipy.spatial.transform import Rotation
+
+        return tuple(float(v) for v in Rotation.from_matrix(self.pose[:3, :3]).as_quat())  # type: ignore[return-value]
+
+    @property
+    def yaw_deg(self) -> float:
+        """The pose's rotation about z (the query's heading in the keyframe's frame), degrees: minus the
+        hits' ``yaw_deg`` convention."""
+        return float(np.degrees(np.arctan2(self.pose[1, 0], self.pose[0, 0])))
+
+
+@dataclass(frozen=True)
 class Match:
     """One hit. ``similarity`` is the descriptor's Eq. 11 value; ``score`` is what it was ranked by (the
     fused re-scoring score, or the similarity in the descriptor's order); ``yaw_deg``/``yaw_score`` the
-    relative yaw and its alignment peak (NaN when not computed)."""
+    relative yaw and its alignment peak (NaN when not computed); ``verification`` the geometric check of
+    the best few hits (None for the others, or with verification off)."""
 
     keyframe_id: int
     similarity: float
@@ -83,6 +121,7 @@ class Match:
     bev_score: float | None = None
     bev_offset_m: tuple[float, float] | None = None
     bev_yaw_deg: float | None = None
+    verification: Verification | None = None
 
 
 @dataclass

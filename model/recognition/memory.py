@@ -88,6 +88,8 @@ class MemorySource:
         self.features_of = features_of
         self._images: dict[int, np.ndarray] = {}
         self._grids: dict[tuple[object, int], np.ndarray] = {}  # (BevConfig, frame id) -> grid
+        # (RecognizerConfig, frame id) -> prepared clouds (model/recognition/verification.py)
+        self.verification_clouds: dict[tuple[object, int], object] = {}
         self.keys = ring_keys
 
     def image(self, kid: int) -> np.ndarray:

@@ -3,6 +3,7 @@
     candidates (descriptor top-N, ring key; the index applies the filters and pose prior)
       -> re-scoring (range-image alignment with lateral views, ring key, descriptor, BEV registration)
       -> distinct places (min separation) -> nearest-frame placement -> the k best
+      -> verification of the best ``verify_top`` (registration: relative pose, verified overlap, accepted)
 
 or, with re-scoring off (profile ``fast``, a request's ``rerank: false``, a map without range images, or a
 candidate lacking one), the descriptor's order as distinct places with the column-feature yaw. The service
@@ -21,6 +22,7 @@ from model.recognition.config import RecognizerConfig
 from model.recognition.interfaces import DescriptorIndex, KeyframeSource, Match, Query, Recognition
 from model.recognition.places import NearestPlacement, distinct_first
 from model.recognition.rescoring import Lap, Rescorer
+from model.recognition.verification import Verifier
 
 RANGE_ALIGNMENT = "range_alignment"
 DESCRIPTOR = "descriptor"
@@ -36,17 +38,27 @@ class Recognizer:
         self.ring_key_candidates = RingKeyCandidates(config.ring_key_candidates, config.ring_key_separation_m)
         self.rescorer = Rescorer(config)
         self.placement = NearestPlacement(config.nearest_tolerance_m, config.nearest_heading_tolerance_deg)
+        self.verifier = Verifier(config)
 
     def recognize(self, query: Query, k: int, index: DescriptorIndex, source: KeyframeSource, *,
                   rerank: bool = True, min_separation_m: float | None = None,
-                  yaw: bool = True) -> Recognition:
+                  yaw: bool = True, verify: bool = True) -> Recognition:
         """The ``k`` best keyframes for ``query``, best first.
 
         Args:
             rerank: False keeps the descriptor's order (as the profile ``fast``).
             min_separation_m: the distinct places' radius; None = the config's.
             yaw: False skips the column-feature yaw of descriptor-ordered hits (their yaw is then NaN).
+            verify: False leaves every hit unverified (as ``verify_top=0``).
         """
+        found = self._recognize(query, k, index, source, rerank=rerank, min_separation_m=min_separation_m,
+                                yaw=yaw)
+        if verify and self.config.verify_top > 0:
+            found.matches = self.verifier(query.image, query.spec, found.matches, source, found.stages_ms)
+        return found
+
+    def _recognize(self, query: Query, k: int, index: DescriptorIndex, source: KeyframeSource, *,
+                   rerank: bool, min_separation_m: float | None, yaw: bool) -> Recognition:
         cfg = self.config
         stages: dict[str, float] = {}
         lap = Lap(stages, time.perf_counter())
