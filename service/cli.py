@@ -149,9 +149,12 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
              device: str = typer.Option("cpu", help="cpu or cuda"),
              threads: int = typer.Option(0, help="torch threads (0 = default)"),
-             backend: str = typer.Option("torch", help="torch or onnx")) -> None:
+             backend: str = typer.Option("torch", help="torch or onnx"),
+             closure_radius_m: float = typer.Option(None, min=0.0, help="also loop-closure metrics (true "
+                                                    "within this many m; issue 41: 8)")) -> None:
     """Score recogniser profiles, CCTNet's descriptor and baselines on a split: Recall@1, Recall@1%, AR@N,
-    F1max, yaw error; one row per profile."""
+    F1max, yaw error; one row per profile; with --closure-radius-m the loop closures (recall at 100 %
+    precision, F1max, false loops, relative pose error; model/evaluation/closures.py)."""
     from pathlib import Path
 
     import torch
@@ -195,7 +198,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
-                                 backend=backend, profiles=profiles, overrides=overrides)
+                                 backend=backend, profiles=profiles, overrides=overrides,
+                                 closure_radius_m=closure_radius_m)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")

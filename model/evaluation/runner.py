@@ -171,10 +171,12 @@ def build_scorers(seq: CachedSequence, config: EvalConfig, checkpoints: list[tup
 def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tuple[str, Path]],
                    baselines: list[str], out_dir: Path, cache_dir: Path | None, device: str = "cpu",
                    progress: bool = True, title: str | None = None, backend: str = "torch",
-                   profiles: tuple[str, ...] = (), overrides: dict[str, Any] | None = None
-                   ) -> tuple[list[MethodResult], dict]:
+                   profiles: tuple[str, ...] = (), overrides: dict[str, Any] | None = None,
+                   closure_radius_m: float | None = None) -> tuple[list[MethodResult], dict]:
     """Ground truth, every method, the table and the plots for one sequence; the resolved recogniser
-    configs are written into results.json next to the rows they scored."""
+    configs are written into results.json next to the rows they scored. With ``closure_radius_m`` also the
+    loop-closure metrics of every method (model/evaluation/closures.py), appended to results.txt and in
+    results.json's ``closures``."""
     from model.recognition import profile_config
 
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
@@ -188,5 +190,13 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
              "recognizer_profiles": {profile_label(name, overrides):
                                      profile_config(name, overrides).model_dump() for name in profiles},
              "movables": movable_breakdown(results, seq)}
+    if closure_radius_m is not None:
+        from model.evaluation.closures import closure_results, format_closures
+
+        closures = closure_results(scorers, results, seq, config, closure_radius_m)
+        extra["closures"] = [c.summary() for c in closures]
     paths = write_results(results, out_dir, config, extra, seq, title or seq.name)
+    if closure_radius_m is not None:
+        with paths["table_txt"].open("a") as fh:
+            fh.write("\n" + format_closures(closures) + "\n")
     return results, {k: str(v) for k, v in paths.items()} | extra

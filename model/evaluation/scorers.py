@@ -77,6 +77,7 @@ class RecognizerScorer:
         uses_keys = config.reranks and (config.ring_key_candidates > 0 or config.ring_key_weight > 0)
         self.ring_keys = self.source.all_ring_keys() if uses_keys else None
         self._yaw: dict[tuple[int, int], float] = {}
+        self.verified: dict[int, list] = {}  # query -> its verified hits (model/evaluation/closures.py)
 
     def query(self, query: int) -> Query:
         image = rolled(self.seq.ranges, self.shifts, np.array([query]))[0]
@@ -89,6 +90,8 @@ class RecognizerScorer:
         ids = np.array([m.keyframe_id for m in found.matches], dtype=np.int64)
         for m in found.matches[:1]:
             self._yaw[(query, m.keyframe_id)] = m.yaw_deg
+        if self.config.verify_top > 0:
+            self.verified[query] = [m for m in found.matches if m.verification is not None]
         top = np.searchsorted(database, ids)  # the database is sorted (frame indices)
         if len(top) < depth:
             scores = np.asarray(self.base.scores(query, database), dtype=np.float64)

@@ -78,7 +78,9 @@ class Verification:
     registration's Gauss-Newton Hessian in the order tx, ty, tz, rx, ry, rz (a right perturbation of
     ``pose``); it counts every correspondence as independent, so it is confident rather than calibrated.
     ``fitness_rmse_m`` is the RMSE (m) of the inlier correspondences, ``overlap`` the share of the query's
-    ``points`` raised points with a keyframe point within the inlier distance (``inliers`` of them)."""
+    ``points`` raised points with a keyframe point within the inlier distance (``inliers`` of them).
+    ``accept_score`` is what ``accepted`` compares with the threshold: the overlap where the registration
+    converged and the query has enough raised points, else 0."""
 
     pose: np.ndarray
     information: np.ndarray
@@ -87,6 +89,7 @@ class Verification:
     inliers: int
     points: int
     converged: bool
+    accept_score: float
     accepted: bool
 
     @property

@@ -166,11 +166,11 @@ class Verifier:
             if inliers:
                 rmse = float(np.sqrt(np.mean(dist[inside] ** 2)))
         converged = bool(coarse.converged and fine.converged)
-        accepted = (converged and len(raised) >= cfg.verify_min_points
-                    and overlap >= cfg.accept_min_overlap)
+        score = float(overlap) if converged and len(raised) >= cfg.verify_min_points else 0.0
+        accepted = score > 0 and score >= cfg.accept_min_overlap
         return Verification(pose=pose, information=information_of(fine.H), fitness_rmse_m=rmse,
                             overlap=float(overlap), inliers=inliers, points=int(len(raised)),
-                            converged=converged, accepted=bool(accepted))
+                            converged=converged, accept_score=score, accepted=bool(accepted))
 
     def __call__(self, image: np.ndarray, spec: LidarSpec, matches: list[Match], source: KeyframeSource,
                  stages_ms: dict[str, float] | None = None) -> list[Match]:
