@@ -159,6 +159,9 @@ class Hit:
     timestamp: float
     session_id: str
     metadata: dict[str, Any]
+    verified: bool = False
+    accepted: bool = False
+    relative_pose: dict[str, Any] | None = None  # the response's RelativePose (docs/api.md)
 
     @classmethod
     def parse(cls, d: dict[str, Any]) -> Hit:
@@ -172,6 +175,9 @@ class Hit:
             d["timestamp"],
             d["session_id"],
             dict(d["metadata"]),
+            bool(d.get("verified", False)),
+            bool(d.get("accepted", False)),
+            d.get("relative_pose"),
         )
 
 
