@@ -145,7 +145,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              overlap_threshold: float = typer.Option(0.3),
              distance_threshold: float = typer.Option(4.0),
              rotate_queries: bool = typer.Option(False, help="random query yaw"),
-             lidar: str = typer.Option(None, help="data's preset [checkpoint's]"),
+             lidar: str = typer.Option(None, help="data's preset, or its geometry as JSON (LidarSpec "
+                                       "fields) [checkpoint's]"),
              cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
              device: str = typer.Option("cpu", help="cpu or cuda"),
              threads: int = typer.Option(0, help="torch threads (0 = default)"),
@@ -184,6 +185,15 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         from model.checkpoint import load_model
 
         spec = load_model(pairs[0][1]).spec
+    elif lidar is not None and lidar.lstrip().startswith("{"):
+        import json
+
+        from model.range_image import LidarSpec
+
+        try:
+            spec = LidarSpec.from_dict(json.loads(lidar))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise typer.BadParameter(str(exc), param_hint="--lidar") from exc
     else:
         spec = get_preset(lidar or "HDL-64E")
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
