@@ -17,6 +17,8 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
+
 
 def main() -> None:
     from model import PACKAGED_CHECKPOINT
@@ -32,6 +34,7 @@ def main() -> None:
     ap.add_argument("--exclusion", type=int, default=0, help="frames excluded before a query")
     ap.add_argument("--exclude-path-m", type=float, default=20.0, help="metres of path excluded before it")
     ap.add_argument("--radius-m", type=float, default=CLOSURE_RADIUS_M, help="a closure is true within this")
+    ap.add_argument("--query-step", type=int, default=1, help="every N-th frame queries")
     ap.add_argument("--cache", default="runs/cache")
     ap.add_argument("--out", default=None, help="also write the sweep as JSON here")
     args = ap.parse_args()
@@ -42,15 +45,19 @@ def main() -> None:
     for split in args.split:
         for seq_dir in find_sequences(split):
             seq = cache_sequence(seq_dir, spec, Path(args.cache))
-            found = sequence_cases(seq, config, Path(args.checkpoint), radius_m=args.radius_m)
+            found = sequence_cases(seq, config, Path(args.checkpoint), radius_m=args.radius_m,
+                                   query_step=args.query_step)
             cases += found
             print(f"{seq_dir}: {len(found)} queries, {sum(c.has_revisit for c in found)} with a revisit "
                   f"within {args.radius_m:g} m")
     sweep, chosen = calibrate(cases)
     print(format_sweep(sweep, chosen))
     if args.out:
+        false_scores = sorted((c.score for c in cases if np.isfinite(c.score) and not c.true), reverse=True)
         Path(args.out).write_text(json.dumps({"splits": args.split, "radius_m": args.radius_m,
-                                              "exclude_path_m": args.exclude_path_m, "sweep": sweep,
+                                              "exclude_path_m": args.exclude_path_m,
+                                              "query_step": args.query_step, "queries": len(cases),
+                                              "highest_false_scores": false_scores[:10], "sweep": sweep,
                                               "chosen": chosen}, indent=2))
 
 

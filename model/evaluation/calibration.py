@@ -34,8 +34,9 @@ DEPTH: int = 10  # hits asked per query (as a SLAM front-end's k); the best veri
 
 def sequence_cases(seq: CachedSequence, config: EvalConfig, checkpoint: Path, profile: str = "default",
                    overrides: dict[str, Any] | None = None, radius_m: float = CLOSURE_RADIUS_M,
-                   progress: bool = True) -> list[ClosureCase]:
-    """One ``ClosureCase`` per query of ``seq`` with a non-empty database."""
+                   progress: bool = True, query_step: int = 1) -> list[ClosureCase]:
+    """One ``ClosureCase`` per query of ``seq`` with a non-empty database (every ``query_step``-th frame
+    as a query; every frame stays in the databases)."""
     from tqdm import tqdm
 
     from model.evaluation.runner import build_scorers
@@ -45,7 +46,7 @@ def sequence_cases(seq: CachedSequence, config: EvalConfig, checkpoint: Path, pr
     recognizer = scorers[1]
     path = path_lengths(seq.poses)
     queries = []
-    for i in tqdm(range(len(seq)), desc=f"verify {seq.name}", disable=not progress):
+    for i in tqdm(range(0, len(seq), query_step), desc=f"verify {seq.name}", disable=not progress):
         db = database_of(i, config, path)
         if len(db):
             recognizer.rank(i, db, int(min(len(db), DEPTH)))
