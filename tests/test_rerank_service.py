@@ -497,9 +497,15 @@ def test_min_separation_lists_distinct_places_first(client, rerank):
     body = _query(client, query, k=N_PLACES, rerank=rerank, min_separation_m=15.0)
     assert body["ranking"] == plain["ranking"] == ("range_alignment" if rerank else "descriptor")
     assert [h["keyframe_id"] for h in body["hits"]] == want
-    # the same hits, fields and all, only in another order
-    assert sorted(body["hits"], key=lambda h: h["keyframe_id"]) == sorted(plain["hits"],
-                                                                         key=lambda h: h["keyframe_id"])
+    # the same hits, fields and all, only in another order (but the verification's: it checks the first
+    # CCTNET_VERIFY_TOP hits of each order)
+    verification = {"verified", "accepted", "relative_pose", "overlap_estimate"}
+
+    def unverified(hits):
+        return sorted(({k: v for k, v in h.items() if k not in verification} for h in hits),
+                      key=lambda h: h["keyframe_id"])
+
+    assert unverified(body["hits"]) == unverified(plain["hits"])
     # k smaller than the candidates: the first k of the separated order, each more than 15 m from the others
     top3 = _query(client, query, k=3, rerank=rerank, min_separation_m=15.0)
     xs = [x_of[h["keyframe_id"]] for h in top3["hits"]]

@@ -390,7 +390,8 @@ def test_query_returns_the_inserted_scan_first_with_yaw(client, stored_features)
         top = body["hits"][0]
         assert top["keyframe_id"] == ids[s]
         assert top["similarity"] == pytest.approx(1.0, abs=1e-5)
-        assert top["overlap_estimate"] == pytest.approx(top["similarity"])
+        # verified (the map keeps range images): the overlap estimate is the registration's verified overlap
+        assert top["verified"] and top["overlap_estimate"] == top["relative_pose"]["verified_overlap"]
         assert abs(top["yaw_deg"]) < 1e-6 + 360 / TINY_SPEC.width / 2
         sims = [h["similarity"] for h in body["hits"]]
         assert sims == sorted(sims, reverse=True) and all(0 <= v <= 1 for v in sims)
