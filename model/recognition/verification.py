@@ -43,8 +43,9 @@ if TYPE_CHECKING:
 # The issue asks for the best 5 candidates: the top hit and the distinct places just behind it, where a
 # true revisit ranked second or third still gets its pose.
 VERIFY_TOP: int = 5
-# Fine pass voxel (m): GICP fits a covariance per voxel, so 0.5 m voxels keep centimetre accuracy on walls
-# and poles while an HDL-64E scan (~50k points) shrinks to ~6k, a few milliseconds per registration.
+# Fine pass voxel (m): GICP fits a covariance per voxel's point from its neighbours, so 0.5 m voxels keep
+# centimetre accuracy on walls and poles while a scan shrinks about eightfold (a val-world frame at 64 x 900:
+# 43,922 points -> 5,722).
 VOXEL_M: float = 0.5
 # Coarse pass: 1 m voxels and 3 m correspondences reach the BEV registration's errors (2 m cells: up to a
 # cell's diagonal, 2.8 m, plus the 5 deg yaw step's arc at 20 m, 1.7 m, seldom both).
