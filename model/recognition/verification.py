@@ -61,9 +61,12 @@ INLIER_M: float = 0.4
 # Fewer raised query points than this make the overlap a ratio of a handful (a scan of open ground):
 # never accepted. 50 points at 0.5 m voxels is about 12 m^2 of wall.
 MIN_POINTS: int = 50
-# The verified overlap at and above which a hit is accepted as a loop closure: chosen for precision 1.0 on
-# validation worlds (model/evaluation/calibration.py prints the sweep; docs/api.md "Verified hits").
-ACCEPT_MIN_OVERLAP: float = 0.5
+# The verified overlap at and above which a hit is accepted as a loop closure, chosen for precision 1.0 on
+# a validation world (python -m bench.calibrate_accept --split VAL --query-step 3: a world along KITTI 05's
+# trajectory, every 6th pose, preset val, seed 0; 152 queries, 27 with a revisit within 8 m): the highest
+# false closure scored 0.678, 0.700 is the lowest grid value without one (recall 0.370), plus the 0.05
+# margin (recall 0.074 there). docs/evaluation.md, "Loop closures".
+ACCEPT_MIN_OVERLAP: float = 0.75
 # GICP's neighbours for each point's covariance (small_gicp's default).
 COVARIANCE_NEIGHBOURS: int = 10
 
