@@ -145,7 +145,8 @@ def run_demo(
                     revisit=bool(revisit_of[i] >= 0),
                     hit_frame=hit_frame,
                     similarity=hit.similarity if hit else float("nan"),
-                    overlap=hit.overlap_estimate if hit else float("nan"),
+                    overlap=float("nan") if hit is None or hit.overlap_estimate is None
+                    else hit.overlap_estimate,
                     yaw_deg=hit.yaw_deg if hit else float("nan"),
                     yaw_true_deg=_wrap(_heading(seq.poses[hit_frame]) - _heading(frame.pose))
                     if hit
@@ -201,7 +202,7 @@ def _report(steps: list[Step], radius: float, exclude_s: float, stored: int) -> 
         f"{len(correct)}/{len(rev)} = {summary['recall_at_1']:.1%}"
     )
     print(
-        f"mean similarity (= overlap estimate) of the top hit: correct {summary['sim_correct']:.3f}, "
+        f"mean similarity of the top hit: correct {summary['sim_correct']:.3f}, "
         f"wrong {summary['sim_wrong']:.3f}, on non-revisit frames {summary['sim_no_revisit']:.3f}"
     )
     print(
