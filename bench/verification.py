@@ -90,10 +90,10 @@ def main() -> None:
                 verify_ms.append(found.stages_ms.get("verify", 0.0))
     cost = {"queries": len(queries), "database_frames_max": int(max(len(database_of(i, protocol, path))
                                                                      for i in queries)),
-            "without_p50_ms": latency_stats(without).p50, "with_p50_ms": latency_stats(with_).p50,
-            "verification_p50_ms": latency_stats(verify_ms).p50,
+            "without_p50_ms": latency_stats(without).p50_ms, "with_p50_ms": latency_stats(with_).p50_ms,
+            "verification_p50_ms": latency_stats(verify_ms).p50_ms,
             "verification_mean_ms": float(np.mean(verify_ms)),
-            "with_over_without": latency_stats(with_).p50 / latency_stats(without).p50,
+            "with_over_without": latency_stats(with_).p50_ms / latency_stats(without).p50_ms,
             "verify_top": config.verify_top, "torch_threads": args.threads}
 
     # accuracy: stored range images against raw scans
