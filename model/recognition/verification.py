@@ -10,8 +10,8 @@ correspondences) pulls in the BEV's 2 m-cell offsets, the fine one (``verify_vox
 Both clouds are the stored range images unprojected (``model.range_image.unproject``): the store keeps
 every keyframe's range image already (uint16 centimetres), so verification needs no new column and works on
 existing maps. The pixel-centre quantisation (0.4 deg columns, 0.44 deg rows for the HDL-64E geometry) moves
-points by up to 0.14 m at 40 m; the registration averages thousands of such errors (docs/api.md,
-"Verified hits", gives the measured pose error against registering the raw clouds).
+points by up to 0.14 m at 40 m; the registration averages thousands of such errors: 0.007 m and 0.04 deg
+median error against 0.002 m and 0.008 deg on the raw scans (docs/evaluation.md, "Loop closures").
 
 Per hit it gives (``model.recognition.interfaces.Verification``): the 6-DoF pose of the query's sensor in
 the keyframe's sensor frame, the registration's Gauss-Newton Hessian as an information matrix, the RMSE of
