@@ -145,13 +145,17 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              overlap_threshold: float = typer.Option(0.3),
              distance_threshold: float = typer.Option(4.0),
              rotate_queries: bool = typer.Option(False, help="random query yaw"),
-             lidar: str = typer.Option(None, help="data's preset [checkpoint's]"),
+             lidar: str = typer.Option(None, help="data's preset, or its geometry as JSON (LidarSpec "
+                                       "fields) [checkpoint's]"),
              cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
              device: str = typer.Option("cpu", help="cpu or cuda"),
              threads: int = typer.Option(0, help="torch threads (0 = default)"),
-             backend: str = typer.Option("torch", help="torch or onnx")) -> None:
+             backend: str = typer.Option("torch", help="torch or onnx"),
+             closure_radius_m: float = typer.Option(None, min=0.0, help="also loop-closure metrics (true "
+                                                    "within this many m; issue 41: 8)")) -> None:
     """Score recogniser profiles, CCTNet's descriptor and baselines on a split: Recall@1, Recall@1%, AR@N,
-    F1max, yaw error; one row per profile."""
+    F1max, yaw error; one row per profile; with --closure-radius-m the loop closures (recall at 100 %
+    precision, F1max, false loops, relative pose error; model/evaluation/closures.py)."""
     from pathlib import Path
 
     import torch
@@ -181,6 +185,15 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         from model.checkpoint import load_model
 
         spec = load_model(pairs[0][1]).spec
+    elif lidar is not None and lidar.lstrip().startswith("{"):
+        import json
+
+        from model.range_image import LidarSpec
+
+        try:
+            spec = LidarSpec.from_dict(json.loads(lidar))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise typer.BadParameter(str(exc), param_hint="--lidar") from exc
     else:
         spec = get_preset(lidar or "HDL-64E")
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
@@ -195,7 +208,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
         _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
-                                 backend=backend, profiles=profiles, overrides=overrides)
+                                 backend=backend, profiles=profiles, overrides=overrides,
+                                 closure_radius_m=closure_radius_m)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")
