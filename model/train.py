@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from model.augment import RANDOM_SENSORS, AugmentConfig, Augmenter
 from model.overlap import DEFAULT_DELTA, cached_overlap_table, window_pairs
 from model.range_image import LidarSpec, get_preset
 from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wait_until_complete
@@ -73,6 +74,9 @@ class TrainConfig:
         pair_max_distance: overlap tables cover pairs closer than this (m); farther pairs count as 0.
         frame_stride: use every k-th frame of the training sequences (tables shrink by k^2).
         augment_roll: roll each image by a random number of columns (a random yaw; labels unchanged).
+        row_dropout, translate_m, occlusion_share, occlusion_max_deg, range_noise_m, sensor_share, sensors:
+            the augmentations of ``model.augment`` (``AugmentConfig``), applied after the roll to every
+            query and reference image; all 0 = off (nothing drawn, the images as they were).
         val_every, val_max_frames, val_exclusion: validation cadence, subsample and exclusion window.
         checkpoint_every: steps between ``last.pt`` saves.
         snapshot_steps: at these steps, copy the best-so-far model to ``best_step<N>.pt`` (so a longer run
@@ -123,6 +127,13 @@ class TrainConfig:
     pair_max_distance: float = 40.0
     frame_stride: int = 1
     augment_roll: bool = True
+    row_dropout: float = 0.0
+    translate_m: float = 0.0
+    occlusion_share: float = 0.0
+    occlusion_max_deg: float = 45.0
+    range_noise_m: float = 0.0
+    sensor_share: float = 0.0
+    sensors: list[str] = field(default_factory=lambda: list(RANDOM_SENSORS))
     val_every: int = 200
     val_max_frames: int = 0
     val_exclusion: int = 100
@@ -164,6 +175,14 @@ class TrainConfig:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
             self.train = [self.train]
+        self.sensors = list(self.sensors)
+        self.augment_config()  # refuses bad strengths and unknown sensors before any data is read
+
+    def augment_config(self) -> AugmentConfig:
+        return AugmentConfig(row_dropout=self.row_dropout, translate_m=self.translate_m,
+                             occlusion_share=self.occlusion_share, occlusion_max_deg=self.occlusion_max_deg,
+                             range_noise_m=self.range_noise_m, sensor_share=self.sensor_share,
+                             sensors=tuple(self.sensors))
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
@@ -234,6 +253,8 @@ class BatchSampler:
         self.sequences = sequences
         self.config = config
         self.rng = rng
+        spec = sequences[0].seq.spec if sequences else resolve_spec(config.lidar)
+        self.augment = Augmenter(config.augment_config(), spec)
         sizes = np.array([len(s.frames) for s in sequences], dtype=np.float64)
         self.weights = sizes / sizes.sum()
         mix = np.asarray(config.mix, dtype=np.float64)
@@ -296,6 +317,8 @@ class BatchSampler:
         r_img = np.asarray(ts.seq.ranges[ts.frames[refs]], dtype=np.float32)
         if self.config.augment_roll:
             q_img, r_img = self._roll(q_img), self._roll(r_img)
+        if self.augment.config.active:
+            q_img, r_img = self.augment(q_img, self.rng), self.augment(r_img, self.rng)
         return q_img, r_img, overlap, full
 
     def update_bank(self, descriptors: np.ndarray) -> None:

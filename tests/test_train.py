@@ -321,3 +321,41 @@ def test_validation_scores_the_average_not_the_raw_weights(tiny_data: Path, tmp_
         assert torch.equal(scored[0][name], value), name
     key = next(k for k, v in state["net"].items() if v.is_floating_point() and "running" not in k)
     assert not torch.allclose(scored[0][key], state["net"][key])
+
+
+AUGMENT_ALL = {"row_dropout": 0.1, "translate_m": 1.0, "occlusion_share": 0.5, "range_noise_m": 0.02,
+               "sensor_share": 0.5}
+
+
+def test_augmentations_off_leave_batches_as_rolled_cached_frames(tiny_data: Path, tmp_path: Path) -> None:
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import BatchSampler, prepare_sequence, resolve_spec
+
+    cfg = config(tiny_data, tmp_path)
+    assert not cfg.augment_config().active
+    spec = resolve_spec(cfg.lidar)
+    seq = cache_sequence(find_sequences(str(tiny_data))[0], spec, Path(cfg.cache_dir), progress=False)
+    ts = prepare_sequence(seq, cfg, False)
+    sampler = BatchSampler([ts], cfg, np.random.default_rng(0))
+    for _ in range(3):
+        q, r, _, _ = sampler.sample()
+        _, both = sampler.last
+        for img, i in zip(np.concatenate([q, r]), both, strict=True):
+            frame = np.asarray(seq.ranges[ts.frames[i]], dtype=np.float32)
+            assert any(np.array_equal(img, np.roll(frame, s, axis=1)) for s in range(spec.width))
+
+
+def test_augmented_run_is_finite_and_resumes_exactly(tiny_data: Path, tmp_path: Path) -> None:
+    straight = train(config(tiny_data, tmp_path / "a", steps=8, **AUGMENT_ALL))
+    train(config(tiny_data, tmp_path / "b", steps=5, **AUGMENT_ALL))
+    resumed = train(config(tiny_data, tmp_path / "b", steps=8, **AUGMENT_ALL))
+    losses = read_losses(resumed.run_dir)
+    assert len(losses) == 8 and all(np.isfinite(losses))
+    assert losses == pytest.approx(read_losses(straight.run_dir), rel=1e-4)
+
+
+def test_config_refuses_bad_augmentations(tmp_path: Path) -> None:
+    with pytest.raises(KeyError, match="HDL-128"):
+        TrainConfig.from_dict({"sensor_share": 0.5, "sensors": ["HDL-128"]})
+    with pytest.raises(ValueError, match="row_dropout"):
+        TrainConfig.from_dict({"row_dropout": 2.0})
