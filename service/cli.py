@@ -20,7 +20,8 @@ def presets() -> None:
 
 @app.command()
 def sim(preset: str = typer.Option("demo", help="tiny, demo, train, train_sparse, val, val_city, test, "
-                                                        "tiny_real, kitti_like or os0_like"),
+                                                        "tiny_real, kitti_like, os0_like or "
+                                                        "kitti_like_sparse"),
         seed: int = typer.Option(0, help="changes every random draw of the preset"),
         out: str = typer.Option(..., help="output root; writes OUT/sequences/NN/ in KITTI layout"),
         plots: bool = typer.Option(False, help="also write world_NN.png / frame_NN.png into OUT"),

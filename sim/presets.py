@@ -84,7 +84,7 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
     ]
     test = SequenceConfig("00", CITY, RouteConfig(legs=("loop", "loop_rev", "loop")),
                           movables=MovablesConfig(density=1.2), sensor=bench, town_seed=300, seed_offset=20)
-    return {
+    table = {
         "tiny": [SequenceConfig("00", SMALL_TOWN, tiny_route, sensor=SensorConfig(columns=900), town_seed=1)],
         "demo": [SequenceConfig("00", TownConfig(blocks_x=4, blocks_y=4, block_size=70.0), demo_route,
                                 sensor=SensorConfig(beam_layout="hdl64e", columns=1200), town_seed=2)],
@@ -108,10 +108,15 @@ def _preset_table() -> dict[str, list[SequenceConfig]]:
                                     sensor=realistic_sensor("OS0-64"), town_seed=OS0_LIKE_TOWN,
                                     seed_offset=50)],
     }
+    # kitti_like at a third of the frame rate (the same speeds in m/s) in towns of its own
+    # (KITTI_LIKE_TOWN + SPARSE_TOWN_OFFSET): about 300 frames a town, so that a training mix of many
+    # realistic towns fits a CPU budget.
+    table["kitti_like_sparse"] = [_sparse(c) for c in table["kitti_like"]]
+    return table
 
 
 PRESET_NAMES: tuple[str, ...] = ("tiny", "demo", "train", "train_sparse", "val", "val_city", "test",
-                                 "tiny_real", "kitti_like", "os0_like")
+                                 "tiny_real", "kitti_like", "os0_like", "kitti_like_sparse")
 
 
 def get_sim_preset(name: str) -> list[SequenceConfig]:
