@@ -1,0 +1,95 @@
+#!/usr/bin/env bash
+# Data for configs/cctnet_generalise.json: realistic simulated worlds of two families, split so that
+# validation and test see worlds training does not.
+#
+#   towns:        kitti_like_sparse (realistic HDL-64E, facades, crowns, bushes, parked cars), one town a seed
+#   trajectories: kitti_like's sensor and scene along a real KITTI trajectory (../shared/data/trajectories),
+#                 every 3rd pose (about 3 m apart, as training's frame_stride 3 on 10 Hz data)
+#
+#   train: towns seeds 1-4; trajectories 05 (poses 500-1600, its first loop closure) and 06
+#   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
+#   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
+#
+# Each world is written once to OUT/worlds/NAME/sequences/00 (a finished world is skipped on a rerun);
+# OUT/{train,val,test}/sequences/NN are relative links to them, the layout `cctnet train` and `cctnet eval`
+# read. Real scans (kitti_raw_0005) are converted and given odometry poses by `make_real` below.
+#
+#   scripts/make_training_data.sh [OUT=datasets/generalise] [SPLITS="val train test real"]
+#
+# Environment: PYTHON (default .venv/bin/python, else python), TRAJ (the trajectories folder), REAL (the
+# real recordings folder), NICE (default 10).
+set -euo pipefail
+
+OUT=${1:-datasets/generalise}
+SPLITS=${2:-"val train test real"}
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+PYTHON=${PYTHON:-$( [ -x "$ROOT/.venv/bin/python" ] && echo "$ROOT/.venv/bin/python" || echo python)}
+TRAJ=${TRAJ:-$ROOT/../shared/data/trajectories}
+REAL=${REAL:-$ROOT/../shared/data/real}
+NICE=${NICE:-10}
+STRIDE=3
+export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
+
+run() { nice -n "$NICE" "$PYTHON" "$@"; }
+
+# trajectory_dir NAME FIRST LAST: every STRIDE-th pose of kitti_NAME from line FIRST to LAST (1-based).
+trajectory_dir() {
+  local name=$1 first=$2 last=$3 dir="$OUT/trajectories/kitti_${1}_${2}_${3}_s$STRIDE"
+  mkdir -p "$dir"
+  for f in poses.txt times.txt; do
+    awk -v a="$first" -v b="$last" -v k="$STRIDE" 'NR >= a && NR <= b && (NR - a) % k == 0' \
+      "$TRAJ/kitti_$name/$f" > "$dir/$f"
+  done
+  cp "$TRAJ/kitti_$name/calib.txt" "$dir/calib.txt"
+  echo "$dir"
+}
+
+# world NAME ARGS...: one `cctnet sim` world, skipped when it is complete (poses.txt written last).
+world() {
+  local name=$1; shift
+  local dir="$OUT/worlds/$name"
+  if [ -f "$dir/sequences/00/poses.txt" ]; then echo "world $name: done"; return; fi
+  rm -rf "$dir"
+  local t0=$SECONDS
+  run -m service.cli sim --out "$dir" "$@"
+  echo "world $name: $((SECONDS - t0)) s"
+}
+
+town() { world "town_s$1" --preset kitti_like_sparse --seed "$1"; }
+along() {  # along NAME FIRST LAST SEED
+  world "traj${1}_${2}_${3}_s$4" --preset kitti_like --seed "$4" --trajectory "$(trajectory_dir "$1" "$2" "$3")"
+}
+
+# link SPLIT WORLD...: OUT/SPLIT/sequences/NN -> ../../worlds/WORLD/sequences/00 for the finished worlds.
+link() {
+  local split=$1; shift
+  rm -rf "${OUT:?}/$split"; mkdir -p "$OUT/$split/sequences"
+  local n=0
+  for w in "$@"; do
+    if [ -f "$OUT/worlds/$w/sequences/00/poses.txt" ]; then
+      ln -s "../../worlds/$w/sequences/00" "$OUT/$split/sequences/$(printf %02d $n)"
+      n=$((n + 1))
+    fi
+  done
+  echo "$split: $n of $# worlds linked"
+}
+
+make_real() {  # kitti_raw_0005 in KITTI layout with KISS-ICP odometry (pip install -e '.[odometry]')
+  local dir="$OUT/real/kitti_raw_0005/sequences/00"
+  [ -f "$dir/poses.txt" ] && { echo "real kitti_raw_0005: done"; return; }
+  run "$REAL/to_kitti.py" kitti_raw_0005 "$dir"
+  run -m scripts.real_odometry "$dir"
+}
+
+for split in $SPLITS; do
+  case $split in
+    val)   along 07 1 1101 0; town 7
+           link val traj07_1_1101_s0 town_s7 ;;
+    train) town 1; along 06 1 1101 0; town 2; along 05 500 1600 0; town 3; town 4
+           link train town_s1 town_s2 town_s3 town_s4 traj06_1_1101_s0 traj05_500_1600_s0 ;;
+    test)  along 09 1 1591 0; along 02 3300 4661 0; town 9
+           link test traj09_1_1591_s0 traj02_3300_4661_s0 town_s9 ;;
+    real)  make_real ;;
+    *) echo "unknown split $split (val, train, test, real)" >&2; exit 2 ;;
+  esac
+done
