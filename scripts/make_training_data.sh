@@ -13,8 +13,11 @@
 # Each world is written once to OUT/worlds/NAME/sequences/00 (a finished world is skipped on a rerun);
 # OUT/{train,val,test}/sequences/NN are relative links to them, the layout `cctnet train` and `cctnet eval`
 # read. Real scans (kitti_raw_0005) are converted and given odometry poses by `make_real` below.
+# Generation can be stopped at any time: the split `link` relinks whatever worlds are finished, and a
+# rerun generates only the missing ones.
 #
 #   scripts/make_training_data.sh [OUT=datasets/generalise] [SPLITS="val train test real"]
+#   scripts/make_training_data.sh datasets/generalise link
 #
 # Environment: PYTHON (default .venv/bin/python, else python), TRAJ (the trajectories folder), REAL (the
 # real recordings folder), NICE (default 10).
@@ -81,15 +84,18 @@ make_real() {  # kitti_raw_0005 in KITTI layout with KISS-ICP odometry (pip inst
   run -m scripts.real_odometry "$dir"
 }
 
+VAL_WORLDS="traj07_1_1101_s0 town_s7"
+TRAIN_WORLDS="town_s1 traj06_1_1101_s0 town_s2 traj05_500_1600_s0 town_s3 town_s4"
+TEST_WORLDS="traj09_1_1591_s0 traj02_3300_4661_s0 town_s9"
+
 for split in $SPLITS; do
   case $split in
-    val)   along 07 1 1101 0; town 7
-           link val traj07_1_1101_s0 town_s7 ;;
+    val)   along 07 1 1101 0; town 7; link val $VAL_WORLDS ;;
     train) town 1; along 06 1 1101 0; town 2; along 05 500 1600 0; town 3; town 4
-           link train town_s1 town_s2 town_s3 town_s4 traj06_1_1101_s0 traj05_500_1600_s0 ;;
-    test)  along 09 1 1591 0; along 02 3300 4661 0; town 9
-           link test traj09_1_1591_s0 traj02_3300_4661_s0 town_s9 ;;
+           link train $TRAIN_WORLDS ;;
+    test)  along 09 1 1591 0; along 02 3300 4661 0; town 9; link test $TEST_WORLDS ;;
     real)  make_real ;;
-    *) echo "unknown split $split (val, train, test, real)" >&2; exit 2 ;;
+    link)  link val $VAL_WORLDS; link train $TRAIN_WORLDS; link test $TEST_WORLDS ;;
+    *) echo "unknown split $split (val, train, test, real, link)" >&2; exit 2 ;;
   esac
 done
