@@ -11,9 +11,9 @@ and the images pass through untouched. Order: sensor, translation, occlusion, ro
   ``model.canonical.resample_range_image`` exactly as a real scan of that sensor does in the service.
   The HDL-64E table on the canonical image itself leaves the rows its unevenly spaced beams skip empty; a
   VLP-16 fills each canonical row from the nearest of 16 beams within +-15 deg and none beyond.
-* **translation** (``translate_m``): the image back-projected to points at its pixel centres
-  (``model.range_image.unproject``), shifted horizontally by up to ``translate_m`` (uniform in the disk)
-  and projected again. The cache keeps range images, not the scans' points, so near surfaces thin out
+* **translation** (``translate_m``): the image back-projected to points at its pixel centres (as
+  ``model.range_image.unproject`` does), shifted horizontally by up to ``translate_m`` (uniform in the
+  disk) and projected again. The cache keeps range images, not the scans' points, so near surfaces thin out
   (pixel-centre points spread apart) where a real shifted scan would be dense; keep it to a metre or two.
 * **occlusion** (``occlusion_share``): an azimuth wedge of up to ``occlusion_max_deg``, either blanked (an
   ego-vehicle blind spot or a mount) or covered by a vertical surface 2-8 m away from the ground up to
@@ -25,6 +25,7 @@ and the images pass through untouched. Order: sensor, translation, occlusion, ro
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -36,8 +37,7 @@ from model.range_image import (
     LidarSpec,
     datasheet_elevations_deg,
     get_preset,
-    range_image,
-    unproject,
+    pixel_coordinates,
 )
 
 RANDOM_SENSORS: tuple[str, ...] = ("HDL-64E", "HDL-32E", "VLP-16", "OS1-64", "OS0-64")
@@ -120,12 +120,33 @@ class SensorView:
         return resample_range_image(sensor, self.spec, canonical)
 
 
+@functools.lru_cache(maxsize=8)
+def pixel_directions(spec: LidarSpec) -> np.ndarray:
+    """(h * w, 3) unit vectors through the pixel centres, row-major (``unproject``'s directions)."""
+    pitch = np.radians(spec.beam_elevations_deg())[:, None]
+    yaw = spec.column_azimuths_rad()[None, :]
+    pitch, yaw = np.broadcast_arrays(pitch, yaw)
+    dirs = np.stack([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)], -1)
+    dirs = dirs.reshape(-1, 3)
+    dirs.setflags(write=False)
+    return dirs
+
+
 def shifted(img: np.ndarray, spec: LidarSpec, dx: float, dy: float) -> np.ndarray:
-    """The image as seen from ``(dx, dy)`` metres away: pixel-centre points re-projected."""
-    xyz, _ = unproject(img, spec)
+    """The image as seen from ``(dx, dy)`` metres away: pixel-centre points re-projected.
+
+    The ranges of ``range_image(points, spec)`` (closest point per pixel, the same range limits), by an
+    unbuffered minimum instead of its sort: several times faster, and the indices are not needed here."""
+    flat_img = np.asarray(img, dtype=np.float64).reshape(-1)
+    pix = np.nonzero(flat_img > 0)[0]
+    xyz = flat_img[pix, None] * pixel_directions(spec)[pix]  # unproject's points, directions cached
     xyz[:, 0] -= dx
     xyz[:, 1] -= dy
-    return range_image(xyz, spec)
+    v, u, r = pixel_coordinates(xyz, spec)
+    keep = (r >= spec.min_range) & (r <= spec.max_range) & (v >= 0) & (v < spec.beams)
+    flat = np.full(spec.beams * spec.width, np.inf)
+    np.minimum.at(flat, v[keep] * spec.width + u[keep], r[keep])
+    return np.where(np.isfinite(flat), flat, INVALID_RANGE).astype(np.float32).reshape(spec.shape)
 
 
 class Augmenter:

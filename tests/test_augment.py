@@ -9,7 +9,7 @@ import pytest
 
 from model.augment import RANDOM_SENSORS, AugmentConfig, Augmenter, SensorView, shifted
 from model.canonical import canonical_range_image
-from model.range_image import INVALID_RANGE, datasheet_elevations_deg, get_preset
+from model.range_image import INVALID_RANGE, datasheet_elevations_deg, get_preset, range_image, unproject
 
 CANONICAL = get_preset("HDL-64E")
 
@@ -77,6 +77,8 @@ def test_shift_by_zero_is_exact_and_a_shift_moves_the_wall() -> None:
     ahead = CANONICAL.width // 2  # the column of azimuth 0 (straight ahead, +x)
     horizon = int(np.argmin(np.abs(CANONICAL.beam_elevations_deg())))
     moved = shifted(img, CANONICAL, 2.0, 0.0)
+    xyz, _ = unproject(img, CANONICAL)
+    np.testing.assert_array_equal(moved, range_image(xyz - [2.0, 0.0, 0.0], CANONICAL))  # the projector's
     # The wall straight ahead is 2 m nearer, behind 2 m farther (to within the pixels' angular size).
     assert moved[horizon, ahead] == pytest.approx(13.0, abs=0.15)
     assert moved[horizon, 0] == pytest.approx(17.0, abs=0.15)
