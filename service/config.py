@@ -138,26 +138,19 @@ class Settings(BaseSettings):
     recognizer_profile: str = Field(
         "default", description="the recogniser's profile (model.recognition.PROFILES): default (the "
         "re-ranked order), fast (the descriptor's order) or thorough (twice the candidates)")
-    # docs/evaluation.md "Session 3" (val split, shipped model): re-ranking the descriptor's best 50 lifted
-    # Recall@1 0.527 -> 0.650 (overlap criterion; unpooled 25: 0.591, 50: 0.647, 100: 0.658) and
-    # 0.130 -> 0.540 (4 m criterion). "Session 14": 75, with the ring-key candidates as distinct places,
-    # chosen by the mean Recall@1% over val_city seeds 0-2 and kept on seeds 3 and 4.
+    # Each default below is the recogniser's default profile; why each value was chosen, with the
+    # validation figure that chose it, is written beside its constant in model/rerank.py and model/bev.py.
     rerank_candidates: int = Field(
         RERANK_CANDIDATES, ge=0, description="0 = off; how many descriptor candidates are re-ranked by "
         "range-image alignment (model/rerank.py) before the k best are returned; needs maps that keep their "
         "range images")
-    # docs/evaluation.md "Session 4" (val split, shipped model, 50 candidates): fusing the alignment with the
-    # Scan Context ring-key distance (model.rerank.fused_score) lifted Recall@1 0.650 -> 0.711.
     rerank_ring_key_weight: float = Field(
         RING_KEY_WEIGHT, ge=0.0, description="weight of the ring-key term in the re-ranking score (alignment "
         "peak - weight * ring-key distance / RING_KEY_SCALE; model/rerank.py); 0 = order by the alignment "
         "alone")
-    # docs/evaluation.md "Session 11": chosen on val_city seed 0 (Recall@1 0.8821 -> 0.8923) and kept on the
-    # two deciding towns.
     rerank_descriptor_weight: float = Field(
         DESCRIPTOR_WEIGHT, ge=0.0, description="weight of the descriptor similarity (Eq. 11) added to the "
         "re-ranking score (model.rerank.with_descriptor); 0 = the descriptor only chooses the candidates")
-    # docs/evaluation.md "Session 13": distinct places first (model.rerank.distinct_places).
     min_separation_m: float = Field(
         MIN_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="default of a query's min_separation_m: "
         "hits within this many metres (keyframe poses) of a better hit come after every hit that is not; "
@@ -175,18 +168,15 @@ class Settings(BaseSettings):
         CANDIDATE_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the descriptor's re-ranked "
         "candidates as distinct places: the first rerank_candidates of model.rerank.distinct_places with "
         "this radius over its best CANDIDATE_POOL_FACTOR (4) x as many; 0 = its best rerank_candidates")
-    # docs/evaluation.md "Session 12": the bird's-eye-view registration term (model/bev.py).
     rerank_bev_weight: float = Field(
         BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "
         "[0, 1]) added to the re-ranking score (model.rerank.with_bev); 0 = off")
-    # docs/evaluation.md "Session 15": how far the BEV registration reaches (+-40 m and 30 m until then).
     rerank_bev_radius_m: float = Field(
         RADIUS_M, gt=0.0, allow_inf_nan=False, description="the BEV grids cover +-this many metres around "
         "the sensor (model.bev.RADIUS_M; 2 m cells); more also costs more, the FFT side growing with it")
     rerank_bev_max_shift_m: float = Field(
         MAX_SHIFT_M, ge=0.0, allow_inf_nan=False, description="shifts up to this many metres are searched "
         "by the BEV registration (model.bev.MAX_SHIFT_M)")
-    # docs/evaluation.md "Session 20": 72 steps (5 deg) since then, 36 before.
     rerank_bev_yaw_steps: int = Field(
         YAW_STEPS, ge=1, le=360, description="yaw angles tried by the BEV registration, evenly over the turn "
         "(model.bev.YAW_STEPS); each costs one FFT per query, so fewer are cheaper and coarser")
@@ -201,19 +191,14 @@ class Settings(BaseSettings):
     rerank_lateral_penalty_per_m: float = Field(
         LATERAL_PENALTY_PER_M, ge=0.0, description="alignment score taken off per metre of lateral offset "
         "before the candidates are ordered")
-    # docs/evaluation.md "Session 10": on the two deciding val_city towns Recall@1 0.809 -> 0.828 and
-    # 0.856 -> 0.917 with 25 (chosen on val_city seed 0 from 0 / 10 / 25, and against 100 descriptor
-    # candidates).
     rerank_ring_key_candidates: int = Field(
         RING_KEY_CANDIDATES, ge=0, description="re-rank also this many keyframes nearest to the query by "
         "Scan Context ring key (beside the descriptor's rerank_candidates; the same filters apply); 0 = the "
         "descriptor's only")
-    # docs/evaluation.md "Session 14": the ring-key candidates as distinct places (with 75 by descriptor).
     rerank_ring_key_separation_m: float = Field(
         RING_KEY_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the ring-key candidates as distinct "
         "places: the first rerank_ring_key_candidates of model.rerank.distinct_places with this radius over "
         "the CANDIDATE_POOL_FACTOR (4) x as many nearest by ring key; 0 = the nearest ones")
-    # docs/evaluation.md "Session 16": the nearest agreeing frame first.
     rerank_nearest_tolerance_m: float = Field(
         NEAREST_TOLERANCE_M, ge=0.0, allow_inf_nan=False, description="with the BEV term on, the top hit is "
         "handed to the re-ranked candidate that stands nearest where the top hit's BEV registration places "

@@ -46,7 +46,9 @@ from model.rerank import (
     check_lateral_offsets,
 )
 
-RING_KEY_CANDIDATES: int = 25  # docs/evaluation.md "Session 10", chosen from 0 / 10 / 25 on val_city seed 0
+# Chosen from 0 / 10 / 25 on val_city seed 0; on the two deciding val_city towns Recall@1 0.809 -> 0.828 and
+# 0.856 -> 0.917 (measured against 100 descriptor candidates).
+RING_KEY_CANDIDATES: int = 25
 
 
 class RecognizerConfig(BaseModel):
@@ -77,7 +79,8 @@ class RecognizerConfig(BaseModel):
     bev_yaw_steps: int = Field(YAW_STEPS, ge=1, le=360)
     bev_yaw_switch_deg: float = Field(YAW_SWITCH_DEG, ge=0.0, le=180.0)
     # geometric verification: + weight x Over() of the raised pixels under the BEV pose (model/verify.py);
-    # off in every profile (docs/evaluation.md "Session 21": it did not win), here for studies (--set)
+    # off in every profile (as a fused term it raised Recall@1% on some validation towns and lowered Recall@1
+    # on others), here for studies (--set)
     verify_weight: float = Field(0.0, ge=0.0, description="weight of the verified overlap; needs BEV")
     # placement and distinct places
     nearest_tolerance_m: float = Field(NEAREST_TOLERANCE_M, ge=0.0, allow_inf_nan=False)

@@ -29,7 +29,7 @@ class NearestPlacement:
     ``heading_tolerance_deg`` of the best one's heading), the one whose keyframe stands nearest there; the
     two swap places. Unchanged when the tolerance is 0 or BEV was not computed. Why: BEV scores a street
     alike from every frame within its reach, so the best-scored frame is often metres farther from the query
-    than another frame of the same street (docs/evaluation.md, "Session 16")."""
+    than another frame of the same street."""
 
     def __init__(self, tolerance_m: float, heading_tolerance_deg: float | None) -> None:
         self.tolerance_m = tolerance_m
