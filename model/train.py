@@ -192,8 +192,18 @@ class TrainConfig:
 
     @classmethod
     def from_file(cls, path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
+        """The config file's run, with ``overrides`` applied: a key ``a.b`` sets field ``b`` of the dict
+        field ``a`` (``model.rtm``), any other key replaces that field."""
         data = json.loads(Path(path).read_text())
-        data.update(overrides or {})
+        for key, value in (overrides or {}).items():
+            head, _, field_name = key.partition(".")
+            if field_name:
+                nested = data.get(head) or {}
+                if not isinstance(nested, dict):
+                    raise ValueError(f"{key}: {head} is not a dict field")
+                data[head] = {**nested, field_name: value}
+            else:
+                data[key] = value
         return cls.from_dict(data)
 
     def to_dict(self) -> dict[str, Any]:

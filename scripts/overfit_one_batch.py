@@ -27,7 +27,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--loss", choices=("overlap", "overlap_cosine"), default="overlap_cosine")
-    ap.add_argument("--config", default="configs/ablation_rtm.json")
+    ap.add_argument("--config", default="configs/cctnet_12towns.json")
     ap.add_argument("--split", default="datasets/val")
     ap.add_argument("--steps", type=int, default=120)
     ap.add_argument("--seed", type=int, default=0)

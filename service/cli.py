@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import typer
 
 app = typer.Typer(help="CCTNet LiDAR place recognition: service, simulator, training, evaluation.",
@@ -121,13 +123,23 @@ def train(config: str = typer.Option(..., "--config", help="training config JSON
           steps: int = typer.Option(None, help="override the config's step count"),
           max_minutes: float = typer.Option(None, help="stop (resumably) after this many minutes"),
           device: str = typer.Option(None, help="auto, cpu or cuda [config]"),
-          threads: int = typer.Option(None, help="torch CPU threads [config]")) -> None:
+          threads: int = typer.Option(None, help="torch CPU threads [config]"),
+          set_: list[str] = typer.Option(None, "--set", help="KEY=VALUE config override, the value as JSON "  # noqa: B008
+                                         "(model.rtm=false, name=run2); repeatable")) -> None:
     """Train CCTNet (or an ablation / baseline net); resumes from runs/<name>/last.pt when it exists."""
     from model.train import TrainConfig
     from model.train import train as run_training
 
     given = {"steps": steps, "max_minutes": max_minutes, "device": device, "threads": threads}
-    overrides = {k: v for k, v in given.items() if v is not None}
+    overrides: dict[str, object] = {k: v for k, v in given.items() if v is not None}
+    for item in set_ or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise typer.BadParameter(f"--set {item!r}: expected KEY=VALUE")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw  # a bare string, e.g. name=run2
     result = run_training(TrainConfig.from_file(config, overrides))
     typer.echo(f"run {result.run_dir}: {result.steps} steps in {result.wall_seconds:.0f} s; "
                f"best validation {result.best}")

@@ -139,6 +139,36 @@ def test_config_rejects_unknown_keys_and_bad_values(tmp_path: Path) -> None:
     assert TrainConfig.from_file(path, {"steps": 9}).steps == 9
 
 
+def test_overrides_set_fields_and_fields_of_the_model_block(tmp_path) -> None:
+    """The Table 5 rows are the baseline config with overrides (docs/evaluation.md): a dotted key changes
+    one field of a dict field and keeps the others."""
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"name": "x", "model": {"circular": False, "rtm": False, "d_model": 32}}))
+    config = TrainConfig.from_file(path, {"name": "y", "model.circular": True, "loss": "overlap_cosine"})
+    assert config.name == "y" and config.loss == "overlap_cosine"
+    assert config.model == {"circular": True, "rtm": False, "d_model": 32}
+    with pytest.raises(ValueError, match="not a dict field"):
+        TrainConfig.from_file(path, {"name.part": 1})
+
+
+def test_train_command_parses_set_values_as_json(tmp_path, monkeypatch) -> None:
+    from typer.testing import CliRunner
+
+    import model.train
+    from service.cli import app
+
+    seen = {}
+    monkeypatch.setattr(model.train, "train", lambda cfg: seen.setdefault("config", cfg) and None)
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"name": "x", "model": {"rtm": False}}))
+    result = CliRunner().invoke(app, ["train", "--config", str(path), "--set", "model.rtm=true",
+                                      "--set", "name=run2", "--set", "steps=5"])
+    config = seen["config"]
+    assert config.model == {"rtm": True} and config.name == "run2" and config.steps == 5, result.output
+    bad = CliRunner().invoke(app, ["train", "--config", str(path), "--set", "steps"])
+    assert bad.exit_code != 0
+
+
 def test_shipped_configs_parse() -> None:
     for path in sorted(Path("configs").glob("*.json")):
         TrainConfig.from_file(path)
