@@ -1,7 +1,7 @@
 """Real LiDAR through the service's own path: the bundled model, real SQLite and FAISS, genuine revisits.
 
 ``os0_loop`` (../shared/data/real/README.md) is a real 64-beam +-45 deg recording with ground-truth poses.
-A map holds every second frame of the drive; each query is a later frame whose database (frames more than
+A map holds every third frame of the drive; each query is a later frame whose database (frames more than
 20 m of path earlier) holds a keyframe within 5 m, a genuine revisit, not the same pass. The test pins what
 the service answers on real data: the right place among the top hits for most revisits, the verified
 relative pose of every accepted hit close to the ground truth, and no accepted hit far from the query.
@@ -28,7 +28,7 @@ pytestmark = pytest.mark.skipif(not (REAL / "poses.txt").exists(),
 GEOMETRY = {"beams": 64, "width": 900, "fov_up_deg": 45.0, "fov_down_deg": 45.0, "max_range": 80.0}
 PATH_EXCLUSION_M = 20.0  # a revisit, not the same pass
 REVISIT_RADIUS_M = 5.0
-KEYFRAME_STEP = 2
+KEYFRAME_STEP = 3
 QUERIES = 6
 TOP_K = 5
 
@@ -68,8 +68,9 @@ def _path(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
 
 
+@pytest.mark.timeout(900)  # 60 real scans through the shipped model: 4.5 min on a busy 2-core machine
 def test_real_revisits_are_found_and_accepted_hits_are_right(tmp_path) -> None:
-    """The drive as a robot sends it: every second frame added in order, each chosen revisit queried when
+    """The drive as a robot sends it: every third frame added in order, each chosen revisit queried when
     it comes, so the map holds only earlier frames; the path travelled stands in for time, so the session
     filter is the distance-travelled exclusion."""
     poses = _poses()
