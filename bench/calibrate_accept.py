@@ -3,7 +3,7 @@
 Prints, pooled over every sequence under each ``--split``, the accepted, false accepted, precision and
 recall per threshold on the verified overlap (model/evaluation/calibration.py says how a query proposes its
 closure and how the value is chosen). The chosen value is what ``accept_min_overlap``
-(model/recognition/verification.py ``ACCEPT_MIN_OVERLAP``) should hold. Validation worlds only.
+(model/recognition/config.py ``ACCEPT_MIN_OVERLAP``) should hold. Validation worlds only.
 
 Usage::
 

@@ -11,8 +11,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model import PACKAGED_CHECKPOINT
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
-from model.recognition.config import RING_KEY_CANDIDATES, RecognizerConfig
-from model.recognition.verification import ACCEPT_MIN_OVERLAP, VERIFY_TOP
+from model.recognition.config import ACCEPT_MIN_OVERLAP, RING_KEY_CANDIDATES, VERIFY_TOP, RecognizerConfig
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,

@@ -19,17 +19,6 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
-from model.recognition.verification import (
-    ACCEPT_MIN_OVERLAP,
-    COARSE_CORRESPONDENCE_M,
-    COARSE_VOXEL_M,
-    CORRESPONDENCE_M,
-    INLIER_M,
-    MAX_ITERATIONS,
-    MIN_POINTS,
-    VERIFY_TOP,
-    VOXEL_M,
-)
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,
@@ -45,6 +34,35 @@ from model.rerank import (
     YAW_SWITCH_DEG,
     check_lateral_offsets,
 )
+
+# Verification (model/recognition/verification.py): the defaults of the verify_* / accept_* fields.
+# The best 5 candidates: the top hit and the distinct places just behind it, where a true revisit ranked
+# second or third still gets its pose.
+VERIFY_TOP: int = 5
+# Fine pass voxel (m): GICP fits a covariance per voxel's point from its neighbours, so 0.5 m voxels keep
+# centimetre accuracy on walls and poles while a scan shrinks about eightfold (a val-world frame at 64 x 900:
+# 43,922 points -> 5,722).
+VOXEL_M: float = 0.5
+# Coarse pass: 1 m voxels and 3 m correspondences reach the BEV registration's errors (2 m cells: up to a
+# cell's diagonal, 2.8 m, plus the 5 deg yaw step's arc at 20 m, 1.7 m, seldom both).
+COARSE_VOXEL_M: float = 1.0
+COARSE_CORRESPONDENCE_M: float = 3.0
+# Fine pass correspondences (m): twice the voxel, so a surface sampled at 0.5 m finds its partner.
+CORRESPONDENCE_M: float = 1.0
+# Gauss-Newton iterations per pass; small_gicp usually converges in 5-15 from the coarse pose.
+MAX_ITERATIONS: int = 30
+# A query point is overlapped when a keyframe point lies this close after registration (m): half the voxel
+# of the keyframe's fine cloud plus the quantisation of the range image at 40 m (0.14 m), rounded up.
+INLIER_M: float = 0.4
+# Fewer raised query points than this make the overlap a ratio of a handful (a scan of open ground):
+# never accepted. 50 points at 0.5 m voxels is about 12 m^2 of wall.
+MIN_POINTS: int = 50
+# The verified overlap at and above which a hit is accepted as a loop closure, chosen for precision 1.0 on
+# a validation world (python -m bench.calibrate_accept --split VAL --query-step 3: a world along KITTI 05's
+# trajectory, every 6th pose, preset val, seed 0; 152 queries, 27 with a revisit within 8 m): the highest
+# false closure scored 0.678, 0.700 is the lowest grid value without one (recall 0.370), plus the 0.05
+# margin (recall 0.074 there). docs/evaluation.md, "Loop closures".
+ACCEPT_MIN_OVERLAP: float = 0.75
 
 # Chosen from 0 / 10 / 25 on val_city seed 0; on the two deciding val_city towns Recall@1 0.809 -> 0.828 and
 # 0.856 -> 0.917 (measured against 100 descriptor candidates).

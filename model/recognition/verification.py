@@ -39,34 +39,6 @@ if TYPE_CHECKING:
     from model.range_image import LidarSpec
     from model.recognition.config import RecognizerConfig
 
-# The constants below are the defaults of RecognizerConfig's verify_* / accept_* fields.
-# The issue asks for the best 5 candidates: the top hit and the distinct places just behind it, where a
-# true revisit ranked second or third still gets its pose.
-VERIFY_TOP: int = 5
-# Fine pass voxel (m): GICP fits a covariance per voxel's point from its neighbours, so 0.5 m voxels keep
-# centimetre accuracy on walls and poles while a scan shrinks about eightfold (a val-world frame at 64 x 900:
-# 43,922 points -> 5,722).
-VOXEL_M: float = 0.5
-# Coarse pass: 1 m voxels and 3 m correspondences reach the BEV registration's errors (2 m cells: up to a
-# cell's diagonal, 2.8 m, plus the 5 deg yaw step's arc at 20 m, 1.7 m, seldom both).
-COARSE_VOXEL_M: float = 1.0
-COARSE_CORRESPONDENCE_M: float = 3.0
-# Fine pass correspondences (m): twice the voxel, so a surface sampled at 0.5 m finds its partner.
-CORRESPONDENCE_M: float = 1.0
-# Gauss-Newton iterations per pass; small_gicp usually converges in 5-15 from the coarse pose.
-MAX_ITERATIONS: int = 30
-# A query point is overlapped when a keyframe point lies this close after registration (m): half the voxel
-# of the keyframe's fine cloud plus the quantisation of the range image at 40 m (0.14 m), rounded up.
-INLIER_M: float = 0.4
-# Fewer raised query points than this make the overlap a ratio of a handful (a scan of open ground):
-# never accepted. 50 points at 0.5 m voxels is about 12 m^2 of wall.
-MIN_POINTS: int = 50
-# The verified overlap at and above which a hit is accepted as a loop closure, chosen for precision 1.0 on
-# a validation world (python -m bench.calibrate_accept --split VAL --query-step 3: a world along KITTI 05's
-# trajectory, every 6th pose, preset val, seed 0; 152 queries, 27 with a revisit within 8 m): the highest
-# false closure scored 0.678, 0.700 is the lowest grid value without one (recall 0.370), plus the 0.05
-# margin (recall 0.074 there). docs/evaluation.md, "Loop closures".
-ACCEPT_MIN_OVERLAP: float = 0.75
 # GICP's neighbours for each point's covariance (small_gicp's default).
 COVARIANCE_NEIGHBOURS: int = 10
 
