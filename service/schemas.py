@@ -198,13 +198,6 @@ class KeyframeBatchCreate(RequestModel):
 class KeyframePublic(BaseModel):
     id: int
     map: str
-    verified: bool = Field(False, description="the query's scan was registered to this keyframe's scan (the "
-                           "best CCTNET_VERIFY_TOP hits, default 5, of a map that keeps range images)")
-    accepted: bool = Field(False, description="verified and accepted as a loop closure: the registration "
-                           "converged and its verified overlap reached CCTNET_ACCEPT_MIN_OVERLAP (calibrated "
-                           "for precision 1.0 on validation worlds); false for unverified hits")
-    relative_pose: RelativePose | None = Field(None, description="the registration's result; null when not "
-                                               "verified")
     pose: PoseOut
     timestamp: float
     robot_id: str

@@ -240,6 +240,7 @@ def test_add_get_list_delete_keyframes(client):
         kf["pose"]["position"] == [2.0, 0.0, 0.0] and kf["metadata"] == {"frame": 2} and kf["tags"] == ["t"]
     )
     assert kf["has_range_image"] is True
+    assert not {"verified", "accepted", "relative_pose"} & set(kf)  # a keyframe is not a query's hit
     seen, cursor = [], None
     while True:
         page = client.get(
