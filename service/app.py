@@ -74,9 +74,10 @@ def close_state(state: ServiceState) -> None:
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app. Nothing heavy happens until the lifespan starts (so ``cctnet openapi`` is cheap)."""
-    from service.api import keyframes, keys, maps, query, snapshots, system
+    from service.api import closures, keyframes, keys, maps, query, snapshots, system
     from service.middleware import RequestGuard
     from service.openapi import build_openapi
+    from service.viewer import mount_viewer
 
     settings = settings or Settings()
     settings.check()
@@ -96,8 +97,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.service = state
     install_error_handlers(app)
     app.openapi = lambda: build_openapi(app)  # type: ignore[method-assign]
-    for router in (system.router, keys.router, maps.router, keyframes.router, query.router, snapshots.router):
+    for router in (system.router, keys.router, maps.router, keyframes.router, query.router, closures.router,
+                   snapshots.router):
         app.include_router(router)
+    mount_viewer(app)  # the map viewer's static page at /ui (no key for the page; its API calls carry one)
     app.add_middleware(RequestGuard, state=state)  # key, quota and body limits before any body is read
 
     @app.middleware("http")

@@ -393,6 +393,29 @@ class QueryOut(BaseModel):
 
 class LocalizeOut(QueryOut):
     keyframe: KeyframePublic | None = Field(None, description="the added keyframe (null with add=false)")
+    closures: list[int] = Field(
+        default_factory=list, description="ids of the loop closures recorded from this call's accepted hits "
+        "(one per accepted hit, with add=true only; GET /v1/maps/{map}/closures lists them)")
+
+
+class ClosurePublic(BaseModel):
+    """A loop closure the service recorded: localize with add=true gave the new keyframe an accepted hit."""
+
+    id: int
+    map: str
+    keyframe_id: int = Field(description="the new keyframe (the localize call's scan)")
+    matched_keyframe_id: int = Field(description="the older keyframe of the accepted hit")
+    similarity: float = Field(description="the hit's descriptor similarity (Eq. 11)")
+    relative_pose: RelativePose = Field(
+        description="the hit's verified registration: matrix is matched_T_new, the new keyframe's sensor "
+                    "in the matched keyframe's frame (a pose-graph edge from matched_keyframe_id to "
+                    "keyframe_id)")
+    created_at: float = Field(description="Unix time, seconds, when it was recorded")
+
+
+class ClosureList(BaseModel):
+    items: list[ClosurePublic]
+    next_cursor: str | None = None
 
 
 class DescriptorIn(ScanFields):

@@ -7,13 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
 
-from service import embedding, keyframes, maps
+from service import codec, embedding, keyframes, maps
 from service.api.bodies import scan_endpoint
-from service.api.deps import MAX_ROW_ID, ReadAccess, RowId, State, WriteAccess, errors
-from service.api.pagination import decode_cursor, encode_cursor
+from service.api.deps import ReadAccess, RowId, State, WriteAccess, errors
+from service.api.pagination import decode_id_cursor, encode_cursor
 from service.clock import Clock
 from service.decode import parse_request
 from service.errors import ApiError
+from service.png import range_image_png
 from service.schemas import (
     KeyframeBatchCreate,
     KeyframeBatchOut,
@@ -24,6 +25,7 @@ from service.schemas import (
 
 router = APIRouter(prefix="/v1/maps/{map_name}/keyframes", tags=["keyframes"])
 SCAN_ERRORS = errors(400, 404, 409, 413, 415, 422)
+PNG_MEDIA_TYPE = "image/png"
 
 
 @router.post("", operation_id="add_keyframe", status_code=201, response_model=KeyframePublic,
@@ -61,10 +63,7 @@ async def list_keyframes(map_name: str, state: State, _: ReadAccess, cursor: str
     """Keyframes in insertion order, ``limit`` per page; follow ``next_cursor``."""
     record = maps.get_map(state, map_name)
     limit = min(limit, state.settings.max_page)
-    after = decode_cursor("kf", cursor)
-    if after is not None and not (after.isascii() and after.isdigit() and int(after) <= MAX_ROW_ID):
-        raise ApiError(400, "bad_cursor", "the cursor is not one this API handed out")
-    page = state.store.list_keyframes(record.id, int(after or 0), limit + 1)
+    page = state.store.list_keyframes(record.id, decode_id_cursor("kf", cursor), limit + 1)
     more = len(page) > limit
     page = page[:limit]
     return KeyframeList(items=[keyframes.keyframe_public(record, kf) for kf in page],
@@ -79,6 +78,23 @@ async def get_keyframe(map_name: str, keyframe_id: RowId, state: State, _: ReadA
     if kf is None:
         raise ApiError(404, "keyframe_not_found", f"map {map_name!r} has no keyframe {keyframe_id}")
     return keyframes.keyframe_public(record, kf)
+
+
+@router.get("/{keyframe_id}/range-image", operation_id="get_range_image", response_class=Response,
+            responses={**errors(404), 200: {"content": {PNG_MEDIA_TYPE: {
+                "schema": {"type": "string", "format": "binary"}}}}})
+async def get_range_image(map_name: str, keyframe_id: RowId, state: State, _: ReadAccess) -> Response:
+    """The keyframe's stored range image as an 8-bit greyscale PNG (one pixel per range-image pixel; near is
+    bright, no return is black). 404 ``range_image_not_stored`` when the map keeps no range images."""
+    record = maps.get_map(state, map_name)
+    if state.store.get_keyframe(record.id, keyframe_id) is None:
+        raise ApiError(404, "keyframe_not_found", f"map {map_name!r} has no keyframe {keyframe_id}")
+    blob = (await run_in_threadpool(state.store.get_range_images, [keyframe_id])).get(keyframe_id)
+    if blob is None:
+        raise ApiError(404, "range_image_not_stored", f"map {map_name!r} keeps no range images")
+    max_range = float(record.geometry["max_range"])
+    png = await run_in_threadpool(lambda: range_image_png(codec.decode_range_image(blob), max_range))
+    return Response(png, media_type=PNG_MEDIA_TYPE)
 
 
 @router.delete("/{keyframe_id}", operation_id="delete_keyframe", status_code=204, responses=errors(404))

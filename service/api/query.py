@@ -6,7 +6,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 
-from service import embedding, keyframes, maps
+from service import closures, embedding, keyframes, maps
 from service import search as place_search
 from service.api.bodies import scan_endpoint
 from service.api.deps import ReadAccess, State, WriteAccess, errors
@@ -52,14 +52,17 @@ async def _query_scan(map_name: str, request: Request, state: ServiceState,
 async def localize(map_name: str, request: Request, state: State, _: WriteAccess,
                    add: bool = True) -> LocalizeOut:
     """SLAM loop-closure mode: query with the scan (its session and time drive the session filters), then,
-    with ``add=true``, add it as a keyframe, in one call. The query never sees the new keyframe."""
+    with ``add=true``, add it as a keyframe, in one call. The query never sees the new keyframe. With
+    ``add=true`` each accepted hit is recorded as a loop closure (``closures``; GET .../closures)."""
     record, meta, query, found, clock = await _query_scan(map_name, request, state, LocalizeIn)
     keyframe = None
+    recorded = []
     if add:
         (added,) = await keyframes.add_keyframes(state, record, [meta], [query])
         keyframe = keyframes.keyframe_public(record, added)
+        recorded = await closures.record_closures(state, record, added.id, found.hits)
     return LocalizeOut(map=record.name, hits=found.hits, ranking=found.ranking, keyframe=keyframe,
-                       timings=clock.timings())
+                       closures=[c.id for c in recorded], timings=clock.timings())
 
 
 @router.post("/v1/descriptors", operation_id="describe_scan", response_model=DescriptorOut,

@@ -76,6 +76,31 @@ class KeyframeRecord:
 
 
 @dataclass(frozen=True)
+class NewClosure:
+    """A loop closure found by localize (add=true): the new keyframe's accepted hit on an older one.
+
+    ``relative_pose`` ``[4, 4]`` is matched_T_new (the new keyframe's sensor in the matched keyframe's
+    frame, the hit's ``relative_pose``), ``information`` ``[6, 6]`` its information matrix (tx, ty, tz,
+    rx, ry, rz)."""
+
+    keyframe_id: int  # the new keyframe (the localize scan)
+    matched_id: int  # the older keyframe it closes the loop with
+    relative_pose: np.ndarray
+    information: np.ndarray
+    yaw_deg: float
+    verified_overlap: float
+    fitness_rmse_m: float | None
+    similarity: float
+
+
+@dataclass(frozen=True)
+class ClosureRecord(NewClosure):
+    id: int = 0
+    map_id: int = 0
+    created_at: float = 0.0
+
+
+@dataclass(frozen=True)
 class ApiKeyRecord:
     id: int
     name: str
@@ -120,7 +145,7 @@ class MapStore(ABC):
 
     @abstractmethod
     def delete_map(self, map_id: int) -> None:
-        """Deletes the map and all its keyframes."""
+        """Deletes the map and all its keyframes and loop closures."""
 
     @abstractmethod
     def map_stats(self, map_id: int) -> tuple[int, int]:
@@ -168,6 +193,17 @@ class MapStore(ABC):
 
     @abstractmethod
     def snapshot_rows(self, map_id: int) -> MapSnapshotRows: ...
+
+    # ------------------------------------------------------------------ loop closures
+    @abstractmethod
+    def add_closures(self, map_id: int, closures: list[NewClosure]) -> list[ClosureRecord]:
+        """Insert in one transaction, ids increasing in list order. A closure whose keyframes are not both
+        in the map (deleted meanwhile) is skipped. A closure goes with either of its keyframes and with its
+        map (deleting them deletes it)."""
+
+    @abstractmethod
+    def list_closures(self, map_id: int, after_id: int, limit: int) -> list[ClosureRecord]:
+        """Closures ordered by id, strictly after ``after_id``."""
 
     # ------------------------------------------------------------------ api keys
     @abstractmethod

@@ -21,6 +21,7 @@ import numpy as np
 
 from service.store.base import (
     ApiKeyRecord,
+    ClosureRecord,
     Embedding,
     KeyframeRecord,
     LastAdminKey,
@@ -29,6 +30,7 @@ from service.store.base import (
     MapRecord,
     MapSnapshotRows,
     MapStore,
+    NewClosure,
     NewKeyframe,
 )
 
@@ -70,6 +72,23 @@ CREATE TABLE IF NOT EXISTS keyframes (
     ring_key BLOB
 );
 CREATE INDEX IF NOT EXISTS keyframes_map ON keyframes(map_id, id);
+-- Loop closures found by localize (add=true); they go with either keyframe and with the map.
+CREATE TABLE IF NOT EXISTS closures (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+    keyframe_id INTEGER NOT NULL REFERENCES keyframes(id) ON DELETE CASCADE,
+    matched_id INTEGER NOT NULL REFERENCES keyframes(id) ON DELETE CASCADE,
+    relative_pose BLOB NOT NULL,
+    information BLOB NOT NULL,
+    yaw_deg REAL NOT NULL,
+    verified_overlap REAL NOT NULL,
+    fitness_rmse_m REAL,
+    similarity REAL NOT NULL,
+    created_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS closures_map ON closures(map_id, id);
+CREATE INDEX IF NOT EXISTS closures_keyframe ON closures(keyframe_id);
+CREATE INDEX IF NOT EXISTS closures_matched ON closures(matched_id);
 CREATE TABLE IF NOT EXISTS api_keys (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     name TEXT NOT NULL,
@@ -81,6 +100,8 @@ CREATE TABLE IF NOT EXISTS api_keys (
 
 _MAP_COLS = ("id, name, geometry, index_kind, description, keep_range_images, created_at, model_checksum, "
              "store_column_features")
+_CLOSURE_COLS = ("id, map_id, keyframe_id, matched_id, relative_pose, information, yaw_deg, "
+                 "verified_overlap, fitness_rmse_m, similarity, created_at")
 _KF_COLS = ("id, map_id, pose, timestamp, robot_id, session_id, tags, metadata, descriptor, created_at, "
             "range_image IS NOT NULL, model_checksum, ring_key")
 
@@ -98,6 +119,14 @@ def _kf(row: tuple[Any, ...]) -> KeyframeRecord:
         metadata=json.loads(row[7]), descriptor=np.frombuffer(row[8], dtype="<f4").copy(), created_at=row[9],
         has_range_image=bool(row[10]), model_checksum=row[11],
         ring_key=None if row[12] is None else np.frombuffer(row[12], dtype="<f4").copy())
+
+
+def _closure(row: tuple[Any, ...]) -> ClosureRecord:
+    return ClosureRecord(
+        id=row[0], map_id=row[1], keyframe_id=row[2], matched_id=row[3],
+        relative_pose=np.frombuffer(row[4], dtype="<f8").reshape(4, 4).copy(),
+        information=np.frombuffer(row[5], dtype="<f8").reshape(6, 6).copy(), yaw_deg=row[6],
+        verified_overlap=row[7], fitness_rmse_m=row[8], similarity=row[9], created_at=row[10])
 
 
 def _key(row: tuple[Any, ...]) -> ApiKeyRecord:
@@ -299,6 +328,33 @@ class SqliteMapStore(MapStore):
                 "SELECT id, column_features, range_image FROM keyframes WHERE map_id = ?", (map_id,))}
             frames = [(kf, *blobs[kf.id]) for kf in self.iter_keyframes(map_id)]
         return MapSnapshotRows(map=_map(row), keyframes=frames)
+
+    # ------------------------------------------------------------------ loop closures
+    def add_closures(self, map_id: int, closures: list[NewClosure]) -> list[ClosureRecord]:
+        now = time.time()
+        ids = []
+        with self._tx() as cur:
+            for c in closures:
+                # both keyframes must still be in this map (a concurrent delete may have removed one)
+                cur.execute(
+                    "INSERT INTO closures(map_id, keyframe_id, matched_id, relative_pose, information,"
+                    " yaw_deg, verified_overlap, fitness_rmse_m, similarity, created_at)"
+                    " SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ? WHERE"
+                    " (SELECT COUNT(*) FROM keyframes WHERE map_id = ? AND id IN (?, ?)) = 2",
+                    (map_id, c.keyframe_id, c.matched_id, np.asarray(c.relative_pose, dtype="<f8").tobytes(),
+                     np.asarray(c.information, dtype="<f8").tobytes(), c.yaw_deg, c.verified_overlap,
+                     c.fitness_rmse_m, c.similarity, now, map_id, c.keyframe_id, c.matched_id))
+                if cur.rowcount:
+                    ids.append(int(cur.lastrowid))
+            marks = ",".join("?" * len(ids))
+            rows = self._all(f"SELECT {_CLOSURE_COLS} FROM closures WHERE id IN ({marks}) ORDER BY id",
+                             tuple(ids)) if ids else []
+        return [_closure(r) for r in rows]
+
+    def list_closures(self, map_id: int, after_id: int, limit: int) -> list[ClosureRecord]:
+        rows = self._all(f"SELECT {_CLOSURE_COLS} FROM closures WHERE map_id = ? AND id > ? ORDER BY id "
+                         "LIMIT ?", (map_id, after_id, limit))
+        return [_closure(r) for r in rows]
 
     # ------------------------------------------------------------------ api keys
     def add_api_key(self, name: str, role: str, key_hash: str) -> ApiKeyRecord:
