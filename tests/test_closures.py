@@ -216,8 +216,8 @@ def test_viewer_page_needs_no_key_its_api_calls_do(setup):
 
 def _frame(seed):
     return NewKeyframe(pose=np.eye(4), timestamp=float(seed), robot_id="r", session_id="s", tags=[],
-                       metadata={}, descriptor=np.ones(4, dtype=np.float32), column_features=b"", range_image=None,
-                       model_checksum="x")
+                       metadata={}, descriptor=np.ones(4, dtype=np.float32), column_features=b"",
+                       range_image=None, model_checksum="x")
 
 
 def _closure(new, old, overlap=0.5):
