@@ -191,6 +191,7 @@ class QueryResult:
     timings: dict[str, float]
     keyframe: Keyframe | None = None  # localize with add=True
     ranking: Ranking = "descriptor"
+    closures: list[int] = field(default_factory=list)  # localize with add=True: ids of recorded loop closures
 
     @classmethod
     def parse(cls, d: dict[str, Any]) -> QueryResult:
@@ -200,7 +201,7 @@ class QueryResult:
         if ranking not in get_args(Ranking):
             raise ValueError(f"unknown ranking {ranking!r}")
         return cls([Hit.parse(h) for h in d["hits"]], dict(d["timings"]), Keyframe.parse(kf) if kf else None,
-                   ranking)
+                   ranking, [int(i) for i in d.get("closures", [])])
 
 
 @dataclass(frozen=True)
@@ -467,6 +468,18 @@ class Client:
 
     def delete_keyframe(self, map_name: str, keyframe_id: int) -> None:
         self._call("DELETE", f"/v1/maps/{map_name}/keyframes/{keyframe_id}")
+
+    def list_closures(self, map_name: str, page_size: int = 100) -> Iterator[dict[str, Any]]:
+        """The map's recorded loop closures, oldest first, as the API's ClosurePublic objects."""
+        cursor = None
+        while True:
+            page = self._call(
+                "GET", f"/v1/maps/{map_name}/closures", params=_clean({"cursor": cursor, "limit": page_size})
+            ).json()
+            yield from page["items"]
+            cursor = page["next_cursor"]
+            if cursor is None:
+                return
 
     # queries
     def query(

@@ -26,12 +26,14 @@ REQUIRED_ROLE = {
     "create_map": "write", "list_maps": "read", "get_map": "read", "delete_map": "admin",
     "reembed_map": "admin",
     "add_keyframe": "write", "add_keyframes": "write", "list_keyframes": "read", "get_keyframe": "read",
-    "delete_keyframe": "write",
+    "delete_keyframe": "write", "get_range_image": "read", "list_closures": "read",
     "query_map": "read", "localize": "write", "describe_scan": "read",
     "snapshot_map": "read", "import_map": "admin",
 }
 # FastAPI's own documentation routes: the contract is public (it is committed to the repository).
 DOC_PATHS = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
+# The map viewer's static files (service/viewer.py): a page anyone may load; its API calls carry the key.
+VIEWER_PATHS = {"/ui"}
 # Path parameters filled with values that exist nowhere: an authorised call then ends in 404/422, never
 # in a write, so the sweep cannot change the store under the later checks.
 PATH_VALUES = {"map_name": "no-such-map", "keyframe_id": "987654", "key_id": "987654"}
@@ -84,7 +86,8 @@ def test_every_route_is_classified(keyed):
     ops = [route.operation_id for _, _, route in table if isinstance(route, APIRoute)]
     assert len(ops) == len(set(ops)) and set(ops) == set(REQUIRED_ROLE)
     other = {path for path, _, route in table if not isinstance(route, APIRoute)}
-    assert other <= DOC_PATHS, f"non-API routes outside the documentation: {other - DOC_PATHS}"
+    assert other <= DOC_PATHS | VIEWER_PATHS, \
+        f"non-API routes outside the documentation and the viewer: {other - DOC_PATHS - VIEWER_PATHS}"
 
 
 def test_every_route_but_health_needs_a_key_of_the_right_role(keyed):

@@ -254,3 +254,23 @@ def test_store_keeps_closures_across_a_reopen_and_skips_deleted_keyframes(tmp_pa
     store.delete_map(town.id)
     assert store.list_closures(town.id, 0, 10) == []
     store.close()
+
+
+def test_a_store_from_before_the_closures_table_gets_it(tmp_path):
+    import sqlite3
+
+    path = tmp_path / "old.db"
+    store = SqliteMapStore(path)
+    town = store.create_map("town", TINY_GEOMETRY, "flat", "", True, "x")
+    a, b = (kf.id for kf in store.add_keyframes(town.id, [_frame(0), _frame(1)]))
+    store.close()
+    db = sqlite3.connect(path)
+    db.executescript("DROP INDEX closures_map; DROP INDEX closures_keyframe; DROP INDEX closures_matched; "
+                     "DROP TABLE closures;")
+    db.close()
+    store = SqliteMapStore(path)
+    assert store.list_closures(town.id, 0, 10) == []
+    (added,) = store.add_closures(town.id, [_closure(b, a)])
+    assert (added.keyframe_id, added.matched_id) == (b, a)
+    assert store.delete_keyframe(town.id, b) and store.list_closures(town.id, 0, 10) == []
+    store.close()

@@ -12,7 +12,7 @@ OPERATION_IDS = {
     "health", "ready", "metrics", "get_model", "create_api_key", "list_api_keys", "delete_api_key",
     "create_map", "list_maps", "get_map", "delete_map", "reembed_map", "add_keyframe", "add_keyframes",
     "list_keyframes", "get_keyframe", "delete_keyframe", "query_map", "localize", "describe_scan",
-    "snapshot_map", "import_map",
+    "snapshot_map", "import_map", "list_closures", "get_range_image",
 }
 
 
