@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import re
 import shutil
 import subprocess
 import time
@@ -40,7 +41,7 @@ FIRST_LOOP = 16  # places of the first session, on a circle
 RADIUS_M = 40.0
 REVISITS = 8  # places of the first session the second one drives past again (loop closures)
 NEW_PLACES = 5  # places only the second session sees
-DRIFT_M = 1.2  # the second session's odometry drift per keyframe, so its closures show as lines
+DRIFT_M = 2.0  # the second session's odometry drift per keyframe, so its closures show as lines
 QUERY_PLACE = 5
 CLOSURE_RGB = (0xD8, 0x1B, 0x60)  # --closure in viewer.css
 SESSION_RGB = ((0x1F, 0x77, 0xB4), (0xFF, 0x7F, 0x0E))  # the palette's first two colours in viewer.js
@@ -168,6 +169,10 @@ def test_viewer_shows_the_map_closures_range_image_and_query_hits(chromium, view
             assert page.locator("polyline.path").count() == 2  # one per session
             legend = page.locator("#legend .legend-item").all_text_contents()
             assert legend == ["day1", "day2", "loop closure"]
+            assert re.fullmatch(r"grid \d+ m", page.text_content("#grid-label"))
+            page.select_option("#colour-by", "robot_id")
+            assert page.locator("#legend .legend-item").all_text_contents() == ["r1", "r2", "loop closure"]
+            page.select_option("#colour-by", "session_id")
             # colours by session: the two sessions' keyframes differ, each session's agree
             fills = {s: {page.get_attribute(f'circle.keyframe[data-id="{i}"]', "fill") for i in ids}
                      for s, ids in (("day1", [p[0] for k, p in places.items() if k < 1000]),
@@ -180,6 +185,16 @@ def test_viewer_shows_the_map_closures_range_image_and_query_hits(chromium, view
                 mark = page.locator(f'circle.keyframe[data-id="{kid}"]')
                 assert float(line.get_attribute(f"x{end}")) == pytest.approx(float(mark.get_attribute("cx")))
                 assert float(line.get_attribute(f"y{end}")) == pytest.approx(float(mark.get_attribute("cy")))
+
+            # scroll zooms in about the pointer, double-click fits the map again
+            fitted = [float(v) for v in svg.get_attribute("viewBox").split()]
+            box = svg.bounding_box()
+            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.mouse.wheel(0, -300)
+            page.wait_for_function("w => document.getElementById('trajectory').viewBox.baseVal.width < w",
+                                   arg=fitted[2])
+            page.dblclick("#trajectory", position={"x": 5, "y": 5})
+            assert [float(v) for v in svg.get_attribute("viewBox").split()] == pytest.approx(fitted)
 
             # a keyframe's range image on click, as the map stores it (16 x 64 for the tiny sensor)
             picked = places[3][0]

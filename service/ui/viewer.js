@@ -11,6 +11,7 @@ const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b
                  "#bcbd22", "#17becf"];
 const MARGIN = 0.06; // of the map's extent, around the keyframes
 const ZOOM_STEP = 1.15;
+const GRID_LINES = 8; // about this many grid steps across the visible map
 const MIN_ASPECT = 6; // a range image is shown at most this many times wider than tall
 
 const $ = (id) => document.getElementById(id);
@@ -222,9 +223,40 @@ function colours() {
   return { field, groups, of };
 }
 
-function applyBox() {
+function niceStep(span) {
+  // 1, 2 or 5 times a power of ten, at least GRID_LINES steps across the span
+  const raw = span / GRID_LINES;
+  const power = 10 ** Math.floor(Math.log10(raw));
+  return [1, 2, 5].map((m) => m * power).filter((s) => s <= raw).pop();
+}
+
+function drawGrid() {
+  const layer = $("layer-grid");
+  layer.replaceChildren();
+  if (!view.map) return;
+  const svg = $("trajectory");
+  const r = svg.getBoundingClientRect();
+  // the visible area: the viewBox grown to the element's aspect ("xMidYMid meet")
+  const s = Math.max(view.box[2] / Math.max(r.width, 1), view.box[3] / Math.max(r.height, 1));
+  const w = r.width * s;
+  const h = r.height * s;
+  const x0 = view.box[0] + view.box[2] / 2 - w / 2;
+  const y0 = view.box[1] + view.box[3] / 2 - h / 2;
+  const step = niceStep(Math.max(w, h));
+  for (let x = Math.ceil(x0 / step) * step; x <= x0 + w; x += step) {
+    svgEl("line", { class: "grid", x1: x, y1: y0, x2: x, y2: y0 + h }, layer);
+  }
+  for (let y = Math.ceil(y0 / step) * step; y <= y0 + h; y += step) {
+    svgEl("line", { class: "grid", x1: x0, y1: y, x2: x0 + w, y2: y }, layer);
+  }
+  $("grid-label").textContent = `grid ${step >= 1 ? step : step.toPrecision(1)} m`;
+}
+
+function applyBox(rescale = true) {
   const svg = $("trajectory");
   svg.setAttribute("viewBox", view.box.join(" "));
+  drawGrid();
+  if (!rescale) return; // a pan keeps the scale: nothing to resize
   // marks keep their size on screen: the radius follows the zoom
   const scale = view.box[2] / Math.max(svg.clientWidth || 800, 1);
   view.radius = 5 * scale;
@@ -266,7 +298,6 @@ function draw() {
     const c = svgEl("circle", { class: "keyframe", cx: x, cy: y, r: view.radius, fill: of.get(k[field]),
                                 "data-id": k.id }, marks);
     titled(c, `keyframe ${k.id}  session ${k.session_id || "-"}  robot ${k.robot_id || "-"}  t=${k.timestamp}`);
-    c.addEventListener("click", () => selectKeyframe(k.id));
   }
   let drawnClosures = 0;
   if ($("show-closures").checked) {
@@ -506,7 +537,12 @@ function panner() {
     if (!start) return;
     view.box = [start.box[0] - (e.clientX - start.x) * start.s, start.box[1] - (e.clientY - start.y) * start.s,
                 start.box[2], start.box[3]];
-    applyBox();
+    applyBox(false);
+  });
+  // one listener for every keyframe mark (a map can hold many thousands)
+  svg.addEventListener("click", (e) => {
+    const mark = e.target.closest("circle.keyframe");
+    if (mark) selectKeyframe(Number(mark.dataset.id));
   });
   const stop = () => { start = null; };
   svg.addEventListener("pointerup", stop);
