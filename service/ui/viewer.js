@@ -9,6 +9,7 @@ const PAGE = 500; // the service's largest page (CCTNET_MAX_PAGE's default)
 const SVG_NS = "http://www.w3.org/2000/svg";
 const PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f",
                  "#bcbd22", "#17becf"];
+const QUOTA_RETRIES = 5; // answers 429 (quota) waited out before giving up
 const MARGIN = 0.06; // of the map's extent, around the keyframes
 const ZOOM_STEP = 1.15;
 const GRID_LINES = 8; // about this many grid steps across the visible map
@@ -38,10 +39,19 @@ class ApiFailure extends Error {
   }
 }
 
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
 async function api(path, options = {}) {
   const headers = new Headers(options.headers || {});
   if (view.key) headers.set(KEY_HEADER, view.key);
-  const response = await fetch(path, { ...options, headers });
+  let response = await fetch(path, { ...options, headers });
+  // a large map takes many pages: past the key's quota, wait as the service says and go on
+  for (let tries = 0; response.status === 429 && tries < QUOTA_RETRIES; tries += 1) {
+    const wait = Number(response.headers.get("Retry-After")) || 1;
+    setStatus(`over this key's request quota: waiting ${wait} s ...`);
+    await sleep(wait * 1000);
+    response = await fetch(path, { ...options, headers });
+  }
   if (!response.ok) {
     let code = "http_error";
     let detail = response.statusText;
