@@ -93,11 +93,11 @@ class NewClosure:
     similarity: float
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ClosureRecord(NewClosure):
-    id: int = 0
-    map_id: int = 0
-    created_at: float = 0.0
+    id: int
+    map_id: int
+    created_at: float
 
 
 @dataclass(frozen=True)
