@@ -28,6 +28,7 @@ const view = {
   box: null, // the SVG viewBox [x, y, w, h]; y is -north (north up on screen)
   fitBox: null,
   radius: 1,
+  ticket: 0, // counts map selections
 };
 
 // ------------------------------------------------------------------ the API
@@ -159,12 +160,14 @@ async function loadMaps() {
 }
 
 async function selectMap(name) {
+  const ticket = ++view.ticket; // a later click wins over a slower earlier load
   document.body.dataset.state = "loading";
   setStatus(`loading ${name} ...`);
   try {
     const path = mapPath(name);
     const [map, keyframes, closures] = await Promise.all([
       apiJson(path), allPages(`${path}/keyframes`), allPages(`${path}/closures`)]);
+    if (ticket !== view.ticket) return;
     view.map = map;
     view.keyframes = keyframes;
     view.byId = new Map(keyframes.map((k) => [k.id, k]));
@@ -183,7 +186,7 @@ async function selectMap(name) {
     setStatus(`${name}: ${keyframes.length} keyframes, ${closures.length} loop closures`);
     document.body.dataset.state = "map";
   } catch (error) {
-    report(error);
+    if (ticket === view.ticket) report(error);
   }
 }
 
@@ -253,6 +256,7 @@ function drawGrid() {
   const x0 = view.box[0] + view.box[2] / 2 - w / 2;
   const y0 = view.box[1] + view.box[3] / 2 - h / 2;
   const step = niceStep(Math.max(w, h));
+  if (!(step > 0) || !Number.isFinite(step)) return; // the map is not on screen (no size)
   for (let x = Math.ceil(x0 / step) * step; x <= x0 + w; x += step) {
     svgEl("line", { class: "grid", x1: x, y1: y0, x2: x, y2: y0 + h }, layer);
   }
@@ -482,9 +486,11 @@ async function runQuery(event) {
   const form = new FormData();
   form.append("meta", JSON.stringify({ k: Number($("query-k").value) || 5 }));
   form.append("scan", file, file.name);
+  const ticket = view.ticket;
   setStatus(`querying ${view.map.name} with ${file.name} ...`);
   try {
     const result = await apiJson(`${mapPath(view.map.name)}/query`, { method: "POST", body: form });
+    if (ticket !== view.ticket) return; // another map was picked meanwhile
     view.hits = result.hits;
     drawHits();
     applyBox();
