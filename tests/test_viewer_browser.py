@@ -198,6 +198,7 @@ def test_viewer_shows_the_map_closures_range_image_and_query_hits(chromium, view
 
             # a keyframe's range image on click, as the map stores it (16 x 64 for the tiny sensor)
             picked = places[3][0]
+            assert not page.is_visible("#range-image")  # nothing until a keyframe is picked
             page.click(f'circle.keyframe[data-id="{picked}"]')
             page.wait_for_selector(f'#range-image[data-keyframe="{picked}"]')
             size = page.evaluate("() => { const i = document.getElementById('range-image');"
