@@ -5,7 +5,9 @@ and uploads go through one code path.
 
 Supported: KITTI ``.bin`` (float32 x, y, z, reflectance), ``.npy`` (Nx3 / Nx4 points or an HxW range image),
 PCD v0.7 (``DATA ascii`` and ``DATA binary``; ``binary_compressed`` is refused), PLY 1.0 (ascii and binary
-little-endian). Every malformed input raises :class:`FormatError` with a stable ``code``.
+little-endian), and a ROS 2 ``sensor_msgs/msg/PointCloud2`` message in CDR bytes (``ros2_pointcloud2``,
+never detected: name it; model/ros2_cdr.py and model/pointcloud2.py). Every malformed input raises
+:class:`FormatError` with a stable ``code``.
 A missing intensity channel is filled with zeros.
 """
 
@@ -17,7 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-FORMATS: tuple[str, ...] = ("kitti_bin", "npy", "pcd", "ply")
+from model.format_error import FormatError
+from model.pointcloud2 import cloud_points
+from model.ros2_cdr import parse_pointcloud2
+
+ROS2_POINTCLOUD2 = "ros2_pointcloud2"
+FORMATS: tuple[str, ...] = ("kitti_bin", "npy", "pcd", "ply", ROS2_POINTCLOUD2)
 _EXTENSIONS = {".bin": "kitti_bin", ".npy": "npy", ".pcd": "pcd", ".ply": "ply"}
 _NPY_MAGIC = b"\x93NUMPY"
 _PLY_MAGIC = b"ply"
@@ -27,15 +34,6 @@ MAX_HEADER_BYTES = 64 * 1024
 _POINT_COLUMNS = 3
 _KITTI_RECORD_FLOATS = 4
 _INTENSITY_NAMES = ("intensity", "reflectance", "i", "remission", "scalar_intensity")
-
-
-class FormatError(ValueError):
-    """The bytes are not a valid point cloud of the claimed format. ``code`` is a stable machine name."""
-
-    def __init__(self, code: str, detail: str) -> None:
-        super().__init__(detail)
-        self.code = code
-        self.detail = detail
 
 
 @dataclass(frozen=True)
@@ -358,6 +356,8 @@ def read_scan(data: bytes | Path | str, fmt: str | None = None, filename: str | 
         raise FormatError("unknown_format", f"unknown scan format {fmt!r}; known: {', '.join(FORMATS)}")
     if fmt == "npy":
         return read_npy(raw, max_points)
+    if fmt == ROS2_POINTCLOUD2:
+        return Scan(points=cloud_points(parse_pointcloud2(raw), max_points))
     reader = {"kitti_bin": read_kitti_bin, "pcd": read_pcd, "ply": read_ply}[fmt]
     return Scan(points=reader(raw, max_points))
 

@@ -7,6 +7,8 @@ Three ways to send a scan:
 * ``application/json``: the request model itself, the scan as a tiny ``points`` list.
 * any other content type: the raw body is the scan (``?format=`` or the content type names the format,
   detected from magic bytes otherwise) and the request model comes URL-encoded in ``?meta=``.
+  ``application/x-ros2-pointcloud2`` is a ``sensor_msgs/msg/PointCloud2`` as ROS 2 CDR bytes, so that a ROS
+  node can forward the message it received unchanged (model/ros2_cdr.py).
 
 Everything here raises ApiError or FormatError before anything is written.
 """
@@ -21,7 +23,7 @@ from fastapi import Request
 from pydantic import BaseModel, ValidationError
 from starlette.datastructures import UploadFile
 
-from model.formats import FORMATS, FormatError, Scan, read_scan
+from model.formats import FORMATS, ROS2_POINTCLOUD2, FormatError, Scan, read_scan
 from model.range_image import LidarSpec, range_image
 from service.config import Settings
 from service.errors import ApiError
@@ -29,8 +31,9 @@ from service.validation import CONTEXT_KEY, InvalidRow, check_range_image
 
 M = TypeVar("M", bound=BaseModel)
 
+ROS2_POINTCLOUD2_MEDIA_TYPE = "application/x-ros2-pointcloud2"
 CONTENT_TYPE_FORMATS = {"application/x-npy": "npy", "application/x-pcd": "pcd", "application/x-ply": "ply",
-                        "application/x-kitti-bin": "kitti_bin"}
+                        "application/x-kitti-bin": "kitti_bin", ROS2_POINTCLOUD2_MEDIA_TYPE: ROS2_POINTCLOUD2}
 MULTIPART_MAX_FIELDS = 8
 POINT_WIDTHS = (3, 4)
 

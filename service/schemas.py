@@ -166,7 +166,8 @@ class ScanFields(RequestModel):
 
     points: list[list[float]] | None = Field(
         None, description="tiny scans only: [[x, y, z], ...] or [[x, y, z, intensity], ...]")
-    format: str | None = Field(None, description="kitti_bin, npy, pcd or ply; detected when omitted")
+    format: str | None = Field(None, description="kitti_bin, npy, pcd, ply or ros2_pointcloud2 (a ROS 2 "
+                                "PointCloud2 in CDR bytes); detected when omitted, except ros2_pointcloud2")
 
 
 class KeyframeCreate(ScanFields):

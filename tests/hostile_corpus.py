@@ -12,11 +12,13 @@ import gzip
 import io
 import json
 import tarfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from model.pointcloud2 import PointField, make_cloud
+from model.ros2_cdr import serialize_pointcloud2
 from service import codec
 from tests.service_util import pose_at, synthetic_scan
 
@@ -800,11 +802,49 @@ def build_corpus() -> list[Hostile]:
             code="body_too_large",
         ),
         *_hardening_cases(kf, query),
+        *_pointcloud2_cases(kf, query, good),
     ]
     names = [c.name for c in cases]
     if len(set(names)) != len(names):
         raise ValueError("duplicate case names in the hostile corpus")
     return cases
+
+
+def _pointcloud2_cases(kf: str, query: str, good: np.ndarray) -> list[Hostile]:
+    """ROS 2 PointCloud2 messages in CDR bytes (model/ros2_cdr.py, model/pointcloud2.py)."""
+    media = "application/x-ros2-pointcloud2"
+    cloud = make_cloud(good)
+    msg = serialize_pointcloud2(cloud)
+    no_z = replace(cloud, fields=tuple(f for f in cloud.fields if f.name != "z"))
+    past_step = replace(cloud, fields=(*cloud.fields[:2], PointField("z", cloud.point_step - 2, 7)))
+    bad_type = replace(cloud, fields=(*cloud.fields[:2], PointField("z", 8, 9)))
+    absurd = replace(cloud, width=ABSURD_COUNT // 10**4, height=10**4)
+    nan = np.full((64, 4), np.nan, np.float32)
+    nan[:, 3] = 1.0
+    return [
+        Hostile("pointcloud2 not CDR", "POST", kf, _kf_raw(b"not a ROS message", media),
+                code="bad_pointcloud2"),
+        Hostile("pointcloud2 empty", "POST", kf, _kf_raw(b"\x00\x01", media), code="bad_pointcloud2"),
+        Hostile("pointcloud2 truncated", "POST", kf, _kf_raw(msg[: len(msg) // 2], media),
+                code="bad_pointcloud2"),
+        Hostile("pointcloud2 no z field", "POST", kf, _kf_raw(serialize_pointcloud2(no_z), media),
+                code="bad_pointcloud2"),
+        Hostile("pointcloud2 field past point_step", "POST", query,
+                _query_raw(serialize_pointcloud2(past_step), media), code="bad_pointcloud2"),
+        Hostile("pointcloud2 unknown datatype", "POST", kf,
+                _kf_raw(serialize_pointcloud2(bad_type), media), code="bad_pointcloud2"),
+        Hostile("pointcloud2 data shorter than height x row_step", "POST", kf,
+                _kf_raw(serialize_pointcloud2(replace(cloud, height=2)), media), code="bad_pointcloud2"),
+        Hostile("pointcloud2 row_step under width x point_step", "POST", kf,
+                _kf_raw(serialize_pointcloud2(replace(cloud, row_step=cloud.row_step - 1)), media),
+                code="bad_pointcloud2"),
+        Hostile("pointcloud2 absurd width", "POST", kf,
+                _kf_raw(serialize_pointcloud2(absurd), media), code="too_many_points"),
+        Hostile("pointcloud2 absurd string length", "POST", kf,
+                _kf_raw(msg[:12] + (2**31).to_bytes(4, "little") + msg[16:], media), code="bad_pointcloud2"),
+        Hostile("pointcloud2 organised, all NaN", "POST", kf,
+                _kf_raw(serialize_pointcloud2(make_cloud(nan, height=4)), media), code="empty_scan"),
+    ]
 
 
 def _huge_size_member() -> bytes:

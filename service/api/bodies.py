@@ -9,7 +9,8 @@ from typing import Any
 
 from pydantic import BaseModel
 
-SCAN_MEDIA_TYPES = ("application/octet-stream", "application/x-npy", "application/x-pcd", "application/x-ply")
+SCAN_MEDIA_TYPES = ("application/octet-stream", "application/x-npy", "application/x-pcd", "application/x-ply",
+                    "application/x-ros2-pointcloud2")
 
 
 def _ref(model: type[BaseModel]) -> dict[str, str]:
@@ -42,7 +43,8 @@ def meta_param(model: type[BaseModel]) -> dict[str, Any]:
 
 def format_param() -> dict[str, Any]:
     return {"name": "format", "in": "query", "required": False,
-            "description": "raw-body requests only: kitti_bin, npy, pcd or ply (detected when omitted)",
+            "description": "raw-body requests only: kitti_bin, npy, pcd, ply or ros2_pointcloud2 "
+                           "(detected when omitted, except ros2_pointcloud2)",
             "schema": {"type": "string"}}
 
 
