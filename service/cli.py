@@ -119,6 +119,64 @@ def demo(out: str = typer.Option("demo_out", help="directory for the plot and th
 
 
 @app.command()
+def replay(bag: str = typer.Argument(..., help="a ROS 1 .bag file or a ROS 2 bag directory (sqlite3, mcap)"),
+           topic: str = typer.Option(..., help="the sensor_msgs/PointCloud2 topic, e.g. /points"),
+           map_name: str = typer.Option(..., "--map", help="the map to localize in and add to (created "
+                                        "when missing, with --sensor or --geometry)"),
+           url: str = typer.Option("http://127.0.0.1:8000", help="the running service"),
+           api_key: str = typer.Option(None, envvar="CCTNET_API_KEY", help="a write key [CCTNET_API_KEY]"),
+           odom_topic: str = typer.Option(None, help="poses: nav_msgs/Odometry, geometry_msgs/PoseStamped "
+                                          "or tf2_msgs/TFMessage (/tf); without it no trajectory is known"),
+           every: int = typer.Option(1, min=1, help="send every N-th scan"),
+           out: str = typer.Option("replay_out", help="directory for closures.csv, .g2o and .png"),
+           session: str = typer.Option(None, help="session id of the scans [the bag's name]"),
+           robot: str = typer.Option("", help="robot id of the scans"),
+           tf_parent: str = typer.Option(None, help="/tf: the parent frame of the pose [any]"),
+           tf_child: str = typer.Option(None, help="/tf: the child frame of the pose [the scans' frame]"),
+           sensor: str = typer.Option(None, help="preset of a map created here [the model's own]"),
+           geometry: str = typer.Option(None, help="geometry of a map created here, JSON (LidarGeometry)"),
+           ) -> None:
+    """Drive a running service with a bag in loop-closure mode (localize with add) and write the loop
+    closures it accepted as CSV, g2o pose graph (EDGE_SE2, VERTEX_SE2) and plot. Defaults of the
+    tolerances and weights: CCTNET_REPLAY_* (service/config.py ReplaySettings); docs/replay.md."""
+    from pathlib import Path
+
+    from service.client import CCTNetError, Client, NotFound
+    from service.config import ReplaySettings
+    from service.replay import ReplayOptions, write_outputs
+    from service.replay import replay as run_replay
+    from service.ros.bags import BagError
+    from service.ros.poses import TfFilter
+
+    settings = ReplaySettings()
+    options = ReplayOptions(bag=Path(bag), topic=topic, map_name=map_name, odom_topic=odom_topic, every=every,
+                            session_id=session, robot_id=robot, tf=TfFilter(child=tf_child, parent=tf_parent))
+    try:
+        shape = json.loads(geometry) if geometry else None
+    except json.JSONDecodeError as exc:
+        raise typer.BadParameter(f"not JSON: {exc}", param_hint="--geometry") from exc
+    try:
+        with Client(url, api_key=api_key, timeout=settings.timeout_s) as client:
+            try:
+                client.get_map(map_name)
+            except NotFound:
+                client.create_map(map_name, sensor=sensor, geometry=shape,
+                                  description=f"cctnet replay of {Path(bag).name}")
+                typer.echo(f"created map {map_name!r}")
+            result = run_replay(client, options, settings)
+    except (BagError, CCTNetError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    paths = write_outputs(result, Path(out), settings, title=f"{Path(bag).name}: "
+                                                             f"{len(result.closures)} loop closures")
+    rate = len(result.scans) / result.seconds if result.seconds > 0 else 0.0
+    typer.echo(f"{len(result.scans)} scans sent in {result.seconds:.1f} s ({rate:.1f} scans/s), "
+               f"{result.skipped_no_pose} without a pose within {settings.pose_tolerance_s} s skipped; "
+               f"{len(result.closures)} loop closures accepted of {result.hits} hits")
+    typer.echo(f"wrote {paths['csv']}, {paths['g2o']}, {paths['plot']}")
+
+
+@app.command()
 def train(config: str = typer.Option(..., "--config", help="training config JSON (see configs/)"),
           steps: int = typer.Option(None, help="override the config's step count"),
           max_minutes: float = typer.Option(None, help="stop (resumably) after this many minutes"),

@@ -257,3 +257,25 @@ class Settings(BaseSettings):
                 f"auth may be disabled only on a loopback host, not on {self.host!r}; "
                 "set CCTNET_AUTH_ENABLED=true or bind to 127.0.0.1"
             )
+
+
+class ReplaySettings(BaseSettings):
+    """``cctnet replay`` (service/replay.py): defaults of its options, from ``CCTNET_REPLAY_*``."""
+
+    model_config = SettingsConfigDict(env_prefix="CCTNET_REPLAY_", extra="ignore")
+
+    pose_tolerance_s: float = Field(0.05, gt=0.0, allow_inf_nan=False, description="a scan takes the pose "
+                                    "stamped nearest to it when within this many seconds (half a 10 Hz "
+                                    "LiDAR period), else it has none and is skipped")
+    k: int = Field(5, gt=0, description="hits asked for per scan")
+    exclude_recent_s: float = Field(30.0, ge=0.0, allow_inf_nan=False, description="keyframes of the bag's "
+                                    "own session closer than this in time are no loop closures (the robot's "
+                                    "immediate past)")
+    information_scale: float = Field(1.0, gt=0.0, allow_inf_nan=False, description="multiplies the loop "
+                                     "closures' planar information in the g2o file (service/pose_graph.py)")
+    odometry_information_xy: float = Field(100.0, gt=0.0, allow_inf_nan=False, description="information "
+                                           "(1/m^2) of x and y of the odometry edges between consecutive "
+                                           "scans in the g2o file")
+    odometry_information_theta: float = Field(1000.0, gt=0.0, allow_inf_nan=False, description="information "
+                                              "(1/rad^2) of the heading of the odometry edges")
+    timeout_s: float = Field(60.0, gt=0.0, description="HTTP timeout of one localize call")
