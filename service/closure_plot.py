@@ -14,6 +14,9 @@ DPI = 120
 FIG_SIZE = (7.0, 6.0)
 CLOSURE_COLOUR = "tab:red"
 TRAJECTORY_COLOUR = "tab:blue"
+SCAN_CMAP = "viridis"
+SCAN_MARKER = 9.0
+CLOSURE_RING = 9.0
 
 
 def plot_closures(closures: Sequence[Closure], path: Path, *, title: str = "",
@@ -30,13 +33,17 @@ def plot_closures(closures: Sequence[Closure], path: Path, *, title: str = "",
     fig, ax = plt.subplots(figsize=FIG_SIZE)
     if trajectory is not None and keyframe_xy is not None:
         xy = np.asarray(trajectory, dtype=np.float64).reshape(-1, 2)
-        ax.plot(xy[:, 0], xy[:, 1], "-", color=TRAJECTORY_COLOUR, lw=1.2, label="trajectory")
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=TRAJECTORY_COLOUR, lw=0.8, alpha=0.6, label="trajectory")
+        points = ax.scatter(xy[:, 0], xy[:, 1], c=np.arange(len(xy)), cmap=SCAN_CMAP, s=SCAN_MARKER, zorder=2)
+        fig.colorbar(points, ax=ax, label="scan (order sent)", shrink=0.8)
         if len(xy):
-            ax.plot(*xy[0], "o", color="black", label="start")
+            ax.plot(*xy[0], "s", color="black", label="start")
         for i, c in enumerate(closures):
             a, b = keyframe_xy[c.keyframe_id], keyframe_xy[c.query_id]
-            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=CLOSURE_COLOUR, lw=1.0, alpha=0.8,
-                    label="loop closure" if i == 0 else None)
+            # a closure of a revisit is often shorter than a marker: the rings show where each one is
+            ax.plot([a[0], b[0]], [a[1], b[1]], "-", color=CLOSURE_COLOUR, lw=2.0, zorder=3)
+            ax.plot(*b, "o", mfc="none", mec=CLOSURE_COLOUR, ms=CLOSURE_RING, mew=1.5, zorder=3,
+                    label="loop closure (query, line to its keyframe)" if i == 0 else None)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal", adjustable="datalim")
