@@ -37,6 +37,8 @@ from schemathesis.specs.openapi.checks import (  # noqa: E402
 )
 
 from model.formats import write_npy, write_pcd, write_ply  # noqa: E402
+from model.pointcloud2 import make_cloud  # noqa: E402
+from model.ros2_cdr import serialize_pointcloud2  # noqa: E402
 from tests.reliability_util import KEY_HEADER, ROLES, create_map, keyed_service, keyframe_form, rss_kib  # noqa: E402
 from tests.service_util import synthetic_scan  # noqa: E402
 
@@ -83,6 +85,10 @@ scan_bytes = st.one_of(
     seeds.map(lambda s: write_pcd(_points(s), binary=bool(s % 2))),
     seeds.map(lambda s: write_ply(_points(s), binary=bool(s % 2))),
     st.tuples(seeds, st.integers(1, 200)).map(lambda t: write_npy(_points(t[0]))[:-t[1]]),  # truncated
+    seeds.map(lambda s: serialize_pointcloud2(make_cloud(_points(s), height=1 + s % 4),
+                                              little_endian=s % 3 > 0)),
+    st.tuples(seeds, st.integers(1, 200)).map(
+        lambda t: serialize_pointcloud2(make_cloud(_points(t[0])))[:-t[1]]),  # truncated
 )
 archives = st.one_of(
     garbage,
@@ -93,7 +99,8 @@ archives = st.one_of(
     st.tuples(st.integers(0, 10**6), st.integers(1, 400)).map(
         lambda t: ARCHIVES[t[0] % len(ARCHIVES)][:-t[1]]),
 )
-for media in ("application/octet-stream", "application/x-npy", "application/x-pcd", "application/x-ply"):
+for media in ("application/octet-stream", "application/x-npy", "application/x-pcd", "application/x-ply",
+              "application/x-ros2-pointcloud2"):
     schemathesis.openapi.media_type(media, scan_bytes)
 schemathesis.openapi.media_type("application/gzip", archives)
 
