@@ -85,7 +85,7 @@ scan_bytes = st.one_of(
     seeds.map(lambda s: write_pcd(_points(s), binary=bool(s % 2))),
     seeds.map(lambda s: write_ply(_points(s), binary=bool(s % 2))),
     st.tuples(seeds, st.integers(1, 200)).map(lambda t: write_npy(_points(t[0]))[:-t[1]]),  # truncated
-    seeds.map(lambda s: serialize_pointcloud2(make_cloud(_points(s), height=1 + s % 4),
+    seeds.map(lambda s: serialize_pointcloud2(make_cloud(_points(s), height=(1, 2, 4, 8)[s % 4]),
                                               little_endian=s % 3 > 0)),
     st.tuples(seeds, st.integers(1, 200)).map(
         lambda t: serialize_pointcloud2(make_cloud(_points(t[0])))[:-t[1]]),  # truncated

@@ -5,7 +5,6 @@ the ``application/x-ros2-pointcloud2`` content type on the keyframe and query ro
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import httpx
 import numpy as np
@@ -14,11 +13,12 @@ from typer.testing import CliRunner
 
 from model.pointcloud2 import make_cloud
 from model.ros2_cdr import serialize_pointcloud2
+from scripts.sim_bag import drive as sim_drive
 from service.cli import app
 from service.client import Client
 from service.pose_graph import parse_g2o
 from service.process import ServiceProcess
-from tests.bag_util import write_bag
+from service.ros.bag_writer import write_bag
 from tests.service_util import TINY_GEOMETRY, make_checkpoint, pose_at
 
 pytestmark = pytest.mark.e2e
@@ -41,23 +41,7 @@ MEDIA = "application/x-ros2-pointcloud2"
 @pytest.fixture(scope="module")
 def drive():
     """Two laps of the simulator's tiny town: sensor-frame scans and world poses."""
-    from sim.plan import plan_sequence, rot_z, scan_frame
-    from sim.presets import get_sim_preset
-    from sim.sensor import Lidar, SensorConfig
-
-    cfg = get_sim_preset("tiny")[0]
-    cfg = replace(cfg, route=replace(cfg.route, legs=("loop", "loop"),
-                                     speed=(SPEED_M_PER_FRAME, SPEED_M_PER_FRAME)))
-    plan = plan_sequence(cfg, 0)
-    lidar = Lidar(SensorConfig(preset="HDL-64E", columns=COLUMNS))
-    scans, poses = [], []
-    for i in range(len(plan.traj.xy)):
-        scans.append(scan_frame(plan, lidar, i, with_movables=False)[0])
-        m = np.eye(4)
-        m[:3, :3] = rot_z(float(plan.traj.yaw[i]))
-        m[:2, 3] = plan.traj.xy[i]
-        poses.append(m)
-    return scans, poses
+    return sim_drive(SPEED_M_PER_FRAME, COLUMNS)
 
 
 @pytest.fixture(scope="module")

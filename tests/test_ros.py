@@ -24,9 +24,9 @@ from service.pose_graph import (
     quaternion_of,
     vertex_of,
 )
+from service.ros.bag_writer import BAG_KINDS, cloud_msg, typestore, write_bag
 from service.ros.bags import BagError, read_poses, read_scans, scan_count
 from service.ros.poses import PoseTrack, TfFilter
-from tests.bag_util import BAG_KINDS, cloud_msg, typestore, write_bag
 
 POSE_TYPES = {"nav_msgs/msg/Odometry": "/odom", "geometry_msgs/msg/PoseStamped": "/pose",
               "tf2_msgs/msg/TFMessage": "/tf"}

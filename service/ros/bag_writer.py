@@ -1,5 +1,6 @@
-"""Write real bags with rosbags' writers: ROS 1 (.bag), ROS 2 sqlite3 and ROS 2 mcap, holding PointCloud2
-scans and odometry (nav_msgs/Odometry, geometry_msgs/PoseStamped or tf2_msgs/TFMessage)."""
+"""Write bags with rosbags' writers: ROS 1 (.bag), ROS 2 sqlite3 and ROS 2 mcap, holding PointCloud2 scans
+and poses (nav_msgs/Odometry, geometry_msgs/PoseStamped or tf2_msgs/TFMessage). For the tests and for
+``scripts/sim_bag.py`` (a simulated drive as a bag to try ``cctnet replay`` on)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,9 @@ BAG_KINDS = ("ros1", "sqlite3", "mcap")
 SCAN_FRAME = "velodyne"
 ODOM_FRAME = "odom"
 NS = 1_000_000_000
+# /tf messages also carry map -> odom, as a localiser publishes it; 1 km off, so that a reader taking it for
+# the scan's pose shows
+MAP_TO_ODOM_X_M = 1000.0
 
 
 def typestore(kind: str) -> Any:
@@ -76,10 +80,10 @@ def pose_msg(ts: Any, msgtype: str, matrix: np.ndarray, t: float, kind: str) -> 
             header=_header(ts, t, ODOM_FRAME, kind), pose=Pose(position=position, orientation=orientation))
     if msgtype == "tf2_msgs/msg/TFMessage":
         V3 = ts.types["geometry_msgs/msg/Vector3"]
-        other = ts.types["geometry_msgs/msg/TransformStamped"](  # a transform the reader must skip
+        other = ts.types["geometry_msgs/msg/TransformStamped"](
             header=_header(ts, t, "map", kind), child_frame_id=ODOM_FRAME,
             transform=ts.types["geometry_msgs/msg/Transform"](
-                translation=V3(x=1000.0, y=0.0, z=0.0), rotation=orientation))
+                translation=V3(x=MAP_TO_ODOM_X_M, y=0.0, z=0.0), rotation=orientation))
         wanted = ts.types["geometry_msgs/msg/TransformStamped"](
             header=_header(ts, t, ODOM_FRAME, kind), child_frame_id=SCAN_FRAME,
             transform=ts.types["geometry_msgs/msg/Transform"](
