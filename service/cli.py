@@ -135,6 +135,9 @@ def replay(bag: str = typer.Argument(..., help="a ROS 1 .bag file or a ROS 2 bag
            tf_child: str = typer.Option(None, help="/tf: the child frame of the pose [the scans' frame]"),
            sensor: str = typer.Option(None, help="preset of a map created here [the model's own]"),
            geometry: str = typer.Option(None, help="geometry of a map created here, JSON (LidarGeometry)"),
+           exclude_recent_s: float = typer.Option(None, min=0.0, help="no closures with the bag's own last "
+                                                  "this many seconds [CCTNET_REPLAY_EXCLUDE_RECENT_S, 30]"),
+           k: int = typer.Option(None, min=1, help="hits per scan [CCTNET_REPLAY_K, 5]"),
            ) -> None:
     """Drive a running service with a bag in loop-closure mode (localize with add) and write the loop
     closures it accepted as CSV, g2o pose graph (EDGE_SE2, VERTEX_SE2) and plot. Defaults of the
@@ -149,6 +152,8 @@ def replay(bag: str = typer.Argument(..., help="a ROS 1 .bag file or a ROS 2 bag
     from service.ros.poses import TfFilter
 
     settings = ReplaySettings()
+    given = {"exclude_recent_s": exclude_recent_s, "k": k}
+    settings = settings.model_copy(update={n: v for n, v in given.items() if v is not None})
     options = ReplayOptions(bag=Path(bag), topic=topic, map_name=map_name, odom_topic=odom_topic, every=every,
                             session_id=session, robot_id=robot, tf=TfFilter(child=tf_child, parent=tf_parent))
     try:
