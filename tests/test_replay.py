@@ -52,8 +52,9 @@ def service(tmp_path_factory):
         yield svc
 
 
-def _replay(args: list[str], monkeypatch) -> str:
-    monkeypatch.setenv("CCTNET_REPLAY_EXCLUDE_RECENT_S", EXCLUDE_RECENT_S)
+def _replay(args: list[str], monkeypatch=None) -> str:
+    if monkeypatch is not None:  # the setting from the environment, else from the command line
+        monkeypatch.setenv("CCTNET_REPLAY_EXCLUDE_RECENT_S", EXCLUDE_RECENT_S)
     result = CliRunner().invoke(app, ["replay", *args])
     assert result.exit_code == 0, result.output + repr(result.exception)
     return result.output
@@ -119,14 +120,14 @@ def test_replay_ros1_bag_with_odometry(tmp_path, drive, service, monkeypatch):
     assert red.sum() > 50 * MIN_CLOSURES  # the closures are drawn
 
 
-def test_replay_sqlite3_bag_without_odometry_every_other_scan(tmp_path, drive, service, monkeypatch):
+def test_replay_sqlite3_bag_without_odometry_every_other_scan(tmp_path, drive, service):
     scans, _ = drive
     stamps = [T0 + FRAME_DT_S * i for i in range(len(scans))]
     bag = write_bag(tmp_path / "noodom", "sqlite3", [make_cloud(p) for p in scans], stamps)
     out = tmp_path / "out"
     geometry = json.dumps(TINY_GEOMETRY)
     printed = _replay([str(bag), "--topic", "/points", "--map", "blind", "--url", service.url, "--every", "2",
-                       "--geometry", geometry, "--out", str(out)], monkeypatch)
+                       "--geometry", geometry, "--out", str(out), "--exclude-recent-s", EXCLUDE_RECENT_S])
     sent = (len(scans) + 1) // 2
     assert "created map 'blind'" in printed and f"{sent} scans sent" in printed
     with Client(service.url) as c:
@@ -138,7 +139,7 @@ def test_replay_sqlite3_bag_without_odometry_every_other_scan(tmp_path, drive, s
     assert (out / "closures.png").read_bytes().startswith(b"\x89PNG")
 
 
-def test_replay_errors_are_one_line(tmp_path, service, monkeypatch):
+def test_replay_errors_are_one_line(tmp_path, service):
     bag = write_bag(tmp_path / "one", "mcap", [make_cloud(np.ones((4, 4), np.float32))], [T0])
     result = CliRunner().invoke(app, ["replay", str(bag), "--topic", "/scan", "--map", "laps",
                                       "--url", service.url, "--out", str(tmp_path / "o")])

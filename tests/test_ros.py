@@ -227,3 +227,16 @@ def test_g2o_and_csv_round_trip():
     q = [float(values[k]) for k in ("qx", "qy", "qz", "qw")]
     assert q == pytest.approx([0, 0, math.sin(math.radians(15)), math.cos(math.radians(15))])
     assert quaternion_of(np.eye(3)) == (0.0, 0.0, 0.0, 1.0)
+
+
+def test_sim_bag_script_writes_a_readable_drive(tmp_path: Path, capsys):
+    from scripts.sim_bag import main
+
+    main(["--kind", "ros1", "--out", str(tmp_path / "drive"), "--speed", "40", "--columns", "60"])
+    bag = tmp_path / "drive.bag"
+    assert "scans on /points" in capsys.readouterr().out
+    n = scan_count(bag, "/points")
+    scans = list(read_scans(bag, "/points"))
+    track = read_poses(bag, "/odom")
+    assert n == len(scans) == len(track) > 4 and all(len(s.points) > 100 for s in scans)
+    assert all(track.at(s.stamp, 1e-6) is not None for s in scans)
