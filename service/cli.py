@@ -178,6 +178,7 @@ def replay(bag: str = typer.Argument(..., help="a ROS 1 .bag file or a ROS 2 bag
     typer.echo(f"{len(result.scans)} scans sent in {result.seconds:.1f} s ({rate:.1f} scans/s), "
                f"{result.skipped_no_pose} without a pose within {settings.pose_tolerance_s} s skipped; "
                f"{len(result.closures)} loop closures accepted of {result.hits} hits")
+    typer.echo(result.pose_note)
     typer.echo(f"wrote {paths['csv']}, {paths['g2o']}, {paths['plot']}")
 
 

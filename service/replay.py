@@ -1,8 +1,9 @@
 """``cctnet replay``: drive a running service with a recording's scans in loop-closure mode.
 
 Every ``every``-th PointCloud2 of the scan topic goes to ``POST /v1/maps/{map}/localize?add=true`` (query,
-then add), with the pose matched by time from the pose topic when one is given (identity otherwise, and
-then no trajectory is known), the bag's name as session and the scan's stamp as time, excluding the
+then add), with the pose matched by time from the pose topic when one is given and carried onto the scans'
+frame by ``/tf_static`` (service/ros/bags.py ``sensor_track``; identity without a pose topic, and then no
+trajectory is known), the bag's name as session and the scan's stamp as time, excluding the
 session's last ``exclude_recent_s`` seconds (the robot's immediate past is no loop closure). The hits the
 service accepted as loop closures (``Hit.accepted``: verified by registration) are the result, written as
 a CSV, a g2o pose graph (service/pose_graph.py) and a plot (service/closure_plot.py). docs/replay.md.
@@ -20,7 +21,7 @@ import numpy as np
 from service.client import Client
 from service.config import ReplaySettings
 from service.pose_graph import Closure, Edge, Vertex, closures_csv, g2o_text, relative_edge, vertex_of
-from service.ros.bags import first_frame_id, read_poses, read_scans, scan_count
+from service.ros.bags import read_scans, scan_count, sensor_track
 from service.ros.poses import TfFilter
 
 CSV_NAME = "closures.csv"
@@ -54,6 +55,7 @@ class ReplayResult:
     closures: list[Closure] = field(default_factory=list)
     keyframe_poses: dict[int, np.ndarray] = field(default_factory=dict)  # every keyframe seen, by id
     skipped_no_pose: int = 0
+    pose_note: str = "no pose topic: no trajectory"
     hits: int = 0
     seconds: float = 0.0
 
@@ -70,13 +72,10 @@ def replay(client: Client, options: ReplayOptions, settings: ReplaySettings | No
     settings = settings or ReplaySettings()
     session = options.session_id if options.session_id is not None else options.bag.name
     track = None
-    if options.odom_topic:
-        tf = options.tf
-        if tf.child is None:
-            tf = TfFilter(child=first_frame_id(options.bag, options.topic), parent=tf.parent)
-        track = read_poses(options.bag, options.odom_topic, tf)
-    total = math.ceil(scan_count(options.bag, options.topic) / options.every)
     result = ReplayResult()
+    if options.odom_topic:
+        track, result.pose_note = sensor_track(options.bag, options.topic, options.odom_topic, options.tf)
+    total = math.ceil(scan_count(options.bag, options.topic) / options.every)
     start = time.perf_counter()
     bar = tqdm(total=total, unit="scan", desc=f"replay {options.bag.name}", disable=not progress)
     try:

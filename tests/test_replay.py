@@ -69,13 +69,19 @@ def test_replay_ros1_bag_with_odometry(tmp_path, drive, service, monkeypatch):
         padded = np.concatenate([p, np.full((-len(p) % rows, 4), np.nan, np.float32)])
         clouds.append(make_cloud(padded, dtype="f8", bigendian=True, height=rows, pad=4))
     stamps = [T0 + FRAME_DT_S * i for i in range(len(scans))]
-    bag = write_bag(tmp_path / "laps", "ros1", clouds, stamps, poses, pose_offset_s=0.01)
+    # odometry of the base; the LiDAR sits 1.1 m ahead, 1.6 m up, turned 180 degrees (/tf_static)
+    base_T_lidar = np.diag([-1.0, -1.0, 1.0, 1.0])
+    base_T_lidar[:3, 3] = 1.1, 0.0, 1.6
+    base_poses = [p @ np.linalg.inv(base_T_lidar) for p in poses]
+    bag = write_bag(tmp_path / "laps", "ros1", clouds, stamps, base_poses, pose_offset_s=0.01,
+                    pose_frame="base_link", static=[("base_link", "velodyne", base_T_lidar)])
     with Client(service.url) as c:
         c.create_map("laps", geometry=TINY_GEOMETRY)
     out = tmp_path / "out"
     printed = _replay([str(bag), "--topic", "/points", "--odom-topic", "/odom", "--map", "laps", "--url",
                        service.url, "--out", str(out)], monkeypatch)
     assert f"{len(scans)} scans sent" in printed and "0 without a pose" in printed
+    assert "poses of 'base_link' carried to 'velodyne' by /tf_static" in printed
 
     rows = (out / "closures.csv").read_text().splitlines()
     header, rows = rows[0].split(","), [dict(zip(rows[0].split(","), r.split(","), strict=True))
@@ -89,7 +95,7 @@ def test_replay_ros1_bag_with_odometry(tmp_path, drive, service, monkeypatch):
     assert len(keyframes) == len(scans)
     by_id = {kf.id: kf for kf in keyframes}
     index_of = {kf.id: kf.metadata["scan_index"] for kf in keyframes}
-    for v in vertices:  # the vertices are the odometry poses of the scans
+    for v in vertices:  # the vertices are the LiDAR's poses: the odometry carried by /tf_static
         want = poses[index_of[v.id]]
         assert (v.x, v.y) == pytest.approx(tuple(want[:2, 3]), abs=1e-6)
         assert v.theta == pytest.approx(np.arctan2(want[1, 0], want[0, 0]), abs=1e-6)

@@ -25,8 +25,8 @@ from service.pose_graph import (
     vertex_of,
 )
 from service.ros.bag_writer import BAG_KINDS, cloud_msg, typestore, write_bag
-from service.ros.bags import BagError, read_poses, read_scans, scan_count
-from service.ros.poses import PoseTrack, TfFilter
+from service.ros.bags import BagError, read_poses, read_scans, scan_count, sensor_track
+from service.ros.poses import PoseTrack, StaticTree, TfFilter
 
 POSE_TYPES = {"nav_msgs/msg/Odometry": "/odom", "geometry_msgs/msg/PoseStamped": "/pose",
               "tf2_msgs/msg/TFMessage": "/tf"}
@@ -185,6 +185,43 @@ def test_bag_errors_name_the_topic(tmp_path: Path):
         read_poses(tf_bag, "/tf", TfFilter(child="base_link"))
     with pytest.raises(BagError, match="no bag at"):
         scan_count(tmp_path / "missing.bag", "/points")
+
+
+@pytest.mark.parametrize("kind", ["ros1", "mcap"])
+def test_odometry_of_the_base_is_carried_to_the_scans_frame_by_tf_static(tmp_path: Path, kind):
+    base_T_mount, mount_T_lidar = _pose(0.8, 0.0, 0.0), _pose(0.1, -0.2, 90.0)
+    base_T_mount[2, 3] = 1.2
+    odom = [_pose(4.0 * i, 1.0, 10.0 * i) for i in range(4)]
+    clouds = [make_cloud(_points(10, i)) for i in range(4)]
+    stamps = [5.0 + 0.1 * i for i in range(4)]
+    static = [("base_link", "mount", base_T_mount), ("mount", "velodyne", mount_T_lidar),
+              ("base_link", "imu", _pose(9.0, 9.0, 9.0))]
+    bag = write_bag(tmp_path / "ext", kind, clouds, stamps, odom, pose_frame="base_link", static=static)
+    track, note = sensor_track(bag, "/points", "/odom")
+    assert track.frame == "velodyne" and "carried to 'velodyne'" in note
+    for t, base in zip(stamps, odom, strict=True):
+        assert np.allclose(track.at(t, 1e-6), base @ base_T_mount @ mount_T_lidar, atol=1e-9)
+    # without the chain the poses are used as they are, and the note says so
+    bare = write_bag(tmp_path / "bare", kind, clouds, stamps, odom, pose_frame="base_link")
+    track, note = sensor_track(bare, "/points", "/odom")
+    assert track.frame == "base_link" and "no chain" in note
+    assert np.allclose(track.at(stamps[1], 1e-6), odom[1])
+    # /tf with the base as the child: the same chain applies
+    tf_bag = write_bag(tmp_path / "tf", kind, clouds, stamps, odom, pose_frame="base_link", static=static,
+                       pose_type="tf2_msgs/msg/TFMessage", pose_topic="/tf")
+    track, _ = sensor_track(tf_bag, "/points", "/tf", TfFilter(child="base_link", parent="odom"))
+    assert np.allclose(track.at(stamps[2], 1e-6), odom[2] @ base_T_mount @ mount_T_lidar, atol=1e-9)
+
+
+def test_static_tree_composes_up_to_the_ancestor_only():
+    tree = StaticTree()
+    tree.add("a", "b", _pose(1, 0, 90))
+    tree.add("/b", "c", _pose(0, 2, 0))
+    assert np.allclose(tree.transform("a", "c"), _pose(1, 0, 90) @ _pose(0, 2, 0))
+    assert np.allclose(tree.transform("b", "b"), np.eye(4))
+    assert tree.transform("c", "a") is None and tree.transform("x", "c") is None
+    tree.add("c", "a", np.eye(4))  # a cycle ends, it does not loop
+    assert tree.transform("x", "c") is None
 
 
 def test_pose_track_takes_the_nearest_stamp():

@@ -5,6 +5,7 @@ and poses (nav_msgs/Odometry, geometry_msgs/PoseStamped or tf2_msgs/TFMessage). 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -61,13 +62,23 @@ def _geometry(ts: Any, matrix: np.ndarray) -> tuple[Any, Any]:
             ts.types["geometry_msgs/msg/Quaternion"](x=x, y=y, z=z, w=w))
 
 
-def pose_msg(ts: Any, msgtype: str, matrix: np.ndarray, t: float, kind: str) -> Any:
+def _transform(ts: Any, parent: str, child: str, matrix: np.ndarray, t: float, kind: str) -> Any:
+    position, orientation = _geometry(ts, matrix)
+    V3 = ts.types["geometry_msgs/msg/Vector3"]
+    return ts.types["geometry_msgs/msg/TransformStamped"](
+        header=_header(ts, t, parent, kind), child_frame_id=child,
+        transform=ts.types["geometry_msgs/msg/Transform"](
+            translation=V3(x=position.x, y=position.y, z=position.z), rotation=orientation))
+
+
+def pose_msg(ts: Any, msgtype: str, matrix: np.ndarray, t: float, kind: str, frame: str = SCAN_FRAME) -> Any:
+    """A pose message of ``msgtype`` holding ``matrix`` as the pose of ``frame`` in the odometry frame."""
     position, orientation = _geometry(ts, matrix)
     Pose = ts.types["geometry_msgs/msg/Pose"]
     if msgtype == "nav_msgs/msg/Odometry":
         cov = np.zeros(36)
         return ts.types["nav_msgs/msg/Odometry"](
-            header=_header(ts, t, ODOM_FRAME, kind), child_frame_id=SCAN_FRAME,
+            header=_header(ts, t, ODOM_FRAME, kind), child_frame_id=frame,
             pose=ts.types["geometry_msgs/msg/PoseWithCovariance"](
                 pose=Pose(position=position, orientation=orientation), covariance=cov),
             twist=ts.types["geometry_msgs/msg/TwistWithCovariance"](
@@ -79,24 +90,21 @@ def pose_msg(ts: Any, msgtype: str, matrix: np.ndarray, t: float, kind: str) -> 
         return ts.types["geometry_msgs/msg/PoseStamped"](
             header=_header(ts, t, ODOM_FRAME, kind), pose=Pose(position=position, orientation=orientation))
     if msgtype == "tf2_msgs/msg/TFMessage":
-        V3 = ts.types["geometry_msgs/msg/Vector3"]
-        other = ts.types["geometry_msgs/msg/TransformStamped"](
-            header=_header(ts, t, "map", kind), child_frame_id=ODOM_FRAME,
-            transform=ts.types["geometry_msgs/msg/Transform"](
-                translation=V3(x=MAP_TO_ODOM_X_M, y=0.0, z=0.0), rotation=orientation))
-        wanted = ts.types["geometry_msgs/msg/TransformStamped"](
-            header=_header(ts, t, ODOM_FRAME, kind), child_frame_id=SCAN_FRAME,
-            transform=ts.types["geometry_msgs/msg/Transform"](
-                translation=V3(x=position.x, y=position.y, z=position.z), rotation=orientation))
-        return ts.types["tf2_msgs/msg/TFMessage"](transforms=[other, wanted])
+        map_to_odom = np.eye(4)
+        map_to_odom[0, 3] = MAP_TO_ODOM_X_M
+        return ts.types["tf2_msgs/msg/TFMessage"](transforms=[
+            _transform(ts, "map", ODOM_FRAME, map_to_odom, t, kind),
+            _transform(ts, ODOM_FRAME, frame, matrix, t, kind)])
     raise ValueError(msgtype)
 
 
 def write_bag(path: Path, kind: str, clouds: list[PointCloud2], stamps: list[float],
               poses: list[np.ndarray] | None = None, pose_type: str = "nav_msgs/msg/Odometry",
-              scan_topic: str = "/points", pose_topic: str = "/odom", pose_offset_s: float = 0.0) -> Path:
+              scan_topic: str = "/points", pose_topic: str = "/odom", pose_offset_s: float = 0.0,
+              pose_frame: str = SCAN_FRAME, static: Sequence[tuple[str, str, np.ndarray]] = ()) -> Path:
     """A bag of ``kind`` (ROS 1 file ``path`` with suffix .bag, or a ROS 2 directory ``path``); poses are
-    stamped ``pose_offset_s`` after their scans."""
+    of ``pose_frame``, stamped ``pose_offset_s`` after their scans; ``static`` (parent, child,
+    parent_T_child) go on /tf_static first."""
     ts = typestore(kind)
     if kind == "ros1":
         from rosbags.rosbag1 import Writer as Writer1
@@ -113,11 +121,17 @@ def write_bag(path: Path, kind: str, clouds: list[PointCloud2], stamps: list[flo
     with writer_ctx as writer:
         scans = writer.add_connection(scan_topic, "sensor_msgs/msg/PointCloud2", typestore=ts)
         odom = writer.add_connection(pose_topic, pose_type, typestore=ts) if poses is not None else None
+        if static:
+            tf_type = "tf2_msgs/msg/TFMessage"
+            conn = writer.add_connection("/tf_static", tf_type, typestore=ts)
+            transforms = [_transform(ts, p, c, m, stamps[0], kind) for p, c, m in static]
+            fixed = ts.types[tf_type](transforms=transforms)
+            writer.write(conn, int(stamps[0] * NS), bytes(serialize(fixed, tf_type)))
         for i, (cloud, t) in enumerate(zip(clouds, stamps, strict=True)):
             if odom is not None and poses is not None:
                 tp = t + pose_offset_s
-                writer.write(odom, int(tp * NS), bytes(serialize(pose_msg(ts, pose_type, poses[i], tp, kind),
-                                                                 pose_type)))
+                pose = pose_msg(ts, pose_type, poses[i], tp, kind, pose_frame)
+                writer.write(odom, int(tp * NS), bytes(serialize(pose, pose_type)))
             msg = cloud_msg(ts, cloud, t, kind)
             writer.write(scans, int(t * NS), bytes(serialize(msg, "sensor_msgs/msg/PointCloud2")))
     return path

@@ -18,9 +18,19 @@ import numpy as np
 
 from model.format_error import FormatError
 from model.pointcloud2 import PointCloud2, PointField, cloud_points
-from service.ros.poses import POSE_TYPES, PoseTrack, TfFilter, poses_of, stamp_seconds
+from service.ros.poses import (
+    POSE_TYPES,
+    TF_TYPES,
+    PoseTrack,
+    StaticTree,
+    TfFilter,
+    poses_of,
+    stamp_seconds,
+    transforms_of,
+)
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+TF_STATIC = "/tf_static"
 INSTALL_HINT = "reading bags needs rosbags: pip install 'cctnet-service[ros]'"
 NANOSECONDS = 1e-9
 
@@ -121,14 +131,52 @@ def read_poses(path: Path | str, topic: str, tf: TfFilter | None = None) -> Pose
     tf = tf or TfFilter()
     stamps: list[float] = []
     matrices: list[np.ndarray] = []
+    frames: set[str | None] = set()
     with open_bag(path) as reader:
         conns = _connections(reader, topic, POSE_TYPES)
         for conn, bag_ns, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, conn.msgtype)
-            for stamp, matrix in poses_of(conn.msgtype, msg, tf):
-                stamps.append(stamp if stamp > 0 else bag_ns * NANOSECONDS)
-                matrices.append(matrix)
+            for pose in poses_of(conn.msgtype, msg, tf):
+                stamps.append(pose.stamp if pose.stamp > 0 else bag_ns * NANOSECONDS)
+                matrices.append(pose.matrix)
+                frames.add(pose.frame)
     if not stamps:
         which = f" with child frame {tf.child!r}" if tf.child else ""
         raise BagError(f"topic {topic!r} holds no pose{which}")
-    return PoseTrack(stamps, matrices)
+    if len(frames) > 1:
+        raise BagError(f"topic {topic!r} holds poses of several frames: {', '.join(map(str, frames))}")
+    return PoseTrack(stamps, matrices, frames.pop())
+
+
+def read_static_tree(path: Path | str, topic: str = TF_STATIC) -> StaticTree:
+    """The fixed transforms of ``topic`` (empty when the bag has no such topic)."""
+    tree = StaticTree()
+    with open_bag(path) as reader:
+        conns = [c for c in reader.connections if c.topic == topic and c.msgtype in TF_TYPES]
+        if conns:
+            for conn, _, raw in reader.messages(connections=conns):
+                for parent, child, _, matrix in transforms_of(reader.deserialize(raw, conn.msgtype)):
+                    tree.add(parent, child, matrix)
+    return tree
+
+
+def sensor_track(path: Path | str, scan_topic: str, pose_topic: str, tf: TfFilter | None = None
+                 ) -> tuple[PoseTrack, str]:
+    """The poses of ``pose_topic`` as poses of the scans' frame, and a line saying how they were carried.
+
+    A track of another frame (odometry of ``base_link``, scans in ``velodyne``) is carried onto the scans'
+    frame by the ``/tf_static`` chain between the two; without one the poses are used as they are (said
+    in the line)."""
+    scan_frame = first_frame_id(path, scan_topic).lstrip("/")
+    tf = tf or TfFilter()
+    if tf.child is None:
+        tf = TfFilter(child=scan_frame, parent=tf.parent)
+    track = read_poses(path, pose_topic, tf)
+    if track.frame is None or not scan_frame or track.frame == scan_frame:
+        return track, f"poses of {track.frame or scan_frame or 'the scans'} used as the scans' poses"
+    extrinsic = read_static_tree(path).transform(track.frame, scan_frame)
+    if extrinsic is None:
+        return track, (f"poses are of {track.frame!r}, scans of {scan_frame!r}, and {TF_STATIC} has no chain "
+                       "between them: the poses are used as they are")
+    note = f"poses of {track.frame!r} carried to {scan_frame!r} by {TF_STATIC}"
+    return track.moved(extrinsic, scan_frame), note
