@@ -494,7 +494,7 @@ class Client:
         self,
         map_name: str,
         pose: Any,
-        points: np.ndarray,
+        points: np.ndarray | None = None,
         *,
         k: int = 5,
         add: bool = True,
@@ -504,15 +504,19 @@ class Client:
         filters: dict[str, Any] | None = None,
         metadata: dict[str, Any] | None = None,
         rerank: bool = True,
+        scan_bytes: bytes | None = None,
+        fmt: str | None = None,
     ) -> QueryResult:
-        meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, metadata, None)
+        """Query, then (``add``) insert; the scan as ``points`` or as ``scan_bytes`` of format ``fmt`` (e.g. a
+        ROS 2 PointCloud2 message as received, ``fmt="ros2_pointcloud2"``)."""
+        meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, metadata, fmt)
         meta.update(k=k, filters=filters or {}, rerank=rerank)
         return QueryResult.parse(
             self._call(
                 "POST",
                 f"/v1/maps/{map_name}/localize",
                 params={"add": str(add).lower()},
-                **_Requests.multipart(meta, [_scan_file(points, None, None)]),
+                **_Requests.multipart(meta, [_scan_file(points, scan_bytes, None)]),
             ).json()
         )
 

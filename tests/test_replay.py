@@ -174,3 +174,6 @@ def test_pointcloud2_cdr_content_type_on_keyframe_and_query_routes(drive, servic
         bad = c.post("/v1/maps/cdr/query", content=cdr[0][:40], headers={"Content-Type": MEDIA})
         assert bad.status_code == 400 and bad.json()["code"] == "bad_pointcloud2"
         assert "ends inside" in bad.json()["detail"]
+    with Client(service.url) as client:  # the Python client forwards the message bytes as they are
+        res = client.localize("cdr", pose_at(0.0, 0.0), scan_bytes=cdr[0], fmt="ros2_pointcloud2", add=False)
+        assert res.hits[0].keyframe_id == ids[0] and res.keyframe is None
