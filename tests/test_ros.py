@@ -173,6 +173,13 @@ def test_bag_scans_and_poses_read_back_exactly(tmp_path: Path, kind, pose_type):
         assert track.at(t, tolerance_s=0.01) is None  # 20 ms away: outside a 10 ms tolerance
 
 
+def test_a_bare_mcap_file_reads_like_its_bag(tmp_path: Path):
+    pts = _points(30)
+    bag = write_bag(tmp_path / "rec", "mcap", [make_cloud(pts)], [2.0], [np.eye(4)])
+    (scan,) = read_scans(next(bag.glob("*.mcap")), "/points")
+    assert np.array_equal(scan.points, pts) and scan.stamp == 2.0
+
+
 def test_bag_errors_name_the_topic(tmp_path: Path):
     bag = write_bag(tmp_path / "rec", "mcap", [make_cloud(_points(5))], [1.0], [np.eye(4)])
     with pytest.raises(BagError, match=r"no topic '/scan'.*/points \(sensor_msgs/msg/PointCloud2\)"):
