@@ -176,7 +176,8 @@ def replay(bag: str = typer.Argument(..., help="a ROS 1 .bag file or a ROS 2 bag
                                                              f"{len(result.closures)} loop closures")
     rate = len(result.scans) / result.seconds if result.seconds > 0 else 0.0
     typer.echo(f"{len(result.scans)} scans sent in {result.seconds:.1f} s ({rate:.1f} scans/s), "
-               f"{result.skipped_no_pose} without a pose within {settings.pose_tolerance_s} s skipped; "
+               f"{result.skipped_no_pose} without a pose within {settings.pose_tolerance_s} s and "
+               f"{result.skipped_empty} empty ones skipped; "
                f"{len(result.closures)} loop closures accepted of {result.hits} hits")
     typer.echo(result.pose_note)
     typer.echo(f"wrote {paths['csv']}, {paths['g2o']}, {paths['plot']}")

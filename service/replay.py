@@ -18,12 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from service.client import Client
+from service.client import BadRequest, Client
 from service.config import ReplaySettings
 from service.pose_graph import Closure, Edge, Vertex, closures_csv, g2o_text, relative_edge, vertex_of
 from service.ros.bags import read_scans, scan_count, sensor_track
 from service.ros.poses import TfFilter
 
+EMPTY_SCAN_CODE = "empty_scan"  # the service's 422 for a scan with no point in the sensor's view
 CSV_NAME = "closures.csv"
 G2O_NAME = "closures.g2o"
 PLOT_NAME = "closures.png"
@@ -55,6 +56,7 @@ class ReplayResult:
     closures: list[Closure] = field(default_factory=list)
     keyframe_poses: dict[int, np.ndarray] = field(default_factory=dict)  # every keyframe seen, by id
     skipped_no_pose: int = 0
+    skipped_empty: int = 0  # no finite point, or none in the map's sensor view (the service's empty_scan)
     pose_note: str = "no pose topic: no trajectory"
     hits: int = 0
     seconds: float = 0.0
@@ -87,11 +89,20 @@ def replay(client: Client, options: ReplayOptions, settings: ReplaySettings | No
                 if pose is None:
                     result.skipped_no_pose += 1
                     continue
-            res = client.localize(
-                options.map_name, pose if pose is not None else np.eye(4), scan.points, k=settings.k,
-                add=True, timestamp=scan.stamp, robot_id=options.robot_id, session_id=session,
-                filters={"exclude_session_within_s": settings.exclude_recent_s},
-                metadata={"bag": options.bag.name, "scan_index": scan.index})
+            if not len(scan.points):
+                result.skipped_empty += 1
+                continue
+            try:
+                res = client.localize(
+                    options.map_name, pose if pose is not None else np.eye(4), scan.points, k=settings.k,
+                    add=True, timestamp=scan.stamp, robot_id=options.robot_id, session_id=session,
+                    filters={"exclude_session_within_s": settings.exclude_recent_s},
+                    metadata={"bag": options.bag.name, "scan_index": scan.index})
+            except BadRequest as exc:
+                if exc.code != EMPTY_SCAN_CODE:
+                    raise
+                result.skipped_empty += 1  # a blank sweep (start-up, a blocked sensor) ends no replay
+                continue
             if res.keyframe is None:  # pragma: no cover - localize with add always returns the keyframe
                 raise RuntimeError("localize with add=true returned no keyframe")
             kf = res.keyframe

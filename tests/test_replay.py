@@ -145,10 +145,16 @@ def test_replay_sqlite3_bag_without_odometry_every_other_scan(tmp_path, drive, s
     assert (out / "closures.png").read_bytes().startswith(b"\x89PNG")
 
 
-def test_replay_errors_are_one_line(tmp_path, service):
-    bag = write_bag(tmp_path / "one", "mcap", [make_cloud(np.ones((4, 4), np.float32))], [T0])
-    result = CliRunner().invoke(app, ["replay", str(bag), "--topic", "/scan", "--map", "laps",
-                                      "--url", service.url, "--out", str(tmp_path / "o")])
+def test_replay_skips_empty_scans_and_errors_are_one_line(tmp_path, drive, service):
+    blank = make_cloud(np.full((8, 4), np.nan, np.float32))  # no finite point: skipped before sending
+    out_of_view = make_cloud(np.ones((4, 4), np.float32))  # 35 degrees up: the service's empty_scan
+    bag = write_bag(tmp_path / "one", "mcap", [blank, out_of_view, make_cloud(drive[0][0])],
+                    [T0, T0 + 0.1, T0 + 0.2])
+    args = [str(bag), "--map", "blank", "--geometry", json.dumps(TINY_GEOMETRY), "--url", service.url,
+            "--out", str(tmp_path / "o")]
+    printed = _replay([*args, "--topic", "/points", "--session", "blank"])
+    assert "1 scans sent" in printed and "2 empty ones skipped" in printed
+    result = CliRunner().invoke(app, ["replay", *args, "--topic", "/scan"])
     assert result.exit_code == 1 and "no topic '/scan'" in result.output
 
 
