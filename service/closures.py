@@ -11,9 +11,10 @@ from __future__ import annotations
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
+from service.pose_graph import Closure, Vertex, vertex_of
 from service.schemas import ClosurePublic, Hit, RelativePose
 from service.state import ServiceState
-from service.store.base import ClosureRecord, MapRecord, NewClosure
+from service.store.base import ClosureRecord, MapRecord, MapStore, NewClosure
 
 
 def closures_of(keyframe_id: int, hits: list[Hit]) -> list[NewClosure]:
@@ -48,3 +49,35 @@ def closure_public(record: MapRecord, c: ClosureRecord) -> ClosurePublic:
     return ClosurePublic(id=c.id, map=record.name, keyframe_id=c.keyframe_id,
                          matched_keyframe_id=c.matched_id, similarity=c.similarity, relative_pose=relative,
                          created_at=c.created_at)
+
+
+def all_closures(store: MapStore, map_id: int, page: int, most: int | None = None) -> list[ClosureRecord]:
+    """The map's closures in id order, read ``page`` at a time through ``list_closures``; at most ``most``
+    (None: all of them). Blocking: run it in a thread."""
+    out: list[ClosureRecord] = []
+    after = 0
+    while most is None or len(out) < most:
+        size = page if most is None else min(page, most - len(out))
+        batch = store.list_closures(map_id, after, size)
+        out += batch
+        if len(batch) < size:
+            break
+        after = batch[-1].id
+    return out
+
+
+def pose_graph_of(store: MapStore, map_id: int,
+                  records: list[ClosureRecord]) -> tuple[list[Vertex], list[Closure]]:
+    """The closures as service/pose_graph.py's: one ``Closure`` each (query = the new keyframe, keyframe =
+    the matched one, with their timestamps) and a ``VERTEX_SE2`` per keyframe they name, from its stored
+    pose seen from above, in id order. A closure whose keyframe was deleted after ``records`` were read
+    (so the closure went with it) is left out. Blocking: run it in a thread."""
+    frames = store.get_keyframes(map_id, sorted({i for c in records for i in (c.keyframe_id, c.matched_id)}))
+    kept = [c for c in records if c.keyframe_id in frames and c.matched_id in frames]
+    named = sorted({i for c in kept for i in (c.keyframe_id, c.matched_id)})
+    vertices = [vertex_of(i, frames[i].pose) for i in named]
+    closures = [Closure(query_id=c.keyframe_id, query_stamp=frames[c.keyframe_id].timestamp,
+                        keyframe_id=c.matched_id, keyframe_stamp=frames[c.matched_id].timestamp,
+                        similarity=c.similarity, overlap=c.verified_overlap, relative_matrix=c.relative_pose,
+                        information=c.information) for c in kept]
+    return vertices, closures

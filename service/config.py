@@ -73,6 +73,11 @@ class Settings(BaseSettings):
     max_batch_scans: int = Field(64, gt=0, description="most scans in one batch insert")
     max_k: int = Field(100, gt=0, description="largest k of a query")
     max_page: int = Field(500, gt=0, description="largest page of a list")
+    # GET /v1/maps/{map}/closures?format=g2o|csv answers every closure of the map in one body, built in
+    # memory (each closure and its two keyframe rows, about 4 KiB at the shipped 256-d descriptors); past
+    # this many the JSON list pages through them.
+    max_pose_graph_closures: int = Field(
+        20_000, gt=0, description="most closures in one pose-graph answer (format=g2o or csv)")
     max_import_bytes: int = Field(
         1024**3, gt=0, description="largest snapshot archive accepted by import (admin only)"
     )

@@ -132,9 +132,16 @@ class MapStore(ABC):
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
                    keep_range_images: bool, model_checksum: str,
                    store_column_features: bool = True,
-                   keyframes: Sequence[NewKeyframe] = ()) -> MapRecord:
-        """Raises MapExists when the name is taken. ``keyframes`` are inserted in the same transaction
-        (snapshot import: a crash leaves either the whole map or nothing)."""
+                   keyframes: Sequence[NewKeyframe] = (),
+                   closures: Sequence[NewClosure] = ()) -> MapRecord:
+        """Raises MapExists when the name is taken. ``keyframes`` and ``closures`` are inserted in the same
+        transaction (snapshot import: a crash leaves either the whole map or nothing).
+
+        In ``closures``, ``keyframe_id`` and ``matched_id`` are 0-based indices into ``keyframes``, not ids
+        (the new keyframes have none before the transaction): the store resolves each to the id it gave that
+        keyframe, and inserts the closures in list order (ids increasing) after the keyframes. An index out
+        of range raises ``ValueError`` and writes nothing. A port needs only this: insert the keyframes
+        collecting their ids in order, then the closures with ``ids[index]``, all in one transaction."""
 
     @abstractmethod
     def get_map(self, name: str) -> MapRecord | None: ...

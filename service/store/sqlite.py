@@ -172,7 +172,8 @@ class SqliteMapStore(MapStore):
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
                    keep_range_images: bool, model_checksum: str,
                    store_column_features: bool = True,
-                   keyframes: Sequence[NewKeyframe] = ()) -> MapRecord:
+                   keyframes: Sequence[NewKeyframe] = (),
+                   closures: Sequence[NewClosure] = ()) -> MapRecord:
         with self._tx() as cur:
             try:
                 cur.execute(
@@ -182,7 +183,14 @@ class SqliteMapStore(MapStore):
                      model_checksum, int(store_column_features)))
             except sqlite3.IntegrityError as exc:
                 raise MapExists(f"a map named {name!r} exists") from exc
-            self._insert_keyframes(cur, int(cur.lastrowid), keyframes)
+            map_id = int(cur.lastrowid)
+            ids = self._insert_keyframes(cur, map_id, keyframes)
+            now = time.time()
+            for c in closures:
+                if not (0 <= c.keyframe_id < len(ids) and 0 <= c.matched_id < len(ids)):
+                    raise ValueError(f"closure of keyframes {c.keyframe_id} and {c.matched_id}: indices into "
+                                     f"{len(ids)} keyframes")
+                self._insert_closure(cur, map_id, ids[c.keyframe_id], ids[c.matched_id], c, now)
             # Read back inside the transaction: once committed, an admin's delete of the new map may win the
             # lock first (it found the map by name), and a read-back after the commit would find nothing.
             record = self.get_map(name)
@@ -336,20 +344,29 @@ class SqliteMapStore(MapStore):
         with self._tx() as cur:
             for c in closures:
                 # both keyframes must still be in this map (a concurrent delete may have removed one)
-                cur.execute(
-                    "INSERT INTO closures(map_id, keyframe_id, matched_id, relative_pose, information,"
-                    " yaw_deg, verified_overlap, fitness_rmse_m, similarity, created_at)"
-                    " SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ? WHERE"
-                    " (SELECT COUNT(*) FROM keyframes WHERE map_id = ? AND id IN (?, ?)) = 2",
-                    (map_id, c.keyframe_id, c.matched_id, np.asarray(c.relative_pose, dtype="<f8").tobytes(),
-                     np.asarray(c.information, dtype="<f8").tobytes(), c.yaw_deg, c.verified_overlap,
-                     c.fitness_rmse_m, c.similarity, now, map_id, c.keyframe_id, c.matched_id))
-                if cur.rowcount:
+                if self._insert_closure(cur, map_id, c.keyframe_id, c.matched_id, c, now, check=True):
                     ids.append(int(cur.lastrowid))
             marks = ",".join("?" * len(ids))
             rows = self._all(f"SELECT {_CLOSURE_COLS} FROM closures WHERE id IN ({marks}) ORDER BY id",
                              tuple(ids)) if ids else []
         return [_closure(r) for r in rows]
+
+    @staticmethod
+    def _insert_closure(cur: sqlite3.Cursor, map_id: int, keyframe_id: int, matched_id: int, c: NewClosure,
+                        now: float, check: bool = False) -> bool:
+        """Insert ``c`` between the two keyframe ids (``c``'s own are ignored); with ``check``, only when both
+        keyframes are in the map. True when a row was inserted."""
+        values = (map_id, keyframe_id, matched_id, np.asarray(c.relative_pose, dtype="<f8").tobytes(),
+                  np.asarray(c.information, dtype="<f8").tobytes(), c.yaw_deg, c.verified_overlap,
+                  c.fitness_rmse_m, c.similarity, now)
+        sql = ("INSERT INTO closures(map_id, keyframe_id, matched_id, relative_pose, information, yaw_deg,"
+               " verified_overlap, fitness_rmse_m, similarity, created_at)"
+               " SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ?")
+        if check:
+            sql += " WHERE (SELECT COUNT(*) FROM keyframes WHERE map_id = ? AND id IN (?, ?)) = 2"
+            values += (map_id, keyframe_id, matched_id)
+        cur.execute(sql, values)
+        return cur.rowcount > 0
 
     def list_closures(self, map_id: int, after_id: int, limit: int) -> list[ClosureRecord]:
         rows = self._all(f"SELECT {_CLOSURE_COLS} FROM closures WHERE map_id = ? AND id > ? ORDER BY id "
