@@ -481,6 +481,11 @@ class Client:
             if cursor is None:
                 return
 
+    def pose_graph(self, map_name: str, fmt: str = "g2o") -> str:
+        """All of the map's loop closures as text: ``fmt="g2o"`` a 2-D pose graph, ``"csv"`` a CSV
+        (service/pose_graph.py's formats; parse g2o with ``service.pose_graph.parse_g2o``)."""
+        return self._call("GET", f"/v1/maps/{map_name}/closures", params={"format": fmt}).text
+
     # queries
     def query(
         self,
