@@ -74,8 +74,9 @@ class Settings(BaseSettings):
     max_k: int = Field(100, gt=0, description="largest k of a query")
     max_page: int = Field(500, gt=0, description="largest page of a list")
     # GET /v1/maps/{map}/closures?format=g2o|csv answers every closure of the map in one body, built in
-    # memory (each closure and its two keyframe rows, about 4 KiB at the shipped 256-d descriptors); past
-    # this many the JSON list pages through them.
+    # memory: at 20,000 closures a 1.7 MiB g2o body, 116 MiB heap peak and 2.5 s, 1.6x the JSON pages of the
+    # same closures (python -m bench.pose_graph_export, 2 shared cores at load 6). Past the cap the JSON list
+    # pages through them.
     max_pose_graph_closures: int = Field(
         20_000, gt=0, description="most closures in one pose-graph answer (format=g2o or csv)")
     max_import_bytes: int = Field(
