@@ -274,8 +274,10 @@ def _read_closures(members: dict[str, bytes], manifest: dict[str, Any], frames: 
         except InvalidRow as exc:
             raise _bad(f"row {line} of {CLOSURES}: {exc}") from exc
     promised = manifest.get("closures")
-    if isinstance(promised, bool) or promised != len(out):
-        raise _bad(f"manifest.json promises {promised!r} closures, the archive has {len(out)}")
+    if isinstance(promised, bool) or not isinstance(promised, int):
+        raise _bad("manifest.json of a version 2 snapshot needs closures, the count of closures.jsonl's rows")
+    if promised != len(out):
+        raise _bad(f"manifest.json promises {promised} closures, the archive has {len(out)}")
     return out
 
 

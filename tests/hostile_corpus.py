@@ -40,6 +40,7 @@ HEADER_BLOAT = 70 * 1024  # past model.formats.MAX_HEADER_BYTES (64 KiB)
 ABSURD_COUNT = 10**12
 BOMB_BYTES = 3 << 20  # zeros: under max_snapshot_bytes, far over the ratio
 FOUR_XX = frozenset(range(400, 500))
+DEEP_JSON = 1500  # nesting past the JSON decoder's recursion limit (1000), under the corpus's ratio limit
 
 
 @dataclass(frozen=True)
@@ -175,6 +176,26 @@ def _row_archive(row: dict[str, Any], **map_fields: Any) -> dict[str, Any]:
     return _import(_tar_gz([_member("manifest.json", manifest), _member("keyframes.jsonl", rows)]))
 
 
+def _closure(**overrides: Any) -> dict[str, Any]:
+    """A closures.jsonl row between :func:`_closure_archive`'s two keyframe rows that would import."""
+    row = {"keyframe_row": 1, "matched_row": 0, "relative_pose": np.eye(4).reshape(-1).tolist(),
+           "information": np.eye(6).reshape(-1).tolist(), "yaw_deg": 0.0, "verified_overlap": 0.9,
+           "fitness_rmse_m": 0.1, "similarity": 0.8}
+    row.update(overrides)
+    return row
+
+
+def _closure_archive(closure: dict[str, Any] | str) -> dict[str, Any]:
+    """A version 2 snapshot of two keyframe rows and the one closure row (a dict, or its text)."""
+    manifest = json.loads(_manifest())
+    manifest.update(version=2, keyframes=2, closures=1)
+    rows = (json.dumps(_row()) + "\n") * 2
+    line = closure if isinstance(closure, str) else json.dumps(closure)
+    return _import(_tar_gz([_member("manifest.json", json.dumps(manifest).encode()),
+                            _member("keyframes.jsonl", rows.encode()),
+                            _member("closures.jsonl", (line + "\n").encode())]))
+
+
 def _incompressible(n: int) -> str:
     """``n`` random letters: a long string that gzip cannot shrink past the corpus's ratio limit."""
     return "".join(np.random.default_rng(n).choice(list("abcdefghijklmnopqrstuvwxyz"), n))
@@ -238,6 +259,17 @@ def _hardening_cases(kf: str, query: str) -> list[Hostile]:
                 code="bad_snapshot"),
         Hostile("snapshot description of 100k characters", "POST", "/v1/maps/import",
                 _row_archive(_row(), description=_incompressible(100_000)), code="bad_snapshot"),
+        Hostile("snapshot closure of a keyframe row past the end", "POST", "/v1/maps/import",
+                _closure_archive(_closure(keyframe_row=2)), code="bad_snapshot"),
+        Hostile("snapshot closure index over int64", "POST", "/v1/maps/import",
+                _closure_archive(_closure(matched_row=2**70)), code="bad_snapshot"),
+        Hostile("snapshot closure NaN information", "POST", "/v1/maps/import",
+                _closure_archive(_closure(information=[float("nan")] * 36)), code="bad_snapshot"),
+        Hostile(f"snapshot closure nested {DEEP_JSON} deep", "POST", "/v1/maps/import",
+                _closure_archive(json.dumps(_closure(relative_pose="DEEP")).replace(
+                    '"DEEP"', "[" * DEEP_JSON + "]" * DEEP_JSON)), code="bad_snapshot"),
+        Hostile("snapshot closure unknown field", "POST", "/v1/maps/import",
+                _closure_archive(_closure(colour="red")), code="bad_snapshot"),
     ]
 
 
