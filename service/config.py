@@ -52,6 +52,7 @@ RECOGNIZER_FIELDS: dict[str, str] = {
 }
 DEFAULT_MODEL_PATH = PACKAGED_CHECKPOINT
 LOOPBACK_NAMES = ("localhost",)
+POSTGRES_SCHEMES = ("postgresql://", "postgres://")
 
 
 class Settings(BaseSettings):
@@ -63,6 +64,25 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)
     data_dir: Path = Field(Path("data"), description="directory of the embedded SQLite store")
     model_path: Path = Field(DEFAULT_MODEL_PATH, description="CCTNet checkpoint (model.checkpoint format)")
+    # The store of record (service/store/open.py): unset = the embedded SQLite file in data_dir (one process);
+    # a postgresql:// URL = PostgreSQL, which several replicas share, each following its change feed
+    # (service/feed.py). Install the `postgres` extra for it.
+    database_url: str | None = Field(None, description="postgresql://user@host:port/db to share the store "
+                                     "between replicas; unset = SQLite in data_dir")
+    database_pool_min: int = Field(1, ge=1, description="PostgreSQL: connections the pool keeps open")
+    database_pool_max: int = Field(8, ge=1, description="PostgreSQL: most connections of the pool; each "
+                                   "running store call holds one")
+    database_connect_timeout_s: float = Field(30.0, gt=0, allow_inf_nan=False,
+                                              description="PostgreSQL: wait this long for a connection")
+    # The change feed (service/feed.py). A follower wakes on NOTIFY, and reads the log at least every
+    # feed_poll_s without one, which bounds how late a missed notification leaves it. It counts as caught up
+    # (GET /readyz) while its last complete read of the log is at most feed_stale_s old.
+    feed_poll_s: float = Field(1.0, gt=0, allow_inf_nan=False,
+                               description="PostgreSQL: longest wait for a change notification")
+    feed_batch: int = Field(500, gt=0, description="PostgreSQL: change-log rows read at a time")
+    feed_stale_s: float = Field(5.0, gt=0, allow_inf_nan=False,
+                                description="PostgreSQL: a replica whose last complete read of the change "
+                                "log is older than this is not ready (GET /readyz)")
 
     auth_enabled: bool = Field(True, description="require API keys; may be false only on a loopback host")
     api_key_header: str = "X-API-Key"
@@ -252,6 +272,10 @@ class Settings(BaseSettings):
 
     def check(self) -> None:
         """Refuse unsafe combinations (raises ValueError with the reason)."""
+        if self.database_url is not None and not self.database_url.startswith(POSTGRES_SCHEMES):
+            raise ValueError(f"CCTNET_DATABASE_URL must start with {' or '.join(POSTGRES_SCHEMES)}")
+        if self.database_pool_min > self.database_pool_max:
+            raise ValueError("CCTNET_DATABASE_POOL_MIN exceeds CCTNET_DATABASE_POOL_MAX")
         if not self.auth_enabled and not self.host_is_loopback():
             raise ValueError(
                 f"auth may be disabled only on a loopback host, not on {self.host!r}; "

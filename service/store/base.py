@@ -1,4 +1,5 @@
-"""The ``MapStore`` interface: the seam where another database (e.g. PostgreSQL) can back the service.
+"""The ``MapStore`` interface, with two implementations: SQLite (embedded, one process) and PostgreSQL
+(shared by several replicas, with a change feed that keeps each replica's FAISS indexes in step).
 
 The store is the source of truth. Every method that writes returns only after the write is durable.
 Blobs (column features, range images) are opaque compressed bytes here; service/codec.py packs them.
@@ -9,6 +10,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -101,7 +103,55 @@ class MapSnapshotRows:
     keyframes: list[tuple[KeyframeRecord, bytes, bytes | None]] = field(default_factory=list)
 
 
+class ChangeKind(StrEnum):
+    """What a change-log row says happened (service/feed.py applies each to a replica's indexes)."""
+
+    MAP_CREATED = "map_created"
+    MAP_IMPORTED = "map_imported"
+    MAP_DELETED = "map_deleted"
+    MAP_REEMBEDDED = "map_reembedded"
+    KEYFRAMES_ADDED = "keyframes_added"
+    KEYFRAME_DELETED = "keyframe_deleted"
+
+
+@dataclass(frozen=True)
+class Change:
+    """One row of a store's change log, written in the transaction of the write it describes."""
+
+    seq: int  # increases in commit order
+    kind: ChangeKind
+    map_id: int
+    map_name: str
+    keyframe_ids: tuple[int, ...] = ()
+
+
+class ChangeFeed(ABC):
+    """A store's ordered change log, for replicas that share the store (service/feed.py follows it)."""
+
+    @abstractmethod
+    def head(self) -> int:
+        """The newest sequence number (0 for an empty log)."""
+
+    @abstractmethod
+    def changes_after(self, seq: int, limit: int) -> list[Change]:
+        """Up to ``limit`` changes with a sequence number above ``seq``, in order."""
+
+    @abstractmethod
+    def wait(self, timeout_s: float) -> bool:
+        """Block until the log may have grown (True) or ``timeout_s`` passed (False). A wake-up is only a
+        hint: a follower reads ``changes_after`` its own position either way, so a missed one costs at most
+        ``timeout_s`` of delay."""
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+
 class MapStore(ABC):
+    def open_change_feed(self) -> ChangeFeed | None:
+        """The store's change feed, or None when the store has no other writer than this process
+        (SQLite): then this process's own writes are all that changes its indexes."""
+        return None
+
     # ------------------------------------------------------------------ maps
     @abstractmethod
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
