@@ -1,5 +1,6 @@
-"""``create_app(settings)``: the FastAPI application. The lifespan loads the model, opens the store and
-rebuilds every map's FAISS index from it; the routers in service/api/ do the rest."""
+"""``create_app(settings)``: the FastAPI application. The lifespan loads the model, opens the store,
+rebuilds every map's FAISS index from it and, when the store is shared by several replicas (PostgreSQL),
+follows its change feed (service/feed.py); the routers in service/api/ do the rest."""
 
 from __future__ import annotations
 
@@ -33,14 +34,14 @@ def load_state(state: ServiceState) -> None:
     from service.encoder import BatchEncoder
     from service.index import IndexRegistry
     from service.indexing import index_map
-    from service.store.sqlite import SqliteMapStore
+    from service.store.open import open_store
 
     settings = state.settings
     if not settings.model_path.is_file():
         raise ModelFileMissing(f"model checkpoint not found: {settings.model_path} "
                                "(set CCTNET_MODEL_PATH or pass --model)")
     state.model = load_model(settings.model_path)
-    state.store = SqliteMapStore(settings.db_path)
+    state.store = open_store(settings)
     runner: Any = state.model
     if settings.encoder_backend == "onnx":
         from model.onnx_encoder import OnnxEncoder
@@ -53,6 +54,8 @@ def load_state(state: ServiceState) -> None:
     state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,
                                   settings.hnsw_ef_search, settings.bev_grid_cache_per_map,
                                   settings.bev_config().cells)
+    feed = state.store.open_change_feed()
+    position = feed.head() if feed is not None else 0  # before the rebuild: see service/feed.py
     after = None
     while True:
         page = state.store.list_maps(after, MAP_PAGE)
@@ -61,11 +64,19 @@ def load_state(state: ServiceState) -> None:
         if len(page) < MAP_PAGE:
             break
         after = page[-1].name
+    if feed is not None:
+        from service.feed import FeedFollower
+
+        state.follower = FeedFollower(state, feed, position)
+        state.follower.catch_up()
+        state.follower.start()
     state.ready = True
 
 
 def close_state(state: ServiceState) -> None:
     state.ready = False
+    if state.follower is not None:
+        state.follower.stop()
     if state.encoder is not None:
         state.encoder.stop()
     if state.store is not None:

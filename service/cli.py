@@ -60,7 +60,8 @@ def serve(host: str = typer.Option(None, help="bind address [CCTNET_HOST, 127.0.
           model: str = typer.Option(None, help="checkpoint [CCTNET_MODEL_PATH, model/weights/cctnet.pt]"),
           no_auth: bool = typer.Option(False, "--no-auth",
                                        help="disable API keys (loopback hosts only)")) -> None:
-    """Run the web service (uvicorn) on the embedded SQLite store."""
+    """Run the web service (uvicorn) on the embedded SQLite store, or on PostgreSQL when
+    CCTNET_DATABASE_URL is set (several replicas may share it)."""
     settings = _service_settings(host=host, port=port, data_dir=data_dir, model_path=model,
                                  auth_enabled=False if no_auth else None)
     if not settings.model_path.is_file():
@@ -82,14 +83,15 @@ def serve(host: str = typer.Option(None, help="bind address [CCTNET_HOST, 127.0.
 def create_key(role: str = typer.Option(..., help="read, write or admin"),
                name: str = typer.Option("cli", help="a label for the key"),
                data_dir: str = typer.Option(None, help="store directory [CCTNET_DATA_DIR, ./data]")) -> None:
-    """Create an API key in the store and print it once (only its hash is kept)."""
+    """Create an API key in the store (CCTNET_DATABASE_URL's, else the data dir's) and print it once (only
+    its hash is kept)."""
     from service.auth import ROLE_RANK, generate_key, hash_key
-    from service.store.sqlite import SqliteMapStore
+    from service.store.open import open_store
 
     if role not in ROLE_RANK:
         raise typer.BadParameter(f"role must be one of {', '.join(ROLE_RANK)}", param_hint="--role")
     settings = _service_settings(data_dir=data_dir)
-    store = SqliteMapStore(settings.db_path)
+    store = open_store(settings)
     key = generate_key()
     store.add_api_key(name, role, hash_key(key))
     store.close()

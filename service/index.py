@@ -4,7 +4,9 @@ The index is derived data: it is rebuilt from the store at start-up and kept in 
 Inner product on unit vectors is the cosine, so Eq. 11 similarity is ``(ip + 1) / 2``. Next to the vectors
 the index keeps what the query filters need (position, time, session, insertion order), so filtering
 never touches the store. A delete rebuilds the FAISS structure from the kept vectors (deletes are rare;
-HNSW has no true delete).
+HNSW has no true delete), and the deleted id is remembered: ids are never reused, so an add of it that
+arrives after the delete (a request that raced the delete, or a replica's change feed replaying an older
+insert, service/feed.py) is stale and skipped, and a deleted keyframe never comes back.
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ class MapIndex:
         self._sessions: list[str] = []
         self._ring_keys: np.ndarray | None = None  # [n, rings] float32, NaN rows where unknown
         self._row_of: dict[int, int] = {}  # keyframe id -> row
+        self._removed: set[int] = set()  # deleted keyframe ids: never added again
         self._faiss = self._new_faiss()
         # the BEV grids of recently re-ranked keyframes (service/bev_cache.py), dropped with their keyframes
         self.bev_grids = BevGridCache(bev_grid_capacity, bev_grid_cells or BevConfig().cells)
@@ -74,23 +77,25 @@ class MapIndex:
     def __len__(self) -> int:
         return len(self._ids)
 
-    def add(self, entries: Iterable[Entry]) -> None:
-        """Append entries; one whose keyframe is already indexed is skipped (an insert racing a re-embed's
-        rebuild may find its row already read from the store)."""
+    def add(self, entries: Iterable[Entry]) -> int:
+        """Append entries; returns how many were new. One whose keyframe is already indexed is skipped (an
+        insert racing a re-embed's rebuild may find its row already read from the store; a replica's change
+        feed replays its own inserts), and so is one that was deleted."""
         entries = list(entries)
         with self._lock:
-            self._add_locked(entries)
+            return self._add_locked(entries)
 
-    def _add_locked(self, entries: list[Entry]) -> None:
+    def _add_locked(self, entries: list[Entry]) -> int:
         present: set[int] = set()  # ids of this batch; those already indexed are in self._row_of
         fresh = []
         for e in entries:
-            if e.keyframe_id not in self._row_of and e.keyframe_id not in present:
-                present.add(e.keyframe_id)
+            kid = e.keyframe_id
+            if kid not in self._row_of and kid not in present and kid not in self._removed:
+                present.add(kid)
                 fresh.append(e)
         entries = fresh
         if not entries:
-            return
+            return 0
         vecs = np.stack([np.asarray(e.descriptor, dtype=np.float32) for e in entries])
         if vecs.shape[1] != self.dim:
             raise ValueError(f"descriptor dim {vecs.shape[1]} != index dim {self.dim}")
@@ -109,6 +114,7 @@ class MapIndex:
         self._times = np.concatenate([self._times, [e.timestamp for e in entries]])
         self._sessions.extend(e.session_id for e in entries)
         self._append_ring_keys(entries)
+        return len(entries)
 
     def _append_ring_keys(self, entries: list[Entry]) -> None:
         known = [e.ring_key for e in entries if e.ring_key is not None]
@@ -124,8 +130,10 @@ class MapIndex:
         self._ring_keys = np.concatenate([self._ring_keys, rows])
 
     def remove(self, keyframe_ids: Iterable[int]) -> int:
+        """Drop these keyframes (returns how many were indexed) and refuse any later add of them."""
         drop = set(keyframe_ids)
         with self._lock:
+            self._removed |= drop
             keep = np.array([i not in drop for i in self._ids], dtype=bool)
             removed = int((~keep).sum())
             if removed == 0:
@@ -147,7 +155,8 @@ class MapIndex:
 
     def replace_all(self, entries: Iterable[Entry]) -> None:
         """Drop everything and add ``entries`` (re-embedding). ``entries`` (a store read) is consumed before
-        the lock is taken, so searches meanwhile see the old contents, never an empty or half-built index."""
+        the lock is taken, so searches meanwhile see the old contents, never an empty or half-built index.
+        Deleted ids stay deleted (the read may predate a delete)."""
         entries = list(entries)
         with self._lock:
             self._ids, self._sessions = [], []

@@ -50,6 +50,6 @@ async def add_keyframes(state: ServiceState, record: MapRecord, metas: list[Keyf
         added = await run_in_threadpool(state.store.add_keyframes, record.id, frames)
     except MapGone as exc:
         raise ApiError(404, "map_not_found", f"map {record.name!r} was deleted") from exc
-    get_index(state, record).add(entry_of(kf) for kf in added)
-    state.metrics.keyframes.labels(record.name).inc(len(added))
+    new = get_index(state, record).add(entry_of(kf) for kf in added)  # 0 if the change feed came first
+    state.metrics.keyframes.labels(record.name).inc(new)
     return added

@@ -422,6 +422,11 @@ class ReadyOut(BaseModel):
     ready: bool
     model_loaded: bool
     maps: int
+    caught_up: bool = Field(True, description="this replica's indexes hold every write of the shared store "
+                            "(PostgreSQL: its change feed was read to the end within CCTNET_FEED_STALE_S); "
+                            "always true on the embedded SQLite store")
+    feed_sequence: int | None = Field(None, description="the last change-feed entry applied; null without "
+                                      "a shared store")
 
 
 class ModelInfo(BaseModel):

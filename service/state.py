@@ -22,4 +22,10 @@ class ServiceState:
     model: Any = None  # model.checkpoint.LoadedModel
     encoder: Any = None  # service.encoder.BatchEncoder
     indexes: Any = None  # service.index.IndexRegistry
+    follower: Any = None  # service.feed.FeedFollower, with a store shared between replicas (PostgreSQL)
     ready: bool = False
+
+    def caught_up(self) -> bool:
+        """Whether this replica's indexes hold every write the store had a moment ago: always, for a store
+        that no one else writes (SQLite); with a shared one, while its change feed is followed."""
+        return self.follower is None or self.follower.caught_up()

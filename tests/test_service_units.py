@@ -344,9 +344,12 @@ def test_index_ring_keys_of_follows_the_rows_through_adds_removes_and_rebuilds()
     index.remove([100, 102])
     np.testing.assert_array_equal(index.ring_keys_of([103]), [keys[3]])  # rows moved, the key followed
     assert np.isnan(index.ring_keys_of([100])).all()
-    index.replace_all(entries[2:])
-    np.testing.assert_array_equal(index.ring_keys_of([102, 103]), [keys[2], keys[3]])
-    assert np.isnan(index.ring_keys_of([101])).all()
+    index.replace_all(entries[1:])  # a rebuild from a store read that predates the delete of 102
+    assert len(index) == 2  # 101 and 103: a deleted keyframe stays deleted
+    got = index.ring_keys_of([101, 102, 103])
+    np.testing.assert_array_equal(got[2], keys[3])
+    assert np.isnan(got[0]).all() and np.isnan(got[1]).all()  # no key; deleted
+    assert index.add(entries[2:3]) == 0 and len(index) == 2  # nor does an add bring it back
 
 
 def test_candidate_ring_keys_come_from_the_index_and_missing_ones_from_the_image():

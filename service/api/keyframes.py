@@ -86,6 +86,6 @@ async def delete_keyframe(map_name: str, keyframe_id: RowId, state: State, _: Wr
     record = maps.get_map(state, map_name)
     if not await run_in_threadpool(state.store.delete_keyframe, record.id, keyframe_id):
         raise ApiError(404, "keyframe_not_found", f"map {map_name!r} has no keyframe {keyframe_id}")
-    maps.get_index(state, record).remove([keyframe_id])
-    state.metrics.keyframes.labels(record.name).dec()
+    if maps.get_index(state, record).remove([keyframe_id]):  # not if the change feed came first
+        state.metrics.keyframes.labels(record.name).dec()
     return Response(status_code=204)

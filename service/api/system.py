@@ -19,11 +19,19 @@ async def health() -> HealthOut:
 
 @router.get("/readyz", operation_id="ready", response_model=ReadyOut, responses={503: {"model": ReadyOut}})
 async def ready(response: Response, state: AnyState) -> ReadyOut:
-    """Readiness: model loaded and indexes rebuilt. Open (no API key); 503 until ready."""
-    if not state.ready:
+    """Readiness: model loaded, indexes rebuilt and, with a store shared by replicas (PostgreSQL), the
+    change feed caught up (``caught_up``; its position in ``feed_sequence``). Open (no API key); 503 until
+    ready."""
+    follower = state.follower
+    position = follower.position if follower is not None else None
+    caught_up = state.caught_up()
+    if not state.ready or not caught_up:
         response.status_code = 503
-        return ReadyOut(ready=False, model_loaded=state.model is not None, maps=0)
-    return ReadyOut(ready=True, model_loaded=True, maps=len(state.indexes.total()))
+        return ReadyOut(ready=False, model_loaded=state.model is not None,
+                        maps=len(state.indexes.total()) if state.ready else 0, caught_up=caught_up,
+                        feed_sequence=position)
+    return ReadyOut(ready=True, model_loaded=True, maps=len(state.indexes.total()), caught_up=True,
+                    feed_sequence=position)
 
 
 @router.get("/metrics", operation_id="metrics", response_class=Response, responses=errors(),
