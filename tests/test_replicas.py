@@ -120,9 +120,10 @@ def test_concurrent_writers_on_both_replicas_leave_indexes_equal_to_the_store(re
                 if r.status_code != 201:
                     errors.append(r.text)
                     return
-                if i % 3 == 2:  # delete its own keyframe, sometimes the other replica's index gets it first
-                    if c.delete(f"/v1/maps/busy/keyframes/{r.json()['id']}").status_code != 204:
-                        errors.append("delete refused")
+                # every third one deleted again at once: the feed may bring the add to the other replica
+                # before or after the delete
+                if i % 3 == 2 and c.delete(f"/v1/maps/busy/keyframes/{r.json()['id']}").status_code != 204:
+                    errors.append("delete refused")
 
     threads = [threading.Thread(target=write, args=(r, w)) for w, r in enumerate((a, b, a, b), start=1)]
     for t in threads:
@@ -160,7 +161,8 @@ def test_sigkill_of_one_replica_during_writes_loses_no_acknowledged_write(replic
                 acked[replica.name].append(r.json()["id"])
                 seed += 1
 
-    threads = [threading.Thread(target=write, args=(a, 10_000)), threading.Thread(target=write, args=(b, 20_000))]
+    threads = [threading.Thread(target=write, args=(a, 10_000)),
+               threading.Thread(target=write, args=(b, 20_000))]
     for t in threads:
         t.start()
     eventually(lambda: len(acked["a"]) >= 3, what="A acknowledges writes")
