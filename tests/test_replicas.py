@@ -139,6 +139,29 @@ def test_concurrent_writers_on_both_replicas_leave_indexes_equal_to_the_store(re
         assert ca.get("/v1/maps/busy").json()["stats"]["keyframes"] == 16
 
 
+def test_a_map_reembedded_on_one_replica_is_searchable_on_the_others(replicas, tmp_path):
+    """Replica C runs another model and writes a map; A and B cannot search it (409) until A re-embeds it
+    with theirs, after which B, following the feed, answers from the new descriptors."""
+    a, b, url = replicas
+    c = Replica(tmp_path, "c", make_checkpoint(tmp_path / "other.pt", seed=1), url)
+    try:
+        c.start()
+        with _client(a) as ca, _client(b) as cb, _client(c) as cc:
+            assert cc.post("/v1/maps", json={"name": "old", "geometry": TINY_GEOMETRY}).status_code == 201
+            for seed in (21, 22, 23):
+                assert add_keyframe(cc, "old", seed).status_code == 201
+            assert indexed_ids(cc, "old") == stored_ids(cc, "old")
+            r = cb.post("/v1/maps/old/query", files={"scan": ("q.bin", b"\0" * 16)}, data={"meta": "{}"})
+            assert r.status_code == 409 and r.json()["code"] == "map_needs_reembed"
+            assert ca.post("/v1/maps/old/reembed").status_code == 200
+            store = stored_ids(cb, "old")
+            eventually(lambda: indexed_ids(cb, "old") == store, what="B searches the re-embedded map")
+            r = cc.post("/v1/maps/old/query", files={"scan": ("q.bin", b"\0" * 16)}, data={"meta": "{}"})
+            assert r.status_code == 409  # now C's model is the other one
+    finally:
+        c.close()
+
+
 def test_sigkill_of_one_replica_during_writes_loses_no_acknowledged_write(replicas):
     a, b, _ = replicas
     with _client(b) as cb:
