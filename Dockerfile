@@ -1,5 +1,6 @@
 # CCTNet place-recognition service, CPU only. Build: docker build -t cctnet-service .
-# Same install as CI (`make test`): pip upgrade, then the project itself; torch comes from the CPU wheel index.
+# Same install as CI (`make test`): pip upgrade, then the project itself with the PostgreSQL driver (the
+# `postgres` extra, for CCTNET_DATABASE_URL); torch comes from the CPU wheel index.
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -14,8 +15,10 @@ COPY model ./model
 COPY service ./service
 COPY sim ./sim
 COPY bench ./bench
+# DL3013 reads ".[postgres]" as an unpinned package; it is this project, whose pins are in pyproject.toml.
+# hadolint ignore=DL3013
 RUN python -m pip install --no-cache-dir --upgrade "pip==26.3" \
-    && python -m pip install --no-cache-dir .
+    && python -m pip install --no-cache-dir ".[postgres]"
 
 RUN useradd --create-home --uid 10001 cctnet \
     && mkdir -p /data \

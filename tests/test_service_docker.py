@@ -46,7 +46,7 @@ def test_every_copied_path_exists_and_is_not_dockerignored():
 def test_image_runs_the_ci_install_as_non_root_with_healthcheck_and_volume():
     text = DOCKERFILE.read_text()
     assert re.search(r"^FROM python:3\.11", text, re.M)  # pyproject: requires-python 3.11
-    assert "pip install --no-cache-dir ." in text
+    assert 'pip install --no-cache-dir ".[postgres]"' in text  # the project, with the PostgreSQL driver
     makefile = (ROOT / "Makefile").read_text()
     assert "pip install -q --upgrade pip" in makefile and "pip install -q -e '.[dev]'" in makefile
     assert "download.pytorch.org/whl/cpu" in text  # CPU torch wheels
@@ -84,3 +84,34 @@ def test_the_image_compose_and_the_load_test_run_with_the_same_malloc_settings()
     for name, value in DEPLOYMENT_MALLOC_ENV.items():
         assert re.search(rf"^\s+{name}={value}\b", dockerfile, re.M), f"Dockerfile: {name}={value}"
         assert re.search(rf'^\s+{name}: "{value}"$', compose, re.M), f"docker-compose.yml: {name}: {value}"
+
+
+def test_compose_file_parses_into_the_two_deployments():
+    """Docker does not run on the build machines: the compose file is checked as YAML, against what it
+    must wire together (the PostgreSQL URL of both replicas, nginx's upstreams, one image)."""
+    import yaml
+
+    doc = yaml.safe_load(COMPOSE.read_text())
+    services = doc["services"]
+    profiles = {name: tuple(svc.get("profiles", ())) for name, svc in services.items()}
+    assert profiles == {"cctnet": ("single",), "postgres": ("replicas",), "cctnet-a": ("replicas",),
+                        "cctnet-b": ("replicas",), "nginx": ("replicas",)}
+    assert services["cctnet"]["environment"]["CCTNET_DATA_DIR"] == "/data"
+    assert "CCTNET_DATABASE_URL" not in services["cctnet"]["environment"]  # the SQLite default
+    pg = services["postgres"]
+    assert pg["image"].startswith("postgres:") and pg["environment"]["POSTGRES_DB"] == "cctnet"
+    for name in ("cctnet-a", "cctnet-b"):
+        svc = services[name]
+        assert svc["build"] == "." and svc["image"] == services["cctnet"]["image"]
+        url = svc["environment"]["CCTNET_DATABASE_URL"]
+        assert url.startswith("postgresql://cctnet:") and url.endswith("@postgres:5432/cctnet")
+        assert svc["depends_on"]["postgres"]["condition"] == "service_healthy"
+        assert "ports" not in svc  # reached through nginx only
+    nginx = services["nginx"]
+    assert nginx["image"].startswith("nginx:") and nginx["ports"] == ["8000:80"]
+    mount = nginx["volumes"][0].split(":")
+    conf = (ROOT / mount[0]).read_text()
+    assert mount[1] == "/etc/nginx/conf.d/default.conf"
+    assert re.findall(r"^\s*server (\S+?):8000\b", conf, re.M) == ["cctnet-a", "cctnet-b"]
+    assert "non_idempotent" not in re.sub(r"#.*", "", conf)  # a POST is never sent to a second replica
+    assert set(doc["volumes"]) == {"cctnet-data", "cctnet-pg"}
