@@ -12,9 +12,9 @@ The script creates a database of its own on that server (dropped at the end), st
 ``--keyframes`` simulated 64-beam scans through A.
 
 * Visibility: ``--writes`` keyframes are posted to A one at a time; from the moment A answers 201, B's
-  ``cctnet_map_keyframes`` gauge (``/metrics``; the follower raises it when it puts a keyframe into B's
-  index, service/feed.py) is polled until it counts the new keyframe. p50/p95 of that delay, which
-  includes the polling's own period (``POLL_S``).
+  ``feed_sequence`` (``GET /readyz``; the follower advances it after it has put the change into B's index,
+  service/feed.py) is polled until it passes the write. p50/p95 of that delay; it includes up to one probe
+  round trip (reported) and the polling period (``POLL_S``). CPU per write on A and on B, from /proc.
 * Throughput: ``--clients`` robots post queries back to back for ``--duration`` seconds, first all to A
   (B idle), then spread round-robin over A and B, alternating for ``--rounds`` rounds; requests/s of each,
   the ratio, and the CPU seconds the servers spent (``/proc/PID/stat``) per request.
@@ -67,33 +67,36 @@ def rss_of(pid: int) -> float:
     return 0.0
 
 
-def indexed_count(url: str) -> int:
+def feed_position(probe: Any) -> int:
+    """The last change B has applied to its indexes (``GET /readyz``, the cheapest route)."""
+    return int(probe.get("/readyz").json()["feed_sequence"])
+
+
+def visibility(url_a: str, url_b: str, scans: list[np.ndarray],
+               writes: int) -> tuple[list[float], list[float]]:
+    """Milliseconds from A's 201 until B has applied the write to its index, one write at a time (nothing
+    else writes, so the write is the change after B's position before it), and the round trip of one probe
+    of B (the resolution: a delay is measured up to the answer of the first probe that sees the write)."""
     import httpx
 
-    for line in httpx.get(f"{url}/metrics", timeout=10.0).text.splitlines():
-        if line.startswith(f'cctnet_map_keyframes{{map="{MAP_NAME}"}}'):
-            return int(float(line.split()[-1]))
-    return 0
-
-
-def visibility(url_a: str, url_b: str, scans: list[np.ndarray], writes: int) -> list[float]:
-    """Milliseconds from A's 201 until B's index holds the keyframe, one write at a time."""
     from service.client import Client
 
-    delays = []
-    with Client(url_a) as a:
+    delays, probes = [], []
+    with Client(url_a) as a, httpx.Client(base_url=url_b, timeout=10.0) as b:
         for i in range(writes):
-            before = indexed_count(url_b)
+            t0 = time.perf_counter()
+            before = feed_position(b)
+            probes.append((time.perf_counter() - t0) * 1e3)
             a.add_keyframe(MAP_NAME, np.eye(4), scans[i % len(scans)], timestamp=10_000.0 + i,
                            session_id="visibility")
             acked = time.perf_counter()
             deadline = acked + VISIBLE_TIMEOUT_S
-            while indexed_count(url_b) <= before:
+            while feed_position(b) <= before:
                 if time.perf_counter() > deadline:
                     raise RuntimeError(f"write {i} not visible on B within {VISIBLE_TIMEOUT_S} s")
                 time.sleep(POLL_S)
             delays.append((time.perf_counter() - acked) * 1e3)
-    return delays
+    return delays, probes
 
 
 async def _load(urls: list[str], scans: list[np.ndarray], clients: int, duration_s: float) -> dict[str, Any]:
@@ -207,7 +210,8 @@ def main() -> None:
     parser.add_argument("--scans", type=int, default=24, help="distinct simulated scans")
     parser.add_argument("--writes", type=int, default=40, help="visibility samples")
     parser.add_argument("--clients", type=int, default=8)
-    parser.add_argument("--duration", type=float, default=15.0, help="seconds per throughput run")
+    parser.add_argument("--duration", type=float, default=15.0,
+                        help="seconds per throughput run; 0 = no throughput runs")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--index-keyframes", type=int, default=100_000)
     parser.add_argument("--out", type=Path, default=None)
@@ -238,8 +242,12 @@ def main() -> None:
             try:
                 rss_start = [rss_of(s.pid) for s in services]
                 build_map(services[0].url, scans, args.keyframes)
-                delays = visibility(services[0].url, services[1].url, scans, args.writes)
-                tput = throughput(services, scans, args.clients, args.duration, args.rounds)
+                cpu0 = [cpu_seconds(s.pid) for s in services]
+                delays, probes = visibility(services[0].url, services[1].url, scans, args.writes)
+                write_cpu_ms = [1e3 * (cpu_seconds(s.pid) - c) / args.writes
+                                for s, c in zip(services, cpu0, strict=True)]
+                tput = (throughput(services, scans, args.clients, args.duration, args.rounds)
+                        if args.duration > 0 else None)
                 rss_end = [rss_of(s.pid) for s in services]
             finally:
                 for s in services:
@@ -254,21 +262,29 @@ def main() -> None:
     memory = index_memory(dim, args.index_keyframes, rings)
     d = np.asarray(delays)
     visible = {"writes": len(delays), "p50_ms": float(np.percentile(d, 50)),
-               "p95_ms": float(np.percentile(d, 95)), "max_ms": float(d.max()), "poll_ms": POLL_S * 1e3}
+               "p95_ms": float(np.percentile(d, 95)), "max_ms": float(d.max()), "poll_ms": POLL_S * 1e3,
+               "probe_round_trip_p50_ms": float(np.median(probes)),
+               # CPU per single-keyframe write: on A (decode, encode, ring key, insert) and on B (following
+               # it; both include serving the /metrics polls of the measurement)
+               "cpu_ms_per_write_a": write_cpu_ms[0], "cpu_ms_per_write_b": write_cpu_ms[1]}
     payload = {"checkpoint": str(args.checkpoint), "keyframes": args.keyframes, "clients": args.clients,
                "duration_s": args.duration, "rounds": args.rounds, "visibility": visible,
                "throughput": tput, "replica_rss_mib": {"start": rss_start, "end": rss_end},
                "index_memory": memory, "database": db}
     path = write_result("replicas", payload, args.out)
-    print(format_table([{"measure": "A write -> B index p50 ms", "value": visible["p50_ms"]},
-                        {"measure": "A write -> B index p95 ms", "value": visible["p95_ms"]},
-                        {"measure": "queries/s, one replica", "value": tput["one"]["rps"]},
-                        {"measure": "queries/s, two replicas", "value": tput["two"]["rps"]},
-                        {"measure": "two / one", "value": tput["two_over_one"]},
-                        {"measure": "server CPU ms per query (one)",
-                         "value": tput["one"]["cpu_ms_per_request"]},
-                        {"measure": "index bytes per keyframe", "value": memory["bytes_per_keyframe"]},
-                        {"measure": "database bytes per keyframe", "value": db["bytes_per_keyframe"]}]))
+    rows = [{"measure": "A write -> B index p50 ms", "value": visible["p50_ms"]},
+            {"measure": "A write -> B index p95 ms", "value": visible["p95_ms"]},
+            {"measure": "one probe of B, p50 ms", "value": visible["probe_round_trip_p50_ms"]},
+            {"measure": "CPU ms per write on A", "value": visible["cpu_ms_per_write_a"]},
+            {"measure": "CPU ms per write on B (following)", "value": visible["cpu_ms_per_write_b"]}]
+    if tput is not None:
+        rows += [{"measure": "queries/s, one replica", "value": tput["one"]["rps"]},
+                 {"measure": "queries/s, two replicas", "value": tput["two"]["rps"]},
+                 {"measure": "two / one", "value": tput["two_over_one"]},
+                 {"measure": "server CPU ms per query (one)", "value": tput["one"]["cpu_ms_per_request"]}]
+    rows += [{"measure": "index bytes per keyframe", "value": memory["bytes_per_keyframe"]},
+             {"measure": "database bytes per keyframe", "value": db["bytes_per_keyframe"]}]
+    print(format_table(rows))
     print(f"wrote {path}")
 
 

@@ -14,7 +14,14 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from service.codec import MAX_RANGE_M
-from service.validation import ROTATION_TOLERANCE, check_id, check_pose, check_row, limits_from_context
+from service.validation import (
+    ROTATION_TOLERANCE,
+    check_id,
+    check_pose,
+    check_row,
+    limits_from_context,
+    storable_text_problem,
+)
 
 MAP_NAME_PATTERN = r"^[a-z0-9][a-z0-9_.-]{0,62}$"
 MAX_ID_LEN = 128  # API key names; keyframe ids and tags are bounded by the settings (service/validation.py)
@@ -135,6 +142,13 @@ class MapCreate(RequestModel):
             raise ValueError("store_column_features=false needs keep_range_images=true (yaw is recomputed "
                              "from the stored range images)")
         return self
+
+    @field_validator("description")
+    @classmethod
+    def _storable_description(cls, v: str) -> str:
+        if (problem := storable_text_problem(v)) is not None:
+            raise ValueError(problem)
+        return v
 
 
 class MapStats(BaseModel):
@@ -447,6 +461,8 @@ class ApiKeyCreate(RequestModel):
     @field_validator("name")
     @classmethod
     def _strip(cls, v: str) -> str:
+        if (problem := storable_text_problem(v)) is not None:
+            raise ValueError(problem)
         return v.strip()
 
 

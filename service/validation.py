@@ -81,11 +81,19 @@ def check_timestamp(value: Any) -> float:
     return float(value)
 
 
+def storable_text_problem(value: str) -> str | None:
+    """Why a string cannot be kept as text by every store, or None: PostgreSQL's text type has no NUL
+    character, so a stored string must not contain U+0000 on any store (one contract for both)."""
+    return "must not contain the NUL character (U+0000)" if "\x00" in value else None
+
+
 def check_id(value: Any, field: str, limits: RowLimits) -> str:
     if not isinstance(value, str):
         raise InvalidRow(field, "must be a string")
     if len(value) > limits.max_id_length:
         raise InvalidRow(field, f"{len(value)} characters, the limit is {limits.max_id_length}")
+    if (problem := storable_text_problem(value)) is not None:
+        raise InvalidRow(field, problem)
     return value
 
 

@@ -1,0 +1,106 @@
+"""The API on each store: text a store cannot keep is refused the same way on both (422, nothing written),
+and on PostgreSQL two apps sharing the database share its keys (a key made through one works on the other)
+and follow each other's writes."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.auth import generate_key, hash_key
+from service.config import Settings
+from service.store.open import open_store
+from tests.pg_util import fresh_database
+from tests.service_util import TINY_GEOMETRY, make_checkpoint, meta_form, pose_at, scan_files, synthetic_scan
+
+DEADLINE_S = 15.0
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return make_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def postgres_url() -> Iterator[str]:
+    with fresh_database("api") as url:
+        yield url
+
+
+def _settings(tmp_path, checkpoint, url: str | None) -> Settings:
+    if url is not None:  # a clean database for each test
+        import psycopg
+
+        open_store(Settings(database_url=url)).close()  # migrated
+        with psycopg.connect(url, autocommit=True) as conn:
+            conn.execute("TRUNCATE keyframes, maps, api_keys, changes")
+    return Settings(data_dir=tmp_path / "data", model_path=checkpoint, auth_enabled=False, database_url=url,
+                    feed_poll_s=0.2)
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def settings(request, tmp_path, checkpoint) -> Settings:
+    url = request.getfixturevalue("postgres_url") if request.param == "postgres" else None
+    return _settings(tmp_path, checkpoint, url)
+
+
+def _add(client, robot_id="r1", map_name="town"):
+    return client.post(f"/v1/maps/{map_name}/keyframes", files=scan_files(synthetic_scan(3)),
+                       data=meta_form(pose=pose_at(0, 0), robot_id=robot_id, session_id="s"))
+
+
+def test_text_no_store_can_keep_is_refused(settings):
+    with TestClient(create_app(settings)) as c:
+        r = c.post("/v1/maps", json={"name": "town", "geometry": TINY_GEOMETRY, "description": "a\x00b"})
+        assert r.status_code == 422 and "NUL" in r.json()["detail"]
+        assert c.post("/v1/maps", json={"name": "town", "geometry": TINY_GEOMETRY}).status_code == 201
+        r = _add(c, robot_id="r\x00")
+        assert r.status_code == 422 and r.json()["code"] == "validation_error", r.text
+        assert "NUL" in r.json()["detail"]
+        assert c.get("/v1/maps/town").json()["stats"]["keyframes"] == 0
+        assert _add(c).status_code == 201
+
+
+def test_readiness_fields(settings):
+    with TestClient(create_app(settings)) as c:
+        body = c.get("/readyz").json()
+        assert body["ready"] is True and body["caught_up"] is True
+        if settings.database_url is None:
+            assert body["feed_sequence"] is None
+        else:
+            assert isinstance(body["feed_sequence"], int)
+
+
+def test_two_apps_on_one_database_share_keys_and_writes(postgres_url, checkpoint, tmp_path):
+    settings = _settings(tmp_path, checkpoint, postgres_url)
+    admin = generate_key()
+    store = open_store(settings)
+    store.add_api_key("ops", "admin", hash_key(admin))
+    store.close()
+    on = settings.model_copy(update={"auth_enabled": True})
+    with TestClient(create_app(on)) as a, TestClient(create_app(on)) as b:
+        r = a.post("/v1/keys", json={"name": "robot", "role": "write"}, headers={"X-API-Key": admin})
+        assert r.status_code == 201, r.text
+        robot = {"X-API-Key": r.json()["key"]}
+        r = b.post("/v1/maps", json={"name": "town", "geometry": TINY_GEOMETRY}, headers=robot)
+        assert r.status_code == 201, r.text  # B knows the key A made
+        deadline = time.monotonic() + DEADLINE_S
+        while a.get("/readyz").json()["maps"] != 1:  # A's follower indexes B's map
+            assert time.monotonic() < deadline, "A did not index the map B created"
+            time.sleep(0.05)
+        kid = b.post("/v1/maps/town/keyframes", files=scan_files(synthetic_scan(3)), headers=robot,
+                     data=meta_form(pose=pose_at(0, 0), session_id="s")).json()["id"]
+        query = {"files": scan_files(synthetic_scan(3)), "headers": robot,
+                 "data": meta_form(k=1, rerank=False, min_separation_m=0.0)}
+        while not (hits := a.post("/v1/maps/town/query", **query).json()["hits"]):
+            assert time.monotonic() < deadline, "A did not index the keyframe B added"
+            time.sleep(0.05)
+        assert hits[0]["keyframe_id"] == kid
+        key_id = next(k["id"] for k in a.get("/v1/keys", headers={"X-API-Key": admin}).json()["items"]
+                      if k["name"] == "robot")
+        assert a.delete(f"/v1/keys/{key_id}", headers={"X-API-Key": admin}).status_code == 204
+        assert b.get("/v1/maps", headers=robot).status_code == 401  # revoked on A: refused by B at once
