@@ -450,3 +450,16 @@ def test_replicas_starting_together_migrate_once():
         with psycopg.connect(url) as conn:
             versions = [r[0] for r in conn.execute("SELECT version FROM schema_migrations ORDER BY version")]
         assert versions == [v for v, _ in MIGRATIONS]
+
+
+def test_the_store_survives_the_server_dropping_its_connections(pg_store, postgres_url):
+    """A database restart or failover drops every connection: the next calls get fresh ones."""
+    import psycopg
+
+    new_map(pg_store)
+    with psycopg.connect(postgres_url, autocommit=True) as conn:
+        dropped = conn.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = "
+                               "current_database() AND pid <> pg_backend_pid()").fetchall()
+    assert dropped
+    assert pg_store.get_map("town") is not None
+    assert len(pg_store.add_keyframes(pg_store.get_map("town").id, [frame(0)])) == 1

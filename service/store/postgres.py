@@ -167,8 +167,11 @@ class PostgresMapStore(MapStore):
     def __init__(self, url: str, min_connections: int = 1, max_connections: int = 8,
                  connect_timeout_s: float = 30.0) -> None:
         self._url = url
+        # check: a connection the server dropped (restart, failover, idle timeout) is replaced before a
+        # call gets it, at the cost of one round trip per call
         self._pool = ConnectionPool(url, min_size=min_connections, max_size=max_connections, open=False,
-                                    timeout=connect_timeout_s, name="cctnet-store")
+                                    timeout=connect_timeout_s, name="cctnet-store",
+                                    check=ConnectionPool.check_connection)
         self._pool.open(wait=True, timeout=connect_timeout_s)
         try:
             with self._pool.connection() as conn:
