@@ -21,7 +21,6 @@ log = logging.getLogger("cctnet.service")
 
 API_TITLE = "CCTNet place recognition"
 API_VERSION = "1.0.0"
-MAP_PAGE = 256
 
 
 class ModelFileMissing(FileNotFoundError):
@@ -33,7 +32,7 @@ def load_state(state: ServiceState) -> None:
     from model.checkpoint import load_model
     from service.encoder import BatchEncoder
     from service.index import IndexRegistry
-    from service.indexing import index_map
+    from service.indexing import index_all
     from service.store.open import open_store
 
     settings = state.settings
@@ -56,14 +55,7 @@ def load_state(state: ServiceState) -> None:
                                   settings.bev_config().cells)
     feed = state.store.open_change_feed()
     position = feed.head() if feed is not None else 0  # before the rebuild: see service/feed.py
-    after = None
-    while True:
-        page = state.store.list_maps(after, MAP_PAGE)
-        for record in page:
-            index_map(state, record)
-        if len(page) < MAP_PAGE:
-            break
-        after = page[-1].name
+    index_all(state)
     if feed is not None:
         from service.feed import FeedFollower
 

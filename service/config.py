@@ -83,6 +83,14 @@ class Settings(BaseSettings):
     feed_stale_s: float = Field(5.0, gt=0, allow_inf_nan=False,
                                 description="PostgreSQL: a replica whose last complete read of the change "
                                 "log is older than this is not ready (GET /readyz)")
+    # The log only has to reach back as far as the most lagging replica: one that is further behind (down
+    # longer than this) rebuilds its indexes from the store instead, as at start-up. At 100 keyframes/s a
+    # day of log is 8.6M rows (docs/scaling.md).
+    feed_retention_s: float = Field(86_400.0, ge=0, allow_inf_nan=False,
+                                    description="PostgreSQL: change-log rows older than this are removed; "
+                                    "0 = keep them all")
+    feed_prune_interval_s: float = Field(600.0, gt=0, allow_inf_nan=False,
+                                         description="PostgreSQL: how often each replica removes them")
 
     auth_enabled: bool = Field(True, description="require API keys; may be false only on a loopback host")
     api_key_header: str = "X-API-Key"

@@ -10,6 +10,10 @@ delete of an absent one is nothing), so the overlap is harmless and nothing betw
 
 A replica also applies its own writes directly when it answers them (read-your-writes); the feed then
 replays them as no-ops.
+
+Each replica also removes log rows older than ``feed_retention_s`` now and then. A follower whose position
+is older than what was removed (it was stopped or cut off for longer) rebuilds every index from the store
+and goes on from the log's head, as at start-up.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import logging
 import threading
 import time
 
-from service.indexing import entry_of, index_map
+from service.indexing import entry_of, index_all, index_map
 from service.maps import needs_reembed
 from service.ring_keys import with_ring_keys
 from service.state import ServiceState
@@ -35,6 +39,8 @@ class FeedFollower:
         self._feed = feed
         self.position = position  # the last change applied
         self._caught_up_at: float | None = None  # monotonic start of the last read that reached the end
+        self._pruned_at: float | None = None  # monotonic time of this replica's last prune
+        self.rebuilds = 0  # full rebuilds after falling behind the log's retention
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="cctnet-feed", daemon=True)
 
@@ -56,6 +62,13 @@ class FeedFollower:
         """Apply every change after ``position``; returns how many."""
         batch_size = self._state.settings.feed_batch
         applied = 0
+        if self._feed.pruned_through() > self.position:  # changes this replica never saw are gone
+            head = self._feed.head()
+            log.warning("change feed: at %d, the log was pruned through %d; rebuilding every index",
+                        self.position, self._feed.pruned_through())
+            index_all(self._state)
+            self.position = head
+            self.rebuilds += 1
         while True:
             started = time.monotonic()
             batch = self._feed.changes_after(self.position, batch_size)
@@ -72,10 +85,23 @@ class FeedFollower:
         while not self._stop.is_set():
             try:
                 self.catch_up()
+                self._prune_now_and_then()
                 self._feed.wait(poll_s)
             except Exception:  # noqa: BLE001 - the database may be away; keep following when it is back
                 log.exception("change feed: retrying in %g s", poll_s)
                 self._stop.wait(poll_s)
+
+
+    def _prune_now_and_then(self) -> None:
+        settings = self._state.settings
+        now = time.monotonic()
+        if settings.feed_retention_s <= 0 or (
+                self._pruned_at is not None and now - self._pruned_at < settings.feed_prune_interval_s):
+            return
+        self._pruned_at = now
+        removed = self._feed.prune(time.time() - settings.feed_retention_s)
+        if removed:
+            log.info("change feed: removed %d entries older than %g s", removed, settings.feed_retention_s)
 
 
 def _current(state: ServiceState, change: Change) -> MapRecord | None:

@@ -16,6 +16,8 @@ from service.ring_keys import with_ring_keys
 from service.state import ServiceState
 from service.store.base import KeyframeRecord, MapRecord
 
+MAP_PAGE = 256  # maps listed at a time while indexing them all
+
 
 def entry_of(kf: KeyframeRecord) -> Entry:
     return Entry(kf.id, kf.descriptor, kf.pose[:3, 3].copy(), kf.timestamp, kf.session_id, kf.ring_key,
@@ -29,6 +31,23 @@ def index_map(state: ServiceState, record: MapRecord) -> None:
         frames = list(state.store.iter_keyframes(record.id))
         index.add(entry_of(kf) for kf in with_ring_keys(state, record, frames))
     state.metrics.keyframes.labels(record.name).set(state.store.map_stats(record.id)[0])
+
+
+def index_all(state: ServiceState) -> None:
+    """(Re)build the index of every map in the store, and drop the indexes of maps it no longer has (at
+    start-up; and when a replica fell so far behind that the change log no longer reaches back to it)."""
+    seen: set[int] = set()
+    after = None
+    while True:
+        page = state.store.list_maps(after, MAP_PAGE)
+        for record in page:
+            index_map(state, record)
+            seen.add(record.id)
+        if len(page) < MAP_PAGE:
+            break
+        after = page[-1].name
+    for map_id in set(state.indexes.total()) - seen:
+        state.indexes.drop(map_id)
 
 
 def index_new_map(state: ServiceState, record: MapRecord) -> None:

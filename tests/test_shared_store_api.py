@@ -38,6 +38,7 @@ def _settings(tmp_path, checkpoint, url: str | None) -> Settings:
         open_store(Settings(database_url=url)).close()  # migrated
         with psycopg.connect(url, autocommit=True) as conn:
             conn.execute("TRUNCATE keyframes, maps, api_keys, changes")
+            conn.execute("UPDATE feed_state SET pruned_through = 0")
     return Settings(data_dir=tmp_path / "data", model_path=checkpoint, auth_enabled=False, database_url=url,
                     feed_poll_s=0.2)
 
@@ -104,3 +105,44 @@ def test_two_apps_on_one_database_share_keys_and_writes(postgres_url, checkpoint
                       if k["name"] == "robot")
         assert a.delete(f"/v1/keys/{key_id}", headers={"X-API-Key": admin}).status_code == 204
         assert b.get("/v1/maps", headers=robot).status_code == 401  # revoked on A: refused by B at once
+
+
+def test_a_follower_behind_the_pruned_log_rebuilds_from_the_store(postgres_url, checkpoint, tmp_path):
+    """A replica that missed changes the log no longer holds (it was away longer than the retention) finds
+    out from ``pruned_through`` and rebuilds every index from the store: a deleted keyframe and a deleted
+    map are gone from it, a new map is there."""
+    import numpy as np
+
+    from service.app import close_state, load_state
+    from service.metrics import Metrics
+    from service.state import ServiceState
+    from service.store.base import NewKeyframe
+
+    settings = _settings(tmp_path, checkpoint, postgres_url)
+    state = ServiceState(settings=settings, metrics=Metrics())
+    load_state(state)
+    other = open_store(settings)  # another replica's writes
+    try:
+        gone = other.create_map("gone", TINY_GEOMETRY, "flat", "", True, state.model.checksum)
+        state.follower.catch_up()
+        assert state.indexes.get(gone.id) is not None
+        state.follower.stop()  # away from here on
+        dim = int(state.model.config.descriptor_dim)
+        frame = NewKeyframe(pose=np.eye(4), timestamp=0.0, robot_id="", session_id="s", tags=[], metadata={},
+                            descriptor=np.full(dim, dim ** -0.5, np.float32), column_features=b"",
+                            range_image=None, model_checksum=state.model.checksum)
+        town = other.create_map("town", TINY_GEOMETRY, "flat", "", True, state.model.checksum)
+        kept, deleted = other.add_keyframes(town.id, [frame, frame])
+        other.delete_keyframe(town.id, deleted.id)
+        other.delete_map(gone.id)
+        feed = other.open_change_feed()
+        assert feed.prune(time.time() + 1) > 0  # all of it
+        feed.close()
+        assert state.follower.catch_up() == 0 and state.follower.rebuilds == 1
+        assert state.indexes.get(gone.id) is None
+        assert len(state.indexes.get(town.id)) == 1
+        assert [i for i, _ in state.indexes.get(town.id).search(frame.descriptor, 5)] == [kept.id]
+        assert state.follower.catch_up() == 0 and state.follower.rebuilds == 1  # once
+    finally:
+        other.close()
+        close_state(state)

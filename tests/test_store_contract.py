@@ -47,6 +47,7 @@ def _truncate(url: str) -> None:
 
     with psycopg.connect(url, autocommit=True) as conn:
         conn.execute("TRUNCATE keyframes, maps, api_keys, changes")
+        conn.execute("UPDATE feed_state SET pruned_through = 0")
 
 
 @pytest.fixture(params=["sqlite", "postgres"])
@@ -463,3 +464,23 @@ def test_the_store_survives_the_server_dropping_its_connections(pg_store, postgr
     assert dropped
     assert pg_store.get_map("town") is not None
     assert len(pg_store.add_keyframes(pg_store.get_map("town").id, [frame(0)])) == 1
+
+
+def test_pruning_removes_a_prefix_of_the_log(pg_store):
+    import time
+
+    feed = pg_store.open_change_feed()
+    new_map(pg_store, "a")
+    first = feed.head()
+    cutoff = time.time()
+    time.sleep(0.01)
+    b = new_map(pg_store, "b")
+    assert feed.pruned_through() == 0 and feed.prune(cutoff - 3600) == 0
+    assert feed.prune(cutoff) == 1
+    assert feed.pruned_through() == first
+    assert [c.map_id for c in feed.changes_after(0, 10)] == [b.id]
+    last = feed.head()
+    assert feed.prune(time.time() + 1) == 1
+    assert feed.changes_after(0, 10) == [] and feed.pruned_through() == last
+    assert feed.head() == last  # an empty log still starts followers where it had got to
+    feed.close()

@@ -137,6 +137,16 @@ class ChangeFeed(ABC):
         """Up to ``limit`` changes with a sequence number above ``seq``, in order."""
 
     @abstractmethod
+    def pruned_through(self) -> int:
+        """The newest sequence number removed by ``prune`` (0 if none): a follower whose position is older
+        has missed changes and must rebuild from the store."""
+
+    @abstractmethod
+    def prune(self, before: float) -> int:
+        """Remove the changes logged before the Unix time ``before`` (a prefix of the log); returns how
+        many."""
+
+    @abstractmethod
     def wait(self, timeout_s: float) -> bool:
         """Block until the log may have grown (True) or ``timeout_s`` passed (False). A wake-up is only a
         hint: a follower reads ``changes_after`` its own position either way, so a missed one costs at most

@@ -98,6 +98,14 @@ CREATE TABLE changes (
     created_at DOUBLE PRECISION NOT NULL
 );
 """),
+    (2, """
+CREATE TABLE feed_state (
+    id INTEGER PRIMARY KEY CHECK (id = 1),
+    pruned_through BIGINT NOT NULL
+);
+INSERT INTO feed_state(id, pruned_through) VALUES (1, 0);
+CREATE INDEX changes_created ON changes(created_at);
+"""),
 )
 
 _MAP_COLS = ("id, name, geometry, index_kind, description, keep_range_images, created_at, model_checksum, "
@@ -418,7 +426,8 @@ class PostgresChangeFeed(ChangeFeed):
 
     def head(self) -> int:
         with self._pool.connection() as conn:
-            return int(conn.execute("SELECT COALESCE(MAX(seq), 0) FROM changes").fetchone()[0])
+            return int(conn.execute("SELECT GREATEST(COALESCE(MAX(seq), 0), (SELECT pruned_through FROM "
+                                    "feed_state)) FROM changes").fetchone()[0])
 
     def changes_after(self, seq: int, limit: int) -> list[Change]:
         with self._pool.connection() as conn:
@@ -426,6 +435,21 @@ class PostgresChangeFeed(ChangeFeed):
                                 "WHERE seq > %s ORDER BY seq LIMIT %s", (seq, limit)).fetchall()
         return [Change(seq=int(r[0]), kind=ChangeKind(r[1]), map_id=int(r[2]), map_name=r[3],
                        keyframe_ids=tuple(int(i) for i in r[4])) for r in rows]
+
+    def pruned_through(self) -> int:
+        with self._pool.connection() as conn:
+            return int(conn.execute("SELECT pruned_through FROM feed_state").fetchone()[0])
+
+    def prune(self, before: float) -> int:
+        # By sequence number, not by time: what goes is always a prefix of the log, whatever the clocks of
+        # the replicas that stamped the rows.
+        with self._pool.connection() as conn, conn.transaction():
+            last = conn.execute("SELECT MAX(seq) FROM changes WHERE created_at < %s", (before,)).fetchone()[0]
+            if last is None:
+                return 0
+            removed = conn.execute("DELETE FROM changes WHERE seq <= %s", (last,)).rowcount
+            conn.execute("UPDATE feed_state SET pruned_through = GREATEST(pruned_through, %s)", (last,))
+        return int(removed)
 
     def wait(self, timeout_s: float) -> bool:
         """Block until a notification arrives (True) or ``timeout_s`` passes (False). The first call opens
