@@ -5,7 +5,8 @@ keyframe.
 
 Usage::
 
-    python -m bench.replicas --admin-url postgresql://postgres@127.0.0.1:5432/postgres --duration 15
+    python -m bench.replicas                                   # bench/results/replicas.json
+    python -m bench.replicas --profile fast --out bench/results/replicas_fast.json
 
 The script creates a database of its own on that server (dropped at the end), starts two services on it
 (``service.process``, the shipped model, one torch thread each, auth off on loopback) and builds a map of
@@ -21,7 +22,9 @@ The script creates a database of its own on that server (dropped at the end), st
 * Memory: a ``MapIndex`` of ``--index-keyframes`` entries of the model's descriptor size is built in this
   process and its RSS growth measured (the replica's per-keyframe index cost; the model and the
   process's fixed cost come from the replica's RSS).
-* Database: ``pg_total_relation_size`` of keyframes and of the change log over their row counts.
+* Database: ``pg_total_relation_size`` of keyframes and of the change log over their row counts, and the
+  rate of single-keyframe transactions (rows of the measured size) ``--store-writers`` threads of this
+  process get straight into the store (every one takes the change log's commit-order lock).
 """
 
 from __future__ import annotations
@@ -190,6 +193,44 @@ def database_sizes(url: str) -> dict[str, float]:
             "mean_range_image_bytes": float(stored[2]), "mean_ring_key_bytes": float(stored[3] or 0)}
 
 
+def store_write_rate(url: str, db: dict[str, float], dim: int, writers: int,
+                     seconds: float) -> dict[str, Any]:
+    """Single-keyframe transactions per second straight into the PostgreSQL store from ``writers`` threads
+    of this process, rows of the measured mean blob sizes (random bytes: the blobs are compressed already)."""
+    from service.store.base import NewKeyframe
+    from service.store.postgres import PostgresMapStore
+
+    store = PostgresMapStore(url, max_connections=writers)
+    m = store.create_map("writes", sim_spec().to_dict(), "flat", "", True, "bench")
+    rng = np.random.default_rng(0)
+    frame = NewKeyframe(pose=np.eye(4), timestamp=0.0, robot_id="r", session_id="s", tags=[], metadata={},
+                        descriptor=rng.normal(size=dim).astype(np.float32),
+                        column_features=rng.bytes(int(db["mean_column_features_bytes"])),
+                        range_image=rng.bytes(int(db["mean_range_image_bytes"])), model_checksum="bench",
+                        ring_key=np.zeros(int(db["mean_ring_key_bytes"]) // 4, np.float32))
+    latencies: list[float] = []
+    lock = threading.Lock()
+    t_end = time.perf_counter() + seconds
+
+    def write() -> None:
+        while time.perf_counter() < t_end:
+            t0 = time.perf_counter()
+            store.add_keyframes(m.id, [frame])
+            with lock:
+                latencies.append((time.perf_counter() - t0) * 1e3)
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=write) for _ in range(writers)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    elapsed = time.perf_counter() - t0
+    store.close()
+    return {"writers": writers, "writes": len(latencies), "writes_per_s": len(latencies) / elapsed,
+            "p50_ms": float(np.percentile(latencies, 50)), "p95_ms": float(np.percentile(latencies, 95))}
+
+
 def build_map(url: str, scans: list[np.ndarray], keyframes: int) -> None:
     from service.client import Client
 
@@ -214,6 +255,9 @@ def main() -> None:
                         help="seconds per throughput run; 0 = no throughput runs")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--index-keyframes", type=int, default=100_000)
+    parser.add_argument("--store-writers", type=int, default=8, help="threads writing to the store directly")
+    parser.add_argument("--store-seconds", type=float, default=10.0)
+    parser.add_argument("--profile", default="default", help="the replicas' CCTNET_RECOGNIZER_PROFILE")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
 
@@ -230,7 +274,7 @@ def main() -> None:
     with psycopg.connect(args.admin_url, autocommit=True) as admin:
         admin.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(name)))
     url = _db_url(args.admin_url, name)
-    env = {"CCTNET_DATABASE_URL": url, "CCTNET_TORCH_THREADS": "1"}
+    env = {"CCTNET_DATABASE_URL": url, "CCTNET_TORCH_THREADS": "1", "CCTNET_RECOGNIZER_PROFILE": args.profile}
     try:
         with tempfile.TemporaryDirectory() as tmp:
             services = [ServiceProcess(Path(tmp) / n, args.checkpoint, extra_env=env) for n in ("a", "b")]
@@ -253,6 +297,7 @@ def main() -> None:
                 for s in services:
                     s.stop()
         db = database_sizes(url)
+        writes = store_write_rate(url, db, dim, args.store_writers, args.store_seconds)
     finally:
         with psycopg.connect(args.admin_url, autocommit=True) as admin:
             admin.execute(sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name)))
@@ -267,10 +312,11 @@ def main() -> None:
                # CPU per single-keyframe write: on A (decode, encode, ring key, insert) and on B (following
                # it; both include serving the /metrics polls of the measurement)
                "cpu_ms_per_write_a": write_cpu_ms[0], "cpu_ms_per_write_b": write_cpu_ms[1]}
-    payload = {"checkpoint": str(args.checkpoint), "keyframes": args.keyframes, "clients": args.clients,
+    payload = {"checkpoint": str(args.checkpoint), "profile": args.profile, "keyframes": args.keyframes,
+               "clients": args.clients,
                "duration_s": args.duration, "rounds": args.rounds, "visibility": visible,
                "throughput": tput, "replica_rss_mib": {"start": rss_start, "end": rss_end},
-               "index_memory": memory, "database": db}
+               "index_memory": memory, "database": db, "store_writes": writes}
     path = write_result("replicas", payload, args.out)
     rows = [{"measure": "A write -> B index p50 ms", "value": visible["p50_ms"]},
             {"measure": "A write -> B index p95 ms", "value": visible["p95_ms"]},
@@ -283,7 +329,8 @@ def main() -> None:
                  {"measure": "two / one", "value": tput["two_over_one"]},
                  {"measure": "server CPU ms per query (one)", "value": tput["one"]["cpu_ms_per_request"]}]
     rows += [{"measure": "index bytes per keyframe", "value": memory["bytes_per_keyframe"]},
-             {"measure": "database bytes per keyframe", "value": db["bytes_per_keyframe"]}]
+             {"measure": "database bytes per keyframe", "value": db["bytes_per_keyframe"]},
+             {"measure": f"store writes/s ({writes['writers']} threads)", "value": writes["writes_per_s"]}]
     print(format_table(rows))
     print(f"wrote {path}")
 
