@@ -50,6 +50,7 @@ POLL_S = 0.002
 VISIBLE_TIMEOUT_S = 10.0
 INSERT_CHUNK = 8
 QUERY_K = 5
+DEFAULT_SCANS = 24
 CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
@@ -231,11 +232,11 @@ def store_write_rate(url: str, db: dict[str, float], dim: int, writers: int,
             "p50_ms": float(np.percentile(latencies, 50)), "p95_ms": float(np.percentile(latencies, 95))}
 
 
-def build_map(url: str, scans: list[np.ndarray], keyframes: int) -> None:
+def build_map(url: str, scans: list[np.ndarray], keyframes: int, geometry: dict[str, Any]) -> None:
     from service.client import Client
 
     with Client(url) as c:
-        c.create_map(MAP_NAME, geometry=sim_spec().to_dict(), index_kind="flat")
+        c.create_map(MAP_NAME, geometry=geometry, index_kind="flat")
         for start in range(0, keyframes, INSERT_CHUNK):
             n = min(INSERT_CHUNK, keyframes - start)
             c.add_keyframes(MAP_NAME, [{"points": scans[(start + i) % len(scans)], "pose": np.eye(4),
@@ -243,12 +244,79 @@ def build_map(url: str, scans: list[np.ndarray], keyframes: int) -> None:
                                        for i in range(n)])
 
 
+def run(admin_url: str = DEFAULT_ADMIN_URL, checkpoint: Path = DEFAULT_CHECKPOINT, keyframes: int = 64,
+        scans: list[np.ndarray] | None = None, geometry: dict[str, Any] | None = None, writes: int = 40,
+        clients: int = 8, duration_s: float = 15.0, rounds: int = 2, index_keyframes: int = 100_000,
+        store_writers: int = 8, store_seconds: float = 10.0, profile: str = "default",
+        out: Path | None = None) -> dict[str, Any]:
+    """The whole measurement (see the module docstring); writes and returns the result document."""
+    import psycopg
+    from psycopg import sql
+
+    from model.checkpoint import load_model
+    from model.recognition.candidates import ring_keys_of
+    from service.process import ServiceProcess
+
+    model = load_model(checkpoint)
+    dim = int(model.config.descriptor_dim)
+    scans = scans if scans is not None else sim_scans(DEFAULT_SCANS)
+    geometry = geometry if geometry is not None else sim_spec().to_dict()
+    name = f"cctnet_bench_{uuid.uuid4().hex[:10]}"
+    with psycopg.connect(admin_url, autocommit=True) as admin:
+        admin.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(name)))
+    url = _db_url(admin_url, name)
+    env = {"CCTNET_DATABASE_URL": url, "CCTNET_TORCH_THREADS": "1", "CCTNET_RECOGNIZER_PROFILE": profile}
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            services = [ServiceProcess(Path(tmp) / n, checkpoint, extra_env=env) for n in ("a", "b")]
+            starters = [threading.Thread(target=s.start) for s in services]
+            for t in starters:
+                t.start()
+            for t in starters:
+                t.join()
+            try:
+                if any(s.pid is None for s in services):
+                    logs = "\n".join(s.log_tail() for s in services)
+                    raise RuntimeError(f"a replica did not start:\n{logs}")
+                rss_start = [rss_of(s.pid) for s in services]
+                build_map(services[0].url, scans, keyframes, geometry)
+                cpu0 = [cpu_seconds(s.pid) for s in services]
+                delays, probes = visibility(services[0].url, services[1].url, scans, writes)
+                write_cpu_ms = [1e3 * (cpu_seconds(s.pid) - c) / writes
+                                for s, c in zip(services, cpu0, strict=True)]
+                tput = throughput(services, scans, clients, duration_s, rounds) if duration_s > 0 else None
+                rss_end = [rss_of(s.pid) for s in services]
+            finally:
+                for s in services:
+                    s.stop()
+        db = database_sizes(url)
+        store = store_write_rate(url, db, dim, store_writers, store_seconds)
+    finally:
+        with psycopg.connect(admin_url, autocommit=True) as admin:
+            admin.execute(sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name)))
+    rings = int(ring_keys_of(np.ones((1, *model.spec.shape), np.float32), model.spec).shape[1])
+    memory = index_memory(dim, index_keyframes, rings)
+    d = np.asarray(delays)
+    visible = {"writes": len(delays), "p50_ms": float(np.percentile(d, 50)),
+               "p95_ms": float(np.percentile(d, 95)), "max_ms": float(d.max()), "poll_ms": POLL_S * 1e3,
+               "probe_round_trip_p50_ms": float(np.median(probes)),
+               # CPU per single-keyframe write: on A (decode, encode, ring key, insert) and on B (following
+               # it; both include serving the probes of the measurement)
+               "cpu_ms_per_write_a": write_cpu_ms[0], "cpu_ms_per_write_b": write_cpu_ms[1]}
+    payload = {"checkpoint": str(checkpoint), "profile": profile, "keyframes": keyframes, "clients": clients,
+               "duration_s": duration_s, "rounds": rounds, "visibility": visible, "throughput": tput,
+               "replica_rss_mib": {"start": rss_start, "end": rss_end}, "index_memory": memory,
+               "database": db, "store_writes": store}
+    path = write_result("replicas", payload, out)
+    return {**payload, "path": str(path)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--admin-url", default=DEFAULT_ADMIN_URL)
     parser.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
     parser.add_argument("--keyframes", type=int, default=64, help="keyframes of the map queried")
-    parser.add_argument("--scans", type=int, default=24, help="distinct simulated scans")
+    parser.add_argument("--scans", type=int, default=DEFAULT_SCANS, help="distinct simulated scans")
     parser.add_argument("--writes", type=int, default=40, help="visibility samples")
     parser.add_argument("--clients", type=int, default=8)
     parser.add_argument("--duration", type=float, default=15.0,
@@ -260,64 +328,10 @@ def main() -> None:
     parser.add_argument("--profile", default="default", help="the replicas' CCTNET_RECOGNIZER_PROFILE")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
-
-    import psycopg
-    from psycopg import sql
-
-    from model.checkpoint import load_model
-    from service.process import ServiceProcess
-
-    model = load_model(args.checkpoint)
-    dim = int(model.config.descriptor_dim)
-    scans = sim_scans(args.scans)
-    name = f"cctnet_bench_{uuid.uuid4().hex[:10]}"
-    with psycopg.connect(args.admin_url, autocommit=True) as admin:
-        admin.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(name)))
-    url = _db_url(args.admin_url, name)
-    env = {"CCTNET_DATABASE_URL": url, "CCTNET_TORCH_THREADS": "1", "CCTNET_RECOGNIZER_PROFILE": args.profile}
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            services = [ServiceProcess(Path(tmp) / n, args.checkpoint, extra_env=env) for n in ("a", "b")]
-            starters = [threading.Thread(target=s.start) for s in services]
-            for t in starters:
-                t.start()
-            for t in starters:
-                t.join()
-            try:
-                rss_start = [rss_of(s.pid) for s in services]
-                build_map(services[0].url, scans, args.keyframes)
-                cpu0 = [cpu_seconds(s.pid) for s in services]
-                delays, probes = visibility(services[0].url, services[1].url, scans, args.writes)
-                write_cpu_ms = [1e3 * (cpu_seconds(s.pid) - c) / args.writes
-                                for s, c in zip(services, cpu0, strict=True)]
-                tput = (throughput(services, scans, args.clients, args.duration, args.rounds)
-                        if args.duration > 0 else None)
-                rss_end = [rss_of(s.pid) for s in services]
-            finally:
-                for s in services:
-                    s.stop()
-        db = database_sizes(url)
-        writes = store_write_rate(url, db, dim, args.store_writers, args.store_seconds)
-    finally:
-        with psycopg.connect(args.admin_url, autocommit=True) as admin:
-            admin.execute(sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name)))
-    from model.recognition.candidates import ring_keys_of
-
-    rings = int(ring_keys_of(np.ones((1, *model.spec.shape), np.float32), model.spec).shape[1])
-    memory = index_memory(dim, args.index_keyframes, rings)
-    d = np.asarray(delays)
-    visible = {"writes": len(delays), "p50_ms": float(np.percentile(d, 50)),
-               "p95_ms": float(np.percentile(d, 95)), "max_ms": float(d.max()), "poll_ms": POLL_S * 1e3,
-               "probe_round_trip_p50_ms": float(np.median(probes)),
-               # CPU per single-keyframe write: on A (decode, encode, ring key, insert) and on B (following
-               # it; both include serving the /metrics polls of the measurement)
-               "cpu_ms_per_write_a": write_cpu_ms[0], "cpu_ms_per_write_b": write_cpu_ms[1]}
-    payload = {"checkpoint": str(args.checkpoint), "profile": args.profile, "keyframes": args.keyframes,
-               "clients": args.clients,
-               "duration_s": args.duration, "rounds": args.rounds, "visibility": visible,
-               "throughput": tput, "replica_rss_mib": {"start": rss_start, "end": rss_end},
-               "index_memory": memory, "database": db, "store_writes": writes}
-    path = write_result("replicas", payload, args.out)
+    doc = run(args.admin_url, args.checkpoint, args.keyframes, sim_scans(args.scans), None, args.writes,
+              args.clients, args.duration, args.rounds, args.index_keyframes, args.store_writers,
+              args.store_seconds, args.profile, args.out)
+    visible, tput, memory, db = doc["visibility"], doc["throughput"], doc["index_memory"], doc["database"]
     rows = [{"measure": "A write -> B index p50 ms", "value": visible["p50_ms"]},
             {"measure": "A write -> B index p95 ms", "value": visible["p95_ms"]},
             {"measure": "one probe of B, p50 ms", "value": visible["probe_round_trip_p50_ms"]},
@@ -328,11 +342,12 @@ def main() -> None:
                  {"measure": "queries/s, two replicas", "value": tput["two"]["rps"]},
                  {"measure": "two / one", "value": tput["two_over_one"]},
                  {"measure": "server CPU ms per query (one)", "value": tput["one"]["cpu_ms_per_request"]}]
+    writes = doc["store_writes"]
     rows += [{"measure": "index bytes per keyframe", "value": memory["bytes_per_keyframe"]},
              {"measure": "database bytes per keyframe", "value": db["bytes_per_keyframe"]},
              {"measure": f"store writes/s ({writes['writers']} threads)", "value": writes["writes_per_s"]}]
     print(format_table(rows))
-    print(f"wrote {path}")
+    print(f"wrote {doc['path']}")
 
 
 if __name__ == "__main__":

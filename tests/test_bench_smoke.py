@@ -365,3 +365,26 @@ def test_the_idle_drift_compares_the_rss_before_and_after_the_load_only() -> Non
     assert rss_drift_mib_per_min(rss) > 8.0
     assert idle_drift_mib_per_min(rss) == pytest.approx(1.0)
     assert idle_drift_mib_per_min(rss[:1]) == idle_drift_mib_per_min([]) == 0.0
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_replicas_bench_tiny_run(tmp_path) -> None:
+    from bench import replicas
+    from tests.pg_util import ADMIN_URL, postgres_or_skip
+    from tests.service_util import TINY_GEOMETRY, make_checkpoint, synthetic_scan
+
+    postgres_or_skip()
+    doc = replicas.run(ADMIN_URL, make_checkpoint(tmp_path / "tiny.pt"), keyframes=4,
+                       scans=[synthetic_scan(i) for i in range(4)], geometry=TINY_GEOMETRY, writes=3,
+                       clients=2, duration_s=0.5, rounds=1, index_keyframes=2000, store_writers=2,
+                       store_seconds=0.5, out=tmp_path / "r.json")
+    assert doc["visibility"]["writes"] == 3
+    assert 0 < doc["visibility"]["p50_ms"] < replicas.VISIBLE_TIMEOUT_S * 1e3
+    for mode in ("one", "two"):
+        assert doc["throughput"][mode]["errors"] == 0 and doc["throughput"][mode]["rps"] > 0
+    assert doc["throughput"]["two_over_one"] == pytest.approx(
+        doc["throughput"]["two"]["rps"] / doc["throughput"]["one"]["rps"])
+    assert doc["database"]["keyframes"] == 4 + 3 and doc["database"]["mean_descriptor_bytes"] == 32 * 4
+    assert doc["store_writes"]["writes"] > 0 and doc["index_memory"]["keyframes"] == 2000
+    assert json.loads((tmp_path / "r.json").read_text())["bench"] == "replicas"
