@@ -191,6 +191,7 @@ class QueryResult:
     timings: dict[str, float]
     keyframe: Keyframe | None = None  # localize with add=True
     ranking: Ranking = "descriptor"
+    closures: list[int] = field(default_factory=list)  # localize with add=True: ids of recorded loop closures
 
     @classmethod
     def parse(cls, d: dict[str, Any]) -> QueryResult:
@@ -200,7 +201,7 @@ class QueryResult:
         if ranking not in get_args(Ranking):
             raise ValueError(f"unknown ranking {ranking!r}")
         return cls([Hit.parse(h) for h in d["hits"]], dict(d["timings"]), Keyframe.parse(kf) if kf else None,
-                   ranking)
+                   ranking, [int(i) for i in d.get("closures", [])])
 
 
 @dataclass(frozen=True)
@@ -468,6 +469,18 @@ class Client:
     def delete_keyframe(self, map_name: str, keyframe_id: int) -> None:
         self._call("DELETE", f"/v1/maps/{map_name}/keyframes/{keyframe_id}")
 
+    def list_closures(self, map_name: str, page_size: int = 100) -> Iterator[dict[str, Any]]:
+        """The map's recorded loop closures, oldest first, as the API's ClosurePublic objects."""
+        cursor = None
+        while True:
+            page = self._call(
+                "GET", f"/v1/maps/{map_name}/closures", params=_clean({"cursor": cursor, "limit": page_size})
+            ).json()
+            yield from page["items"]
+            cursor = page["next_cursor"]
+            if cursor is None:
+                return
+
     # queries
     def query(
         self,
@@ -494,7 +507,7 @@ class Client:
         self,
         map_name: str,
         pose: Any,
-        points: np.ndarray,
+        points: np.ndarray | None = None,
         *,
         k: int = 5,
         add: bool = True,
@@ -504,15 +517,19 @@ class Client:
         filters: dict[str, Any] | None = None,
         metadata: dict[str, Any] | None = None,
         rerank: bool = True,
+        scan_bytes: bytes | None = None,
+        fmt: str | None = None,
     ) -> QueryResult:
-        meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, metadata, None)
+        """Query, then (``add``) insert; the scan as ``points`` or as ``scan_bytes`` of format ``fmt`` (e.g. a
+        ROS 2 PointCloud2 message as received, ``fmt="ros2_pointcloud2"``)."""
+        meta = _Requests.keyframe_meta(pose, timestamp, robot_id, session_id, None, metadata, fmt)
         meta.update(k=k, filters=filters or {}, rerank=rerank)
         return QueryResult.parse(
             self._call(
                 "POST",
                 f"/v1/maps/{map_name}/localize",
                 params={"add": str(add).lower()},
-                **_Requests.multipart(meta, [_scan_file(points, None, None)]),
+                **_Requests.multipart(meta, [_scan_file(points, scan_bytes, None)]),
             ).json()
         )
 

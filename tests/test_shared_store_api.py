@@ -37,7 +37,7 @@ def _settings(tmp_path, checkpoint, url: str | None) -> Settings:
 
         open_store(Settings(database_url=url)).close()  # migrated
         with psycopg.connect(url, autocommit=True) as conn:
-            conn.execute("TRUNCATE keyframes, maps, api_keys, changes")
+            conn.execute("TRUNCATE closures, keyframes, maps, api_keys, changes")
             conn.execute("UPDATE feed_state SET pruned_through = 0")
     return Settings(data_dir=tmp_path / "data", model_path=checkpoint, auth_enabled=False, database_url=url,
                     feed_poll_s=0.2)

@@ -21,6 +21,7 @@ from service.store.base import (
     MapExists,
     MapGone,
     MapStore,
+    NewClosure,
     NewKeyframe,
 )
 from tests.pg_util import fresh_database
@@ -46,7 +47,7 @@ def _truncate(url: str) -> None:
     import psycopg
 
     with psycopg.connect(url, autocommit=True) as conn:
-        conn.execute("TRUNCATE keyframes, maps, api_keys, changes")
+        conn.execute("TRUNCATE closures, keyframes, maps, api_keys, changes")
         conn.execute("UPDATE feed_state SET pruned_through = 0")
 
 
@@ -272,6 +273,44 @@ def test_snapshot_rows(store):
         (k[1].id, frames[1].column_features, None)]
     with pytest.raises(KeyError):
         store.snapshot_rows(m.id + 1000)
+
+
+# ----------------------------------------------------------------------------------------------- closures
+def closure(new: int, old: int, overlap: float = 0.5, rmse: float | None = None) -> NewClosure:
+    pose = np.eye(4)
+    pose[:3, 3] = [1.0, 2.0, 0.0]
+    return NewClosure(keyframe_id=new, matched_id=old, relative_pose=pose, information=np.eye(6) * 7.0,
+                      yaw_deg=3.0, verified_overlap=overlap, fitness_rmse_m=rmse, similarity=0.9)
+
+
+def test_closures(backend):
+    store = backend.open()
+    town, other = new_map(store, "town"), new_map(store, "other")
+    a, b, gone = (k.id for k in store.add_keyframes(town.id, [frame(0), frame(1), frame(2)]))
+    (elsewhere,) = (k.id for k in store.add_keyframes(other.id, [frame(9)]))
+    assert store.delete_keyframe(town.id, gone)
+    added = store.add_closures(town.id, [closure(b, a), closure(gone, a), closure(b, elsewhere),
+                                         closure(a, b, overlap=0.7, rmse=0.05)])
+    # a closure naming a deleted keyframe or another map's is skipped; ids in list order
+    assert [(c.keyframe_id, c.matched_id) for c in added] == [(b, a), (a, b)]
+    assert added[0].id < added[1].id and all(c.map_id == town.id for c in added)
+    assert store.add_closures(town.id, []) == []
+    store.close()
+    store = backend.open()
+    first, second = store.list_closures(town.id, 0, 10)
+    assert (first.id, first.created_at, second.id) == (added[0].id, added[0].created_at, added[1].id)
+    assert (first.yaw_deg, first.verified_overlap, first.similarity) == (3.0, 0.5, 0.9)
+    assert (first.fitness_rmse_m, second.fitness_rmse_m) == (None, 0.05)
+    np.testing.assert_array_equal(first.information, np.eye(6) * 7.0)
+    assert first.relative_pose[:3, 3].tolist() == [1.0, 2.0, 0.0]
+    assert [c.id for c in store.list_closures(town.id, first.id, 10)] == [second.id]
+    assert [c.id for c in store.list_closures(town.id, 0, 1)] == [first.id]
+    assert store.list_closures(other.id, 0, 10) == []
+    assert store.delete_keyframe(town.id, a)  # a closure goes with either of its keyframes
+    assert store.list_closures(town.id, 0, 10) == []
+    store.add_closures(town.id, [closure(b, store.add_keyframes(town.id, [frame(5)])[0].id)])
+    store.delete_map(town.id)  # and with its map
+    assert store.list_closures(town.id, 0, 10) == []
 
 
 # ----------------------------------------------------------------------------------------------- api keys

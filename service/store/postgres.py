@@ -34,6 +34,7 @@ from service.store.base import (
     Change,
     ChangeFeed,
     ChangeKind,
+    ClosureRecord,
     Embedding,
     KeyframeRecord,
     LastAdminKey,
@@ -42,6 +43,7 @@ from service.store.base import (
     MapRecord,
     MapSnapshotRows,
     MapStore,
+    NewClosure,
     NewKeyframe,
 )
 
@@ -106,6 +108,24 @@ CREATE TABLE feed_state (
 INSERT INTO feed_state(id, pruned_through) VALUES (1, 0);
 CREATE INDEX changes_created ON changes(created_at);
 """),
+    (3, """
+CREATE TABLE closures (
+    id BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
+    map_id BIGINT NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+    keyframe_id BIGINT NOT NULL REFERENCES keyframes(id) ON DELETE CASCADE,
+    matched_id BIGINT NOT NULL REFERENCES keyframes(id) ON DELETE CASCADE,
+    relative_pose BYTEA NOT NULL,
+    information BYTEA NOT NULL,
+    yaw_deg DOUBLE PRECISION NOT NULL,
+    verified_overlap DOUBLE PRECISION NOT NULL,
+    fitness_rmse_m DOUBLE PRECISION,
+    similarity DOUBLE PRECISION NOT NULL,
+    created_at DOUBLE PRECISION NOT NULL
+);
+CREATE INDEX closures_map ON closures(map_id, id);
+CREATE INDEX closures_keyframe ON closures(keyframe_id);
+CREATE INDEX closures_matched ON closures(matched_id);
+"""),
 )
 
 _MAP_COLS = ("id, name, geometry, index_kind, description, keep_range_images, created_at, model_checksum, "
@@ -113,6 +133,8 @@ _MAP_COLS = ("id, name, geometry, index_kind, description, keep_range_images, cr
 _KF_COLS = ("id, map_id, pose, timestamp, robot_id, session_id, tags, metadata, descriptor, created_at, "
             "range_image IS NOT NULL, model_checksum, ring_key")
 _KEY_COLS = "id, name, role, key_hash, created_at"
+_CLOSURE_COLS = ("id, map_id, keyframe_id, matched_id, relative_pose, information, yaw_deg, "
+                 "verified_overlap, fitness_rmse_m, similarity, created_at")
 
 
 def _map(row: tuple[Any, ...]) -> MapRecord:
@@ -128,6 +150,15 @@ def _kf(row: tuple[Any, ...]) -> KeyframeRecord:
         metadata=json.loads(row[7]), descriptor=np.frombuffer(row[8], dtype="<f4").copy(),
         created_at=float(row[9]), has_range_image=bool(row[10]), model_checksum=row[11],
         ring_key=None if row[12] is None else np.frombuffer(row[12], dtype="<f4").copy())
+
+
+def _closure(row: tuple[Any, ...]) -> ClosureRecord:
+    return ClosureRecord(
+        id=int(row[0]), map_id=int(row[1]), keyframe_id=int(row[2]), matched_id=int(row[3]),
+        relative_pose=np.frombuffer(row[4], dtype="<f8").reshape(4, 4).copy(),
+        information=np.frombuffer(row[5], dtype="<f8").reshape(6, 6).copy(), yaw_deg=float(row[6]),
+        verified_overlap=float(row[7]), fitness_rmse_m=None if row[8] is None else float(row[8]),
+        similarity=float(row[9]), created_at=float(row[10]))
 
 
 def _key(row: tuple[Any, ...]) -> ApiKeyRecord:
@@ -377,6 +408,34 @@ class PostgresMapStore(MapStore):
                         "ORDER BY id", (map_id,))
             frames = [(_kf(r[:13]), bytes(r[13]), _blob(r[14])) for r in cur]
         return MapSnapshotRows(map=_map(row), keyframes=frames)
+
+    # ------------------------------------------------------------------ loop closures
+    def add_closures(self, map_id: int, closures: list[NewClosure]) -> list[ClosureRecord]:
+        """Not in the change feed: closures are records of the store, no replica's index holds them."""
+        now = time.time()
+        out = []
+        with self._pool.connection() as conn, conn.transaction(), conn.cursor() as cur:
+            for c in closures:
+                # both keyframes must still be in this map; FOR SHARE keeps a concurrent delete of either
+                # from slipping between this check and the insert (the foreign keys would refuse it)
+                cur.execute("SELECT COUNT(*) FROM (SELECT 1 FROM keyframes WHERE map_id = %s "
+                            "AND id IN (%s, %s) FOR SHARE) k", (map_id, c.keyframe_id, c.matched_id))
+                if cur.fetchone()[0] != 2:
+                    continue
+                cur.execute(
+                    f"INSERT INTO closures(map_id, keyframe_id, matched_id, relative_pose, information,"
+                    f" yaw_deg, verified_overlap, fitness_rmse_m, similarity, created_at)"
+                    f" VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s) RETURNING {_CLOSURE_COLS}",
+                    (map_id, c.keyframe_id, c.matched_id, np.asarray(c.relative_pose, dtype="<f8").tobytes(),
+                     np.asarray(c.information, dtype="<f8").tobytes(), c.yaw_deg, c.verified_overlap,
+                     c.fitness_rmse_m, c.similarity, now))
+                out.append(_closure(cur.fetchone()))
+        return out
+
+    def list_closures(self, map_id: int, after_id: int, limit: int) -> list[ClosureRecord]:
+        rows = self._all(f"SELECT {_CLOSURE_COLS} FROM closures WHERE map_id = %s AND id > %s ORDER BY id "
+                         "LIMIT %s", (map_id, after_id, limit))
+        return [_closure(r) for r in rows]
 
     # ------------------------------------------------------------------ api keys
     def add_api_key(self, name: str, role: str, key_hash: str) -> ApiKeyRecord:
