@@ -146,3 +146,12 @@ def test_a_follower_behind_the_pruned_log_rebuilds_from_the_store(postgres_url, 
     finally:
         other.close()
         close_state(state)
+
+
+def test_a_database_url_that_is_not_postgresql_is_refused():
+    for url in ("mysql://db/cctnet", "sqlite:///x.db", "127.0.0.1:5432"):
+        with pytest.raises(ValueError, match="CCTNET_DATABASE_URL"):
+            Settings(database_url=url).check()
+    with pytest.raises(ValueError, match="POOL_MIN"):
+        Settings(database_url="postgresql://db/x", database_pool_min=9, database_pool_max=2).check()
+    Settings(database_url="postgres://u@db:5432/x").check()
