@@ -155,3 +155,41 @@ def test_a_database_url_that_is_not_postgresql_is_refused():
     with pytest.raises(ValueError, match="POOL_MIN"):
         Settings(database_url="postgresql://db/x", database_pool_min=9, database_pool_max=2).check()
     Settings(database_url="postgres://u@db:5432/x").check()
+
+
+def test_a_replica_cut_off_from_the_database_turns_unready_and_recovers(postgres_url, checkpoint, tmp_path):
+    import psycopg
+    from psycopg import sql
+
+    from tests.pg_util import ADMIN_URL
+
+    name = postgres_url.rpartition("/")[2]
+    settings = _settings(tmp_path, checkpoint, postgres_url).model_copy(
+        update={"feed_stale_s": 1.0, "database_connect_timeout_s": 2.0})
+
+    def allow(on: bool) -> None:
+        with psycopg.connect(ADMIN_URL, autocommit=True) as admin:
+            admin.execute(sql.SQL("ALTER DATABASE {} ALLOW_CONNECTIONS {}").format(
+                sql.Identifier(name), sql.SQL("true" if on else "false")))
+            if not on:
+                admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s",
+                              (name,))
+
+    def wait_for(status: int) -> dict:
+        deadline = time.monotonic() + DEADLINE_S
+        while (r := c.get("/readyz")).status_code != status:
+            assert time.monotonic() < deadline, f"/readyz stayed {r.status_code}: {r.json()}"
+            time.sleep(0.1)
+        return r.json()
+
+    with TestClient(create_app(settings)) as c:
+        assert c.get("/readyz").status_code == 200
+        try:
+            allow(False)
+            body = wait_for(503)
+            assert body["ready"] is False and body["caught_up"] is False
+        finally:
+            allow(True)
+        body = wait_for(200)
+        assert body["caught_up"] is True
+        assert c.post("/v1/maps", json={"name": "back", "geometry": TINY_GEOMETRY}).status_code == 201
