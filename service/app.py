@@ -1,5 +1,6 @@
-"""``create_app(settings)``: the FastAPI application. The lifespan loads the model, opens the store and
-rebuilds every map's FAISS index from it; the routers in service/api/ do the rest."""
+"""``create_app(settings)``: the FastAPI application. The lifespan loads the model, opens the store,
+rebuilds every map's FAISS index from it and, when the store is shared by several replicas (PostgreSQL),
+follows its change feed (service/feed.py); the routers in service/api/ do the rest."""
 
 from __future__ import annotations
 
@@ -20,7 +21,6 @@ log = logging.getLogger("cctnet.service")
 
 API_TITLE = "CCTNet place recognition"
 API_VERSION = "1.0.0"
-MAP_PAGE = 256
 
 
 class ModelFileMissing(FileNotFoundError):
@@ -32,15 +32,15 @@ def load_state(state: ServiceState) -> None:
     from model.checkpoint import load_model
     from service.encoder import BatchEncoder
     from service.index import IndexRegistry
-    from service.indexing import index_map
-    from service.store.sqlite import SqliteMapStore
+    from service.indexing import index_all
+    from service.store.open import open_store
 
     settings = state.settings
     if not settings.model_path.is_file():
         raise ModelFileMissing(f"model checkpoint not found: {settings.model_path} "
                                "(set CCTNET_MODEL_PATH or pass --model)")
     state.model = load_model(settings.model_path)
-    state.store = SqliteMapStore(settings.db_path)
+    state.store = open_store(settings)
     runner: Any = state.model
     if settings.encoder_backend == "onnx":
         from model.onnx_encoder import OnnxEncoder
@@ -53,19 +53,22 @@ def load_state(state: ServiceState) -> None:
     state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,
                                   settings.hnsw_ef_search, settings.bev_grid_cache_per_map,
                                   settings.bev_config().cells)
-    after = None
-    while True:
-        page = state.store.list_maps(after, MAP_PAGE)
-        for record in page:
-            index_map(state, record)
-        if len(page) < MAP_PAGE:
-            break
-        after = page[-1].name
+    feed = state.store.open_change_feed()
+    position = feed.head() if feed is not None else 0  # before the rebuild: see service/feed.py
+    index_all(state)
+    if feed is not None:
+        from service.feed import FeedFollower
+
+        state.follower = FeedFollower(state, feed, position)
+        state.follower.catch_up()
+        state.follower.start()
     state.ready = True
 
 
 def close_state(state: ServiceState) -> None:
     state.ready = False
+    if state.follower is not None:
+        state.follower.stop()
     if state.encoder is not None:
         state.encoder.stop()
     if state.store is not None:
