@@ -201,6 +201,19 @@ def test_create_map_with_keyframes_is_one_transaction(store):
     assert store.get_map("half") is None
 
 
+def test_create_map_with_closures_resolves_row_indices_in_its_transaction(backend):
+    store = backend.open()
+    m = new_map(store, "copy", keyframes=[frame(0), frame(1), frame(2)],
+                closures=[closure(2, 0), closure(1, 2, overlap=0.8)])
+    ids = [k.id for k in store.iter_keyframes(m.id)]
+    assert [(c.keyframe_id, c.matched_id, c.verified_overlap) for c in store.list_closures(m.id, 0, 10)] == [
+        (ids[2], ids[0], 0.5), (ids[1], ids[2], 0.8)]
+    with pytest.raises(ValueError):  # an index past the keyframes: nothing of the map is written
+        new_map(store, "half", keyframes=[frame(0)], closures=[closure(1, 0)])
+    assert store.get_map("half") is None
+    store.close()
+
+
 def test_get_list_and_iterate_keyframes(store, monkeypatch):
     a, b = new_map(store, "a"), new_map(store, "b")
     ka = store.add_keyframes(a.id, [frame(i) for i in range(5)])

@@ -232,7 +232,8 @@ class PostgresMapStore(MapStore):
     def create_map(self, name: str, geometry: dict[str, Any], index_kind: str, description: str,
                    keep_range_images: bool, model_checksum: str,
                    store_column_features: bool = True,
-                   keyframes: Sequence[NewKeyframe] = ()) -> MapRecord:
+                   keyframes: Sequence[NewKeyframe] = (),
+                   closures: Sequence[NewClosure] = ()) -> MapRecord:
         with self._pool.connection() as conn, conn.transaction(), conn.cursor() as cur:
             try:
                 cur.execute(
@@ -245,6 +246,12 @@ class PostgresMapStore(MapStore):
                 raise MapExists(f"a map named {name!r} exists") from exc
             record = _map(cur.fetchone())
             ids = self._insert_keyframes(cur, record.id, keyframes)
+            now = time.time()
+            for c in closures:  # keyframe_id / matched_id are row indices into ``keyframes`` (base.py)
+                if not (0 <= c.keyframe_id < len(ids) and 0 <= c.matched_id < len(ids)):
+                    raise ValueError(f"closure of keyframes {c.keyframe_id} and {c.matched_id}: indices into "
+                                     f"{len(ids)} keyframes")
+                _insert_closure(cur, record.id, ids[c.keyframe_id], ids[c.matched_id], c, now)
             _log_change(cur, ChangeKind.MAP_IMPORTED if keyframes else ChangeKind.MAP_CREATED, record.id,
                         record.name, ids)
         return record
@@ -422,14 +429,7 @@ class PostgresMapStore(MapStore):
                             "AND id IN (%s, %s) FOR SHARE) k", (map_id, c.keyframe_id, c.matched_id))
                 if cur.fetchone()[0] != 2:
                     continue
-                cur.execute(
-                    f"INSERT INTO closures(map_id, keyframe_id, matched_id, relative_pose, information,"
-                    f" yaw_deg, verified_overlap, fitness_rmse_m, similarity, created_at)"
-                    f" VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s) RETURNING {_CLOSURE_COLS}",
-                    (map_id, c.keyframe_id, c.matched_id, np.asarray(c.relative_pose, dtype="<f8").tobytes(),
-                     np.asarray(c.information, dtype="<f8").tobytes(), c.yaw_deg, c.verified_overlap,
-                     c.fitness_rmse_m, c.similarity, now))
-                out.append(_closure(cur.fetchone()))
+                out.append(_insert_closure(cur, map_id, c.keyframe_id, c.matched_id, c, now))
         return out
 
     def list_closures(self, map_id: int, after_id: int, limit: int) -> list[ClosureRecord]:
@@ -526,3 +526,16 @@ class PostgresChangeFeed(ChangeFeed):
     def close(self) -> None:
         if self._listener is not None:
             self._listener.close()
+
+
+def _insert_closure(cur: psycopg.Cursor, map_id: int, keyframe_id: int, matched_id: int, c: NewClosure,
+                    now: float) -> ClosureRecord:
+    """Insert ``c`` between the two keyframe ids (``c``'s own ids are ignored)."""
+    cur.execute(
+        f"INSERT INTO closures(map_id, keyframe_id, matched_id, relative_pose, information,"
+        f" yaw_deg, verified_overlap, fitness_rmse_m, similarity, created_at)"
+        f" VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s) RETURNING {_CLOSURE_COLS}",
+        (map_id, keyframe_id, matched_id, np.asarray(c.relative_pose, dtype="<f8").tobytes(),
+         np.asarray(c.information, dtype="<f8").tobytes(), c.yaw_deg, c.verified_overlap,
+         c.fitness_rmse_m, c.similarity, now))
+    return _closure(cur.fetchone())
