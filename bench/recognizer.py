@@ -3,7 +3,7 @@ default query's time goes (the recogniser's stages).
 
 Usage::
 
-    python -m bench.recognizer [--keyframes 400] [--queries 20] [--scans 16] [--out PATH]
+    python -m bench.recognizer [--keyframes 400] [--queries 20] [--scans 16] [--profile N] [--out PATH]
 
 A real uvicorn process (``service.process``) with the shipped model and the default settings holds a map of
 ``--keyframes`` keyframes (``--scans`` simulated HDL-64E scans of the ``train`` preset, about 110k points
@@ -12,8 +12,12 @@ each query scan twice, back to back, in alternating order: once re-ranked (the d
 with ``rerank: false`` (the descriptor's order, as the ``fast`` profile), and reports the client-side p50 /
 p95 of each and their ratio, measured in the same run. Then, in this process, the same map is opened and
 the default query is answered by the recogniser directly, and its ``Recognition.stages_ms`` (plus the scan's
-decode and encode) are reported as the stage profile. The milliseconds describe this machine and its load
-(recorded); the ratio is the figure to compare.
+decode and encode) are reported as the stage profile, next to the CPU time (``time.process_time``, which a
+loaded machine inflates far less than wall time) of the same query in three forms, interleaved: the default
+profile, ``rerank: false`` (the descriptor's order, its best 5 still verified, as the service answers it) and
+the ``fast`` profile (the descriptor's order, no verification). ``--profile N`` runs the in-process default
+queries under cProfile and prints the N functions with the most own time. The milliseconds describe this
+machine and its load (recorded); the ratios are the figures to compare.
 """
 
 from __future__ import annotations
@@ -72,15 +76,21 @@ def live(url: str, scans: list[np.ndarray], queries: int) -> dict[str, Any]:
     return out
 
 
-def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray],
-                  queries: int) -> dict[str, float]:
-    """Median ms per stage of the default query, answered by the recogniser in this process."""
+def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray], queries: int,
+                  profile_top: int = 0) -> dict[str, Any]:
+    """Median ms per stage of the default query, answered by the recogniser in this process; the median CPU
+    ms of the default, ``rerank: false`` and ``fast`` forms of each query (interleaved) and their ratios;
+    with ``profile_top`` the cProfile lines of the default queries' most expensive functions."""
+    import cProfile
+    import io
+    import pstats
+
     import torch
     from fastapi.testclient import TestClient
 
     from model.formats import read_scan
     from model.range_image import LidarSpec, range_image
-    from model.recognition import Query
+    from model.recognition import PROFILES, Query
     from service.app import create_app
     from service.config import Settings
     from service.schemas import QueryFilters
@@ -89,13 +99,17 @@ def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray],
     settings = Settings(data_dir=data_dir, model_path=checkpoint, auth_enabled=False)
     torch.set_num_threads(settings.torch_threads or torch.get_num_threads())  # the service's torch threads
     stages: list[dict[str, float]] = []
+    cpu: dict[str, list[float]] = {"default": [], "rerank_false": [], "fast": []}
+    profiler = cProfile.Profile() if profile_top else None
     with TestClient(create_app(settings)) as client:
         state = client.app.state.service
         record = state.store.get_map(MAP_NAME)
         index = state.indexes.get(record.id)
         spec = LidarSpec.from_dict(record.geometry)
         recognizer = recognizer_for(settings.recognizer_config())
+        fast = recognizer_for(PROFILES["fast"])
         filters = QueryFilters()
+        adapter = MapIndexAdapter(index, lambda: np.zeros(len(index), bool), filters.min_similarity)
         for q in range(queries + 1):
             points = scans[(q * 7 + 3) % len(scans)]
             t0 = time.perf_counter()
@@ -104,20 +118,37 @@ def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray],
             t1 = time.perf_counter()
             descriptor, features = state.model.encode(image[None])
             t2 = time.perf_counter()
-            found = recognizer.recognize(Query(image, descriptor[0], spec, features[0]), QUERY_K,
-                                         MapIndexAdapter(index, lambda: np.zeros(len(index), bool),
-                                                         filters.min_similarity),
-                                         StoreSource(state, index))
-            if q:
-                stages.append({"decode": (t1 - t0) * 1e3, "encode (torch, in-process)": (t2 - t1) * 1e3,
-                               **found.stages_ms})
+            query = Query(image, descriptor[0], spec, features[0])
+            forms = {"default": (recognizer, True), "rerank_false": (recognizer, False), "fast": (fast, True)}
+            names = list(forms) if q % 2 == 0 else list(forms)[::-1]
+            for name in names:
+                c0 = time.process_time()
+                which, rerank = forms[name]
+                call = (which.recognize, query, QUERY_K, adapter, StoreSource(state, index))
+                if name == "default" and profiler is not None and q:
+                    found = profiler.runcall(*call, rerank=rerank)
+                else:
+                    found = call[0](*call[1:], rerank=rerank)
+                if q:
+                    cpu[name].append((time.process_time() - c0) * 1e3)
+                if name == "default" and q:
+                    stages.append({"decode": (t1 - t0) * 1e3, "encode (torch, in-process)": (t2 - t1) * 1e3,
+                                   **found.stages_ms})
     names = list(dict.fromkeys(k for s in stages for k in s))
-    return {k: float(np.median([s.get(k, 0.0) for s in stages])) for k in names}
+    out: dict[str, Any] = {"stages_ms": {k: float(np.median([s.get(k, 0.0) for s in stages])) for k in names},
+                           "cpu_ms": {k: float(np.median(v)) for k, v in cpu.items()}}
+    out["cpu_ratio_default_over_rerank_false"] = out["cpu_ms"]["default"] / out["cpu_ms"]["rerank_false"]
+    out["cpu_ratio_default_over_fast"] = out["cpu_ms"]["default"] / out["cpu_ms"]["fast"]
+    if profiler is not None:
+        text = io.StringIO()
+        pstats.Stats(profiler, stream=text).sort_stats("tottime").print_stats(profile_top)
+        out["cprofile"] = text.getvalue()
+    return out
 
 
 def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_scans: int = DEFAULT_SCANS,
         out: Path | None = None, checkpoint: Path | None = None,
-        scans: list[np.ndarray] | None = None) -> dict[str, Any]:
+        scans: list[np.ndarray] | None = None, profile_top: int = 0) -> dict[str, Any]:
     """Args: checkpoint: the model (the packaged one if None); scans: (N, 4) float32 clouds to post (else
     ``n_scans`` simulated HDL-64E scans)."""
     from model import PACKAGED_CHECKPOINT
@@ -139,11 +170,15 @@ def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_sc
                          "pose": {"position": [float(i), 0.0, 0.0], "quaternion": [0.0, 0.0, 0.0, 1.0]}}
                         for i in range(start, min(keyframes, start + INSERT_CHUNK))])
             measured = live(svc.url, scans, queries)
-        profile = stage_profile(data, checkpoint, scans, queries)
+        in_process = stage_profile(data, checkpoint, scans, queries, profile_top)
+    profile = in_process["stages_ms"]
     doc = {"config": {"keyframes": keyframes, "queries": queries, "scans": len(scans), "k": QUERY_K,
                       "points_per_scan_mean": float(np.mean([len(s) for s in scans])),
                       "loadavg_1m_end": os.getloadavg()[0]},
-           "live": measured, "stage_profile_ms": profile}
+           "live": measured, "stage_profile_ms": profile,
+           "in_process_cpu_ms": in_process["cpu_ms"],
+           "cpu_ratio_default_over_rerank_false": in_process["cpu_ratio_default_over_rerank_false"],
+           "cpu_ratio_default_over_fast": in_process["cpu_ratio_default_over_fast"]}
     path = write_result("recognizer", doc, out)
     rows = [{"query": name, "p50_ms": measured[name]["p50_ms"], "p95_ms": measured[name]["p95_ms"],
              "server_rerank_ms": measured[name]["server_rerank_ms"],
@@ -153,6 +188,11 @@ def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_sc
     print(format_table(rows))
     print(f"default / descriptor-only: p50 {measured['p50_ratio']:.2f}x, p95 {measured['p95_ratio']:.2f}x")
     print(format_table([{"stage": k, "ms": v} for k, v in profile.items()]))
+    print(format_table([{"in-process query": k, "cpu_ms": v} for k, v in in_process["cpu_ms"].items()]))
+    print(f"CPU time, default / rerank false: {in_process['cpu_ratio_default_over_rerank_false']:.2f}x, "
+          f"default / fast: {in_process['cpu_ratio_default_over_fast']:.2f}x")
+    if profile_top:
+        print(in_process["cprofile"])
     print(f"wrote {path}")
     return doc
 
@@ -162,9 +202,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--keyframes", type=int, default=DEFAULT_KEYFRAMES)
     p.add_argument("--queries", type=int, default=DEFAULT_QUERIES)
     p.add_argument("--scans", type=int, default=DEFAULT_SCANS)
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="cProfile the in-process default queries and print the N costliest functions")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
-    run(args.keyframes, args.queries, args.scans, args.out)
+    run(args.keyframes, args.queries, args.scans, args.out, profile_top=args.profile)
 
 
 if __name__ == "__main__":

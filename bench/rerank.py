@@ -56,7 +56,9 @@ def measure(candidates: tuple[int, ...], repeats: int) -> dict[str, Any]:
         from model.bev import BevConfig, raised_points, register
 
         config = BevConfig()
-        grids = StoreSource(None, index).bev_grids(ids, images, spec, config)
+        by_id = dict(zip(ids, images, strict=True))
+        grids = StoreSource(None, index).bev_grids(ids, lambda wanted: [by_id[k] for k in wanted], spec,
+                                                   config)
         return register(raised_points(query, spec, config.raised_m), grids, config)
 
     spec = PRESETS["HDL-64E"]

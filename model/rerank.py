@@ -287,23 +287,43 @@ def align_lateral(query_range: np.ndarray, candidate_ranges: np.ndarray, spec: L
     candidate_ranges = np.asarray(candidate_ranges)
     if len(candidate_ranges) == 0:
         return np.zeros(0), np.zeros(0), np.zeros(0)
+    query_range = np.asarray(query_range)
+    if query_range.shape != candidate_ranges.shape[1:]:
+        raise ValueError(f"expected candidates [N, {query_range.shape[0]}, {query_range.shape[1]}], got "
+                         f"{candidate_ranges.shape}")
+    return align_lateral_pooled(query_range, alignment_input(candidate_ranges, row_pool, column_pool), spec,
+                                offsets_m, penalty_per_m, row_pool, column_pool)
+
+
+def align_lateral_pooled(query_range: np.ndarray, candidate_inputs: np.ndarray, spec: LidarSpec,
+                         offsets_m: tuple[float, ...], penalty_per_m: float,
+                         row_pool: int = ROW_POOL, column_pool: int = COLUMN_POOL
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``align_lateral`` with the candidates already pooled (``alignment_input(candidate_ranges, row_pool,
+    column_pool)``, ``[N, h, w]``), as a keyframe cache holds them (service/alignment_cache.py): the same
+    values, without re-reading or re-pooling the candidates' images."""
+    offsets_m = check_lateral_offsets(offsets_m)
+    candidate_inputs = np.asarray(candidate_inputs)
+    if len(candidate_inputs) == 0:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
     from model.yaw import Spectra, correlate, yaw_of_correlation
 
     views = lateral_views(query_range, spec, offsets_m)
-    if views.shape[1:] != candidate_ranges.shape[1:]:
-        raise ValueError(f"expected candidates [N, {views.shape[1]}, {views.shape[2]}], got "
-                         f"{candidate_ranges.shape}")
+    pooled_views = [alignment_input(view, row_pool, column_pool) for view in views]
+    if pooled_views[0].shape != candidate_inputs.shape[1:]:
+        raise ValueError(f"expected pooled candidates [N, {pooled_views[0].shape[0]}, "
+                         f"{pooled_views[0].shape[1]}], got {candidate_inputs.shape}")
     # the candidates' spectra once for every view (``model.yaw.Spectra``; the same values as
     # ``estimate_yaw_batch`` view by view)
-    candidates = Spectra.of(alignment_input(candidate_ranges, row_pool, column_pool))
-    yaws = np.empty((len(offsets_m), len(candidate_ranges)))
+    candidates = Spectra.of(candidate_inputs)
+    yaws = np.empty((len(offsets_m), len(candidate_inputs)))
     scores = np.empty_like(yaws)
-    for k, view in enumerate(views):
-        corr = correlate(Spectra.of(alignment_input(view, row_pool, column_pool), query=True), candidates)
+    for k, view in enumerate(pooled_views):
+        corr = correlate(Spectra.of(view, query=True), candidates)
         yaws[k], scores[k] = yaw_of_correlation(np.atleast_2d(corr))
     offsets = np.asarray(offsets_m, dtype=np.float64)
     best = np.argmax(penalised(scores, offsets[:, None], penalty_per_m), axis=0)
-    columns = np.arange(len(candidate_ranges))
+    columns = np.arange(len(candidate_inputs))
     return yaws[best, columns], scores[best, columns], offsets[best]
 
 

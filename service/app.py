@@ -52,7 +52,8 @@ def load_state(state: ServiceState) -> None:
     state.encoder.start()
     state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,
                                   settings.hnsw_ef_search, settings.bev_grid_cache_per_map,
-                                  settings.bev_config().cells)
+                                  settings.bev_config().cells, settings.alignment_cache_per_map,
+                                  settings.verification_cache_per_map)
     after = None
     while True:
         page = state.store.list_maps(after, MAP_PAGE)

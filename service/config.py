@@ -163,6 +163,14 @@ class Settings(BaseSettings):
     bev_grid_cache_per_map: int = Field(
         20_000, ge=0, description="BEV grids of recently re-ranked keyframes held per map between queries "
         "(service/bev_cache.py; 450 bytes each); 0 = build every candidate's grid on every query")
+    alignment_cache_per_map: int = Field(
+        2_000, ge=0, description="pooled range images of recently re-ranked keyframes held per map between "
+        "queries (service/alignment_cache.py; 28.8 KB each at 64 x 900); 0 = read and pool every candidate's "
+        "range image on every query")
+    verification_cache_per_map: int = Field(
+        32, ge=0, description="prepared registration clouds of recently verified keyframes held per map "
+        "between queries (service/verification_cache.py; about 2.6 MiB each at 64 x 900); 0 = prepare "
+        "every verified keyframe's clouds on every query")
     rerank_candidate_separation_m: float = Field(
         CANDIDATE_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the descriptor's re-ranked "
         "candidates as distinct places: the first rerank_candidates of model.rerank.distinct_places with "

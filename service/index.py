@@ -16,7 +16,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.bev import BevConfig
+from model.rerank import COLUMN_POOL, ROW_POOL
+from service.alignment_cache import AlignmentInputCache
 from service.bev_cache import BevGridCache
+from service.verification_cache import VerificationCloudCache
 
 # First search asks for this many times k candidates, then doubles until k pass the filters or all were seen.
 OVERSAMPLE = 4
@@ -42,7 +45,8 @@ class MapIndex:
     """One map's vectors. Thread-safe: searches and writes take a lock."""
 
     def __init__(self, dim: int, kind: str = "flat", hnsw_m: int = 32, hnsw_ef_search: int = 256,
-                 bev_grid_capacity: int = 0, bev_grid_cells: int | None = None) -> None:
+                 bev_grid_capacity: int = 0, bev_grid_cells: int | None = None,
+                 alignment_capacity: int = 0, verification_capacity: int = 0) -> None:
         if kind not in ("flat", "hnsw"):
             raise ValueError(f"unknown index kind {kind!r}")
         self.dim = dim
@@ -61,6 +65,10 @@ class MapIndex:
         self._faiss = self._new_faiss()
         # the BEV grids of recently re-ranked keyframes (service/bev_cache.py), dropped with their keyframes
         self.bev_grids = BevGridCache(bev_grid_capacity, bev_grid_cells or BevConfig().cells)
+        # the pooled range images of recently re-ranked keyframes (service/alignment_cache.py), likewise
+        self.alignment_inputs = AlignmentInputCache(alignment_capacity, ROW_POOL, COLUMN_POOL)
+        # the prepared registration clouds of recently verified keyframes (service/verification_cache.py)
+        self.verification_clouds = VerificationCloudCache(verification_capacity)
 
     def _new_faiss(self):  # noqa: ANN202 - faiss has no type stubs
         import faiss
@@ -143,6 +151,8 @@ class MapIndex:
             if len(self._ids):
                 self._faiss.add(np.ascontiguousarray(self._vectors))
             self.bev_grids.discard(drop)
+            self.alignment_inputs.discard(drop)
+            self.verification_clouds.discard(drop)
             return removed
 
     def replace_all(self, entries: Iterable[Entry]) -> None:
@@ -276,18 +286,21 @@ class IndexRegistry:
     """Map id -> MapIndex."""
 
     def __init__(self, dim: int, hnsw_m: int, hnsw_ef_search: int, bev_grid_capacity: int = 0,
-                 bev_grid_cells: int | None = None) -> None:
+                 bev_grid_cells: int | None = None, alignment_capacity: int = 0,
+                 verification_capacity: int = 0) -> None:
         self.dim = dim
         self._hnsw_m = hnsw_m
         self._ef = hnsw_ef_search
         self._bev_grid_capacity = bev_grid_capacity
         self._bev_grid_cells = bev_grid_cells  # the side of the service's grids (Settings.bev_config)
+        self._alignment_capacity = alignment_capacity
+        self._verification_capacity = verification_capacity
         self._indexes: dict[int, MapIndex] = {}
         self._lock = threading.Lock()
 
     def create(self, map_id: int, kind: str) -> MapIndex:
         index = MapIndex(self.dim, kind, self._hnsw_m, self._ef, self._bev_grid_capacity,
-                         self._bev_grid_cells)
+                         self._bev_grid_cells, self._alignment_capacity, self._verification_capacity)
         with self._lock:
             self._indexes[map_id] = index
         return index

@@ -2,8 +2,10 @@
 
 ``MapIndexAdapter`` binds one query's filters to the map's index; ``StoreSource`` reads keyframes from the
 store (range images and column features decoded, features missing from the store recomputed by the
-encoder) and poses, ring keys and BEV grids from the index (the grids in its ``bev_grids`` cache,
-service/bev_cache.py). ``search`` runs the recogniser in a worker thread and turns its matches into hits.
+encoder) and poses, ring keys, BEV grids and pooled range images from the index (the grids in its
+``bev_grids`` cache, service/bev_cache.py; the pooled images in its ``alignment_inputs`` cache,
+service/alignment_cache.py). ``search`` runs the recogniser in a worker thread and turns its matches into
+hits.
 """
 
 from __future__ import annotations
@@ -96,17 +98,48 @@ class StoreSource:
     def ring_keys(self, ids: list[int]) -> np.ndarray | None:
         return self.index.ring_keys_of(ids)
 
+    @property
+    def verification_clouds(self):  # noqa: ANN201 - service.verification_cache.VerificationCloudCache
+        """The map's held registration clouds (model/recognition/verification.py uses them)."""
+        return self.index.verification_clouds
+
     def planar_poses(self, ids: list[int]) -> np.ndarray:
         return self.index.planar_poses_of(ids)
 
-    def bev_grids(self, ids: list[int], images: list[np.ndarray], spec: LidarSpec,
+    def alignment_inputs(self, ids: list[int], shape: tuple[int, int], row_pool: int,
+                         column_pool: int) -> dict[int, np.ndarray | None]:
+        """Held in the index's ``alignment_inputs`` cache (service/alignment_cache.py); the others read from
+        the store, decoded, pooled and held."""
+        from model.rerank import alignment_input
+
+        cache = self.index.alignment_inputs
+        if (row_pool, column_pool) != (cache.row_pool, cache.column_pool):
+            raise ValueError(f"alignment inputs pooled {row_pool} x {column_pool} asked of a cache of "
+                             f"{cache.row_pool} x {cache.column_pool}")
+        held = cache.get_many(ids)
+        missing = [kid for kid in ids if kid not in held]
+        read = self.range_images(missing) if missing else {}
+        built = {kid: (img.shape, alignment_input(img, row_pool, column_pool))
+                 for kid, img in read.items() if img is not None}
+        cache.put_many(built)
+        out: dict[int, np.ndarray | None] = {}
+        for kid in ids:
+            entry = held.get(kid) or built.get(kid)
+            if entry is not None:
+                out[kid] = entry[1] if tuple(entry[0]) == tuple(shape) else None
+            elif kid in read:
+                out[kid] = None  # kept without a range image
+        return out
+
+    def bev_grids(self, ids: list[int], images_of: Callable[[list[int]], list[np.ndarray]], spec: LidarSpec,
                   config: BevConfig) -> np.ndarray:
         cache = self.index.bev_grids
         if config.cells != cache.cells:
             raise ValueError(f"BEV grids of side {config.cells} asked of a cache of side {cache.cells}")
         held = cache.get_many(ids)
+        missing = [kid for kid in ids if kid not in held]
         built = {kid: bev_grid(image, spec, config)
-                 for kid, image in zip(ids, images, strict=True) if kid not in held}
+                 for kid, image in zip(missing, images_of(missing) if missing else [], strict=True)}
         cache.put_many(built)
         return np.stack([held[kid] if kid in held else built[kid] for kid in ids])
 

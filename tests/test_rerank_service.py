@@ -571,7 +571,7 @@ def test_the_bev_reach_and_yaw_steps_are_settings_and_the_grids_follow_them(tmp_
             assert index.bev_grids.cells == config.cells
             if name == "near":  # grids of another side than the map's cache holds are refused
                 with pytest.raises(ValueError, match="cache of side"):
-                    StoreSource(state, index).bev_grids([], [], TINY_SPEC, BevConfig())
+                    StoreSource(state, index).bev_grids([], lambda ids: [], TINY_SPEC, BevConfig())
         scores[name] = [got[kid] for kid in ids]
         assert scores[name] == pytest.approx(_bev_match(q_img, _stored_places(), config).score, abs=1e-6)
     assert scores["near"][3] < scores["default"][3] - 0.05  # the settings changed the search

@@ -6,6 +6,7 @@ evaluation over arrays in memory (``model.recognition.memory``). Neither HTTP no
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol
 
@@ -51,10 +52,18 @@ class KeyframeSource(Protocol):
         """Poses ``[len(ids), 4, 4]``: map position and the x, y block of the rotation."""
         ...
 
-    def bev_grids(self, ids: list[int], images: list[np.ndarray], spec: LidarSpec,
+    def alignment_inputs(self, ids: list[int], shape: tuple[int, int], row_pool: int,
+                         column_pool: int) -> dict[int, np.ndarray | None]:
+        """The keyframes' range images pooled for the alignment (``model.rerank.alignment_input(image,
+        row_pool, column_pool)``), held ones where the source keeps them, the others read and pooled; None
+        for a keyframe kept without a range image or with one of another ``shape`` than ``[H, W]``."""
+        ...
+
+    def bev_grids(self, ids: list[int], images_of: Callable[[list[int]], list[np.ndarray]], spec: LidarSpec,
                   config: BevConfig) -> np.ndarray:
-        """0/1 occupancy grids ``[len(ids), cells, cells]`` of those keyframes (range images ``images``):
-        held ones where the source keeps them, the others built (``model.recognition.rescoring.bev_grid``)."""
+        """0/1 occupancy grids ``[len(ids), cells, cells]`` of those keyframes: held ones where the source
+        keeps them, the others built (``model.recognition.rescoring.bev_grid``) from their range images,
+        ``images_of(the ids to build)``."""
         ...
 
 

@@ -88,6 +88,8 @@ class MemorySource:
         self.features_of = features_of
         self._images: dict[int, np.ndarray] = {}
         self._grids: dict[tuple[object, int], np.ndarray] = {}  # (BevConfig, frame id) -> grid
+        # ((shape, row pool, column pool), frame id) -> pooled image (model.rerank.alignment_input) or None
+        self._pooled: dict[tuple[object, int], np.ndarray | None] = {}
         # (RecognizerConfig, frame id) -> prepared clouds (model/recognition/verification.py)
         self.verification_clouds: dict[tuple[object, int], object] = {}
         self.keys = ring_keys
@@ -127,10 +129,26 @@ class MemorySource:
         poses[:, 3] = [0.0, 0.0, 0.0, 1.0]
         return poses
 
-    def bev_grids(self, ids: list[int], images: list[np.ndarray], spec: LidarSpec, config) -> np.ndarray:  # noqa: ANN001
+    def alignment_inputs(self, ids: list[int], shape: tuple[int, int], row_pool: int,
+                         column_pool: int) -> dict[int, np.ndarray | None]:
+        """Pooled once per frame and kept (the frames never change); read through ``range_images``."""
+        from model.rerank import alignment_input
+
+        key = (tuple(shape), row_pool, column_pool)
+        missing = [kid for kid in ids if (key, kid) not in self._pooled]
+        if missing:
+            images = self.range_images(missing)
+            for kid, img in images.items():
+                ok = img is not None and img.shape == tuple(shape)
+                self._pooled[key, kid] = alignment_input(img, row_pool, column_pool) if ok else None
+        return {kid: self._pooled[key, kid] for kid in ids if (key, kid) in self._pooled}
+
+    def bev_grids(self, ids: list[int], images_of: Callable[[list[int]], list[np.ndarray]], spec: LidarSpec,
+                  config) -> np.ndarray:  # noqa: ANN001
         from model.recognition.rescoring import bev_grid
 
-        for kid, image in zip(ids, images, strict=True):
-            if (config, kid) not in self._grids:
+        missing = [kid for kid in ids if (config, kid) not in self._grids]
+        if missing:
+            for kid, image in zip(missing, images_of(missing), strict=True):
                 self._grids[config, kid] = bev_grid(image, spec, config)
         return np.stack([self._grids[config, kid] for kid in ids])

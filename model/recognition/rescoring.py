@@ -20,7 +20,9 @@ from model.recognition.candidates import query_ring_key, ring_keys_of
 from model.recognition.config import RecognizerConfig
 from model.recognition.interfaces import KeyframeSource, Match
 from model.rerank import (
-    align_lateral,
+    COLUMN_POOL,
+    ROW_POOL,
+    align_lateral_pooled,
     combined_yaw,
     fused_score,
     penalised,
@@ -56,26 +58,38 @@ class Rescorer:
                  similarity: dict[int, float], query_key: np.ndarray | None,
                  stages_ms: dict[str, float]) -> Rescored | None:
         """The candidates ``ids`` (descriptor order) re-scored, best first (ties keep that order); None when
-        one of them has no stored range image of the query's shape. Deleted candidates are left out."""
+        one of them has no stored range image of the query's shape. Deleted candidates are left out.
+
+        The candidates' full range images are read only where a stage needs them (a BEV grid or ring key
+        the source does not hold, the verified overlap): with the source's caches warm a query reads none.
+        A candidate deleted between the alignment and such a read gives None too (a rare race)."""
         import time
 
         cfg = self.config
         start = time.perf_counter()
-        stored = source.range_images(ids)
-        present = [kid for kid in ids if kid in stored]
-        if any(stored[kid] is None for kid in present):
+        inputs = source.alignment_inputs(ids, image.shape, ROW_POOL, COLUMN_POOL)
+        present = [kid for kid in ids if kid in inputs]
+        if any(inputs[kid] is None for kid in present):
             return None
         if not present:
             return Rescored([], float("nan"))
-        images = [stored[kid] for kid in present]
-        if any(img.shape != image.shape for img in images):
-            return None
+        images = _Images(source, image.shape)
         lap = Lap(stages_ms, start)
         lap("read")
-        yaws, peaks, offsets = align_lateral(image, np.stack(images), spec, cfg.lateral_offsets_m,
-                                             cfg.lateral_penalty_per_m)
+        yaws, peaks, offsets = align_lateral_pooled(image, np.stack([inputs[kid] for kid in present]), spec,
+                                                    cfg.lateral_offsets_m, cfg.lateral_penalty_per_m)
         score = penalised(peaks, offsets, cfg.lateral_penalty_per_m)
         lap("align")
+        try:
+            return self._fused(source, image, spec, present, similarity, query_key, images, yaws, peaks,
+                               score, lap)
+        except _Vanished:
+            return None
+
+    def _fused(self, source: KeyframeSource, image: np.ndarray, spec: LidarSpec, present: list[int],
+               similarity: dict[int, float], query_key: np.ndarray | None, images: _Images, yaws: np.ndarray,
+               peaks: np.ndarray, score: np.ndarray, lap: Lap) -> Rescored:
+        cfg = self.config
         if cfg.ring_key_weight > 0:
             if query_key is None:
                 query_key = query_ring_key(image, spec)
@@ -99,7 +113,7 @@ class Rescorer:
                 from model.rerank import with_verified
                 from model.verify import verified_overlaps
 
-                verified = verified_overlaps(image, np.stack(images), match, spec)
+                verified = verified_overlaps(image, np.stack(images(present)), match, spec)
                 score = with_verified(score, verified, cfg.verify_weight)
                 lap("verify")
         order = rerank_order(score)
@@ -115,16 +129,39 @@ class Rescorer:
         return Rescored(matches, float(score[order[0]]))
 
     @staticmethod
-    def _ring_keys(source: KeyframeSource, ids: list[int], images: list[np.ndarray],
-                   spec: LidarSpec) -> np.ndarray:
+    def _ring_keys(source: KeyframeSource, ids: list[int], images: _Images, spec: LidarSpec) -> np.ndarray:
         """The source's ring keys of the candidates; one it lacks is computed from the image."""
         keys = source.ring_keys(ids)
         if keys is None:
-            return ring_keys_of(np.stack(images), spec)
+            return ring_keys_of(np.stack(images(ids)), spec)
         missing = np.nonzero(np.isnan(keys).any(axis=1))[0]
         if len(missing):
-            keys[missing] = ring_keys_of(np.stack([images[i] for i in missing]), spec)
+            keys[missing] = ring_keys_of(np.stack(images([ids[i] for i in missing])), spec)
         return keys
+
+
+class _Vanished(Exception):
+    """A candidate's range image is gone (deleted meanwhile) or is not of the query's shape."""
+
+
+class _Images:
+    """The candidates' full range images, read from the source on demand and kept for the query."""
+
+    def __init__(self, source: KeyframeSource, shape: tuple[int, ...]) -> None:
+        self.source = source
+        self.shape = tuple(shape)
+        self._read: dict[int, np.ndarray] = {}
+
+    def __call__(self, ids: list[int]) -> list[np.ndarray]:
+        """The range images of ``ids``; raises ``_Vanished`` when one is missing or of another shape."""
+        wanted = [kid for kid in ids if kid not in self._read]
+        if wanted:
+            for kid, img in self.source.range_images(wanted).items():
+                if img is not None and img.shape == self.shape:
+                    self._read[kid] = img
+        if any(kid not in self._read for kid in ids):
+            raise _Vanished
+        return [self._read[kid] for kid in ids]
 
 
 class Lap:

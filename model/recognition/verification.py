@@ -151,30 +151,31 @@ class Verifier:
     def __call__(self, image: np.ndarray, spec: LidarSpec, matches: list[Match], source: KeyframeSource,
                  stages_ms: dict[str, float] | None = None) -> list[Match]:
         """``matches`` with ``verification`` set on the first ``verify_top`` of them whose keyframe has a
-        stored range image of the query's shape (the others stay unverified). A source with a dict
-        attribute ``verification_clouds`` keeps each keyframe's prepared clouds there (the offline
-        evaluation's ``MemorySource``: its frames never change); the service's store prepares them per
-        query, as a keyframe can be deleted and its id is then gone."""
+        stored range image of the query's shape (the others stay unverified). A source with an attribute
+        ``verification_clouds`` (a mapping with ``get`` and item assignment, keyed by (config, keyframe
+        id)) keeps each keyframe's prepared clouds there: the offline evaluation's ``MemorySource`` (a dict:
+        its frames never change) and the service's store (a bounded LRU per map,
+        service/verification_cache.py, that forgets a keyframe when it is deleted)."""
         top = matches[:self.config.verify_top]
         if not top:
             return matches
         start = time.perf_counter()
-        cache: dict | None = getattr(source, "verification_clouds", None)
-        wanted = [m.keyframe_id for m in top if cache is None or (self.config, m.keyframe_id) not in cache]
+        cache = getattr(source, "verification_clouds", None)
+        held = {m.keyframe_id: cache.get((self.config, m.keyframe_id)) if cache is not None else None
+                for m in top}
+        wanted = [kid for kid, prepared in held.items() if prepared is None]
         images = source.range_images(wanted) if wanted else {}
         query = _Prepared(scan_cloud(image, spec), self.config)
         out = list(matches)
         for i, match in enumerate(top):
-            key = (self.config, match.keyframe_id)
-            if cache is not None and key in cache:
-                keyframe = cache[key]
-            else:
+            keyframe = held[match.keyframe_id]
+            if keyframe is None:
                 stored = images.get(match.keyframe_id)
                 if stored is None or stored.shape != image.shape:
                     continue
-                keyframe = _Prepared(scan_cloud(stored, spec), self.config)
+                keyframe = held[match.keyframe_id] = _Prepared(scan_cloud(stored, spec), self.config)
                 if cache is not None:
-                    cache[key] = keyframe
+                    cache[self.config, match.keyframe_id] = keyframe
             out[i] = dataclasses.replace(match, verification=self.register(query, keyframe,
                                                                            initial_guess(match)))
         if stages_ms is not None:
