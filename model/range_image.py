@@ -179,7 +179,8 @@ def pixel_coordinates(xyz: np.ndarray, spec: LidarSpec) -> tuple[np.ndarray, np.
         (v, u, r): int64 rows, int64 columns in [0, w), float64 ranges.
     """
     xyz = np.asarray(xyz, dtype=np.float64)
-    r = np.linalg.norm(xyz, axis=1)
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    r = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm(xyz, axis=1)'s sum order, a third of its time
     yaw = np.arctan2(xyz[:, 1], xyz[:, 0])
     with np.errstate(invalid="ignore", divide="ignore"):
         pitch = np.arcsin(np.clip(xyz[:, 2] / r, -1.0, 1.0))
@@ -208,24 +209,37 @@ def project(points: np.ndarray, spec: LidarSpec) -> RangeImage:
     if len(points) == 0:
         return RangeImage(rng, idx)
     xyz = points[:, :3]
-    finite = np.isfinite(xyz).all(axis=1)
+    finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])
     v, u, r = pixel_coordinates(np.where(finite[:, None], xyz, 0.0), spec)
     keep = finite & (r >= spec.min_range) & (r <= spec.max_range) & (r > 0) & (v >= 0) & (v < h)
     point_ids = np.nonzero(keep)[0]
     if len(point_ids) == 0:
         return RangeImage(rng, idx)
     pixel = v[point_ids] * w + u[point_ids]
-    # Sort by pixel, then by range, then by point index: the first entry of each pixel is the closest.
-    order = np.lexsort((point_ids, r[point_ids], pixel))
-    pixel_sorted = pixel[order]
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = pixel_sorted[1:] != pixel_sorted[:-1]
-    winners = order[first]
+    winners = closest_per_pixel(pixel, r[point_ids], h * w)
     flat_r = rng.reshape(-1)
     flat_i = idx.reshape(-1)
     flat_r[pixel[winners]] = r[point_ids[winners]]
     flat_i[pixel[winners]] = point_ids[winners]
     return RangeImage(rng, idx)
+
+
+def closest_per_pixel(pixel: np.ndarray, ranges: np.ndarray, pixels: int) -> np.ndarray:
+    """Indices into ``pixel`` / ``ranges`` (one entry per point, in point order) of each occupied pixel's
+    winner: the smallest range, and among equal ranges the first point. The rule of a lexicographic sort by
+    (pixel, range, point), which took 10 of a 1.8 MB scan's 18 ms; here one stable sort by pixel (a radix sort
+    for 16-bit pixel numbers: 0.4 ms for 115k points) and a minimum per run of equal pixels."""
+    if len(pixel) == 0:
+        return np.zeros(0, dtype=np.int64)
+    key = pixel.astype(np.uint16 if pixels <= np.iinfo(np.uint16).max + 1 else np.int64)
+    by_pixel = np.argsort(key, kind="stable")  # a pixel's points stay in point order
+    pixel_sorted, ranges_sorted = key[by_pixel], ranges[by_pixel]
+    starts = np.flatnonzero(np.r_[True, pixel_sorted[1:] != pixel_sorted[:-1]])
+    least = np.minimum.reduceat(ranges_sorted, starts)
+    at_least = np.flatnonzero(ranges_sorted == np.repeat(least, np.diff(np.r_[starts, len(key)])))
+    runs = pixel_sorted[at_least]
+    first = at_least[np.r_[True, runs[1:] != runs[:-1]]]
+    return by_pixel[first]
 
 
 def range_image(points: np.ndarray, spec: LidarSpec) -> np.ndarray:

@@ -45,6 +45,44 @@ def test_closest_point_wins_and_index_points_back():
     assert img.index[v, u] == 1
 
 
+def _lexsort_winners(pixel: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+    """The projection's rule written as a sort: by pixel, then range, then point; each pixel's first."""
+    order = np.lexsort((np.arange(len(pixel)), ranges, pixel))
+    first = np.r_[True, pixel[order][1:] != pixel[order][:-1]]
+    return np.sort(order[first])
+
+
+@pytest.mark.parametrize("pixels", [64 * 900, 128 * 2048])  # 16-bit pixel numbers and wider ones
+def test_closest_per_pixel_is_the_lexicographic_rule_ties_included(pixels):
+    from model.range_image import closest_per_pixel
+
+    rng = np.random.default_rng(pixels)
+    pixel = rng.integers(0, pixels, 20_000)
+    pixel[:5000] = rng.integers(0, 50, 5000)  # crowded pixels
+    ranges = np.round(rng.uniform(1.0, 9.0, len(pixel)), 1)  # many equal ranges within a pixel
+    got = closest_per_pixel(pixel, ranges, pixels)
+    assert np.array_equal(np.sort(got), _lexsort_winners(pixel, ranges))
+    assert len(closest_per_pixel(pixel[:0], ranges[:0], pixels)) == 0
+
+
+def test_projection_of_a_dense_scan_keeps_the_closest_first_point_per_pixel():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-60, 60, (50_000, 3)) * [1, 1, 0.05]
+    pts = np.concatenate([pts, pts[:2000], pts[:500] * 1.5])  # exact duplicates: the first must win
+    img = project(pts, SPEC)
+    r = np.linalg.norm(pts, axis=1)
+    from model.range_image import pixel_coordinates
+
+    v, u, ranges = pixel_coordinates(pts, SPEC)
+    assert np.array_equal(ranges, r)  # the range is np.linalg.norm's, bit for bit
+    keep = np.nonzero((r >= SPEC.min_range) & (r <= SPEC.max_range) & (v >= 0) & (v < SPEC.beams))[0]
+    winners = keep[_lexsort_winners(v[keep] * SPEC.width + u[keep], r[keep])]
+    want = np.full(SPEC.shape, -1, dtype=np.int64)
+    want[v[winners], u[winners]] = winners
+    assert np.array_equal(img.index, want)
+    assert np.array_equal(img.range[img.valid], r[img.index[img.valid]].astype(np.float32))
+
+
 def test_invalid_points_are_dropped_and_empty_pixels_marked():
     pts = np.array([[np.nan, 0, 0], [np.inf, 1, 1], [1000.0, 0, 0], [0, 0, 0], [0.1, 0, 0]])
     img = project(pts, SPEC)
