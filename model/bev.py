@@ -148,10 +148,13 @@ def raised_points(image: np.ndarray, spec: LidarSpec, raised_m: float = RAISED_M
 def occupancy(xy: np.ndarray, config: BevConfig) -> np.ndarray:
     """``[cells, cells]`` float32 grid, 1 where a point falls (row = x, column = y, origin at the centre)."""
     n = config.cells
-    cell = np.floor((np.asarray(xy) + config.radius_m) / config.cell_m).astype(np.int64)
-    inside = np.all((cell >= 0) & (cell < n), axis=1)
+    cell = np.floor((np.asarray(xy) + config.radius_m) / config.cell_m)
+    row, col = cell[:, 0], cell[:, 1]
+    # compared and combined as floats (whole numbers, exact): per column, not np.all over axis 1 (a third of
+    # the time); NaN and inf compare False, so they fall outside as before
+    inside = (row >= 0) & (row < n) & (col >= 0) & (col < n)
     grid = np.zeros(n * n, dtype=np.float32)
-    grid[cell[inside, 0] * n + cell[inside, 1]] = 1.0
+    grid[(row[inside] * n + col[inside]).astype(np.int64)] = 1.0
     return grid.reshape(n, n)
 
 
