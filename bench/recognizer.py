@@ -23,6 +23,7 @@ machine and its load (recorded); the ratios are the figures to compare.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import tempfile
 import time
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import format_table, latency_stats, sim_scans, write_result
+from bench.common import format_table, latency_stats, rss_mib, sim_scans, write_result
 
 DEFAULT_KEYFRAMES = 400
 DEFAULT_QUERIES = 20
@@ -39,32 +40,47 @@ DEFAULT_SCANS = 16
 INSERT_CHUNK = 16
 QUERY_K = 10
 MAP_NAME = "bench"
+# the second service of --uncached: the per-map caches of service/alignment_cache.py and
+# service/verification_cache.py off (the BEV grid cache, service/bev_cache.py, stays on)
+UNCACHED_ENV = {"CCTNET_ALIGNMENT_CACHE_PER_MAP": "0", "CCTNET_VERIFICATION_CACHE_PER_MAP": "0"}
+VERIFY_MEMORY_ENTRIES = 16
 
 
 def _bin(points: np.ndarray) -> bytes:
     return np.ascontiguousarray(points, dtype="<f4").tobytes()
 
 
-def live(url: str, scans: list[np.ndarray], queries: int) -> dict[str, Any]:
-    """Client-side latency of default and descriptor-only queries, interleaved, and the server's timings."""
+def live(url: str, scans: list[np.ndarray], queries: int, uncached_url: str | None = None) -> dict[str, Any]:
+    """Client-side latency of default and descriptor-only queries (and, with ``uncached_url``, default
+    queries to a service holding no alignment inputs or verification clouds), interleaved, and the server's
+    timings."""
     from service.client import Client
 
-    times: dict[str, list[float]] = {"default": [], "descriptor": []}
-    server: dict[str, list[dict[str, float]]] = {"default": [], "descriptor": []}
-    with Client(url, timeout=120.0) as c:
+    forms = {"default": (url, True), "descriptor": (url, False)}
+    if uncached_url is not None:
+        forms["default_uncached"] = (uncached_url, True)
+    times: dict[str, list[float]] = {name: [] for name in forms}
+    server: dict[str, list[dict[str, float]]] = {name: [] for name in forms}
+    clients = {u: Client(u, timeout=120.0) for u in {u for u, _ in forms.values()}}
+    try:
         for q in range(queries + 1):
             scan = _bin(scans[(q * 7 + 3) % len(scans)])
-            order = ("default", "descriptor") if q % 2 == 0 else ("descriptor", "default")
+            names = list(forms)
+            order = names[q % len(names):] + names[:q % len(names)]  # each form first in turn
             for name in order:
+                target, rerank = forms[name]
                 start = time.perf_counter()
-                res = c.query(MAP_NAME, scan_bytes=scan, filename="scan.bin", k=QUERY_K,
-                              rerank=name == "default")
+                res = clients[target].query(MAP_NAME, scan_bytes=scan, filename="scan.bin", k=QUERY_K,
+                                            rerank=rerank)
                 elapsed = (time.perf_counter() - start) * 1e3
                 if q == 0:
                     continue  # warm-up round
                 times[name].append(elapsed)
                 server[name].append(res.timings)
-                assert res.ranking == ("range_alignment" if name == "default" else "descriptor")
+                assert res.ranking == ("range_alignment" if rerank else "descriptor")
+    finally:
+        for client in clients.values():
+            client.close()
     out: dict[str, Any] = {}
     for name in times:
         stats = latency_stats(times[name])
@@ -73,7 +89,23 @@ def live(url: str, scans: list[np.ndarray], queries: int) -> dict[str, Any]:
                         for k in server[name][0]}}
     out["p50_ratio"] = out["default"]["p50_ms"] / out["descriptor"]["p50_ms"]
     out["p95_ratio"] = out["default"]["p95_ms"] / out["descriptor"]["p95_ms"]
+    if uncached_url is not None:
+        out["p50_ratio_default_over_uncached"] = out["default"]["p50_ms"] / out["default_uncached"]["p50_ms"]
+        out["p95_ratio_default_over_uncached"] = out["default"]["p95_ms"] / out["default_uncached"]["p95_ms"]
     return out
+
+
+def fill(url: str, spec: Any, scans: list[np.ndarray], keyframes: int) -> None:
+    """The bench's map: ``keyframes`` keyframes of the scans, cyclically, 1 m apart along x."""
+    from service.client import Client
+
+    with Client(url, timeout=300.0) as c:
+        c.create_map(MAP_NAME, geometry=spec.to_dict())
+        for start in range(0, keyframes, INSERT_CHUNK):
+            c.add_keyframes(MAP_NAME, [
+                {"points": scans[i % len(scans)], "timestamp": float(i), "session_id": "map",
+                 "pose": {"position": [float(i), 0.0, 0.0], "quaternion": [0.0, 0.0, 0.0, 1.0]}}
+                for i in range(start, min(keyframes, start + INSERT_CHUNK))])
 
 
 def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray], queries: int,
@@ -134,11 +166,13 @@ def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray], que
                 if name == "default" and q:
                     stages.append({"decode": (t1 - t0) * 1e3, "encode (torch, in-process)": (t2 - t1) * 1e3,
                                    **found.stages_ms})
+        memory = cache_memory(index, spec, scans, settings.recognizer_config())
     names = list(dict.fromkeys(k for s in stages for k in s))
     out: dict[str, Any] = {"stages_ms": {k: float(np.median([s.get(k, 0.0) for s in stages])) for k in names},
                            "cpu_ms": {k: float(np.median(v)) for k, v in cpu.items()}}
     out["cpu_ratio_default_over_rerank_false"] = out["cpu_ms"]["default"] / out["cpu_ms"]["rerank_false"]
     out["cpu_ratio_default_over_fast"] = out["cpu_ms"]["default"] / out["cpu_ms"]["fast"]
+    out["cache_memory"] = memory
     if profiler is not None:
         text = io.StringIO()
         pstats.Stats(profiler, stream=text).sort_stats("tottime").print_stats(profile_top)
@@ -146,14 +180,38 @@ def stage_profile(data_dir: Path, checkpoint: Path, scans: list[np.ndarray], que
     return out
 
 
+def cache_memory(index: Any, spec: Any, scans: list[np.ndarray], config: Any) -> dict[str, float]:
+    """Memory per keyframe of the three per-map caches: the pooled alignment inputs and the BEV grids as
+    held (bytes), the verification's prepared clouds as the growth of this process's resident memory while
+    ``VERIFY_MEMORY_ENTRIES`` of them are built from the bench's scans (MiB)."""
+    import gc
+
+    from model.range_image import range_image
+    from model.recognition.verification import _Prepared, scan_cloud  # what the verification cache holds
+
+    held = len(index.alignment_inputs)
+    images = [range_image(s[:, :3], spec) for s in scans]
+    gc.collect()
+    before = rss_mib()
+    prepared = [_Prepared(scan_cloud(images[i % len(images)], spec), config)
+                for i in range(VERIFY_MEMORY_ENTRIES)]
+    gc.collect()
+    grown = rss_mib() - before
+    return {"alignment_bytes_per_keyframe": index.alignment_inputs.nbytes / held if held else float("nan"),
+            "alignment_keyframes_held": held,
+            "bev_grid_bytes_per_keyframe": float(-(-index.bev_grids.cells ** 2 // 8)),
+            "verification_mib_per_keyframe": grown / len(prepared)}
+
+
 def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_scans: int = DEFAULT_SCANS,
         out: Path | None = None, checkpoint: Path | None = None,
-        scans: list[np.ndarray] | None = None, profile_top: int = 0) -> dict[str, Any]:
+        scans: list[np.ndarray] | None = None, profile_top: int = 0,
+        uncached: bool = False) -> dict[str, Any]:
     """Args: checkpoint: the model (the packaged one if None); scans: (N, 4) float32 clouds to post (else
-    ``n_scans`` simulated HDL-64E scans)."""
+    ``n_scans`` simulated HDL-64E scans); uncached: also query a second service holding no alignment inputs
+    and no verification clouds (``UNCACHED_ENV``), interleaved with the others."""
     from model import PACKAGED_CHECKPOINT
     from model.checkpoint import load_model
-    from service.client import Client
     from service.process import ServiceProcess
 
     checkpoint = checkpoint or PACKAGED_CHECKPOINT
@@ -161,15 +219,16 @@ def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_sc
     spec = load_model(checkpoint).spec
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
-        with ServiceProcess(data, checkpoint) as svc:
-            with Client(svc.url, timeout=300.0) as c:
-                c.create_map(MAP_NAME, geometry=spec.to_dict())
-                for start in range(0, keyframes, INSERT_CHUNK):
-                    c.add_keyframes(MAP_NAME, [
-                        {"points": scans[i % len(scans)], "timestamp": float(i), "session_id": "map",
-                         "pose": {"position": [float(i), 0.0, 0.0], "quaternion": [0.0, 0.0, 0.0, 1.0]}}
-                        for i in range(start, min(keyframes, start + INSERT_CHUNK))])
-            measured = live(svc.url, scans, queries)
+        with contextlib.ExitStack() as stack:
+            svc = stack.enter_context(ServiceProcess(data, checkpoint))
+            fill(svc.url, spec, scans, keyframes)
+            uncached_url = None
+            if uncached:
+                bare = stack.enter_context(ServiceProcess(Path(tmp) / "uncached", checkpoint,
+                                                          extra_env=UNCACHED_ENV))
+                fill(bare.url, spec, scans, keyframes)
+                uncached_url = bare.url
+            measured = live(svc.url, scans, queries, uncached_url)
         in_process = stage_profile(data, checkpoint, scans, queries, profile_top)
     profile = in_process["stages_ms"]
     doc = {"config": {"keyframes": keyframes, "queries": queries, "scans": len(scans), "k": QUERY_K,
@@ -178,19 +237,26 @@ def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_sc
            "live": measured, "stage_profile_ms": profile,
            "in_process_cpu_ms": in_process["cpu_ms"],
            "cpu_ratio_default_over_rerank_false": in_process["cpu_ratio_default_over_rerank_false"],
-           "cpu_ratio_default_over_fast": in_process["cpu_ratio_default_over_fast"]}
+           "cpu_ratio_default_over_fast": in_process["cpu_ratio_default_over_fast"],
+           "cache_memory": in_process["cache_memory"]}
     path = write_result("recognizer", doc, out)
     rows = [{"query": name, "p50_ms": measured[name]["p50_ms"], "p95_ms": measured[name]["p95_ms"],
              "server_rerank_ms": measured[name]["server_rerank_ms"],
              "server_search_ms": measured[name]["server_search_ms"],
              "server_decode_ms": measured[name]["server_decode_ms"],
-             "server_encode_ms": measured[name]["server_encode_ms"]} for name in ("default", "descriptor")]
+             "server_encode_ms": measured[name]["server_encode_ms"]}
+            for name in measured if isinstance(measured[name], dict)]
     print(format_table(rows))
     print(f"default / descriptor-only: p50 {measured['p50_ratio']:.2f}x, p95 {measured['p95_ratio']:.2f}x")
+    if uncached:
+        print("default / default without the caches: "
+              f"p50 {measured['p50_ratio_default_over_uncached']:.2f}x, "
+              f"p95 {measured['p95_ratio_default_over_uncached']:.2f}x")
     print(format_table([{"stage": k, "ms": v} for k, v in profile.items()]))
     print(format_table([{"in-process query": k, "cpu_ms": v} for k, v in in_process["cpu_ms"].items()]))
     print(f"CPU time, default / rerank false: {in_process['cpu_ratio_default_over_rerank_false']:.2f}x, "
           f"default / fast: {in_process['cpu_ratio_default_over_fast']:.2f}x")
+    print(format_table([{"cache": k, "per keyframe": v} for k, v in in_process["cache_memory"].items()]))
     if profile_top:
         print(in_process["cprofile"])
     print(f"wrote {path}")
@@ -204,9 +270,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--scans", type=int, default=DEFAULT_SCANS)
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="cProfile the in-process default queries and print the N costliest functions")
+    p.add_argument("--uncached", action="store_true",
+                   help="also time default queries to a second service without the alignment and "
+                   "verification caches")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
-    run(args.keyframes, args.queries, args.scans, args.out, profile_top=args.profile)
+    run(args.keyframes, args.queries, args.scans, args.out, profile_top=args.profile, uncached=args.uncached)
 
 
 if __name__ == "__main__":

@@ -71,7 +71,7 @@ def main() -> None:
     config = RecognizerConfig()
     recognizer = Recognizer(config)
     source = MemorySource(seq.ranges, seq.poses, seq.spec)
-    source.verification_clouds = None  # no cache: the service prepares the clouds per query
+    source.verification_clouds = None  # no cache: every query prepares all its clouds (a cold service)
     ring_keys = source.all_ring_keys()
     path = path_lengths(seq.poses)
     protocol = EvalConfig(exclusion=0, exclude_path_m=args.exclude_path_m)

@@ -233,7 +233,20 @@ def test_recognizer_bench_tiny_run(tmp_path) -> None:
     assert live["descriptor"]["server_rerank_ms"] == 0.0 < live["default"]["server_rerank_ms"]
     stages = doc["stage_profile_ms"]
     assert {"decode", "candidates", "read", "align", "bev_register", "places"} <= set(stages)
+    cpu = doc["in_process_cpu_ms"]
+    assert doc["cpu_ratio_default_over_fast"] == pytest.approx(cpu["default"] / cpu["fast"])
+    assert doc["cpu_ratio_default_over_rerank_false"] == pytest.approx(cpu["default"] / cpu["rerank_false"])
     assert json.loads((tmp_path / "r.json").read_text())["config"]["keyframes"] == 6
+
+
+def test_decode_bench_tiny_run(tmp_path) -> None:
+    from bench import decode
+
+    doc = decode.run(scans=1, repeats=2, points=3000, out=tmp_path / "d.json")
+    assert doc["config"]["bytes"] == 3000 * 16  # float32 x, y, z, intensity
+    stages = {row["stage"]: row for row in doc["stages"]}
+    assert set(stages) == {"parse", "projection", "total"}
+    assert stages["total"]["cpu_p50_ms"] >= stages["projection"]["cpu_p50_ms"] > 0
 
 
 def test_nearest_batch_on_ratio_scale() -> None:
