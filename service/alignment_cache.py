@@ -6,7 +6,7 @@ them (64 x 900 -> 16 x 450): in ``python -m bench.recognizer`` that was the ``re
 ``align``, a quarter of the default query. A robot's successive queries meet mostly the same candidates, so
 each map keeps the pooled images of the keyframes it aligned with last (``model.rerank.alignment_input``:
 float32, ``H / ROW_POOL x W / COLUMN_POOL``, 28.8 KB at 64 x 900), least recently used out first. Pooling
-one image or a stack gives the same floats (tests/test_alignment_cache.py), so a held image gives the same
+one image or a stack gives the same floats (tests/test_keyframe_caches.py), so a held image gives the same
 ranking as a freshly read one. A keyframe's range image never changes, so an entry stays valid until its
 keyframe is deleted (keyframe ids are never reused).
 """

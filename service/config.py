@@ -169,7 +169,7 @@ class Settings(BaseSettings):
         "range image on every query")
     verification_cache_per_map: int = Field(
         32, ge=0, description="prepared registration clouds of recently verified keyframes held per map "
-        "between queries (service/verification_cache.py; about 2.6 MiB each at 64 x 900); 0 = prepare "
+        "between queries (service/verification_cache.py; over 1 MiB each at 64 x 900); 0 = prepare "
         "every verified keyframe's clouds on every query")
     rerank_candidate_separation_m: float = Field(
         CANDIDATE_SEPARATION_M, ge=0.0, allow_inf_nan=False, description="the descriptor's re-ranked "

@@ -6,11 +6,11 @@ largest single cost of the default query (``python -m bench.recognizer --profile
 ``small_gicp.preprocess_points``, six clouds a query: the query's and five keyframes'). A robot's successive
 queries verify mostly the same keyframes near it, so each map keeps the prepared clouds of the keyframes it
 verified last, least recently used out first. The clouds are built by the same deterministic code from the
-same stored image, so a held one registers exactly as a fresh one (tests/test_verification_service.py). A
+same stored image, so a held one registers exactly as a fresh one (tests/test_keyframe_caches.py). A
 keyframe's range image never changes: an entry stays valid until its keyframe is deleted (ids are never
-reused). Each entry holds a few thousand points with their covariances and two k-d trees: 2.6 MiB of
-resident memory on average for HDL-64E town scans at 64 x 900 (4,700-8,600 fine and 1,800-3,400 coarse
-points; docs/benchmarks.md, section 7, says how it was measured), so the capacity is small.
+reused). Each entry holds a few thousand points with their covariances and two k-d trees, over 1 MiB of
+resident memory at 64 x 900 (``python -m bench.recognizer``, ``cache_memory``; docs/benchmarks.md,
+section 7), so the capacity is small.
 """
 
 from __future__ import annotations

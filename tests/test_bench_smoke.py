@@ -249,6 +249,20 @@ def test_decode_bench_tiny_run(tmp_path) -> None:
     assert stages["total"]["cpu_p50_ms"] >= stages["projection"]["cpu_p50_ms"] > 0
 
 
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_scale_bench_tiny_run(tmp_path) -> None:
+    from bench import scale
+    from tests.service_util import make_checkpoint, synthetic_scan
+
+    ckpt = make_checkpoint(tmp_path / "tiny.pt")
+    doc = scale.run(sizes=(40, 20), queries=1, checkpoint=ckpt, scans=[synthetic_scan(i) for i in range(3)],
+                    out=tmp_path / "s.json", real=12)
+    rows = {(r["keyframes"], r["query"]): r for r in doc["rows"]}  # run() checked each map's keyframe count
+    assert set(rows) == {(n, q) for n in (20, 40) for q in ("default", "descriptor-only")}
+    assert rows[20, "default"]["ratio_to_20"] == 1.0 and rows[40, "default"]["bulk_fill_s"] > 0
+
+
 def test_nearest_batch_on_ratio_scale() -> None:
     from bench.service_load import nearest_batch
 
