@@ -160,3 +160,18 @@ def test_candidates_places_and_the_descriptor_order() -> None:
     hollow = NoImage(images, poses, SPEC)
     back = default.recognize(Query(query_image, q, SPEC), 7, index, hollow, yaw=False)
     assert back.ranking == "descriptor" and [m.keyframe_id for m in back.matches] == want
+
+    class Vanishing(MemorySource):  # the candidates are deleted after their pooled images were read
+        def __init__(self, *args) -> None:
+            super().__init__(*args)
+            self.reads = 0
+
+        def range_images(self, ids):
+            self.reads += 1
+            return super().range_images(ids) if self.reads == 1 else {}
+
+    gone = Vanishing(images, poses, SPEC)
+    late = default.recognize(Query(query_image, q, SPEC), 7, index, gone, yaw=False)
+    assert gone.reads == 3  # the pooled inputs, then the BEV grids' images (gone), then the verification's
+    assert late.ranking == "descriptor" and [m.keyframe_id for m in late.matches] == want
+    assert all(m.verification is None for m in late.matches)

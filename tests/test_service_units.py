@@ -366,7 +366,9 @@ def test_candidate_ring_keys_come_from_the_index_and_missing_ones_from_the_image
     index = MapIndex(8)
 
     def candidate_ring_keys(index, ids, images, spec):
-        return Rescorer._ring_keys(StoreSource(None, index), ids, images, spec)
+        by_id = dict(zip(ids, images, strict=False))  # the rescorer reads a candidate's image on demand
+        return Rescorer._ring_keys(StoreSource(None, index), ids, lambda wanted: [by_id[k] for k in wanted],
+                                   spec)
 
     np.testing.assert_allclose(candidate_ring_keys(index, [100, 101], images[:2], spec), true_keys[:2])
     stored = np.full_like(true_keys[0], 7.0)  # what the index holds wins over the image
