@@ -180,7 +180,7 @@ def pixel_coordinates(xyz: np.ndarray, spec: LidarSpec) -> tuple[np.ndarray, np.
     """
     xyz = np.asarray(xyz, dtype=np.float64)
     x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    r = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm(xyz, axis=1)'s sum order, a third of its time
+    r = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm(xyz, axis=1)'s sum order, a sixth of its time
     yaw = np.arctan2(xyz[:, 1], xyz[:, 0])
     with np.errstate(invalid="ignore", divide="ignore"):
         pitch = np.arcsin(np.clip(xyz[:, 2] / r, -1.0, 1.0))
