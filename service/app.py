@@ -52,7 +52,8 @@ def load_state(state: ServiceState) -> None:
     state.encoder.start()
     state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,
                                   settings.hnsw_ef_search, settings.bev_grid_cache_per_map,
-                                  settings.bev_config().cells)
+                                  settings.bev_config().cells, settings.alignment_cache_per_map,
+                                  settings.verification_cache_per_map)
     feed = state.store.open_change_feed()
     position = feed.head() if feed is not None else 0  # before the rebuild: see service/feed.py
     index_all(state)
