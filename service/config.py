@@ -11,7 +11,13 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model import PACKAGED_CHECKPOINT
 from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
-from model.recognition.config import ACCEPT_MIN_OVERLAP, RING_KEY_CANDIDATES, VERIFY_TOP, RecognizerConfig
+from model.recognition.config import (
+    ACCEPT_MAX_OFFSET_M,
+    ACCEPT_MIN_OVERLAP,
+    RING_KEY_CANDIDATES,
+    VERIFY_TOP,
+    RecognizerConfig,
+)
 from model.rerank import (
     BEV_WEIGHT,
     CANDIDATE_SEPARATION_M,
@@ -49,6 +55,7 @@ RECOGNIZER_FIELDS: dict[str, str] = {
     "min_separation_m": "min_separation_m",
     "verify_top": "verify_top",
     "accept_min_overlap": "accept_min_overlap",
+    "accept_max_offset_m": "accept_max_offset_m",
 }
 DEFAULT_MODEL_PATH = PACKAGED_CHECKPOINT
 LOOPBACK_NAMES = ("localhost",)
@@ -194,6 +201,9 @@ class Settings(BaseSettings):
                             "hits' keyframe scans (relative pose, verified overlap, accepted); 0 = off")
     accept_min_overlap: float = Field(ACCEPT_MIN_OVERLAP, ge=0.0, le=1.0, description="a verified hit is "
                                       "accepted as a loop closure at this verified overlap and above")
+    accept_max_offset_m: float = Field(
+        ACCEPT_MAX_OFFSET_M, gt=0.0, allow_inf_nan=False, description="and only when its registered planar "
+        "offset is at most this (m): a loop closure is a revisit")
     bev_grid_cache_per_map: int = Field(
         20_000, ge=0, description="BEV grids of recently re-ranked keyframes held per map between queries "
         "(service/bev_cache.py; 450 bytes each); 0 = build every candidate's grid on every query")

@@ -83,6 +83,19 @@ def test_information_matrix_is_symmetric_positive_semidefinite(yard):
     assert info[0, 0] > 0 and info[1, 1] > 0
 
 
+def test_a_keyframe_registered_beyond_the_offset_limit_is_not_a_closure(yard):
+    """A loop closure is a revisit: the same registration (1.48 m planar offset) is accepted under a 2 m
+    limit and not under a 1 m one, where its accept score is 0 and its pose and overlap stay as they are."""
+    query_image, source, true = yard
+    match = Match(0, 0.9, 0.9, -12.0, 0.5, 0.5, (1.3, -0.7), -12.0)
+    near = _verify(query_image, source, match, RecognizerConfig(accept_max_offset_m=2.0))
+    far = _verify(query_image, source, match, RecognizerConfig(accept_max_offset_m=1.0))
+    assert near.accepted and near.accept_score == near.overlap > 0.9
+    assert not far.accepted and far.accept_score == 0.0
+    np.testing.assert_array_equal(far.pose, near.pose)
+    assert far.overlap == near.overlap and pose_errors(far.pose, true)[0] < 0.1
+
+
 def test_information_of_reorders_rotation_translation():
     h = np.diag([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])  # small_gicp: rx ry rz tx ty tz
     h[0, 3] = h[3, 0] = 0.5

@@ -57,11 +57,19 @@ INLIER_M: float = 0.4
 # Fewer raised query points than this make the overlap a ratio of a handful (a scan of open ground):
 # never accepted. 50 points at 0.5 m voxels is about 12 m^2 of wall.
 MIN_POINTS: int = 50
+# A loop closure is a revisit: a hit whose registered planar offset puts its keyframe farther than this from
+# the query (m) is never accepted, however well it registers. The 8 m of the loop-closure criterion
+# (model/evaluation/closures.py CLOSURE_RADIUS_M): on the validation worlds every false closure above 0.35
+# verified overlap was a correct registration (pose error 0.01-0.02 m) of a frame 9.8-21 m away.
+ACCEPT_MAX_OFFSET_M: float = 8.0
 # The verified overlap at and above which a hit is accepted as a loop closure, chosen for precision 1.0 on
 # a validation world (python -m bench.calibrate_accept --split VAL --query-step 3: a world along KITTI 05's
 # trajectory, every 6th pose, preset val, seed 0; 152 queries, 27 with a revisit within 8 m): the highest
-# false closure scored 0.678, 0.700 is the lowest grid value without one (recall 0.370), plus the 0.05
-# margin (recall 0.074 there). docs/evaluation.md, "Loop closures".
+# false closure scored 0.678, 0.700 is the lowest grid value without one, plus the 0.05 margin. With the
+# offset limit the validation worlds of scripts/make_training_data.sh would allow 0.40 (highest false 0.328;
+# the real kitti_raw_0005 street's 0.176); it is not lowered: at 0.40 the real os0_loop test recording
+# accepted 20 false closures of 47, so these validation data do not bound other places' false scores.
+# docs/evaluation.md, "Loop closures".
 ACCEPT_MIN_OVERLAP: float = 0.75
 
 # Chosen from 0 / 10 / 25 on val_city seed 0; on the two deciding val_city towns Recall@1 0.809 -> 0.828 and
@@ -120,6 +128,8 @@ class RecognizerConfig(BaseModel):
     verify_min_points: int = Field(MIN_POINTS, ge=1)
     accept_min_overlap: float = Field(ACCEPT_MIN_OVERLAP, ge=0.0, le=1.0, description="a verified hit is "
                                       "accepted as a loop closure at this verified overlap and above")
+    accept_max_offset_m: float = Field(ACCEPT_MAX_OFFSET_M, gt=0.0, allow_inf_nan=False, description="and "
+                                       "only when its registered planar offset is at most this (m)")
 
     @field_validator("lateral_offsets_m")
     @classmethod

@@ -89,7 +89,8 @@ class Verification:
     ``fitness_rmse_m`` is the RMSE (m) of the inlier correspondences, ``overlap`` the share of the query's
     ``points`` raised points with a keyframe point within the inlier distance (``inliers`` of them).
     ``accept_score`` is what ``accepted`` compares with the threshold: the overlap where the registration
-    converged and the query has enough raised points, else 0."""
+    converged, the query has enough raised points and the registered planar offset is within
+    ``accept_max_offset_m``, else 0."""
 
     pose: np.ndarray
     information: np.ndarray

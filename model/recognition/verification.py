@@ -19,8 +19,10 @@ the inlier correspondences, and the verified overlap: the share of the query's r
 its ground, ``model.bev.raised_mask``) that have a keyframe point within ``verify_inlier_m`` after
 registration. Only raised points count because flat ground lines up under any planar pose (model/verify.py
 measured Over() of whole images at 0.33-0.55 for frames 150 m apart). The hit is ``accepted`` when the
-registration converged, the query has at least ``verify_min_points`` raised points, and the verified
-overlap reaches ``accept_min_overlap`` (calibrated on validation worlds: model/evaluation/calibration.py).
+registration converged, the query has at least ``verify_min_points`` raised points, the registered planar
+offset is at most ``accept_max_offset_m`` (a loop closure is a revisit: a frame 15 m down the same street
+registers correctly and shares much of its raised structure), and the verified overlap reaches
+``accept_min_overlap`` (calibrated on validation worlds: model/evaluation/calibration.py).
 """
 
 from __future__ import annotations
@@ -142,7 +144,8 @@ class Verifier:
             if inliers:
                 rmse = float(np.sqrt(np.mean(dist[inside] ** 2)))
         converged = bool(coarse.converged and fine.converged)
-        score = float(overlap) if converged and len(raised) >= cfg.verify_min_points else 0.0
+        near = float(np.hypot(pose[0, 3], pose[1, 3])) <= cfg.accept_max_offset_m
+        score = float(overlap) if converged and near and len(raised) >= cfg.verify_min_points else 0.0
         accepted = score > 0 and score >= cfg.accept_min_overlap
         return Verification(pose=pose, information=information_of(fine.H), fitness_rmse_m=rmse,
                             overlap=float(overlap), inliers=inliers, points=int(len(raised)),
