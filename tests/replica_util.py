@@ -4,86 +4,27 @@ launcher of its own (tests/forking_server.py) so a SIGKILL kills a real server a
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 
-from service.process import free_port
+from tests.forking_server import POLL_S, ForkedServer
 from tests.service_util import synthetic_scan
 
-READY_TIMEOUT_S = 60.0
-POLL_S = 0.05
 SCAN_POINTS = 600
 # Followers read the log every 0.2 s without a notification, so a test that must rely on the catch-up
 # (a notification missed) still finishes in well under a second.
 FEED_ENV = {"CCTNET_FEED_POLL_S": "0.2", "CCTNET_FEED_STALE_S": "5"}
 
 
-class Replica:
-    """One service replica: ``start`` forks a server, ``kill`` SIGKILLs it, ``close`` ends the launcher."""
+class Replica(ForkedServer):
+    """One service replica on ``database_url`` (its data folder is unused with PostgreSQL)."""
 
     def __init__(self, root: Path, name: str, model: Path, database_url: str) -> None:
-        self.name = name
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = root / f"{name}.log"
-        data_dir = root / f"data-{name}"  # unused with PostgreSQL; each replica gets its own anyway
-        data_dir.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, **FEED_ENV, "CCTNET_DATABASE_URL": database_url, "CCTNET_TORCH_THREADS": "1"}
-        self.pid: int | None = None
-        repo = Path(__file__).resolve().parent.parent
-        self._launcher = subprocess.Popen(
-            [sys.executable, "-m", "tests.forking_server", str(data_dir), str(model), str(self.port),
-             str(self.log)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=repo, text=True, env=env)
-
-    def fork(self) -> None:
-        self._launcher.stdin.write("start\n")
-        self._launcher.stdin.flush()
-        self.pid = int(self._launcher.stdout.readline())
-
-    def wait_ready(self) -> dict:
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if not self.alive():
-                raise RuntimeError(f"replica {self.name} died at start:\n{self.log.read_text()[-3000:]}")
-            try:
-                r = httpx.get(f"{self.url}/readyz", timeout=2.0)
-                if r.status_code == 200:
-                    return r.json()
-            except httpx.HTTPError:
-                pass
-            time.sleep(POLL_S)
-        raise RuntimeError(f"replica {self.name} not ready:\n{self.log.read_text()[-3000:]}")
-
-    def start(self) -> dict:
-        self.fork()
-        return self.wait_ready()
-
-    def alive(self) -> bool:
-        if self.pid is None:
-            return False
-        try:
-            os.kill(self.pid, 0)
-        except ProcessLookupError:
-            return False
-        return True
-
-    def kill(self) -> None:
-        os.kill(self.pid, signal.SIGKILL)
-        while self.alive():
-            time.sleep(POLL_S / 5)
-
-    def close(self) -> None:
-        if self.alive():
-            self.kill()
-        self._launcher.stdin.close()
-        self._launcher.wait(timeout=30)
+        super().__init__(root, name, model, {**FEED_ENV, "CCTNET_DATABASE_URL": database_url,
+                                             "CCTNET_TORCH_THREADS": "1"})
 
 
 def scan_bytes(seed: int) -> bytes:

@@ -17,10 +17,7 @@ from __future__ import annotations
 import json
 import os
 import random
-import signal
 import sqlite3
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -30,7 +27,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service.process import free_port
+from tests.forking_server import ForkedServer
 from tests.service_util import TINY_GEOMETRY, make_checkpoint, pose_at, synthetic_scan
 
 pytestmark = pytest.mark.e2e
@@ -40,65 +37,10 @@ KILL_AFTER_S = (0.3, 1.2)  # uniform range of the delay between the first insert
 BATCH = 3
 SCAN_POINTS = 600
 MAP = "crash"
-READY_TIMEOUT_S = 60.0
 REQUEST_TIMEOUT_S = 30.0
-POLL_S = 0.05
 PAGE = 500
 QUERY_PROBES = 3
 TRANSPORT_ERRORS = (httpx.TransportError,)
-
-
-class ForkingServer:
-    """Real server processes forked from one launcher that has already imported torch and the app."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self.data_dir = root / "data"
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        self.model = make_checkpoint(root / "tiny.pt")
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = root / "service.log"
-        self.pid: int | None = None
-        repo = Path(__file__).resolve().parent.parent
-        cmd = [sys.executable, "-m", "tests.forking_server", str(self.data_dir), str(self.model),
-               str(self.port), str(self.log)]
-        self._launcher = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=repo,
-                                          text=True)
-
-    def start(self) -> None:
-        self._launcher.stdin.write("start\n")
-        self._launcher.stdin.flush()
-        self.pid = int(self._launcher.stdout.readline())
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if not self.alive():
-                raise RuntimeError(f"server {self.pid} died at start:\n{self.log.read_text()[-3000:]}")
-            try:
-                if httpx.get(f"{self.url}/readyz", timeout=2.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(POLL_S)
-        raise RuntimeError(f"server not ready:\n{self.log.read_text()[-3000:]}")
-
-    def alive(self) -> bool:
-        try:
-            os.kill(self.pid, 0)
-        except ProcessLookupError:
-            return False
-        return True
-
-    def kill(self) -> None:
-        os.kill(self.pid, signal.SIGKILL)
-        while self.alive():
-            time.sleep(POLL_S / 5)
-
-    def close(self) -> None:
-        if self.pid is not None and self.alive():
-            self.kill()
-        self._launcher.stdin.close()
-        self._launcher.wait(timeout=30)
 
 
 @dataclass
@@ -219,7 +161,7 @@ def _integrity(db: Path) -> str:
 
 def test_sigkill_during_inserts_loses_nothing_acknowledged(tmp_path):
     rng = random.Random(7)
-    server = ForkingServer(tmp_path)
+    server = ForkedServer(tmp_path, "service", make_checkpoint(tmp_path / "tiny.pt"))
     ledger = Ledger()
     kinds = ("single", "batch", "localize")
     counts = []
