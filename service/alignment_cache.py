@@ -13,11 +13,13 @@ keyframe is deleted (keyframe ids are never reused).
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from collections.abc import Iterable
 
 import numpy as np
+
+from service.lru import KeyframeLru
+
+Entry = tuple[tuple[int, int], np.ndarray]  # (range image shape, pooled image)
 
 
 class AlignmentInputCache:
@@ -31,32 +33,22 @@ class AlignmentInputCache:
         self.capacity = capacity
         self.row_pool = row_pool
         self.column_pool = column_pool
-        self._held: OrderedDict[int, tuple[tuple[int, int], np.ndarray]] = OrderedDict()
-        self._lock = threading.Lock()
+        self._held: KeyframeLru[Entry] = KeyframeLru(capacity)
 
     def __len__(self) -> int:
-        with self._lock:
-            return len(self._held)
+        return len(self._held)
 
     @property
     def nbytes(self) -> int:
         """Bytes of the pooled images held."""
-        with self._lock:
-            return sum(pooled.nbytes for _, pooled in self._held.values())
+        return sum(pooled.nbytes for _, pooled in self._held.values())
 
-    def get_many(self, keyframe_ids: Iterable[int]) -> dict[int, tuple[tuple[int, int], np.ndarray]]:
+    def get_many(self, keyframe_ids: Iterable[int]) -> dict[int, Entry]:
         """(range image shape, pooled image) held for those ids; the others are missing from the answer.
         The arrays are shared: read-only."""
-        with self._lock:
-            found = {}
-            for kid in keyframe_ids:
-                entry = self._held.get(kid)
-                if entry is not None:
-                    self._held.move_to_end(kid)
-                    found[kid] = entry
-            return found
+        return self._held.get_many(keyframe_ids)
 
-    def put_many(self, entries: dict[int, tuple[tuple[int, int], np.ndarray]]) -> None:
+    def put_many(self, entries: dict[int, Entry]) -> None:
         """Hold these (range image shape, pooled image), dropping the least recently used beyond the
         capacity."""
         if self.capacity == 0:
@@ -66,18 +58,10 @@ class AlignmentInputCache:
             pooled = np.array(pooled, dtype=np.float32)
             pooled.flags.writeable = False
             frozen[kid] = ((int(shape[0]), int(shape[1])), pooled)
-        with self._lock:
-            for kid, entry in frozen.items():
-                self._held[kid] = entry
-                self._held.move_to_end(kid)
-            while len(self._held) > self.capacity:
-                self._held.popitem(last=False)
+        self._held.put_many(frozen)
 
     def discard(self, keyframe_ids: Iterable[int]) -> None:
-        with self._lock:
-            for kid in keyframe_ids:
-                self._held.pop(kid, None)
+        self._held.discard(keyframe_ids)
 
     def clear(self) -> None:
-        with self._lock:
-            self._held.clear()
+        self._held.clear()

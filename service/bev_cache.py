@@ -11,11 +11,11 @@ until its keyframe is deleted (keyframe ids are never reused).
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from collections.abc import Iterable
 
 import numpy as np
+
+from service.lru import KeyframeLru
 
 
 class BevGridCache:
@@ -26,22 +26,14 @@ class BevGridCache:
             raise ValueError(f"capacity must be >= 0 and cells >= 1, got {capacity}, {cells}")
         self.capacity = capacity
         self.cells = cells
-        self._packed: OrderedDict[int, np.ndarray] = OrderedDict()
-        self._lock = threading.Lock()
+        self._packed: KeyframeLru[np.ndarray] = KeyframeLru(capacity)
 
     def __len__(self) -> int:
-        with self._lock:
-            return len(self._packed)
+        return len(self._packed)
 
     def get_many(self, keyframe_ids: Iterable[int]) -> dict[int, np.ndarray]:
         """The float32 grids held for those ids (the others are missing from the answer)."""
-        with self._lock:
-            found = {}
-            for kid in keyframe_ids:
-                packed = self._packed.get(kid)
-                if packed is not None:
-                    self._packed.move_to_end(kid)
-                    found[kid] = packed
+        found = self._packed.get_many(keyframe_ids)
         size = self.cells * self.cells
         return {kid: np.unpackbits(p, count=size).reshape(self.cells, self.cells).astype(np.float32)
                 for kid, p in found.items()}
@@ -54,19 +46,10 @@ class BevGridCache:
         for kid, g in grids.items():
             if np.shape(g) != (self.cells, self.cells):
                 raise ValueError(f"grid of keyframe {kid} has shape {np.shape(g)}, want {self.cells}^2")
-        packed = {kid: np.packbits(np.asarray(g).reshape(-1) > 0) for kid, g in grids.items()}
-        with self._lock:
-            for kid, p in packed.items():
-                self._packed[kid] = p
-                self._packed.move_to_end(kid)
-            while len(self._packed) > self.capacity:
-                self._packed.popitem(last=False)
+        self._packed.put_many({kid: np.packbits(np.asarray(g).reshape(-1) > 0) for kid, g in grids.items()})
 
     def discard(self, keyframe_ids: Iterable[int]) -> None:
-        with self._lock:
-            for kid in keyframe_ids:
-                self._packed.pop(kid, None)
+        self._packed.discard(keyframe_ids)
 
     def clear(self) -> None:
-        with self._lock:
-            self._packed.clear()
+        self._packed.clear()

@@ -298,6 +298,21 @@ def _manifest(members: dict[str, bytes]) -> dict[str, Any]:
     return manifest
 
 
+def _json_row(text: str, required: frozenset[str], allowed: frozenset[str]) -> dict[str, Any]:
+    """One JSON-lines row: an object with every ``required`` field and none outside ``allowed``."""
+    try:
+        row = json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise InvalidRow("row", f"is not JSON: {exc}") from exc
+    if not isinstance(row, dict):
+        raise InvalidRow("row", "must be a JSON object")
+    missing = sorted(required - set(row))
+    unknown = sorted(set(row) - allowed)
+    if missing or unknown:
+        raise InvalidRow("row", f"missing fields {missing}, unknown fields {unknown}")
+    return row
+
+
 @dataclass
 class _RowReader:
     """One keyframes.jsonl row -> NewKeyframe, by service/validation.py's rules (raises InvalidRow)."""
@@ -310,16 +325,7 @@ class _RowReader:
     feature_shape: tuple[int, int] | None  # None: another model's features, replaced by the re-embed
 
     def read(self, text: str) -> NewKeyframe:
-        try:
-            row = json.loads(text)
-        except (json.JSONDecodeError, RecursionError) as exc:
-            raise InvalidRow("row", f"is not JSON: {exc}") from exc
-        if not isinstance(row, dict):
-            raise InvalidRow("row", "must be a JSON object")
-        missing = sorted(_ROW_FIELDS - {"range_image"} - set(row))
-        unknown = sorted(set(row) - _ROW_FIELDS)
-        if missing or unknown:
-            raise InvalidRow("row", f"missing fields {missing}, unknown fields {unknown}")
+        row = _json_row(text, _ROW_FIELDS - {"range_image"}, _ROW_FIELDS)
         pose = check_pose(row["pose"])
         check_row(pose, row["timestamp"], row["robot_id"], row["session_id"], row["tags"], row["metadata"],
                   self.limits)
@@ -391,16 +397,7 @@ def _row_index(value: Any, field: str, frames: int) -> int:
 def read_closure(text: str, frames: int) -> NewClosure:
     """One closures.jsonl row -> NewClosure whose keyframe_id and matched_id are row indices into the
     archive's ``frames`` keyframes (raises InvalidRow naming the field)."""
-    try:
-        row = json.loads(text)
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise InvalidRow("row", f"is not JSON: {exc}") from exc
-    if not isinstance(row, dict):
-        raise InvalidRow("row", "must be a JSON object")
-    missing = sorted(_CLOSURE_FIELDS - set(row))
-    unknown = sorted(set(row) - _CLOSURE_FIELDS)
-    if missing or unknown:
-        raise InvalidRow("row", f"missing fields {missing}, unknown fields {unknown}")
+    row = _json_row(text, _CLOSURE_FIELDS, _CLOSURE_FIELDS)
     new = _row_index(row["keyframe_row"], "keyframe_row", frames)
     old = _row_index(row["matched_row"], "matched_row", frames)
     if new == old:
