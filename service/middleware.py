@@ -2,6 +2,7 @@
 
 In order, for every HTTP request:
 
+0. a request line and headers past ``max_header_bytes`` are refused (431);
 1. the route's least role (declared by its ``ReadAccess`` / ``WriteAccess`` / ``AdminAccess`` dependency,
    see service/api/deps.py) and body limit are looked up from the method and path;
 2. on a keyed route: the ``X-API-Key`` is authenticated and its role checked (401 / 403), and its quota
@@ -120,7 +121,9 @@ class RequestGuard:
             await self.app(scope, receive, send)
             return
         rule = self._rule(scope)
-        refusal = await self._admit(scope, rule)
+        refusal = _header_size_refusal(scope, self.state.settings.max_header_bytes)
+        if refusal is None:
+            refusal = await self._admit(scope, rule)
         if refusal is None:
             settings = self.state.settings
             limit = settings.max_import_bytes if rule is not None and rule.large_body \
@@ -163,6 +166,15 @@ def _header(scope: Scope, name: bytes) -> str | None:
         if key == name:
             return value.decode("latin-1")
     return None
+
+
+def _header_size_refusal(scope: Scope, limit: int) -> JSONResponse | None:
+    """431 when the request line and headers, as sent on the wire, exceed ``limit`` bytes."""
+    line = len(scope["method"]) + len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"") + 13
+    size = line + sum(len(key) + len(value) + 4 for key, value in scope.get("headers", ())) + 2
+    if size <= limit:
+        return None
+    return _error(431, "headers_too_large", f"the request line and headers have {size} bytes, the limit is {limit}")
 
 
 def _declared_length_refusal(scope: Scope, limit: int) -> JSONResponse | None:

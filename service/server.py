@@ -5,6 +5,9 @@ and headers all the time it wants, and one that drips a byte every few seconds k
 from ever firing: a handful of such clients hold connections open for ever (slowloris). The protocol here
 closes a connection that has not completed a request's headers within ``header_timeout_s`` of connecting
 or of its previous answer. Bodies have their own deadline (service/middleware.py, ``body_timeout_s``).
+
+h11 refuses headers still incomplete past ``max_header_bytes``; the protocol answers that, and any request
+h11 cannot parse, in the API's JSON error shape (431 or 400) instead of uvicorn's plain-text 400.
 """
 
 from __future__ import annotations
@@ -18,8 +21,11 @@ from service.config import Settings
 log = logging.getLogger("cctnet.service")
 
 
-def header_deadline_protocol(header_timeout_s: float) -> type[asyncio.Protocol]:
-    """uvicorn's h11 protocol with the header deadline (a class, as uvicorn's ``http`` option takes)."""
+def header_deadline_protocol(header_timeout_s: float, max_header_bytes: int) -> type[asyncio.Protocol]:
+    """uvicorn's h11 protocol with the header deadline and JSON protocol errors (a class, as uvicorn's
+    ``http`` option takes)."""
+    import json
+
     import h11
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
@@ -38,6 +44,20 @@ def header_deadline_protocol(header_timeout_s: float) -> type[asyncio.Protocol]:
         def connection_lost(self, exc: Exception | None) -> None:
             self._disarm()
             super().connection_lost(exc)
+
+        def send_400_response(self, msg: str) -> None:
+            """h11 could not parse the request: answer in the API's error shape, 431 when the headers were
+            still incomplete past ``max_header_bytes`` (h11's limit, see ``serve``), else 400."""
+            if len(self.conn.trailing_data[0]) > max_header_bytes:
+                status, body = 431, {"code": "headers_too_large",
+                                     "detail": f"the request line and headers exceed {max_header_bytes} bytes"}
+            else:
+                status, body = 400, {"code": "bad_http_request", "detail": msg}
+            headers = [(b"content-type", b"application/json"), (b"connection", b"close")]
+            for event in (h11.Response(status_code=status, headers=headers),
+                          h11.Data(data=json.dumps(body).encode()), h11.EndOfMessage()):
+                self.transport.write(self.conn.send(event))
+            self.transport.close()
 
         def _arm(self) -> None:
             self._disarm()
@@ -67,4 +87,5 @@ def serve(app: Any, settings: Settings, log_level: str = "info") -> None:
     import uvicorn
 
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=log_level,
-                http=header_deadline_protocol(settings.header_timeout_s))
+                http=header_deadline_protocol(settings.header_timeout_s, settings.max_header_bytes),
+                h11_max_incomplete_event_size=settings.max_header_bytes)

@@ -714,8 +714,14 @@ def build_corpus() -> list[Hostile]:
         Hostile("forged cursor", "GET", f"/v1/maps/{MAP}/keyframes", {"params": {"cursor": "kf:1 OR 1=1"}}),
         Hostile("API key of non-ASCII bytes", "GET", "/v1/maps", {"headers": {"X-API-Key": b"cct_\xff\xfe"}},
                 status=frozenset({401}), code="invalid_api_key"),
-        Hostile("API key of 64 KiB", "GET", "/v1/maps", {"headers": {"X-API-Key": "k" * (64 << 10)}},
+        Hostile("API key of 4 KiB", "GET", "/v1/maps", {"headers": {"X-API-Key": "k" * (4 << 10)}},
                 status=frozenset({401}), code="invalid_api_key"),
+        # past Settings.max_header_bytes (16 KiB): 431 whether the headers arrive in one TCP segment (the
+        # request guard) or in several (h11's incomplete-event limit, answered by service/server.py)
+        Hostile("API key of 64 KiB", "GET", "/v1/maps", {"headers": {"X-API-Key": "k" * (64 << 10)}},
+                status=frozenset({431}), code="headers_too_large"),
+        Hostile("headers of 20 KiB", "GET", "/v1/maps", {"headers": {f"X-Pad-{i}": "p" * 1000 for i in range(20)}},
+                status=frozenset({431}), code="headers_too_large"),
         Hostile(
             "forged cursor: unicode digit",
             "GET",

@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
+from service.config import Settings
 from tests.hostile_corpus import LIMITS, MAP, build_corpus
 from tests.reliability_util import KEY_HEADER, create_map, keyed_service, keyframe_form, rss_kib
 from tests.service_util import pose_at, synthetic_scan
@@ -98,6 +99,37 @@ def test_a_megabyte_of_headers_is_cut_off_and_the_server_stays_up(server):
         assert status == b"" or b" 400 " in status or b" 431 " in status, status
     except (ConnectionResetError, BrokenPipeError):
         pass
+    assert client.get("/healthz").status_code == 200
+
+
+def _answer(sock: socket.socket) -> tuple[bytes, dict]:
+    """The status line and JSON body of the one answer on ``sock`` (the server closes after it)."""
+    data = b""
+    while chunk := sock.recv(65536):
+        data += chunk
+    head, _, body = data.partition(b"\r\n\r\n")
+    return head.split(b"\r\n", 1)[0], json.loads(body)
+
+
+def test_headers_past_the_limit_get_431_json_however_tcp_cuts_them(server):
+    """Headers over max_header_bytes sent in small pieces are refused by h11 before they are complete; the
+    answer is the same 431 in the API's error shape that the request guard gives a complete block."""
+    svc, client = server
+    limit = Settings().max_header_bytes  # the server runs with the default
+    head = b"GET /v1/maps HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"p" * (2 * limit) + b"\r\n\r\n"
+    with _connect(svc.url) as sock:
+        for start in range(0, len(head), 1024):
+            try:
+                sock.sendall(head[start:start + 1024])
+            except (BrokenPipeError, ConnectionResetError):
+                break  # refused mid-way: the answer is already waiting
+            time.sleep(0.002)
+        status, body = _answer(sock)
+    assert b" 431 " in status and body["code"] == "headers_too_large", (status, body)
+    with _connect(svc.url) as sock:
+        sock.sendall(b"NOT HTTP AT ALL\r\n\r\n")
+        status, body = _answer(sock)
+    assert b" 400 " in status and body["code"] == "bad_http_request", (status, body)
     assert client.get("/healthz").status_code == 200
 
 
