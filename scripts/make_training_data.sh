@@ -6,7 +6,8 @@
 #   trajectories: kitti_like's sensor and scene along a real KITTI trajectory (../shared/data/trajectories),
 #                 every 3rd pose (about 3 m apart, as training's frame_stride 3 on 10 Hz data)
 #
-#   train: towns seeds 1-4; trajectories 05 (poses 500-1600, its first loop closure) and 06
+#   train: towns seeds 1-6; trajectories 05 (poses 500-1600, its first loop closure), 06, 10 and 01 (a
+#          highway: no revisits, but negatives and sensor views of another kind of road)
 #   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
 #   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
 #
@@ -85,13 +86,15 @@ make_real() {  # kitti_raw_0005 in KITTI layout with KISS-ICP odometry (pip inst
 }
 
 VAL_WORLDS="traj07_1_1101_s0 town_s7"
-TRAIN_WORLDS="town_s1 traj06_1_1101_s0 town_s2 traj05_500_1600_s0 town_s3 town_s4"
+TRAIN_WORLDS="town_s1 traj06_1_1101_s0 town_s2 traj05_500_1600_s0 town_s3 town_s4 traj10_1_1201_s0 town_s5
+              traj01_1_1101_s0 town_s6"
 TEST_WORLDS="traj09_1_1591_s0 traj02_3300_4661_s0 town_s9"
 
 for split in $SPLITS; do
   case $split in
     val)   along 07 1 1101 0; town 7; link val $VAL_WORLDS ;;
     train) town 1; along 06 1 1101 0; town 2; along 05 500 1600 0; town 3; town 4
+           along 10 1 1201 0; town 5; along 01 1 1101 0; town 6
            link train $TRAIN_WORLDS ;;
     test)  along 09 1 1591 0; along 02 3300 4661 0; town 9; link test $TEST_WORLDS ;;
     real)  make_real ;;
