@@ -116,13 +116,13 @@ def test_headers_past_the_limit_get_431_json_however_tcp_cuts_them(server):
     answer is the same 431 in the API's error shape that the request guard gives a complete block."""
     svc, client = server
     limit = Settings().max_header_bytes  # the server runs with the default
-    head = b"GET /v1/maps HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"p" * (2 * limit) + b"\r\n\r\n"
+    piece = 1024
+    # a header block never finished, sent in pieces until just past the limit, then nothing more: the server
+    # has read every byte sent when it answers, so it closes cleanly (no reset that could drop the answer)
+    head = b"GET /v1/maps HTTP/1.1\r\nHost: x\r\nX-Pad: " + b"p" * (limit + piece)
     with _connect(svc.url) as sock:
-        for start in range(0, len(head), 1024):
-            try:
-                sock.sendall(head[start:start + 1024])
-            except (BrokenPipeError, ConnectionResetError):
-                break  # refused mid-way: the answer is already waiting
+        for start in range(0, len(head), piece):
+            sock.sendall(head[start:start + piece])
             time.sleep(0.002)
         status, body = _answer(sock)
     assert b" 431 " in status and body["code"] == "headers_too_large", (status, body)
