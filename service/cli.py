@@ -284,15 +284,32 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
     config = EvalConfig(exclusion=exclusion, criterion=criterion, overlap_threshold=overlap_threshold,
                         distance_threshold=distance_threshold, rotate_queries=rotate_queries,
                         exclude_path_m=exclude_path_m)
+    per_sequence = []
     for seq_dir in find_sequences(split):
         seq = cache_sequence(seq_dir, spec, Path(cache))
         target = Path(out) / seq_dir.name
-        _, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
-                                 backend=backend, profiles=profiles, overrides=overrides,
-                                 closure_radius_m=closure_radius_m)
+        results, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
+                                       backend=backend, profiles=profiles, overrides=overrides,
+                                       closure_radius_m=closure_radius_m)
+        per_sequence.append(results)
         typer.echo((target / "results.txt").read_text())
         typer.echo(f"wrote {target} (ground truth: {info['ground_truth_pairs']} pairs, "
                    f"{info['ground_truth_seconds']:.1f} s)")
+    if len(per_sequence) > 1:
+        _write_pooled(per_sequence, Path(out))
+
+
+def _write_pooled(per_sequence: list, out: Path) -> None:
+    """The pooled table of a split of several sequences: OUT/pooled.txt and OUT/pooled.json."""
+    import json
+
+    from model.evaluation.report import format_pooled, pooled_rows
+
+    rows = pooled_rows(per_sequence)
+    text = format_pooled(rows, f"all {len(per_sequence)} sequences, queries pooled")
+    (out / "pooled.txt").write_text(text + "\n")
+    (out / "pooled.json").write_text(json.dumps({"methods": rows}, indent=2))
+    typer.echo(text)
 
 
 if __name__ == "__main__":

@@ -289,3 +289,21 @@ def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_p
                                       "--out", str(tmp_path / "x"), "--cache", str(tmp_path / "cache"),
                                       "--baselines", "none", "--backend", "tpu"])
     assert result.exit_code != 0 and "unknown backend" in str(result.exception)
+
+
+def test_pooled_rows_weight_each_sequence_by_its_queries() -> None:
+    from model.evaluation.report import MethodResult, format_pooled, pooled_rows
+
+    def result(name: str, r1: float, r1pct: float, queries: int) -> MethodResult:
+        return MethodResult(name, r1, r1pct, [r1] * 5, 0.5, queries, queries)
+
+    # 2 of 6 and 10 of 96 right: 12 of 102, not the mean of the two figures (0.219)
+    first = [result("net", 2 / 6, 4 / 6, 6), result("sc", 4 / 6, 5 / 6, 6)]
+    second = [result("net", 10 / 96, 14 / 96, 96), result("sc", 32 / 96, 40 / 96, 96), result("fh", 0.5, 0.5, 96)]
+    rows = {r["name"]: r for r in pooled_rows([first, second, [result("net", 0.0, 0.0, 0)]])}
+    assert list(rows) == ["net", "sc", "fh"]
+    assert rows["net"]["recall_at_1"] == pytest.approx(12 / 102) and rows["net"]["queries"] == 102
+    assert rows["net"]["recall_at_1pct"] == pytest.approx(18 / 102) and rows["net"]["sequences"] == 2
+    assert rows["sc"]["recall_at_1"] == pytest.approx(36 / 102)
+    assert rows["fh"]["queries"] == 96 and rows["fh"]["recall_at_1"] == 0.5
+    assert "0.118" in format_pooled(list(rows.values()))

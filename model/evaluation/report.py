@@ -87,6 +87,38 @@ def format_table(results: list[MethodResult], title: str = "") -> str:
     return "\n".join(lines)
 
 
+def pooled_rows(per_sequence: list[list[MethodResult]]) -> list[dict[str, Any]]:
+    """Each method's Recall@1, Recall@1% and AR@5 over the queries of every sequence together: the mean of the
+    sequences' figures weighted by their queries with a match (so a world with 6 revisits counts 6 queries,
+    not a third of the table). Methods in the first sequence's order; a method missing from a sequence is
+    pooled over the others. F1max is not poolable from the summaries and is left out."""
+    names = list(dict.fromkeys(r.name for results in per_sequence for r in results))
+    rows = []
+    for name in names:
+        scored = [r for results in per_sequence for r in results if r.name == name and r.queries_with_match]
+        weights = np.array([r.queries_with_match for r in scored], dtype=np.float64)
+        total = float(weights.sum())
+
+        def mean(values: list[float], w: np.ndarray = weights, n: float = total) -> float:
+            return float(np.dot(w, values) / n) if n else math.nan
+
+        rows.append({"name": name, "queries": int(total), "sequences": len(scored),
+                     "recall_at_1": mean([r.recall_at_1 for r in scored]),
+                     "recall_at_1pct": mean([r.recall_at_1pct for r in scored]),
+                     "ar5": mean([r.ar[4] if len(r.ar) >= 5 else math.nan for r in scored])})
+    return rows
+
+
+def format_pooled(rows: list[dict[str, Any]], title: str = "all sequences, queries pooled") -> str:
+    """``pooled_rows`` as a plain-text table."""
+    head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'AR@5':>6s} {'queries':>8s} {'seqs':>5s}"
+    lines = [title, head, "-" * len(head)]
+    for r in rows:
+        lines.append(f"{r['name']:32s} {r['recall_at_1']:6.3f} {r['recall_at_1pct']:6.3f} {r['ar5']:6.3f} "
+                     f"{r['queries']:8d} {r['sequences']:5d}")
+    return "\n".join(lines)
+
+
 def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig, extra: dict[str, Any],
                   seq: CachedSequence, title: str) -> dict[str, Path]:
     """Table (txt + json), per-method curves (json) and the PNG plots."""
