@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 
@@ -301,8 +302,6 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
 
 def _write_pooled(per_sequence: list, out: Path) -> None:
     """The pooled table of a split of several sequences: OUT/pooled.txt and OUT/pooled.json."""
-    import json
-
     from model.evaluation.report import format_pooled, pooled_rows
 
     rows = pooled_rows(per_sequence)

@@ -105,7 +105,8 @@ class Settings(BaseSettings):
     # A request's line and headers: h11 refuses a request whose headers are still incomplete past this
     # many bytes (400), and the request guard refuses complete ones past it (431), so the answer does not
     # depend on how TCP cut the request into segments. 16 KiB is h11's own default.
-    max_header_bytes: int = Field(16 * 1024, ge=1024, description="most bytes of a request's line and headers")
+    max_header_bytes: int = Field(16 * 1024, ge=1024,
+                                  description="most bytes of a request's line and headers")
     max_body_bytes: int = Field(32 * 1024 * 1024, gt=0, description="largest accepted request body")
     max_points: int = Field(500_000, gt=0, description="most points in one scan")
     max_json_points: int = Field(10_000, gt=0, description="most points sent as a JSON list")

@@ -170,11 +170,13 @@ def _header(scope: Scope, name: bytes) -> str | None:
 
 def _header_size_refusal(scope: Scope, limit: int) -> JSONResponse | None:
     """431 when the request line and headers, as sent on the wire, exceed ``limit`` bytes."""
-    line = len(scope["method"]) + len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"") + 13
+    target = len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"")
+    line = len(scope["method"]) + target + 13  # "GET /path?query HTTP/1.1\r\n"
     size = line + sum(len(key) + len(value) + 4 for key, value in scope.get("headers", ())) + 2
     if size <= limit:
         return None
-    return _error(431, "headers_too_large", f"the request line and headers have {size} bytes, the limit is {limit}")
+    return _error(431, "headers_too_large",
+                  f"the request line and headers have {size} bytes, the limit is {limit}")
 
 
 def _declared_length_refusal(scope: Scope, limit: int) -> JSONResponse | None:

@@ -49,8 +49,8 @@ def header_deadline_protocol(header_timeout_s: float, max_header_bytes: int) -> 
             """h11 could not parse the request: answer in the API's error shape, 431 when the headers were
             still incomplete past ``max_header_bytes`` (h11's limit, see ``serve``), else 400."""
             if len(self.conn.trailing_data[0]) > max_header_bytes:
-                status, body = 431, {"code": "headers_too_large",
-                                     "detail": f"the request line and headers exceed {max_header_bytes} bytes"}
+                detail = f"the request line and headers exceed {max_header_bytes} bytes"
+                status, body = 431, {"code": "headers_too_large", "detail": detail}
             else:
                 status, body = 400, {"code": "bad_http_request", "detail": msg}
             headers = [(b"content-type", b"application/json"), (b"connection", b"close")]

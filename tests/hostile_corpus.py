@@ -720,7 +720,8 @@ def build_corpus() -> list[Hostile]:
         # request guard) or in several (h11's incomplete-event limit, answered by service/server.py)
         Hostile("API key of 64 KiB", "GET", "/v1/maps", {"headers": {"X-API-Key": "k" * (64 << 10)}},
                 status=frozenset({431}), code="headers_too_large"),
-        Hostile("headers of 20 KiB", "GET", "/v1/maps", {"headers": {f"X-Pad-{i}": "p" * 1000 for i in range(20)}},
+        Hostile("headers of 20 KiB", "GET", "/v1/maps",
+                {"headers": {f"X-Pad-{i}": "p" * 1000 for i in range(20)}},
                 status=frozenset({431}), code="headers_too_large"),
         Hostile(
             "forged cursor: unicode digit",

@@ -299,7 +299,8 @@ def test_pooled_rows_weight_each_sequence_by_its_queries() -> None:
 
     # 2 of 6 and 10 of 96 right: 12 of 102, not the mean of the two figures (0.219)
     first = [result("net", 2 / 6, 4 / 6, 6), result("sc", 4 / 6, 5 / 6, 6)]
-    second = [result("net", 10 / 96, 14 / 96, 96), result("sc", 32 / 96, 40 / 96, 96), result("fh", 0.5, 0.5, 96)]
+    second = [result("net", 10 / 96, 14 / 96, 96), result("sc", 32 / 96, 40 / 96, 96),
+              result("fh", 0.5, 0.5, 96)]
     rows = {r["name"]: r for r in pooled_rows([first, second, [result("net", 0.0, 0.0, 0)]])}
     assert list(rows) == ["net", "sc", "fh"]
     assert rows["net"]["recall_at_1"] == pytest.approx(12 / 102) and rows["net"]["queries"] == 102
