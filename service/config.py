@@ -14,6 +14,7 @@ from model.bev import MAX_SHIFT_M, RADIUS_M, YAW_STEPS, BevConfig
 from model.recognition.config import (
     ACCEPT_MAX_OFFSET_M,
     ACCEPT_MIN_OVERLAP,
+    BEV_CANDIDATES,
     RING_KEY_CANDIDATES,
     VERIFY_TOP,
     RecognizerConfig,
@@ -46,6 +47,7 @@ RECOGNIZER_FIELDS: dict[str, str] = {
     "rerank_ring_key_weight": "ring_key_weight",
     "rerank_descriptor_weight": "descriptor_weight",
     "rerank_bev_weight": "bev_weight",
+    "rerank_bev_candidates": "bev_candidates",
     "rerank_bev_radius_m": "bev_radius_m",
     "rerank_bev_max_shift_m": "bev_max_shift_m",
     "rerank_bev_yaw_steps": "bev_yaw_steps",
@@ -227,6 +229,9 @@ class Settings(BaseSettings):
     rerank_bev_weight: float = Field(
         BEV_WEIGHT, ge=0.0, description="weight of the bird's-eye-view registration score (model/bev.py, in "
         "[0, 1]) added to the re-ranking score (model.rerank.with_bev); 0 = off")
+    rerank_bev_candidates: int = Field(
+        BEV_CANDIDATES, ge=0, description="BEV-register only the best this many candidates by the score "
+        "before BEV (the others get BEV score 0; model.recognition.config.BEV_CANDIDATES); 0 = all")
     rerank_bev_radius_m: float = Field(
         RADIUS_M, gt=0.0, allow_inf_nan=False, description="the BEV grids cover +-this many metres around "
         "the sensor (model.bev.RADIUS_M; 2 m cells); more also costs more, the FFT side growing with it")

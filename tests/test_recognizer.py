@@ -124,6 +124,49 @@ def test_rescoring_orders_by_the_fused_terms_of_model_rerank_and_model_bev() -> 
     np.testing.assert_allclose([got[i] for i in range(len(images))], want, rtol=1e-12)
 
 
+def test_bev_candidates_registers_only_the_best_by_the_score_before_bev() -> None:
+    """With bev_candidates = 3 of 7, exactly the 3 best by the pre-BEV score are registered (the same BEV
+    score, yaw and offset as when all are), the rest get BEV score 0 and no offset; 0 and 7 give the
+    unpruned answer."""
+    images, poses, query_image = _scene()
+    rng = np.random.default_rng(0)
+    descriptors = _unit(rng, len(images))
+    q = _unit(rng, 1)[0]
+    base = RecognizerConfig(candidates=len(images), ring_key_candidates=0, min_separation_m=0.0,
+                            nearest_tolerance_m=0.0, candidate_separation_m=0.0, bev_radius_m=30.0,
+                            bev_max_shift_m=10.0)
+    source = MemorySource(images, poses, SPEC)
+    index = MemoryIndex(descriptors, np.arange(len(images)), source.all_ring_keys())
+
+    def hits(**update):
+        found = Recognizer(base.model_copy(update=update)).recognize(Query(query_image, q, SPEC), len(images),
+                                                                     index, source, yaw=False)
+        return {m.keyframe_id: m for m in found.matches}, [m.keyframe_id for m in found.matches]
+
+    def fields(found):
+        by_id, order = found
+        return order, [(m.score, m.bev_score, m.bev_offset_m, m.bev_yaw_deg) for m in by_id.values()]
+
+    every, every_order = hits()
+    assert fields(hits(bev_candidates=len(images))) == fields((every, every_order))
+    no_bev, _ = hits(bev_weight=0.0)
+    pre_bev = sorted(no_bev, key=lambda kid: -no_bev[kid].score)[:3]  # the score before BEV, best first
+    pruned, order = hits(bev_candidates=3)
+    assert {kid for kid, m in pruned.items() if m.bev_offset_m is not None} == set(pre_bev)
+    for kid, m in pruned.items():
+        if kid in pre_bev:
+            want = every[kid]
+            assert (m.bev_score, m.bev_offset_m, m.bev_yaw_deg) == (want.bev_score, want.bev_offset_m,
+                                                                    want.bev_yaw_deg)
+            assert m.score == pytest.approx(every[kid].score, rel=1e-12)
+        else:
+            assert m.bev_score == 0.0 and m.bev_yaw_deg is None
+            assert m.score == pytest.approx(no_bev[kid].score, rel=1e-12)
+    assert order == sorted(pruned, key=lambda kid: (-pruned[kid].score, order.index(kid)))
+    with pytest.raises(ValueError, match="bev_candidates"):
+        RecognizerConfig(verify_weight=1.0, bev_candidates=3)
+
+
 def test_candidates_places_and_the_descriptor_order() -> None:
     from model.rerank import distinct_places
 

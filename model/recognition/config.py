@@ -72,6 +72,11 @@ ACCEPT_MAX_OFFSET_M: float = 8.0
 # docs/evaluation.md, "Loop closures".
 ACCEPT_MIN_OVERLAP: float = 0.75
 
+# BEV registration is half of a default query's time (docs/benchmarks.md, section 7): 72 yaws x every
+# candidate. Registering only the best candidates by the score before BEV (alignment, ring key, descriptor)
+# spends it where the order is decided. 0 = every candidate.
+BEV_CANDIDATES: int = 0
+
 # Chosen from 0 / 10 / 25 on val_city seed 0; on the two deciding val_city towns Recall@1 0.809 -> 0.828 and
 # 0.856 -> 0.917 (measured against 100 descriptor candidates).
 RING_KEY_CANDIDATES: int = 25
@@ -100,6 +105,8 @@ class RecognizerConfig(BaseModel):
     ring_key_weight: float = Field(RING_KEY_WEIGHT, ge=0.0, description="weight of the ring-key distance")
     descriptor_weight: float = Field(DESCRIPTOR_WEIGHT, ge=0.0, description="weight of the similarity")
     bev_weight: float = Field(BEV_WEIGHT, ge=0.0, description="weight of the BEV registration; 0 = off")
+    bev_candidates: int = Field(BEV_CANDIDATES, ge=0, description="register only the best this many "
+                                "candidates by the score before BEV (the others get BEV score 0); 0 = all")
     bev_radius_m: float = Field(RADIUS_M, gt=0.0, allow_inf_nan=False)
     bev_max_shift_m: float = Field(MAX_SHIFT_M, ge=0.0, allow_inf_nan=False)
     bev_yaw_steps: int = Field(YAW_STEPS, ge=1, le=360)
@@ -140,6 +147,8 @@ class RecognizerConfig(BaseModel):
     def _verify_needs_bev(self) -> RecognizerConfig:
         if self.verify_weight > 0 and self.bev_weight <= 0:
             raise ValueError("verify_weight needs the BEV term (its pose): set bev_weight > 0")
+        if self.verify_weight > 0 and self.bev_candidates:
+            raise ValueError("verify_weight needs every candidate's BEV pose: set bev_candidates = 0")
         return self
 
     def bev_config(self) -> BevConfig:

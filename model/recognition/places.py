@@ -27,9 +27,10 @@ class NearestPlacement:
     """The top spot goes to ``model.rerank.nearest_agreeing``'s candidate: of those whose BEV registrations
     place the query within ``tolerance_m`` of where the best one's does (and turn it to within
     ``heading_tolerance_deg`` of the best one's heading), the one whose keyframe stands nearest there; the
-    two swap places. Unchanged when the tolerance is 0 or BEV was not computed. Why: BEV scores a street
-    alike from every frame within its reach, so the best-scored frame is often metres farther from the query
-    than another frame of the same street."""
+    two swap places. Only the registered hits take part (``bev_candidates`` may leave some out); unchanged
+    when the tolerance is 0 or the best hit was not registered. Why: BEV scores a street alike from every
+    frame within its reach, so the best-scored frame is often metres farther from the query than another
+    frame of the same street."""
 
     def __init__(self, tolerance_m: float, heading_tolerance_deg: float | None) -> None:
         self.tolerance_m = tolerance_m
@@ -38,16 +39,18 @@ class NearestPlacement:
     def __call__(self, source: KeyframeSource, matches: list[Match]) -> list[Match]:
         from model.bev import placed_query_heading_deg, placed_query_xy
 
-        if self.tolerance_m <= 0 or len(matches) < 2 or any(m.bev_offset_m is None for m in matches):
+        registered = [i for i, m in enumerate(matches) if m.bev_offset_m is not None]
+        if self.tolerance_m <= 0 or len(registered) < 2 or registered[0] != 0:
             return matches
-        poses = source.planar_poses([m.keyframe_id for m in matches])
-        placed = placed_query_xy(poses, np.array([m.bev_offset_m for m in matches]))
+        taking_part = [matches[i] for i in registered]
+        poses = source.planar_poses([m.keyframe_id for m in taking_part])
+        placed = placed_query_xy(poses, np.array([m.bev_offset_m for m in taking_part]))
         headings = None
         if self.heading_tolerance_deg is not None:
-            yaws = np.array([m.bev_yaw_deg for m in matches], dtype=float)
+            yaws = np.array([m.bev_yaw_deg for m in taking_part], dtype=float)
             headings = placed_query_heading_deg(poses, yaws)
-        chosen = nearest_agreeing(0, poses[:, :2, 3], placed, self.tolerance_m, headings,
-                                  self.heading_tolerance_deg)
+        chosen = registered[nearest_agreeing(0, poses[:, :2, 3], placed, self.tolerance_m, headings,
+                                             self.heading_tolerance_deg)]
         if chosen == 0:
             return matches
         out = list(matches)

@@ -100,12 +100,9 @@ class Rescorer:
                                     cfg.descriptor_weight)
         lap("fuse")
         match: BevMatch | None = None
+        registered = np.ones(len(present), dtype=bool)
         if self.bev is not None:
-            from model.bev import raised_points, register
-
-            grids = source.bev_grids(present, images, spec, self.bev)
-            lap("bev_grids")
-            match = register(raised_points(image, spec, self.bev.raised_m), grids, self.bev)
+            match, registered = self._bev(source, image, spec, present, images, score, lap)
             score = with_bev(score, match.score, cfg.bev_weight)
             yaws = combined_yaw(yaws, match.relative_yaw_deg, cfg.bev_yaw_switch_deg)
             lap("bev_register")
@@ -124,9 +121,33 @@ class Rescorer:
             bev_yaws = match.relative_yaw_deg
             matches = [Match(present[i], similarity[present[i]], float(score[i]), float(yaws[i]),
                              float(peaks[i]), float(match.score[i]),
-                             (float(match.shift_m[i, 0]), float(match.shift_m[i, 1])), float(bev_yaws[i]))
+                             _offset(match.shift_m[i]) if registered[i] else None,
+                             float(bev_yaws[i]) if registered[i] else None)
                        for i in order]
         return Rescored(matches, float(score[order[0]]))
+
+    def _bev(self, source: KeyframeSource, image: np.ndarray, spec: LidarSpec, present: list[int],
+             images: _Images, score: np.ndarray, lap: Lap) -> tuple[BevMatch, np.ndarray]:
+        """BEV registration of the best ``bev_candidates`` by ``score`` (all when 0): the match over every
+        candidate, with score 0 and NaN yaw and shift where not registered, and which were."""
+        from model.bev import raised_points, register
+
+        assert self.bev is not None
+        limit = self.config.bev_candidates
+        chosen = np.arange(len(present))
+        if 0 < limit < len(present):
+            chosen = np.sort(rerank_order(score)[:limit])
+        grids = source.bev_grids([present[i] for i in chosen], images, spec, self.bev)
+        lap("bev_grids")
+        found = register(raised_points(image, spec, self.bev.raised_m), grids, self.bev)
+        registered = np.zeros(len(present), dtype=bool)
+        registered[chosen] = True
+        if len(chosen) == len(present):
+            return found, registered
+        n = len(present)
+        bev_score, yaw, shift = np.zeros(n), np.full(n, np.nan), np.full((n, 2), np.nan)
+        bev_score[chosen], yaw[chosen], shift[chosen] = found.score, found.yaw_deg, found.shift_m
+        return BevMatch(bev_score, yaw, shift), registered
 
     @staticmethod
     def _ring_keys(source: KeyframeSource, ids: list[int], images: _Images, spec: LidarSpec) -> np.ndarray:
@@ -138,6 +159,10 @@ class Rescorer:
         if len(missing):
             keys[missing] = ring_keys_of(np.stack(images([ids[i] for i in missing])), spec)
         return keys
+
+
+def _offset(shift_m: np.ndarray) -> tuple[float, float]:
+    return float(shift_m[0]), float(shift_m[1])
 
 
 class _Vanished(Exception):
