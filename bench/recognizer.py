@@ -50,15 +50,16 @@ def _bin(points: np.ndarray) -> bytes:
     return np.ascontiguousarray(points, dtype="<f4").tobytes()
 
 
-def live(url: str, scans: list[np.ndarray], queries: int, uncached_url: str | None = None) -> dict[str, Any]:
-    """Client-side latency of default and descriptor-only queries (and, with ``uncached_url``, default
-    queries to a service holding no alignment inputs or verification clouds), interleaved, and the server's
-    timings."""
+def live(url: str, scans: list[np.ndarray], queries: int, variants: dict[str, str] | None = None
+         ) -> dict[str, Any]:
+    """Client-side latency of default and descriptor-only queries (and default queries to each of
+    ``variants``, label -> the URL of a service started with other settings, e.g. ``uncached``),
+    interleaved, and the server's timings."""
     from service.client import Client
 
     forms = {"default": (url, True), "descriptor": (url, False)}
-    if uncached_url is not None:
-        forms["default_uncached"] = (uncached_url, True)
+    for label, variant_url in (variants or {}).items():
+        forms[f"default_{label}"] = (variant_url, True)
     times: dict[str, list[float]] = {name: [] for name in forms}
     server: dict[str, list[dict[str, float]]] = {name: [] for name in forms}
     clients = {u: Client(u, timeout=120.0) for u in {u for u, _ in forms.values()}}
@@ -89,9 +90,10 @@ def live(url: str, scans: list[np.ndarray], queries: int, uncached_url: str | No
                         for k in server[name][0]}}
     out["p50_ratio"] = out["default"]["p50_ms"] / out["descriptor"]["p50_ms"]
     out["p95_ratio"] = out["default"]["p95_ms"] / out["descriptor"]["p95_ms"]
-    if uncached_url is not None:
-        out["p50_ratio_default_over_uncached"] = out["default"]["p50_ms"] / out["default_uncached"]["p50_ms"]
-        out["p95_ratio_default_over_uncached"] = out["default"]["p95_ms"] / out["default_uncached"]["p95_ms"]
+    for label in variants or {}:
+        for q in ("p50", "p95"):
+            ratio = out["default"][f"{q}_ms"] / out[f"default_{label}"][f"{q}_ms"]
+            out[f"{q}_ratio_default_over_{label}"] = ratio
     return out
 
 
@@ -206,10 +208,15 @@ def cache_memory(index: Any, spec: Any, scans: list[np.ndarray], config: Any) ->
 def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_scans: int = DEFAULT_SCANS,
         out: Path | None = None, checkpoint: Path | None = None,
         scans: list[np.ndarray] | None = None, profile_top: int = 0,
-        uncached: bool = False) -> dict[str, Any]:
+        uncached: bool = False, variants: dict[str, dict[str, str]] | None = None) -> dict[str, Any]:
     """Args: checkpoint: the model (the packaged one if None); scans: (N, 4) float32 clouds to post (else
     ``n_scans`` simulated HDL-64E scans); uncached: also query a second service holding no alignment inputs
-    and no verification clouds (``UNCACHED_ENV``), interleaved with the others."""
+    and no verification clouds (``UNCACHED_ENV``), interleaved with the others; variants: label ->
+    environment of a further service each, filled and queried alike (e.g. another
+    ``CCTNET_RERANK_BEV_CANDIDATES``)."""
+    variants = dict(variants or {})
+    if uncached:
+        variants["uncached"] = UNCACHED_ENV
     from model import PACKAGED_CHECKPOINT
     from model.checkpoint import load_model
     from service.process import ServiceProcess
@@ -222,13 +229,12 @@ def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_sc
         with contextlib.ExitStack() as stack:
             svc = stack.enter_context(ServiceProcess(data, checkpoint))
             fill(svc.url, spec, scans, keyframes)
-            uncached_url = None
-            if uncached:
-                bare = stack.enter_context(ServiceProcess(Path(tmp) / "uncached", checkpoint,
-                                                          extra_env=UNCACHED_ENV))
-                fill(bare.url, spec, scans, keyframes)
-                uncached_url = bare.url
-            measured = live(svc.url, scans, queries, uncached_url)
+            urls = {}
+            for label, env in variants.items():
+                other = stack.enter_context(ServiceProcess(Path(tmp) / label, checkpoint, extra_env=env))
+                fill(other.url, spec, scans, keyframes)
+                urls[label] = other.url
+            measured = live(svc.url, scans, queries, urls)
         in_process = stage_profile(data, checkpoint, scans, queries, profile_top)
     profile = in_process["stages_ms"]
     doc = {"config": {"keyframes": keyframes, "queries": queries, "scans": len(scans), "k": QUERY_K,
@@ -248,10 +254,10 @@ def run(keyframes: int = DEFAULT_KEYFRAMES, queries: int = DEFAULT_QUERIES, n_sc
             for name in measured if isinstance(measured[name], dict)]
     print(format_table(rows))
     print(f"default / descriptor-only: p50 {measured['p50_ratio']:.2f}x, p95 {measured['p95_ratio']:.2f}x")
-    if uncached:
-        print("default / default without the caches: "
-              f"p50 {measured['p50_ratio_default_over_uncached']:.2f}x, "
-              f"p95 {measured['p95_ratio_default_over_uncached']:.2f}x")
+    for label in variants:
+        print(f"default / default {label} ({' '.join(f'{k}={v}' for k, v in variants[label].items())}): "
+              f"p50 {measured[f'p50_ratio_default_over_{label}']:.2f}x, "
+              f"p95 {measured[f'p95_ratio_default_over_{label}']:.2f}x")
     print(format_table([{"stage": k, "ms": v} for k, v in profile.items()]))
     print(format_table([{"in-process query": k, "cpu_ms": v} for k, v in in_process["cpu_ms"].items()]))
     print(f"CPU time, default / rerank false: {in_process['cpu_ratio_default_over_rerank_false']:.2f}x, "
@@ -273,9 +279,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--uncached", action="store_true",
                    help="also time default queries to a second service without the alignment and "
                    "verification caches")
+    p.add_argument("--variant", action="append", default=[], metavar="LABEL:KEY=VALUE[,KEY=VALUE]",
+                   help="also time default queries to a service started with these environment variables")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
-    run(args.keyframes, args.queries, args.scans, args.out, profile_top=args.profile, uncached=args.uncached)
+    variants = {}
+    for item in args.variant:
+        label, _, pairs = item.partition(":")
+        variants[label] = dict(pair.split("=", 1) for pair in pairs.split(",") if pair)
+    run(args.keyframes, args.queries, args.scans, args.out, profile_top=args.profile, uncached=args.uncached,
+        variants=variants)
 
 
 if __name__ == "__main__":

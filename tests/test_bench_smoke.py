@@ -227,9 +227,11 @@ def test_recognizer_bench_tiny_run(tmp_path) -> None:
 
     ckpt = make_checkpoint(tmp_path / "tiny.pt")
     doc = recognizer.run(keyframes=6, queries=2, checkpoint=ckpt, scans=[synthetic_scan(i) for i in range(3)],
-                         out=tmp_path / "r.json")
+                         out=tmp_path / "r.json", variants={"bev2": {"CCTNET_RERANK_BEV_CANDIDATES": "2"}})
     live = doc["live"]
     assert live["p50_ratio"] == pytest.approx(live["default"]["p50_ms"] / live["descriptor"]["p50_ms"])
+    assert live["p50_ratio_default_over_bev2"] == pytest.approx(live["default"]["p50_ms"]
+                                                                / live["default_bev2"]["p50_ms"])
     assert live["descriptor"]["server_rerank_ms"] == 0.0 < live["default"]["server_rerank_ms"]
     stages = doc["stage_profile_ms"]
     assert {"decode", "candidates", "read", "align", "bev_register", "places"} <= set(stages)
