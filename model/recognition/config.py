@@ -74,7 +74,10 @@ ACCEPT_MIN_OVERLAP: float = 0.75
 
 # BEV registration is half of a default query's time (docs/benchmarks.md, section 7): 72 yaws x every
 # candidate. Registering only the best candidates by the score before BEV (alignment, ring key, descriptor)
-# spends it where the order is decided. 0 = every candidate.
+# spends it where the order is decided. 25 was chosen on val_city seed 0 (Recall@1 0.931 either way) but
+# costs Recall@1 elsewhere: the test split 0.919 -> 0.913, os0_loop's genuine revisits 21 -> 20 of 39
+# (docs/evaluation.md, "Fewer BEV registrations"), so the default registers every candidate (0) and 25 is
+# an operator's trade of quality for latency.
 BEV_CANDIDATES: int = 0
 
 # Chosen from 0 / 10 / 25 on val_city seed 0; on the two deciding val_city towns Recall@1 0.809 -> 0.828 and
