@@ -80,13 +80,9 @@ def _scene(n: int = 7):
     return images, poses, query_image
 
 
-def test_rescoring_orders_by_the_fused_terms_of_model_rerank_and_model_bev() -> None:
-    from model.baselines.scan_context import ScanContext
-    from model.bev import raised_points, register
-    from model.recognition.rescoring import bev_grid
-    from model.rerank import align_lateral, fused_score, penalised, with_bev, with_descriptor, with_verified
-    from model.verify import verified_overlaps
-
+def _rescoring_setup():
+    """The scene's map as a MemorySource and MemoryIndex, a query descriptor, and a config that re-scores
+    every frame with no placement or distinct-place reordering (so the fused score alone orders them)."""
     images, poses, query_image = _scene()
     rng = np.random.default_rng(0)
     descriptors = _unit(rng, len(images))
@@ -96,6 +92,17 @@ def test_rescoring_orders_by_the_fused_terms_of_model_rerank_and_model_bev() -> 
                               bev_max_shift_m=10.0)
     source = MemorySource(images, poses, SPEC)
     index = MemoryIndex(descriptors, np.arange(len(images)), source.all_ring_keys())
+    return images, query_image, q, config, source, index
+
+
+def test_rescoring_orders_by_the_fused_terms_of_model_rerank_and_model_bev() -> None:
+    from model.baselines.scan_context import ScanContext
+    from model.bev import raised_points, register
+    from model.recognition.rescoring import bev_grid
+    from model.rerank import align_lateral, fused_score, penalised, with_bev, with_descriptor, with_verified
+    from model.verify import verified_overlaps
+
+    images, query_image, q, config, source, index = _rescoring_setup()
     found = Recognizer(config).recognize(Query(query_image, q, SPEC), len(images), index, source, yaw=False)
     assert found.ranking == "range_alignment"
     stored = np.stack([as_stored(img) for img in images])
@@ -128,15 +135,7 @@ def test_bev_candidates_registers_only_the_best_by_the_score_before_bev() -> Non
     """With bev_candidates = 3 of 7, exactly the 3 best by the pre-BEV score are registered (the same BEV
     score, yaw and offset as when all are), the rest get BEV score 0 and no offset; 0 and 7 give the
     unpruned answer."""
-    images, poses, query_image = _scene()
-    rng = np.random.default_rng(0)
-    descriptors = _unit(rng, len(images))
-    q = _unit(rng, 1)[0]
-    base = RecognizerConfig(candidates=len(images), ring_key_candidates=0, min_separation_m=0.0,
-                            nearest_tolerance_m=0.0, candidate_separation_m=0.0, bev_radius_m=30.0,
-                            bev_max_shift_m=10.0)
-    source = MemorySource(images, poses, SPEC)
-    index = MemoryIndex(descriptors, np.arange(len(images)), source.all_ring_keys())
+    images, query_image, q, base, source, index = _rescoring_setup()
 
     def hits(**update):
         found = Recognizer(base.model_copy(update=update)).recognize(Query(query_image, q, SPEC), len(images),
