@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import io
 import math
+import tarfile
 from pathlib import Path
 
 import numpy as np
@@ -68,3 +70,14 @@ def meta_form(**meta: object) -> dict:
     import json
 
     return {"meta": json.dumps(meta)}
+
+
+def tar_gz(members: dict[str, bytes]) -> bytes:
+    """A gzipped tar of regular files, name -> contents, in the given order (hand-made snapshot archives)."""
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
+        for name, data in members.items():
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+    return buf.getvalue()

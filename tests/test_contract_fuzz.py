@@ -11,9 +11,7 @@ together with a curl line that reproduces each.
 
 from __future__ import annotations
 
-import io
 import os
-import tarfile
 import zlib
 from collections import Counter
 from pathlib import Path
@@ -40,7 +38,7 @@ from model.formats import write_npy, write_pcd, write_ply  # noqa: E402
 from model.pointcloud2 import make_cloud  # noqa: E402
 from model.ros2_cdr import serialize_pointcloud2  # noqa: E402
 from tests.reliability_util import KEY_HEADER, ROLES, create_map, keyed_service, keyframe_form, rss_kib  # noqa: E402
-from tests.service_util import synthetic_scan  # noqa: E402
+from tests.service_util import synthetic_scan, tar_gz  # noqa: E402
 
 pytestmark = pytest.mark.e2e
 
@@ -66,16 +64,6 @@ def _points(seed: int) -> np.ndarray:
     return synthetic_scan(seed, n=400)
 
 
-def _tar_gz(members: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
-    return buf.getvalue()
-
-
 seeds = st.integers(0, 40)
 garbage = st.binary(max_size=600)
 scan_bytes = st.one_of(
@@ -94,7 +82,7 @@ archives = st.one_of(
     garbage,
     garbage.map(zlib.compress),
     st.dictionaries(st.sampled_from(["manifest.json", "keyframes.jsonl", "../x", "/etc/x", "a/b"]),
-                    garbage, max_size=3).map(_tar_gz),
+                    garbage, max_size=3).map(tar_gz),
     st.integers(0, 10**6).map(lambda i: ARCHIVES[i % len(ARCHIVES)]),
     st.tuples(st.integers(0, 10**6), st.integers(1, 400)).map(
         lambda t: ARCHIVES[t[0] % len(ARCHIVES)][:-t[1]]),

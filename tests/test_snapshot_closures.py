@@ -26,7 +26,7 @@ from service.pose_graph import parse_g2o, planar_information, se2_of
 from service.process import ServiceProcess
 from service.store.base import NewClosure, NewKeyframe
 from service.store.sqlite import SqliteMapStore
-from tests.service_util import TINY_GEOMETRY, make_checkpoint, pose_at, synthetic_scan
+from tests.service_util import TINY_GEOMETRY, make_checkpoint, pose_at, synthetic_scan, tar_gz
 
 PLACES = 4
 REVISITED = (0, 1, 2)  # one recorded closure each
@@ -66,16 +66,6 @@ def _members(archive: bytes) -> dict[str, bytes]:
         return {m.name: tar.extractfile(m).read() for m in tar.getmembers()}
 
 
-def _tar(members: dict[str, bytes]) -> bytes:
-    buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:gz") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
-    return buf.getvalue()
-
-
 def _parts(archive: bytes) -> tuple[dict, bytes, list[dict]]:
     """(manifest, keyframes.jsonl bytes, closure rows) of a snapshot."""
     m = _members(archive)
@@ -87,7 +77,7 @@ def _archive(manifest: dict, rows: bytes, closures: list[dict] | None) -> bytes:
     members = {"manifest.json": json.dumps(manifest).encode(), "keyframes.jsonl": rows}
     if closures is not None:  # NaN is written as the NaN token, as a hand-made archive may hold it
         members["closures.jsonl"] = "".join(json.dumps(r) + "\n" for r in closures).encode()
-    return _tar(members)
+    return tar_gz(members)
 
 
 def _import(service, archive: bytes, name: str) -> httpx.Response:
@@ -190,9 +180,9 @@ def test_hostile_closure_rows_are_refused_and_write_nothing(service, town):
                                                      kf_rows, rows),
         "closures in a version 1 archive": _archive({**manifest, "version": 1}, kf_rows, rows),
         "an unknown version": _archive({**manifest, "version": 3}, kf_rows, rows),
-        "closures not UTF-8": _tar({"manifest.json": json.dumps(manifest).encode(),
+        "closures not UTF-8": tar_gz({"manifest.json": json.dumps(manifest).encode(),
                                     "keyframes.jsonl": kf_rows, "closures.jsonl": b"\xff\xfe\n"}),
-        "closure row not JSON": _tar({"manifest.json": json.dumps({**manifest, "closures": 1}).encode(),
+        "closure row not JSON": tar_gz({"manifest.json": json.dumps({**manifest, "closures": 1}).encode(),
                                       "keyframes.jsonl": kf_rows, "closures.jsonl": b"{nope\n"}),
     }
     for name, archive in archives.items():
