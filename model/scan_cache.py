@@ -42,10 +42,13 @@ def _sequence_files(seq_dir: Path) -> list[Path]:
     return sorted((seq_dir / "velodyne").glob("*.bin"))
 
 
-def _fingerprint(seq_dir: Path, spec: LidarSpec) -> str:
+def _fingerprint(seq_dir: Path, spec: LidarSpec, sensor: LidarSpec | None = None) -> str:
     files = _sequence_files(seq_dir)
     digest = hashlib.sha256()
-    digest.update(json.dumps({"spec": spec.to_dict(), "v": CACHE_FORMAT_VERSION}, sort_keys=True).encode())
+    key: dict[str, Any] = {"spec": spec.to_dict(), "v": CACHE_FORMAT_VERSION}
+    if sensor is not None:
+        key["sensor"] = sensor.to_dict()
+    digest.update(json.dumps(key, sort_keys=True).encode())
     digest.update(str(seq_dir.resolve()).encode())
     digest.update(str(len(files)).encode())
     for extra in [seq_dir / "poses.txt", *files[:1], *files[-1:]]:
@@ -90,22 +93,30 @@ def load_sim_meta(seq_dir: Path) -> dict[str, Any]:
 
 
 def cache_sequence(seq_dir: str | Path, spec: LidarSpec, cache_root: str | Path,
-                   progress: bool = True) -> CachedSequence:
+                   progress: bool = True, sensor: LidarSpec | None = None) -> CachedSequence:
     """Project every frame of a KITTI-layout sequence once; later calls load the cached arrays.
 
     Args:
         seq_dir: ``.../sequences/NN`` with ``velodyne/``, ``poses.txt``, ``calib.txt``.
-        spec: range-image geometry.
-        cache_root: directory for the cache (one sub-directory per sequence and spec).
+        spec: range-image geometry of the cached images.
+        cache_root: directory for the cache (one sub-directory per sequence, spec and sensor).
+        sensor: the geometry the scans were taken with, when it makes another image size than ``spec``:
+            each scan is projected with it and resampled onto ``spec`` (``model.canonical``), as the
+            service feeds a map of that sensor to the model (``service.maps.model_image``).
     """
     from tqdm import tqdm
 
+    from model.canonical import canonical_range_image
     from model.datasets import KittiSequence
 
     seq_dir = Path(seq_dir)
     if not is_complete(seq_dir):
         raise RuntimeError(f"sequence {seq_dir} is incomplete (poses.txt missing or older than its scans)")
-    target = Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{_fingerprint(seq_dir, spec)}"
+    if sensor is not None and sensor.shape == spec.shape:
+        raise ValueError(f"sensor {sensor.name} makes the cached image size {spec.shape}: project with it "
+                         "directly (pass it as spec)")
+    key = _fingerprint(seq_dir, spec, sensor)
+    target = Path(cache_root) / f"{seq_dir.parent.parent.name}_{seq_dir.name}_{key}"
     info_path = target / INFO_FILE
     if info_path.exists():
         info = json.loads(info_path.read_text())
@@ -120,7 +131,10 @@ def cache_sequence(seq_dir: str | Path, spec: LidarSpec, cache_root: str | Path,
     ranges_tmp = writer_tmp(target / RANGES_FILE)
     ranges = np.lib.format.open_memmap(ranges_tmp, mode="w+", dtype=np.float16, shape=(n, *spec.shape))
     for i in tqdm(range(n), desc=f"project {seq_dir.name}", unit="scan", disable=not progress):
-        ranges[i] = project(sequence[i].points, spec).range
+        if sensor is None:
+            ranges[i] = project(sequence[i].points, spec).range
+        else:
+            ranges[i] = canonical_range_image(sequence[i].points, sensor, spec)
     ranges.flush()
     del ranges
     ranges_tmp.replace(target / RANGES_FILE)
@@ -132,7 +146,8 @@ def cache_sequence(seq_dir: str | Path, spec: LidarSpec, cache_root: str | Path,
     name = f"{seq_dir.parent.parent.name}/{seq_dir.name}"
     info_tmp = writer_tmp(info_path)
     info_tmp.write_text(json.dumps({"name": name, "spec": spec.to_dict(), "frames": n,
-                                    "source": str(seq_dir.resolve())}, indent=2))
+                                    "source": str(seq_dir.resolve()),
+                                    "sensor": None if sensor is None else sensor.to_dict()}, indent=2))
     info_tmp.replace(info_path)
     return CachedSequence(name, np.load(target / RANGES_FILE, mmap_mode="r"), poses, spec,
                           load_sim_meta(seq_dir))

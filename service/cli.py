@@ -32,6 +32,8 @@ def sim(preset: str = typer.Option("demo", help="tiny, demo, train, train_sparse
                                                   "the world along its poses, not the preset's route"),
         density: float = typer.Option(None, help="movable-object density for every sequence "
                                                  "(0 = static world; presets use 0.6-1.5)"),
+        sensor: str = typer.Option(None, help="every sequence seen by this sensor's realistic model: "
+                                              "HDL-64E, HDL-32E, VLP-16, OS1-64, OS1-128, OS0-64, OS0-128"),
         ) -> None:
     """Generate synthetic LiDAR sequences (KITTI layout plus sim_meta.json) from a simulator preset."""
     from sim.generate import generate_preset
@@ -40,8 +42,13 @@ def sim(preset: str = typer.Option("demo", help="tiny, demo, train, train_sparse
     if preset not in PRESET_NAMES:
         raise typer.BadParameter(f"unknown preset {preset!r}; known: {', '.join(PRESET_NAMES)}",
                                  param_hint="--preset")
+    from sim.sensor import DATASHEETS
+
+    if sensor is not None and sensor not in DATASHEETS:
+        raise typer.BadParameter(f"unknown sensor {sensor!r}; known: {', '.join(DATASHEETS)}",
+                                 param_hint="--sensor")
     metas = generate_preset(preset, seed, out, show_progress=True, plots=plots, trajectory=trajectory,
-                            density=density)
+                            density=density, sensor=sensor)
     for meta in metas:
         s = meta["summary"]
         typer.echo(f"sequence {meta['sequence']}: {s['frames']} frames, {s['path_length_m']:.0f} m, "
@@ -227,7 +234,8 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
              distance_threshold: float = typer.Option(4.0),
              rotate_queries: bool = typer.Option(False, help="random query yaw"),
              lidar: str = typer.Option(None, help="data's preset, or its geometry as JSON (LidarSpec "
-                                       "fields) [checkpoint's]"),
+                                       "fields); another image size is resampled onto the model's "
+                                       "[checkpoint's]"),
              cache: str = typer.Option("runs/cache", help="range-image and overlap cache"),
              device: str = typer.Option("cpu", help="cpu or cuda"),
              threads: int = typer.Option(0, help="torch threads (0 = default)"),
@@ -262,11 +270,12 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
             profile_config(name, overrides)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--profile/--set") from exc
-    if lidar is None and pairs:
-        from model.checkpoint import load_model
+    from model.checkpoint import load_model
 
-        spec = load_model(pairs[0][1]).spec
-    elif lidar is not None and lidar.lstrip().startswith("{"):
+    model_spec = load_model(pairs[0][1]).spec
+    if lidar is None:
+        spec = model_spec
+    elif lidar.lstrip().startswith("{"):
         import json
 
         from model.range_image import LidarSpec
@@ -276,7 +285,13 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
         except (ValueError, TypeError, KeyError) as exc:
             raise typer.BadParameter(str(exc), param_hint="--lidar") from exc
     else:
-        spec = get_preset(lidar or "HDL-64E")
+        try:
+            spec = get_preset(lidar)
+        except KeyError as exc:
+            raise typer.BadParameter(str(exc.args[0]), param_hint="--lidar") from exc
+    # As the service keeps a map (service.maps.image_spec): scans of the model's image size are projected
+    # with the sensor's geometry as given, others resampled onto the model's input (model.canonical).
+    sensor = None if spec.shape == model_spec.shape else spec
     names = [b.strip() for b in baselines.split(",") if b.strip() and b.strip().lower() != "none"]
     try:
         check_baselines(names)  # before the ground truth, which can take minutes
@@ -287,7 +302,7 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
                         exclude_path_m=exclude_path_m)
     per_sequence = []
     for seq_dir in find_sequences(split):
-        seq = cache_sequence(seq_dir, spec, Path(cache))
+        seq = cache_sequence(seq_dir, model_spec if sensor else spec, Path(cache), sensor=sensor)
         target = Path(out) / seq_dir.name
         results, info = run_evaluation(seq, config, pairs, names, target, Path(cache), device=device,
                                        backend=backend, profiles=profiles, overrides=overrides,

@@ -11,7 +11,7 @@ import numpy as np
 
 from sim.plan import SequencePlan, plan_sequence, scan_frame
 from sim.presets import REVISIT_EXCLUDE_M, REVISIT_RADIUS, SequenceConfig, get_sim_preset
-from sim.sensor import Lidar
+from sim.sensor import Lidar, realistic_sensor
 from sim.trajectory import revisits
 from sim.writer import SequenceWriter
 
@@ -69,12 +69,14 @@ def generate_sequence(cfg: SequenceConfig, seed: int, out: Path | str,
 
 def generate_preset(name: str, seed: int, out: Path | str, show_progress: bool = True,
                     plots: bool = False, trajectory: Path | str | None = None,
-                    density: float | None = None) -> list[dict[str, Any]]:
+                    density: float | None = None, sensor: str | None = None) -> list[dict[str, Any]]:
     """Write every sequence of a preset, with one tqdm bar over all frames (and optional PNG plots).
 
     With ``trajectory`` (a KITTI sequence directory with ``poses.txt``, optionally ``calib.txt`` and
     ``times.txt``), one sequence ``00`` is built along those poses with the preset's first configuration.
     ``density`` replaces every sequence's movable-object density (0 = static world), to sweep occlusion.
+    ``sensor`` (a LiDAR preset with a datasheet: ``sim.sensor.DATASHEETS``) replaces every sequence's
+    sensor with that one's realistic model (``realistic_sensor``), so one world can be seen by several.
     """
     from tqdm import tqdm
 
@@ -83,6 +85,8 @@ def generate_preset(name: str, seed: int, out: Path | str, show_progress: bool =
         if density < 0:
             raise ValueError(f"density must be >= 0, got {density}")
         configs = [replace(c, movables=replace(c.movables, density=density)) for c in configs]
+    if sensor is not None:
+        configs = [replace(c, sensor=realistic_sensor(sensor)) for c in configs]
     if trajectory is not None:
         from sim.external import plan_from_kitti
 

@@ -195,6 +195,36 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     assert "R@1%" in result.output
 
 
+def test_cli_eval_resamples_another_sensor_onto_the_model_input(tiny_data: Path, tmp_path: Path) -> None:
+    # --lidar VLP-16 (16 x 1800) for a 16 x 120 model: scans projected as the VLP-16 sees them, then
+    # resampled onto the model's rows and columns, as the service keeps a VLP-16 map; a bad name is a 2.
+    import torch
+    from typer.testing import CliRunner
+
+    from model.cctnet import CCTNetConfig, build_model
+    from model.checkpoint import save_checkpoint
+    from model.range_image import get_preset
+    from service.cli import app
+
+    torch.manual_seed(0)
+    net = build_model(CCTNetConfig(height=16, width=120, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
+                                   heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
+    assert get_preset("VLP-16").shape != SPEC.shape
+    base = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--exclusion", "10",
+            "--cache", str(tmp_path / "cache"), "--profile", "fast", "--baselines", "none"]
+    result = CliRunner().invoke(app, [*base, "--lidar", "VLP-16", "--out", str(tmp_path / "vlp")])
+    assert result.exit_code == 0, result.output
+    (info,) = [json.loads(p.read_text()) for p in (tmp_path / "cache").glob("*/info.json")]
+    assert info["sensor"]["name"] == "VLP-16"
+    assert (info["spec"]["beams"], info["spec"]["width"]) == SPEC.shape
+    table = json.loads((tmp_path / "vlp" / "00" / "results.json").read_text())
+    assert table["methods"][0]["queries_with_match"] > 0
+    result = CliRunner().invoke(app, [*base, "--lidar", "VLP-99", "--out", str(tmp_path / "bad")])
+    assert result.exit_code == 2 and "unknown LiDAR preset" in result.output
+
+
 def test_cli_eval_refuses_bad_profiles_and_overrides(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 

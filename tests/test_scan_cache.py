@@ -68,3 +68,34 @@ def test_two_concurrent_builders_of_one_cache_both_succeed(tiny_sequence: Path, 
     assert not list(cache_dir.glob("*.tmp*")), "temporary files left behind"
     again = scan_cache.cache_sequence(tiny_sequence, SMALL_LIDAR, tmp_path, progress=False)
     np.testing.assert_array_equal(np.asarray(again.ranges), results[0])
+
+
+def test_a_sensor_of_another_image_size_is_cached_as_the_service_feeds_it(tiny_sequence: Path,
+                                                                         tmp_path: Path) -> None:
+    # cctnet eval --lidar VLP-16 on a 64-row model: each scan projected with the sensor's geometry, then
+    # resampled onto the model's rows (service.maps.model_image), cached apart from the direct projection.
+    from model.canonical import canonical_range_image
+    from model.datasets import KittiSequence
+    from model.range_image import get_preset
+    from model.scan_cache import cache_sequence
+
+    model_spec, sensor = get_preset("HDL-64E"), get_preset("VLP-16")
+    seq = cache_sequence(tiny_sequence, model_spec, tmp_path, progress=False, sensor=sensor)
+    direct = cache_sequence(tiny_sequence, model_spec, tmp_path, progress=False)
+    assert seq.spec == model_spec and seq.ranges.shape == direct.ranges.shape
+    assert len(list(tmp_path.iterdir())) == 2, "the sensor's images must not share the direct cache"
+    scans = KittiSequence(tiny_sequence)
+    for i in (0, len(scans) - 1):
+        want = canonical_range_image(scans[i].points, sensor, model_spec).astype(np.float16)
+        np.testing.assert_array_equal(np.asarray(seq.ranges[i]), want)
+    # a 16-beam sensor fills a fraction of the 64 rows that the direct projection fills
+    assert (np.asarray(seq.ranges) > 0).mean() < (np.asarray(direct.ranges) > 0).mean()
+    again = cache_sequence(tiny_sequence, model_spec, tmp_path, progress=False, sensor=sensor)
+    np.testing.assert_array_equal(np.asarray(again.ranges), np.asarray(seq.ranges))
+
+
+def test_a_sensor_of_the_cached_image_size_is_refused(tiny_sequence: Path, tmp_path: Path) -> None:
+    from model.scan_cache import cache_sequence
+
+    with pytest.raises(ValueError, match="directly"):
+        cache_sequence(tiny_sequence, SMALL_LIDAR, tmp_path, progress=False, sensor=SMALL_LIDAR)

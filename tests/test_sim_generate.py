@@ -235,6 +235,33 @@ def test_density_zero_gives_a_static_world(tmp_path):
         generate_preset("tiny", 0, tmp_path, show_progress=False, density=-1.0)
 
 
+def test_sensor_option_sees_the_same_world_with_another_sensor(tmp_path):
+    """`--sensor VLP-16`: the same poses, the VLP-16's 16 beams within +-15 deg instead of 64 to -25 deg."""
+    from service.cli import app
+
+    result = CliRunner().invoke(app, ["sim", "--preset", "tiny", "--out", str(tmp_path / "vlp"),
+                                      "--sensor", "VLP-16"])
+    assert result.exit_code == 0, result.output
+    vlp = KittiSequence(tmp_path / "vlp" / "sequences" / "00")
+    from sim.generate import generate_preset
+
+    metas = generate_preset("tiny", 0, tmp_path / "hdl", show_progress=False)
+    hdl = KittiSequence(tmp_path / "hdl" / "sequences" / "00")
+    np.testing.assert_allclose(vlp.poses, hdl.poses)
+    assert metas[0]["config"]["sensor"]["preset"] != "VLP-16"
+
+    def elevations_deg(points: np.ndarray) -> np.ndarray:
+        far = points[np.linalg.norm(points[:, :3], axis=1) > 2.0]
+        return np.degrees(np.arctan2(far[:, 2], np.linalg.norm(far[:, :2], axis=1)))
+
+    up = elevations_deg(vlp[5].points)
+    assert up.min() > -16.0 and up.max() < 16.0
+    assert elevations_deg(hdl[5].points).min() < -20.0
+    bad = CliRunner().invoke(app, ["sim", "--preset", "tiny", "--out", str(tmp_path / "x"),
+                                   "--sensor", "X-1"])
+    assert bad.exit_code != 0 and "unknown sensor" in bad.output
+
+
 def test_external_trajectory_validates():
     from sim.external import plan_external
 
