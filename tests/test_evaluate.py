@@ -189,6 +189,10 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     assert all(m["yaw_error_mean_deg"] is not None for m in table["methods"][:3])  # the network's rows
     sweep = table["movables"]
     assert sum(sweep["queries"]) == table["methods"][0]["queries_with_match"]
+    # the tiny route drives its loop, then the loop in reverse: both directions are counted
+    directions = table["directions"]
+    assert sum(directions["queries"]) == table["methods"][0]["queries_with_match"]
+    assert min(directions["queries"]) > 0 and "Recall@1 by revisit direction" in result.output
     assert sweep["edges_movable_share"] == sorted(sweep["edges_movable_share"])
     for png in ("pr_curves.png", "recall_at_n.png", "trajectory.png", "recall_vs_movables.png"):
         assert (out / "00" / png).stat().st_size > 1000
@@ -338,3 +342,34 @@ def test_pooled_rows_weight_each_sequence_by_its_queries() -> None:
     assert rows["sc"]["recall_at_1"] == pytest.approx(36 / 102)
     assert rows["fh"]["queries"] == 96 and rows["fh"]["recall_at_1"] == 0.5
     assert "0.118" in format_pooled(list(rows.values()))
+
+
+def test_revisit_direction_from_the_nearest_earlier_frame_and_its_recall() -> None:
+    from model.evaluation.protocol import is_reverse_revisit
+    from model.evaluation.report import MethodResult, direction_breakdown, format_directions
+
+    def pose(x: float, heading_deg: float) -> np.ndarray:
+        c, s = np.cos(np.radians(heading_deg)), np.sin(np.radians(heading_deg))
+        p = np.eye(4)
+        p[:2, :2] = [[c, -s], [s, c]]
+        p[0, 3] = x
+        return p
+
+    # frames 0-2 drive east; 3 comes back near frame 1 facing west, 4 near frame 2 facing east (by 89 deg)
+    poses = np.stack([pose(0, 0), pose(10, 0), pose(20, 0), pose(10.5, 180), pose(19, 89)])
+    db = np.arange(3)
+    assert is_reverse_revisit(poses, 3, db) and not is_reverse_revisit(poses, 4, db)
+    assert is_reverse_revisit(poses, 4, db, reverse_deg=80.0)
+
+    def result(name: str, correct: list[bool]) -> MethodResult:
+        rows = [{"query": q, "correct": c, "has_match": True, "reverse": rev}
+                for q, c, rev in zip((3, 4, 5), correct, (True, False, False), strict=True)]
+        rows.append({"query": 6, "correct": False, "has_match": False})  # not counted
+        return MethodResult(name, 0.0, 0.0, [], 0.0, 3, 4, top1=rows)
+
+    one = direction_breakdown([[result("a", [True, True, False]), result("b", [False, True, True])]])
+    assert one["queries"] == [2, 1]
+    assert one["recall_at_1"] == {"a": [0.5, 1.0], "b": [1.0, 0.0]}
+    pooled = direction_breakdown([[result("a", [True, True, False])], [result("a", [False, True, True])]])
+    assert pooled["queries"] == [4, 2] and pooled["recall_at_1"]["a"] == [0.75, 0.5]
+    assert "reverse" in format_directions(pooled)

@@ -108,3 +108,19 @@ def rolled(images: np.ndarray, shifts: np.ndarray | None, ids: np.ndarray) -> np
     if shifts is None:
         return batch
     return np.stack([np.roll(img, int(s), axis=1) for img, s in zip(batch, shifts[ids], strict=True)])
+
+
+# A revisit runs in reverse when the query's heading and that of its nearest earlier frame differ by more
+# than this (deg): a street driven the other way (the sensor sees the same places mirrored in yaw).
+REVERSE_HEADING_DEG: float = 90.0
+
+
+def is_reverse_revisit(poses: np.ndarray, query: int, db: np.ndarray,
+                       reverse_deg: float = REVERSE_HEADING_DEG) -> bool:
+    """Whether query ``query`` revisits its place in reverse: its database frame ``db`` nearest in position
+    faces more than ``reverse_deg`` away from it (headings from the poses seen from above)."""
+    from model.metrics import relative_yaw_deg
+
+    poses = np.asarray(poses, dtype=np.float64)
+    nearest = db[int(np.argmin(np.linalg.norm(poses[db, :3, 3] - poses[query, :3, 3], axis=1)))]
+    return bool(abs(float(relative_yaw_deg(poses[query], poses[nearest]))) > reverse_deg)

@@ -72,6 +72,34 @@ def movable_breakdown(results: list[MethodResult], seq: CachedSequence,
     return out
 
 
+def direction_breakdown(per_sequence: list[list[MethodResult]]) -> dict[str, Any]:
+    """Recall@1 of each method over the revisits in the same direction and in reverse
+    (``protocol.is_reverse_revisit``), over the counted queries of every given sequence together:
+    {"queries": [same, reverse], "recall_at_1": {method: [same, reverse]}} (NaN where there are none)."""
+    names = list(dict.fromkeys(r.name for results in per_sequence for r in results))
+    first = [results[0] for results in per_sequence if results]
+    counted = [r for res in first for r in res.top1 if r["has_match"] and "reverse" in r]
+    queries = [sum(not r["reverse"] for r in counted), sum(bool(r["reverse"]) for r in counted)]
+    out: dict[str, Any] = {"queries": queries, "recall_at_1": {}}
+    for name in names:
+        rows = [r for results in per_sequence for res in results if res.name == name for r in res.top1
+                if r["has_match"] and "reverse" in r]
+        out["recall_at_1"][name] = [float(np.mean([r["correct"] for r in rows if bool(r["reverse"]) == rev]))
+                                    if any(bool(r["reverse"]) == rev for r in rows) else math.nan
+                                    for rev in (False, True)]
+    return out
+
+
+def format_directions(breakdown: dict[str, Any]) -> str:
+    """``direction_breakdown`` as a plain-text table."""
+    same, reverse = breakdown["queries"]
+    head = f"{'Recall@1 by revisit direction':32s} {'same':>6s} {'reverse':>8s}"
+    lines = [head, "-" * len(head), f"{'queries':32s} {same:6d} {reverse:8d}"]
+    for name, (a, b) in breakdown["recall_at_1"].items():
+        lines.append(f"{name:32s} {a:6.3f} {b:8.3f}")
+    return "\n".join(lines)
+
+
 def format_table(results: list[MethodResult], title: str = "") -> str:
     """A plain-text table of the headline numbers."""
     head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'R@1%seq':>7s} {'AR@5':>6s} {'AR@10':>6s} " \
@@ -126,10 +154,13 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
 
     out_dir.mkdir(parents=True, exist_ok=True)
     table = format_table(results, title)
+    directions = direction_breakdown([results])
+    if directions["queries"][1]:  # only where some revisit runs in reverse
+        table += "\n\n" + format_directions(directions)
     paths = {"table_txt": out_dir / "results.txt", "table_json": out_dir / "results.json",
              "curves_json": out_dir / "curves.json"}
     paths["table_txt"].write_text(table + "\n")
-    paths["table_json"].write_text(json.dumps({"config": asdict(config), **extra,
+    paths["table_json"].write_text(json.dumps({"config": asdict(config), **extra, "directions": directions,
                                                "methods": [r.summary() for r in results]}, indent=2))
     paths["curves_json"].write_text(json.dumps({r.name: {"precision": r.pr_precision, "recall": r.pr_recall,
                                                          "ar": r.ar} for r in results}))

@@ -15,7 +15,15 @@ import numpy as np
 from model import metrics
 from model.evaluation.baselines import BASELINES, check_baselines
 from model.evaluation.ground_truth import GroundTruth, first_correct, ground_truth
-from model.evaluation.protocol import EvalConfig, Ranker, Scorer, database_of, path_lengths, query_shifts
+from model.evaluation.protocol import (
+    EvalConfig,
+    Ranker,
+    Scorer,
+    database_of,
+    is_reverse_revisit,
+    path_lengths,
+    query_shifts,
+)
 from model.evaluation.report import MethodResult, movable_breakdown, write_results
 from model.scan_cache import CachedSequence
 
@@ -53,8 +61,11 @@ def evaluate_scorer(scorer: Scorer | Ranker, seq: CachedSequence, gt: GroundTrut
         top1_score.append(best)
         top1_ok.append(bool(correct[0]))
         has_match.append(matched)
-        top1_rows.append({"query": i, "match": int(ranked[0]), "correct": bool(correct[0]),
-                          "has_match": matched, "score": float(best)})
+        row = {"query": i, "match": int(ranked[0]), "correct": bool(correct[0]), "has_match": matched,
+               "score": float(best)}
+        if matched:
+            row["reverse"] = is_reverse_revisit(seq.poses, i, db)
+        top1_rows.append(row)
         if matched:
             padded = np.zeros(max(config.top_n, depth), dtype=bool)
             padded[: len(correct)] = correct
