@@ -151,20 +151,27 @@ def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
+def tiny_checkpoint(path: Path, seed: int) -> Path:
+    """A random-weight 16 x 120 CCTNet (SPEC) saved at ``path``: enough for the protocol's plumbing."""
     import torch
-    from typer.testing import CliRunner
 
     from model.cctnet import CCTNetConfig, build_model
     from model.checkpoint import save_checkpoint
+
+    torch.manual_seed(seed)
+    net = build_model(CCTNetConfig(height=16, width=120, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
+                                   heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
+    save_checkpoint(path, net, SPEC, {"name": "tiny"})
+    return path
+
+
+def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
     from model.recognition import profile_config
     from service.cli import app
 
-    torch.manual_seed(0)
-    net = build_model(CCTNetConfig(height=16, width=120, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
-                                   heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
-    ckpt = tmp_path / "tiny.pt"
-    save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt", seed=0)
     out = tmp_path / "eval"
     args = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--out", str(out),
             "--exclusion", "10", "--cache", str(tmp_path / "cache"), "--profile", "default",
@@ -202,19 +209,12 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
 def test_cli_eval_resamples_another_sensor_onto_the_model_input(tiny_data: Path, tmp_path: Path) -> None:
     # --lidar VLP-16 (16 x 1800) for a 16 x 120 model: scans projected as the VLP-16 sees them, then
     # resampled onto the model's rows and columns, as the service keeps a VLP-16 map; a bad name is a 2.
-    import torch
     from typer.testing import CliRunner
 
-    from model.cctnet import CCTNetConfig, build_model
-    from model.checkpoint import save_checkpoint
     from model.range_image import get_preset
     from service.cli import app
 
-    torch.manual_seed(0)
-    net = build_model(CCTNetConfig(height=16, width=120, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
-                                   heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
-    ckpt = tmp_path / "tiny.pt"
-    save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt", seed=0)
     assert get_preset("VLP-16").shape != SPEC.shape
     base = ["eval", "--split", str(tiny_data), "--checkpoint", f"Tiny={ckpt}", "--exclusion", "10",
             "--cache", str(tmp_path / "cache"), "--profile", "fast", "--baselines", "none"]
@@ -281,20 +281,13 @@ def test_path_exclusion_keeps_frames_more_than_that_much_path_before_the_query()
 
 def test_cli_eval_onnx_backend_reproduces_torch_encodings(tiny_data: Path, tmp_path: Path) -> None:
     pytest.importorskip("onnxruntime", reason="the onnx backend is optional")
-    import torch
     from typer.testing import CliRunner
 
-    from model.cctnet import CCTNetConfig, build_model
-    from model.checkpoint import save_checkpoint
     from model.evaluation import build_scorers
     from model.scan_cache import cache_sequence, find_sequences
     from service.cli import app
 
-    torch.manual_seed(1)
-    net = build_model(CCTNetConfig(height=16, width=120, ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16,
-                                   heads=2, ffn_dim=32, netvlad_clusters=8, descriptor_dim=16))
-    ckpt = tmp_path / "tiny.pt"
-    save_checkpoint(ckpt, net, SPEC, {"name": "tiny"})
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt", seed=1)
     counted = {}
     for backend in ("torch", "onnx"):
         out = tmp_path / backend
