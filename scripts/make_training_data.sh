@@ -6,10 +6,8 @@
 #   trajectories: kitti_like's sensor and scene along a real KITTI trajectory (../shared/data/trajectories),
 #                 every 3rd pose (about 3 m apart, as training's frame_stride 3 on 10 Hz data)
 #
-#   train: towns seeds 1-6 and 10-12; trajectories 05 (poses 500-1600, its first loop closure, and poses
-#          1600-2761 with another seed), 06 and 10 (each twice, seeds 0 and 1: other buildings along the
-#          same roads), 04 (a straight road) and 01 (a highway: no revisits, but negatives and sensor views
-#          of another kind of road)
+#   train: towns seeds 1-6; trajectories 05 (poses 500-1600, its first loop closure), 06, 10 and 01 (a
+#          highway: no revisits, but negatives and sensor views of another kind of road)
 #   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
 #   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
 #
@@ -89,8 +87,7 @@ make_real() {  # kitti_raw_0005 in KITTI layout with KISS-ICP odometry (pip inst
 
 VAL_WORLDS="traj07_1_1101_s0 town_s7"
 TRAIN_WORLDS="town_s1 traj06_1_1101_s0 town_s2 traj05_500_1600_s0 town_s3 town_s4 traj10_1_1201_s0 town_s5
-              traj01_1_1101_s0 town_s6 town_s10 traj05_1600_2761_s1 town_s11 traj06_1_1101_s1 town_s12
-              traj10_1_1201_s1 traj04_1_271_s0"
+              traj01_1_1101_s0 town_s6"
 TEST_WORLDS="traj09_1_1591_s0 traj02_3300_4661_s0 town_s9"
 
 for split in $SPLITS; do
@@ -98,8 +95,6 @@ for split in $SPLITS; do
     val)   along 07 1 1101 0; town 7; link val $VAL_WORLDS ;;
     train) town 1; along 06 1 1101 0; town 2; along 05 500 1600 0; town 3; town 4
            along 10 1 1201 0; town 5; along 01 1 1101 0; town 6
-           town 10; along 05 1600 2761 1; town 11; along 06 1 1101 1; town 12; along 10 1 1201 1
-           along 04 1 271 0
            link train $TRAIN_WORLDS ;;
     test)  along 09 1 1591 0; along 02 3300 4661 0; town 9; link test $TEST_WORLDS ;;
     real)  make_real ;;
