@@ -10,6 +10,8 @@
 #          highway: no revisits, but negatives and sensor views of another kind of road)
 #   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
 #   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
+#   test_SENSOR (split "sensors", not in the default list): test worlds 02 and town seed 9 seen by
+#          HDL-32E, VLP-16, OS1-64 and OS1-128 (`cctnet sim --sensor`), for `cctnet eval --lidar SENSOR`
 #
 # Each world is written once to OUT/worlds/NAME/sequences/00 (a finished world is skipped on a rerun);
 # OUT/{train,val,test}/sequences/NN are relative links to them, the layout `cctnet train` and `cctnet eval`
@@ -19,6 +21,7 @@
 #
 #   scripts/make_training_data.sh [OUT=datasets/generalise] [SPLITS="val train test real"]
 #   scripts/make_training_data.sh datasets/generalise link
+#   scripts/make_training_data.sh datasets/generalise sensors
 #
 # Environment: PYTHON (default .venv/bin/python, else python), TRAJ (the trajectories folder), REAL (the
 # real recordings folder), NICE (default 10).
@@ -60,6 +63,11 @@ world() {
 }
 
 town() { world "town_s$1" --preset kitti_like_sparse --seed "$1"; }
+along_seen_by() {  # along_seen_by SENSOR NAME FIRST LAST SEED: the world of `along` through another sensor
+  world "traj${2}_${3}_${4}_s${5}_$1" --preset kitti_like --seed "$5" --sensor "$1" \
+    --trajectory "$(trajectory_dir "$2" "$3" "$4")"
+}
+SENSORS="HDL-32E VLP-16 OS1-64 OS1-128"
 along() {  # along NAME FIRST LAST SEED
   world "traj${1}_${2}_${3}_s$4" --preset kitti_like --seed "$4" --trajectory "$(trajectory_dir "$1" "$2" "$3")"
 }
@@ -97,8 +105,13 @@ for split in $SPLITS; do
            along 10 1 1201 0; town 5; along 01 1 1101 0; town 6
            link train $TRAIN_WORLDS ;;
     test)  along 09 1 1591 0; along 02 3300 4661 0; town 9; link test $TEST_WORLDS ;;
+    sensors) for sensor in $SENSORS; do
+             along_seen_by "$sensor" 02 3300 4661 0
+             world "town_s9_$sensor" --preset kitti_like_sparse --seed 9 --sensor "$sensor"
+             link "test_$sensor" "traj02_3300_4661_s0_$sensor" "town_s9_$sensor"
+           done ;;
     real)  make_real ;;
     link)  link val $VAL_WORLDS; link train $TRAIN_WORLDS; link test $TEST_WORLDS ;;
-    *) echo "unknown split $split (val, train, test, real, link)" >&2; exit 2 ;;
+    *) echo "unknown split $split (val, train, test, real, sensors, link)" >&2; exit 2 ;;
   esac
 done

@@ -207,7 +207,7 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
 
 
 def test_cli_eval_resamples_another_sensor_onto_the_model_input(tiny_data: Path, tmp_path: Path) -> None:
-    # --lidar VLP-16 (16 x 1800) for a 16 x 120 model: scans projected as the VLP-16 sees them, then
+    # --lidar VLP-16 (16 x 900) for a 16 x 120 model: scans projected as the VLP-16 sees them, then
     # resampled onto the model's rows and columns, as the service keeps a VLP-16 map; a bad name is a 2.
     from typer.testing import CliRunner
 
