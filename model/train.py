@@ -46,6 +46,7 @@ LR_SCHEDULES = ("constant", "cosine")
 HIGH_OVERLAP: float = 0.5
 MID_OVERLAP: float = 0.1
 POSITIVE_OVERLAP: float = 0.3  # evaluation's true-match threshold: lower-overlap frames are negatives
+VAL_CRITERIA = ("overlap", "distance")
 BANK_BATCH: int = 16  # scans per forward pass when (re)encoding the hard-negative bank
 STATE_FORMAT = "cctnet-train-state"
 VAL_WAIT_S: float = 1800.0
@@ -77,7 +78,14 @@ class TrainConfig:
         row_dropout, translate_m, occlusion_share, occlusion_max_deg, range_noise_m, sensor_share, sensors:
             the augmentations of ``model.augment`` (``AugmentConfig``), applied after the roll to every
             query and reference image; all 0 = off (nothing drawn, the images as they were).
+        target_radius_m: 0 = the training target is Over() of Eq. (10), as in the paper; > 0 multiplies it
+            by ``max(0, 1 - d / target_radius_m)``, d the two frames' planar distance (beyond the paper).
+            Over() stays above 0.3 for frames of one street 20-40 m apart (docs/evaluation.md), so the plain
+            target never asks the descriptor to tell a frame 4 m away from one 20 m away; the sharpened one
+            does, and the partner bands, hard negatives and loss all follow it.
         val_every, val_max_frames, val_exclusion: validation cadence, subsample and exclusion window.
+        val_criterion, val_distance_m: what counts as a true match in validation: "overlap" (Over() > 0.3)
+            or "distance" (a database frame within ``val_distance_m``), as ``cctnet eval --criterion``.
         checkpoint_every: steps between ``last.pt`` saves.
         snapshot_steps: at these steps, copy the best-so-far model to ``best_step<N>.pt`` (so a longer run
             also yields the model it would have selected with a shorter budget, for equal-budget tables).
@@ -137,6 +145,9 @@ class TrainConfig:
     val_every: int = 200
     val_max_frames: int = 0
     val_exclusion: int = 100
+    val_criterion: str = "overlap"
+    val_distance_m: float = 4.0
+    target_radius_m: float = 0.0
     checkpoint_every: int = 100
     snapshot_steps: list[int] = field(default_factory=list)
     max_minutes: float = 0.0
@@ -171,6 +182,9 @@ class TrainConfig:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES} and 0 <= lr_min <= lr")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.val_criterion not in VAL_CRITERIA or self.val_distance_m <= 0 or self.target_radius_m < 0:
+            raise ValueError(f"val_criterion must be one of {VAL_CRITERIA}, val_distance_m > 0 and "
+                             f"target_radius_m >= 0")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
@@ -241,6 +255,8 @@ def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -
     # Over() is nearly symmetric (the denominator is; the reprojection differs by pixel rounding), so the
     # later-frame-as-query value stands for both orders and halves the table.
     dense = table.dense(symmetric=True)
+    if config.target_radius_m > 0:
+        dense = dense * distance_weight(poses, config.target_radius_m)
     idx = np.arange(len(frames))
     high, mid, rhigh, rmid = [], [], [], []
     for i in idx:
@@ -253,6 +269,13 @@ def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -
         rhigh.append(np.nonzero(h & far)[0])
         rmid.append(np.nonzero(m & far)[0])
     return TrainingSequence(seq, frames, dense, high, mid, rhigh, rmid)
+
+
+def distance_weight(poses: np.ndarray, radius_m: float) -> np.ndarray:
+    """``max(0, 1 - d / radius_m)`` for every pair of frames, d their planar (x, y) distance: [N, N]."""
+    xy = poses[:, :2, 3]
+    d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
+    return np.clip(1.0 - d / radius_m, 0.0, 1.0).astype(np.float32)
 
 
 class BatchSampler:
@@ -423,11 +446,12 @@ def subsample(seq: CachedSequence, max_frames: int) -> CachedSequence:
 
 
 def validate(encoder: NetEncoder, val: list[CachedSequence], config: TrainConfig) -> dict[str, float]:
-    """Recall@1 / Recall@1% on the validation split (overlap criterion, cached ground truth)."""
+    """Recall@1 / Recall@1% on the validation split (``config.val_criterion``, cached ground truth)."""
     from model.evaluation import EvalConfig, evaluate_scorer, ground_truth
     from model.evaluation.scorers import NetworkScorer
 
-    eval_cfg = EvalConfig(exclusion=config.val_exclusion, delta=config.delta)
+    eval_cfg = EvalConfig(exclusion=config.val_exclusion, delta=config.delta, criterion=config.val_criterion,
+                          distance_threshold=config.val_distance_m)
     r1, r1p, count = 0.0, 0.0, 0
     for seq in val:
         gt = ground_truth(seq, eval_cfg, Path(config.cache_dir), progress=config.progress)

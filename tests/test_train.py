@@ -389,3 +389,56 @@ def test_config_refuses_bad_augmentations(tmp_path: Path) -> None:
         TrainConfig.from_dict({"sensor_share": 0.5, "sensors": ["HDL-128"]})
     with pytest.raises(ValueError, match="row_dropout"):
         TrainConfig.from_dict({"row_dropout": 2.0})
+
+
+def test_distance_weight_is_one_at_a_place_and_zero_beyond_the_radius() -> None:
+    from model.train import distance_weight
+
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, :3, 3] = [[0, 0, 0], [3, 4, 0], [0, 10, 0], [0, 0, 30]]  # 5 m, 10 m and straight above
+    w = distance_weight(poses, 10.0)
+    np.testing.assert_allclose(w, w.T)
+    np.testing.assert_allclose(np.diag(w), 1.0)
+    assert w[0, 1] == pytest.approx(0.5) and w[0, 2] == 0.0
+    assert w[1, 2] == pytest.approx(1 - np.hypot(3, 6) / 10)
+    assert w[0, 3] == 1.0  # planar: height does not separate two places
+
+
+def test_sharpened_target_is_over_times_the_distance_weight(tiny_data: Path, tmp_path: Path) -> None:
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import distance_weight, prepare_sequence, resolve_spec
+
+    plain_cfg = config(tiny_data, tmp_path)
+    sharp_cfg = config(tiny_data, tmp_path, target_radius_m=8.0)
+    seq = cache_sequence(find_sequences(str(tiny_data))[0], resolve_spec(plain_cfg.lidar),
+                         Path(plain_cfg.cache_dir), progress=False)
+    plain, sharp = prepare_sequence(seq, plain_cfg, False), prepare_sequence(seq, sharp_cfg, False)
+    weight = distance_weight(seq.poses[sharp.frames], 8.0)
+    np.testing.assert_allclose(sharp.overlap, plain.overlap * weight, rtol=1e-6)
+    xy = seq.poses[sharp.frames, :2, 3]
+    far = np.linalg.norm(xy[:, None] - xy[None], axis=-1) >= 8.0
+    assert (plain.overlap[far] > 0.3).any()  # Over() alone links frames 8 m or more apart ...
+    assert not sharp.overlap[far].any()  # ... the sharpened target does not
+    assert all(not far[i, sharp.high[i]].any() and not far[i, sharp.mid[i]].any() for i in range(len(far)))
+
+
+def test_validation_counts_matches_by_the_chosen_criterion(tiny_data: Path, tmp_path: Path) -> None:
+    from model.checkpoint import load_model
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import resolve_spec, validate
+
+    with pytest.raises(ValueError, match="val_criterion"):
+        TrainConfig(val_criterion="nearby")
+    with pytest.raises(ValueError, match="target_radius_m"):
+        TrainConfig(target_radius_m=-1.0)
+    run = train(config(tiny_data, tmp_path, steps=2))
+    model = load_model(run.run_dir / "best.pt")
+    spec = resolve_spec(SMALL_LIDAR)
+    seq = cache_sequence(find_sequences(str(tiny_data))[0], spec, tmp_path / "cache", progress=False)
+    by_overlap = validate(model, [seq], config(tiny_data, tmp_path, val_exclusion=10))
+    near = validate(model, [seq], config(tiny_data, tmp_path, val_exclusion=10, val_criterion="distance",
+                                         val_distance_m=6.0))
+    wide = validate(model, [seq], config(tiny_data, tmp_path, val_exclusion=10, val_criterion="distance",
+                                         val_distance_m=40.0))
+    assert 0 < near["val_queries"] < wide["val_queries"]
+    assert by_overlap["val_queries"] != near["val_queries"]
