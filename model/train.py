@@ -83,6 +83,12 @@ class TrainConfig:
             Over() stays above 0.3 for frames of one street 20-40 m apart (docs/evaluation.md), so the plain
             target never asks the descriptor to tell a frame 4 m away from one 20 m away; the sharpened one
             does, and the partner bands, hard negatives and loss all follow it.
+        listwise_radius_m: (loss "overlap_listwise") 0 = the listwise term ranks by the regression's target;
+            > 0 = it ranks by ``target x max(0, 1 - d / listwise_radius_m)`` and the partner bands and hard
+            negatives are drawn by that sharpened target, while Eq. (9) keeps regressing the plain one. The
+            regression then keeps the overlap structure the descriptor has learned, and the ranking term asks
+            it to put the frame a few metres away above the look-alike 20 m down the same street, with those
+            look-alikes in the batch as hard negatives (beyond the paper).
         val_every, val_max_frames, val_exclusion: validation cadence, subsample and exclusion window.
         val_criterion, val_distance_m: what counts as a true match in validation: "overlap" (Over() > 0.3)
             or "distance" (a database frame within ``val_distance_m``), as ``cctnet eval --criterion``.
@@ -148,6 +154,7 @@ class TrainConfig:
     val_criterion: str = "overlap"
     val_distance_m: float = 4.0
     target_radius_m: float = 0.0
+    listwise_radius_m: float = 0.0
     checkpoint_every: int = 100
     snapshot_steps: list[int] = field(default_factory=list)
     max_minutes: float = 0.0
@@ -185,6 +192,8 @@ class TrainConfig:
         if self.val_criterion not in VAL_CRITERIA or self.val_distance_m <= 0 or self.target_radius_m < 0:
             raise ValueError(f"val_criterion must be one of {VAL_CRITERIA}, val_distance_m > 0 and "
                              f"target_radius_m >= 0")
+        if self.listwise_radius_m < 0 or (self.listwise_radius_m > 0 and self.loss != "overlap_listwise"):
+            raise ValueError("listwise_radius_m must be >= 0, and > 0 only with loss overlap_listwise")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
@@ -232,7 +241,8 @@ class TrainConfig:
 
 @dataclass
 class TrainingSequence:
-    """A cached sequence with its (symmetric, dense) overlap matrix and partner lists for sampling."""
+    """A cached sequence with its (symmetric, dense) training target, partner lists for sampling and the
+    ranking target the partners and hard negatives are drawn by (None = the training target itself)."""
 
     seq: CachedSequence
     frames: np.ndarray
@@ -242,6 +252,12 @@ class TrainingSequence:
     revisit_high: list[np.ndarray]
     revisit_mid: list[np.ndarray]
     bank: np.ndarray | None = None  # [len(frames), D] descriptors for hard-negative mining, None = not yet
+    rank: np.ndarray | None = None
+
+    @property
+    def ranking(self) -> np.ndarray:
+        """The matrix partners, hard negatives and the listwise term follow."""
+        return self.overlap if self.rank is None else self.rank
 
 
 def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -> TrainingSequence:
@@ -257,10 +273,12 @@ def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -
     dense = table.dense(symmetric=True)
     if config.target_radius_m > 0:
         dense = dense * distance_weight(poses, config.target_radius_m)
+    rank = dense * distance_weight(poses, config.listwise_radius_m) if config.listwise_radius_m > 0 else None
+    ranking = dense if rank is None else rank
     idx = np.arange(len(frames))
     high, mid, rhigh, rmid = [], [], [], []
     for i in idx:
-        row = dense[i]
+        row = ranking[i]
         far = np.abs(idx - i) * config.frame_stride > config.revisit_gap
         h = (row >= HIGH_OVERLAP) & (idx != i)
         m = (row >= MID_OVERLAP) & (row < HIGH_OVERLAP)
@@ -268,7 +286,7 @@ def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -
         mid.append(np.nonzero(m)[0])
         rhigh.append(np.nonzero(h & far)[0])
         rmid.append(np.nonzero(m & far)[0])
-    return TrainingSequence(seq, frames, dense, high, mid, rhigh, rmid)
+    return TrainingSequence(seq, frames, dense, high, mid, rhigh, rmid, rank=rank)
 
 
 def distance_weight(poses: np.ndarray, radius_m: float) -> np.ndarray:
@@ -299,7 +317,7 @@ class BatchSampler:
         if ts.bank is None:
             return None
         sims = ts.bank @ ts.bank[q]
-        low = np.nonzero(ts.overlap[q] < POSITIVE_OVERLAP)[0]
+        low = np.nonzero(ts.ranking[q] < POSITIVE_OVERLAP)[0]
         if not len(low):
             return None
         pool = low[np.argsort(-sims[low])[: self.config.hard_pool]]
@@ -321,7 +339,7 @@ class BatchSampler:
                 return int(self.rng.choice(pool))
         for _ in range(32):  # zero-overlap partner (or fallback when the band is empty)
             r = int(self.rng.integers(n))
-            if ts.overlap[q, r] == 0.0:
+            if ts.ranking[q, r] == 0.0:
                 return r
         return int(self.rng.integers(n))
 
@@ -353,6 +371,16 @@ class BatchSampler:
         if self.augment.config.active:
             q_img, r_img = self.augment(q_img, self.rng), self.augment(r_img, self.rng)
         return q_img, r_img, overlap, full
+
+    def last_ranking(self) -> np.ndarray:
+        """The ranking target among the last batch's 2B images [2B, 2B] (1 on the diagonal), ordered as
+        ``sample``'s full overlap; it is that matrix itself unless ``listwise_radius_m`` is set."""
+        if self.last is None:
+            raise RuntimeError("last_ranking needs a sampled batch")
+        ts, both = self.last
+        full = ts.ranking[np.ix_(both, both)].astype(np.float32)
+        np.fill_diagonal(full, 1.0)
+        return full
 
     def update_bank(self, descriptors: np.ndarray) -> None:
         """Write the last batch's descriptors (queries then references) into its sequence's bank."""
@@ -504,6 +532,31 @@ def hardware_string(device: str) -> str:
     return f"CPU {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
 
 
+def batch_loss(config: TrainConfig, dq: torch.Tensor, dr: torch.Tensor, target: torch.Tensor,
+               rank_target: torch.Tensor) -> torch.Tensor:
+    """The configured loss of one batch: ``target`` is what the overlap losses regress and the triplet losses
+    threshold, ``rank_target`` what the listwise term ranks by (the same matrix unless listwise_radius_m)."""
+    from model.losses import (
+        batch_all_triplet_loss,
+        lazy_quadruplet_loss,
+        overlap_cosine_loss,
+        overlap_listwise_loss,
+        overlap_regression_loss,
+    )
+
+    if config.loss == "overlap":
+        return overlap_regression_loss(dq, dr, target, reduction=config.loss_reduction)
+    if config.loss == "overlap_cosine":
+        return overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction)
+    if config.loss == "overlap_listwise":
+        return overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction) + (
+            config.listwise_weight * overlap_listwise_loss(
+                dq, dr, rank_target, config.listwise_temperature, exclude_diagonal=dq is dr))
+    if config.loss == "triplet_all":
+        return batch_all_triplet_loss(dq, dr, target)
+    return lazy_quadruplet_loss(dq, dr, target)
+
+
 @dataclass
 class TrainResult:
     run_dir: Path
@@ -521,13 +574,6 @@ def train(config: TrainConfig) -> TrainResult:
 
     from model.cctnet import CCTNetConfig, build_model, count_parameters, prepare_input
     from model.checkpoint import save_checkpoint
-    from model.losses import (
-        batch_all_triplet_loss,
-        lazy_quadruplet_loss,
-        overlap_cosine_loss,
-        overlap_listwise_loss,
-        overlap_regression_loss,
-    )
 
     if config.threads > 0:
         torch.set_num_threads(config.threads)
@@ -634,23 +680,15 @@ def train(config: TrainConfig) -> TrainResult:
             q_img, r_img, overlap, full_overlap = sampler.sample()
             x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
             desc = net(x)
+            ranking = sampler.last_ranking()
             if config.pairs == "all" and config.loss not in TRIPLET_LOSSES:
                 dq, dr, target = desc, desc, torch.from_numpy(full_overlap).to(device)
+                rank_target = torch.from_numpy(ranking).to(device)
             else:
                 dq, dr = desc[: config.batch], desc[config.batch:]
                 target = torch.from_numpy(overlap).to(device)
-            if config.loss == "overlap":
-                loss = overlap_regression_loss(dq, dr, target, reduction=config.loss_reduction)
-            elif config.loss == "overlap_cosine":
-                loss = overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction)
-            elif config.loss == "overlap_listwise":
-                loss = overlap_cosine_loss(dq, dr, target, reduction=config.loss_reduction) + (
-                    config.listwise_weight * overlap_listwise_loss(
-                        dq, dr, target, config.listwise_temperature, exclude_diagonal=dq is dr))
-            elif config.loss == "triplet_all":
-                loss = batch_all_triplet_loss(dq, dr, target)
-            else:
-                loss = lazy_quadruplet_loss(dq, dr, target)
+                rank_target = torch.from_numpy(ranking[: config.batch, config.batch:]).to(device)
+            loss = batch_loss(config, dq, dr, target, rank_target)
             if config.hard_share > 0:
                 sampler.update_bank(desc.detach().float().cpu().numpy())
             optimiser.zero_grad(set_to_none=True)

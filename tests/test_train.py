@@ -442,3 +442,81 @@ def test_validation_counts_matches_by_the_chosen_criterion(tiny_data: Path, tmp_
                                          val_distance_m=40.0))
     assert 0 < near["val_queries"] < wide["val_queries"]
     assert by_overlap["val_queries"] != near["val_queries"]
+
+
+def test_listwise_radius_ranks_by_the_sharpened_target_and_regresses_the_plain_one(
+        tiny_data: Path, tmp_path: Path) -> None:
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import distance_weight, prepare_sequence, resolve_spec
+
+    with pytest.raises(ValueError, match="listwise_radius_m"):
+        TrainConfig(listwise_radius_m=8.0, loss="overlap_cosine")
+    with pytest.raises(ValueError, match="listwise_radius_m"):
+        TrainConfig(listwise_radius_m=-1.0, loss="overlap_listwise")
+    plain_cfg = config(tiny_data, tmp_path, loss="overlap_listwise")
+    ranked_cfg = config(tiny_data, tmp_path, loss="overlap_listwise", listwise_radius_m=8.0)
+    seq = cache_sequence(find_sequences(str(tiny_data))[0], resolve_spec(plain_cfg.lidar),
+                         Path(plain_cfg.cache_dir), progress=False)
+    plain, ranked = prepare_sequence(seq, plain_cfg, False), prepare_sequence(seq, ranked_cfg, False)
+    assert plain.rank is None and plain.ranking is plain.overlap
+    np.testing.assert_array_equal(ranked.overlap, plain.overlap)  # the regression target is unchanged
+    weight = distance_weight(seq.poses[ranked.frames], 8.0)
+    np.testing.assert_allclose(ranked.rank, plain.overlap * weight, rtol=1e-6)
+    xy = seq.poses[ranked.frames, :2, 3]
+    far = np.linalg.norm(xy[:, None] - xy[None], axis=-1) >= 8.0
+    assert (plain.overlap[far] > 0.3).any()
+    assert all(not far[i, ranked.high[i]].any() and not far[i, ranked.mid[i]].any() for i in range(len(far)))
+
+
+def test_hard_negatives_follow_the_ranking_target() -> None:
+    """A frame that overlaps the query but lies beyond the listwise radius (rank 0) is a hard negative."""
+    from model.range_image import LidarSpec
+    from model.scan_cache import CachedSequence
+    from model.train import BatchSampler, TrainingSequence
+
+    n = 4
+    spec = LidarSpec.from_dict(SMALL_LIDAR)
+    seq = CachedSequence("s", np.ones((n, 16, 120), dtype=np.float16), np.stack([np.eye(4)] * n), spec)
+    overlap = np.full((n, n), 0.8, dtype=np.float32)  # one street: every frame overlaps every other
+    rank = np.eye(n, dtype=np.float32)
+    rank[0, 1] = rank[1, 0] = 0.9  # only frame 1 is near frame 0
+    bank = np.array([[1.0, 0.0], [0.0, 1.0], [0.99, 0.14], [0.0, 1.0]], dtype=np.float32)
+    empty = [np.zeros(0, dtype=np.int64)] * n
+    ts = TrainingSequence(seq, np.arange(n), overlap, empty, empty, empty, empty, bank=bank, rank=rank)
+    cfg = TrainConfig(hard_share=1.0, hard_pool=1, augment_roll=False, loss="overlap_listwise",
+                      listwise_radius_m=8.0)
+    sampler = BatchSampler([ts], cfg, np.random.default_rng(0))
+    assert {sampler._partner(ts, 0) for _ in range(20)} == {2}  # the look-alike, not the near frame 1
+    sampler.sample()
+    both = sampler.last[1]
+    np.testing.assert_array_equal(sampler.last_ranking(), np.where(
+        np.eye(len(both), dtype=bool), 1.0, rank[np.ix_(both, both)]))
+
+
+def test_listwise_term_ranks_by_the_rank_target() -> None:
+    """batch_loss regresses ``target`` and ranks by ``rank_target``: changing only the rank target changes
+    only the listwise term."""
+    from model.losses import overlap_cosine_loss, overlap_listwise_loss
+    from model.train import batch_loss
+
+    torch.manual_seed(0)
+    d = torch.randn(6, 8)
+    target = torch.rand(6, 6)
+    target = (target + target.T) / 2
+    near = torch.eye(6) + torch.diag(torch.ones(5), 1) * 0.5
+    cfg = TrainConfig(loss="overlap_listwise", listwise_weight=2.0, listwise_temperature=0.2)
+    expected = overlap_cosine_loss(d, d, target) + 2.0 * overlap_listwise_loss(d, d, near, 0.2,
+                                                                               exclude_diagonal=True)
+    assert batch_loss(cfg, d, d, target, near).item() == pytest.approx(expected.item())
+    unsharpened = batch_loss(cfg, d, d, target, target).item()
+    assert batch_loss(cfg, d, d, target, near).item() != pytest.approx(unsharpened)
+
+
+def test_listwise_radius_run_trains_and_resumes_exactly(tiny_data: Path, tmp_path: Path) -> None:
+    ranked = {"loss": "overlap_listwise", "pairs": "all", "listwise_radius_m": 8.0, "hard_share": 0.3,
+              "hard_refresh_every": 7, "checkpoint_every": 5}
+    straight = train(config(tiny_data, tmp_path / "a", steps=12, **ranked))
+    assert all(np.isfinite(read_losses(straight.run_dir)))
+    train(config(tiny_data, tmp_path / "b", steps=6, **ranked))
+    resumed = train(config(tiny_data, tmp_path / "b", steps=12, **ranked))
+    assert read_losses(resumed.run_dir) == pytest.approx(read_losses(straight.run_dir), rel=1e-4)
