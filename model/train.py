@@ -680,7 +680,8 @@ def train(config: TrainConfig) -> TrainResult:
             q_img, r_img, overlap, full_overlap = sampler.sample()
             x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
             desc = net(x)
-            ranking = sampler.last_ranking()
+            # Only listwise_radius_m gives the listwise term its own target; otherwise it is the overlap.
+            ranking = sampler.last_ranking() if config.listwise_radius_m > 0 else full_overlap
             if config.pairs == "all" and config.loss not in TRIPLET_LOSSES:
                 dq, dr, target = desc, desc, torch.from_numpy(full_overlap).to(device)
                 rank_target = torch.from_numpy(ranking).to(device)
