@@ -366,3 +366,31 @@ def test_revisit_direction_from_the_nearest_earlier_frame_and_its_recall() -> No
     pooled = direction_breakdown([[result("a", [True, True, False])], [result("a", [False, True, True])]])
     assert pooled["queries"] == [4, 2] and pooled["recall_at_1"]["a"] == [0.75, 0.5]
     assert "reverse" in format_directions(pooled)
+
+
+def test_fusion_weight_sweep_replays_the_recogniser_exactly(tiny_data: Path, tmp_path: Path) -> None:
+    """bench.fusion_weights re-orders each query's recorded candidates per weight pair; at the profile's own
+    weights the replay must be the recogniser's answer on every query and score what `cctnet eval` scores."""
+    from bench import fusion_weights
+    from model.checkpoint import load_model
+    from model.evaluation.scorers import NetworkScorer, RecognizerScorer
+    from model.recognition import profile_config
+    from model.scan_cache import cache_sequence, find_sequences
+
+    ckpt = tiny_checkpoint(tmp_path / "tiny.pt", seed=0)
+    cache, out = tmp_path / "cache", tmp_path / "sweep.json"
+    fusion_weights.main(["--checkpoint", str(ckpt), "--split", str(tiny_data), "--exclusion", "10",
+                         "--criterion", "distance", "--descriptor-weights", "0,0.3,5", "--bev-weights", "2,0",
+                         "--check-every", "1", "--cache", str(cache), "--out", str(out)])
+    (found,) = json.loads(out.read_text())["sequences"]
+    assert found["checked"] > 0
+    rows = {(r["descriptor_weight"], r["bev_weight"]): r for r in found["rows"]}
+    assert len(rows) == 6
+    own = profile_config("default", {"verify_top": 0})
+    assert rows[(own.descriptor_weight, own.bev_weight)]["recall_at_1"] == found["recorded_recall_at_1"]
+
+    config = EvalConfig(exclusion=10, criterion="distance")
+    seq = cache_sequence(find_sequences(str(tiny_data))[0], SPEC, cache)
+    served = RecognizerScorer(NetworkScorer(load_model(ckpt), seq, config, progress=False), own, "default")
+    expected = evaluate_scorer(served, seq, ground_truth(seq, config, cache, progress=False), config)
+    assert found["recorded_recall_at_1"] == expected.recall_at_1

@@ -87,18 +87,23 @@ class RecognizerScorer:
         found = self.recognizer.recognize(self.query(query), depth, MemoryIndex(self.base.db, database,
                                                                                 self.ring_keys),
                                           self.source, yaw=False)
-        ids = np.array([m.keyframe_id for m in found.matches], dtype=np.int64)
         for m in found.matches[:1]:
             self._yaw[(query, m.keyframe_id)] = m.yaw_deg
         if self.config.verify_top > 0:
             self.verified[query] = [m for m in found.matches if m.verification is not None]
-        top = np.searchsorted(database, ids)  # the database is sorted (frame indices)
+        top = self.positions(query, database, [m.keyframe_id for m in found.matches], depth)
+        return top, found.confidence
+
+    def positions(self, query: int, database: np.ndarray, ids: list[int], depth: int) -> np.ndarray:
+        """The ``depth`` best positions in the (sorted) ``database``: the hits ``ids`` in their order, then
+        the frames they leave out in the descriptor's order."""
+        top = np.searchsorted(database, np.asarray(ids, dtype=np.int64))
         if len(top) < depth:
             scores = np.asarray(self.base.scores(query, database), dtype=np.float64)
             scores[top] = -np.inf
             rest = np.argsort(-scores, kind="stable")[:depth - len(top)]
             top = np.concatenate([top, rest])
-        return top[:depth], found.confidence
+        return top[:depth]
 
     def yaw_many(self, pairs: np.ndarray) -> np.ndarray:
         """The recogniser's yaw of each (query, top hit) pair it ranked, else the column features'."""

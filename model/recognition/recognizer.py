@@ -64,16 +64,8 @@ class Recognizer:
         lap = Lap(stages, time.perf_counter())
         separation = cfg.min_separation_m if min_separation_m is None else min_separation_m
         count = cfg.candidates if rerank and cfg.reranks else 0
-        pool = count or (cfg.candidates if separation > 0 else 0)
-        if count:
-            ranked = self.descriptor_candidates(index, source, query.descriptor, k, count)
-        else:
-            ranked = DescriptorCandidates(0.0)(index, source, query.descriptor, k, pool)
-        query_key = None
-        if count and self.ring_key_candidates.count > 0:
-            query_key = query_ring_key(query.image, query.spec)
-            ranked = ranked + self.ring_key_candidates(index, source, query_key, query.descriptor,
-                                                       {kid for kid, _ in ranked})
+        ranked, query_key = self.candidates(query, k, index, source, rerank=bool(count),
+                                            pool=count or (cfg.candidates if separation > 0 else 0))
         lap("candidates")
         similarity = dict(ranked)
         if count:
@@ -81,9 +73,7 @@ class Recognizer:
                                      query_key, stages)
             lap.last = time.perf_counter()
             if rescored is not None:
-                best = distinct_first(source, rescored.matches, [m.keyframe_id for m in rescored.matches],
-                                      separation)
-                best = self.placement(source, best)[:k]
+                best = self.placed(source, rescored.matches, separation, k)
                 lap("places")
                 return Recognition(best, RANGE_ALIGNMENT, rescored.best_score, stages)
         ids = distinct_first(source, [kid for kid, _ in ranked], [kid for kid, _ in ranked], separation)[:k]
@@ -95,6 +85,30 @@ class Recognizer:
         matches = self.descriptor_yaw(query, ids, similarity, source)
         lap("features")
         return Recognition(matches, DESCRIPTOR, confidence, stages)
+
+    def candidates(self, query: Query, k: int, index: DescriptorIndex, source: KeyframeSource, *,
+                   rerank: bool = True, pool: int | None = None) -> tuple[list[tuple[int, float]],
+                                                                          np.ndarray | None]:
+        """The (keyframe id, similarity) candidates of a query, and its ring key where the ring-key
+        candidates needed it. ``rerank``: the descriptor's ``candidates`` as distinct places plus the ring
+        key's, for re-scoring; else the descriptor's best ``pool`` (default: ``candidates``) as they are."""
+        cfg = self.config
+        if not rerank:
+            pool = cfg.candidates if pool is None else pool
+            return DescriptorCandidates(0.0)(index, source, query.descriptor, k, pool), None
+        ranked = self.descriptor_candidates(index, source, query.descriptor, k, cfg.candidates)
+        if self.ring_key_candidates.count <= 0:
+            return ranked, None
+        query_key = query_ring_key(query.image, query.spec)
+        return ranked + self.ring_key_candidates(index, source, query_key, query.descriptor,
+                                                 {kid for kid, _ in ranked}), query_key
+
+    def placed(self, source: KeyframeSource, rescored: list[Match], separation_m: float,
+               k: int) -> list[Match]:
+        """Re-scored hits (best score first) in the answer's order: distinct places of ``separation_m``
+        first, the nearest agreeing frame on top (``NearestPlacement``), the ``k`` best."""
+        best = distinct_first(source, rescored, [m.keyframe_id for m in rescored], separation_m)
+        return self.placement(source, best)[:k]
 
     @staticmethod
     def descriptor_yaw(query: Query, ids: list[int], similarity: dict[int, float],
