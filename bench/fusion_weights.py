@@ -40,9 +40,11 @@ class RecordingScorer(RecognizerScorer):
     its own config's weights through the replay, checked against ``recognize`` every ``check_every``-th
     query."""
 
-    def __init__(self, *args: Any, check_every: int = DEFAULT_CHECK_EVERY, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, check_every: int = DEFAULT_CHECK_EVERY, progress: Any = None,
+                 **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.check_every = check_every
+        self.progress = progress  # a tqdm bar advanced once per query, or None
         self.records: dict[int, tuple[list[Match], int]] = {}
         self.checked = 0
 
@@ -64,6 +66,8 @@ class RecordingScorer(RecognizerScorer):
             if [m.keyframe_id for m in served.matches] != ids:
                 raise RuntimeError(f"query {query}: the replay does not reproduce the recogniser's order")
             self.checked += 1
+        if self.progress is not None:
+            self.progress.update()
         return self.positions(query, database, ids, depth), rescored.best_score
 
     def replayed(self, query: int, descriptor_weight: float, bev_weight: float) -> list[Match]:
@@ -97,6 +101,8 @@ class ReplayedScorer:
 def sweep_sequence(seq: Any, config: Any, checkpoint: Path, cache: Path, grid: list[tuple[float, float]],
                    check_every: int) -> dict[str, Any]:
     """Recall@1 (and its counts) of each weight pair on one sequence."""
+    from tqdm import tqdm
+
     from model.checkpoint import load_model
     from model.evaluation.ground_truth import ground_truth
     from model.evaluation.runner import evaluate_scorer
@@ -106,8 +112,9 @@ def sweep_sequence(seq: Any, config: Any, checkpoint: Path, cache: Path, grid: l
     gt = ground_truth(seq, config, cache)
     base = NetworkScorer(load_model(checkpoint), seq, config)
     recognizer_config: RecognizerConfig = profile_config("default", {"verify_top": 0})
-    recording = RecordingScorer(base, recognizer_config, "default", check_every=check_every)
-    recorded = evaluate_scorer(recording, seq, gt, config, with_yaw=False)
+    with tqdm(total=len(seq), desc=f"re-score {seq.name}", unit="query") as bar:
+        recording = RecordingScorer(base, recognizer_config, "default", check_every=check_every, progress=bar)
+        recorded = evaluate_scorer(recording, seq, gt, config, with_yaw=False)
     rows = []
     for dw, bw in grid:
         result = evaluate_scorer(ReplayedScorer(recording, dw, bw), seq, gt, config, with_yaw=False)
