@@ -12,7 +12,8 @@ script stops otherwise), so the sweep scores what the service would answer.
 Usage::
 
     python -m bench.fusion_weights --checkpoint PATH --split DIR [--split DIR ...] \\
-        [--criterion distance --exclusion 33] [--descriptor-weights 0,0.3,1] [--bev-weights 2] [--out F]
+        [--criterion distance --exclusion 33] [--descriptor-weights 0,0.3,1] [--bev-weights 2] [--out F] \\
+        [--records DIR]
 
 Prints Recall@1 per split and weight pair and the mean over the splits; validation splits only.
 """
@@ -99,8 +100,12 @@ class ReplayedScorer:
 
 
 def sweep_sequence(seq: Any, config: Any, checkpoint: Path, cache: Path, grid: list[tuple[float, float]],
-                   check_every: int) -> dict[str, Any]:
-    """Recall@1 (and its counts) of each weight pair on one sequence."""
+                   check_every: int, records: Path | None = None) -> dict[str, Any]:
+    """Recall@1 (and its counts) of each weight pair on one sequence. With ``records`` (a file), the
+    re-scored candidates are read from it when it was written for the same checkpoint and protocol, else
+    recorded and written there, so a wider grid costs no second re-scoring."""
+    import pickle
+
     from tqdm import tqdm
 
     from model.checkpoint import load_model
@@ -112,9 +117,19 @@ def sweep_sequence(seq: Any, config: Any, checkpoint: Path, cache: Path, grid: l
     gt = ground_truth(seq, config, cache)
     base = NetworkScorer(load_model(checkpoint), seq, config)
     recognizer_config: RecognizerConfig = profile_config("default", {"verify_top": 0})
-    with tqdm(total=len(seq), desc=f"re-score {seq.name}", unit="query") as bar:
-        recording = RecordingScorer(base, recognizer_config, "default", check_every=check_every, progress=bar)
-        recorded = evaluate_scorer(recording, seq, gt, config, with_yaw=False)
+    key = {"checkpoint": str(checkpoint), "config": repr(config), "frames": len(seq)}
+    recording = RecordingScorer(base, recognizer_config, "default", check_every=check_every)
+    held = pickle.loads(records.read_bytes()) if records is not None and records.exists() else None
+    if held is not None and held["key"] == key:
+        recording.records = held["records"]
+        own = ReplayedScorer(recording, recognizer_config.descriptor_weight, recognizer_config.bev_weight)
+        recorded = evaluate_scorer(own, seq, gt, config, with_yaw=False)
+    else:
+        with tqdm(total=len(seq), desc=f"re-score {seq.name}", unit="query") as bar:
+            recording.progress = bar
+            recorded = evaluate_scorer(recording, seq, gt, config, with_yaw=False)
+        if records is not None:
+            records.write_bytes(pickle.dumps({"key": key, "records": recording.records}))
     rows = []
     for dw, bw in grid:
         result = evaluate_scorer(ReplayedScorer(recording, dw, bw), seq, gt, config, with_yaw=False)
@@ -140,6 +155,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--check-every", type=int, default=DEFAULT_CHECK_EVERY, help="0 = no check")
     ap.add_argument("--cache", type=Path, default=Path("runs/cache"))
     ap.add_argument("--out", type=Path, default=None, help="also write the sweep as JSON here")
+    ap.add_argument("--records", type=Path, default=None, help="keep each sequence's re-scored candidates in "
+                    "this folder and reuse them on a rerun (same checkpoint and protocol)")
     args = ap.parse_args(argv)
 
     from model.checkpoint import load_model
@@ -153,7 +170,11 @@ def main(argv: list[str] | None = None) -> None:
     for split in args.split:
         for seq_dir in find_sequences(split):
             seq = cache_sequence(seq_dir, spec, args.cache)
-            found = sweep_sequence(seq, config, args.checkpoint, args.cache, grid, args.check_every)
+            records = None
+            if args.records is not None:
+                args.records.mkdir(parents=True, exist_ok=True)
+                records = args.records / (str(seq_dir.resolve()).strip("/").replace("/", "_") + ".pkl")
+            found = sweep_sequence(seq, config, args.checkpoint, args.cache, grid, args.check_every, records)
             found["split"] = str(seq_dir)
             sequences.append(found)
             print(f"{seq_dir}: recorded Recall@1 {found['recorded_recall_at_1']:.4f}, "

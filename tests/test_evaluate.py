@@ -384,6 +384,16 @@ def test_fusion_weight_sweep_replays_the_recogniser_exactly(tiny_data: Path, tmp
                          "--check-every", "1", "--cache", str(cache), "--out", str(out)])
     (found,) = json.loads(out.read_text())["sequences"]
     assert found["checked"] > 0
+    # a rerun with the records kept replays them without re-scoring, to the same figures
+    records = tmp_path / "records"
+    for _ in range(2):
+        fusion_weights.main(["--checkpoint", str(ckpt), "--split", str(tiny_data), "--exclusion", "10",
+                             "--criterion", "distance", "--descriptor-weights", "0,0.3,5", "--bev-weights",
+                             "2,0", "--cache", str(cache), "--out", str(out), "--records", str(records)])
+        (again,) = json.loads(out.read_text())["sequences"]
+        assert again["rows"] == found["rows"]
+        assert again["recorded_recall_at_1"] == found["recorded_recall_at_1"]
+    assert again["checked"] == 0 and len(list(records.iterdir())) == 1
     rows = {(r["descriptor_weight"], r["bev_weight"]): r for r in found["rows"]}
     assert len(rows) == 6
     own = profile_config("default", {"verify_top": 0})
