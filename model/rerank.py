@@ -45,17 +45,20 @@ RING_KEY_WEIGHT: float = 0.5
 RING_KEY_SCALE: float = 1.15
 # Descriptor term: the fused score gains DESCRIPTOR_WEIGHT * s, s the candidate's descriptor
 # similarity (Eq. 11). The ring-key candidates bring in frames that align well but that the network finds
-# unlike the query; on val_city seed 0 many of the remaining reverse misses were such a frame beating a true
-# match of similarity 0.8-0.97 by a few hundredths of alignment. Chosen there from 0 / 0.05 / ... / 0.5 at
-# ring-key weights 0.25 / 0.5 / 0.75 (Recall@1 0.8821 -> 0.8923), and kept because it won on the two
-# deciding towns.
-DESCRIPTOR_WEIGHT: float = 0.3
-# BEV term: the fused score gains BEV_WEIGHT * b, b the bird's-eye-view registration score of
-# query and candidate (model/bev.py, in [0, 1]). It sees crossing revisits 20 m from the earlier pass, which
-# range-image alignment cannot; alone it confuses junctions of a grid town, which all look alike from above.
-# Chosen from 0.25 / 0.5 / 1 / 2 / 4 / 100 by the mean Recall@1 over val_city seeds 0-2 (0.8840 -> 0.9053)
-# and kept because it won on two fresh towns (seeds 3 and 4: mean 0.8787 -> 0.9138).
-BEV_WEIGHT: float = 2.0
+# unlike the query; among candidates that BEV scores alike (below), the network's similarity breaks the tie.
+# BEV term: the fused score gains BEV_WEIGHT * b, b the bird's-eye-view registration score of query and
+# candidate (model/bev.py, in [0, 1]). It sees crossing revisits 20 m from the earlier pass, which
+# range-image alignment cannot. At 100 it decides the order and the other terms only break near-ties;
+# the junctions of a grid town that all look alike from above are then told apart by the nearest-agreeing
+# placement and the distinct places below. The two were chosen together, for the shipped model and the
+# ranked candidate, by the mean Recall@1 over val_city seeds 0-2 (`python -m bench.fusion_weights
+# --checkpoint CKPT --split datasets/val_city_0 --split datasets/val_city_1 --split datasets/val_city_2`,
+# towns from `cctnet sim --preset val_city --seed S`), with descriptor weights 0-5 and BEV weights 1-1000:
+# the shipped model 0.9234 -> 0.9469 from (0.3, 2), on a plateau from 100 up; the candidate 0.9239 ->
+# 0.9439, the best pair that keeps the generalise/val worlds at 112 of 113 within 4 m. Kept because the
+# shipped model won on two fresh towns (seeds 3 and 4: 0.9307 -> 0.9509).
+DESCRIPTOR_WEIGHT: float = 2.0
+BEV_WEIGHT: float = 100.0
 # Where the BEV term is computed, a hit's yaw is the alignment's unless BEV's own yaw (model/bev.py, 5 deg
 # steps) differs from it by more than YAW_SWITCH_DEG; then it is BEV's: on crossing revisits the range
 # images do not align and the alignment's yaw is noise. Chosen on val_city seeds 0-2, with BEV's yaw in

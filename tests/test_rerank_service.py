@@ -327,13 +327,16 @@ def test_descriptor_weight_adds_the_similarity_to_the_fused_score(tmp_path, chec
     query = rotate_z(synthetic_scan(2), 70.0)
     q_img = range_image(query, TINY_SPEC)
     orders = {}
-    for weight in (0.0, 20.0):  # 20: the descriptor's spread outweighs the alignment's on these places
-        with _client(tmp_path / str(weight), checkpoint, rerank_descriptor_weight=weight) as c:
+    # 20: the descriptor's spread outweighs the alignment's on these places; the BEV term is off, since at
+    # its default weight it decides the order of these few places on its own
+    for weight in (0.0, 20.0):
+        with _client(tmp_path / str(weight), checkpoint, rerank_descriptor_weight=weight,
+                     rerank_bev_weight=0.0) as c:
             _map(c)
             ids = _places(c)
             body = _query(c, query, k=N_PLACES)
             similarity = _similarities(c, query, ids)
-        want = _fused_order(q_img, _stored_places(), similarity, descriptor_weight=weight)[3]
+        want = _fused_order(q_img, _stored_places(), similarity, descriptor_weight=weight, bev_weight=0.0)[3]
         assert body["ranking"] == "range_alignment"
         orders[weight] = [h["keyframe_id"] for h in body["hits"]]
         assert orders[weight] == [ids[i] for i in want]
@@ -489,7 +492,7 @@ def test_min_separation_lists_distinct_places_first(client, rerank):
     _map(client)
     ids = _places(client)  # keyframe s at x = 10 s m
     x_of = {kid: 10.0 * s for s, kid in enumerate(ids)}
-    query = rotate_z(synthetic_scan(4), 25.0)
+    query = rotate_z(synthetic_scan(3), 25.0)
     plain = _query(client, query, k=N_PLACES, rerank=rerank, min_separation_m=0)
     order = [h["keyframe_id"] for h in plain["hits"]]
     want = [order[i] for i in greedy_distinct([x_of[kid] for kid in order], 15.0)]
@@ -514,7 +517,7 @@ def test_min_separation_lists_distinct_places_first(client, rerank):
 
 
 def test_min_separation_default_comes_from_the_settings_and_a_request_overrides_it(tmp_path, checkpoint):
-    query = rotate_z(synthetic_scan(4), 25.0)
+    query = rotate_z(synthetic_scan(3), 25.0)
     with _client(tmp_path, checkpoint, min_separation_m=15.0) as c:
         _map(c)
         ids = _places(c)
