@@ -377,26 +377,27 @@ def test_fusion_weight_sweep_replays_the_recogniser_exactly(tiny_data: Path, tmp
     from model.recognition import profile_config
     from model.scan_cache import cache_sequence, find_sequences
 
+    own = profile_config("default", {"verify_top": 0})
     ckpt = tiny_checkpoint(tmp_path / "tiny.pt", seed=0)
     cache, out = tmp_path / "cache", tmp_path / "sweep.json"
+    grid = ["--descriptor-weights", f"0,{own.descriptor_weight},5", "--bev-weights", f"{own.bev_weight},0"]
     fusion_weights.main(["--checkpoint", str(ckpt), "--split", str(tiny_data), "--exclusion", "10",
-                         "--criterion", "distance", "--descriptor-weights", "0,0.3,5", "--bev-weights", "2,0",
-                         "--check-every", "1", "--cache", str(cache), "--out", str(out)])
+                         "--criterion", "distance", *grid, "--check-every", "1", "--cache", str(cache),
+                         "--out", str(out)])
     (found,) = json.loads(out.read_text())["sequences"]
     assert found["checked"] > 0
     # a rerun with the records kept replays them without re-scoring, to the same figures
     records = tmp_path / "records"
     for _ in range(2):
         fusion_weights.main(["--checkpoint", str(ckpt), "--split", str(tiny_data), "--exclusion", "10",
-                             "--criterion", "distance", "--descriptor-weights", "0,0.3,5", "--bev-weights",
-                             "2,0", "--cache", str(cache), "--out", str(out), "--records", str(records)])
+                             "--criterion", "distance", *grid, "--cache", str(cache), "--out", str(out),
+                             "--records", str(records)])
         (again,) = json.loads(out.read_text())["sequences"]
         assert again["rows"] == found["rows"]
         assert again["recorded_recall_at_1"] == found["recorded_recall_at_1"]
     assert again["checked"] == 0 and len(list(records.iterdir())) == 1
     rows = {(r["descriptor_weight"], r["bev_weight"]): r for r in found["rows"]}
     assert len(rows) == 6
-    own = profile_config("default", {"verify_top": 0})
     assert rows[(own.descriptor_weight, own.bev_weight)]["recall_at_1"] == found["recorded_recall_at_1"]
 
     config = EvalConfig(exclusion=10, criterion="distance")

@@ -116,8 +116,8 @@ def test_rescoring_orders_by_the_fused_terms_of_model_rerank_and_model_bev() -> 
     grids = np.stack([bev_grid(s, SPEC, bev) for s in stored])
     match = register(raised_points(query_image, SPEC), grids, bev)
     fused = with_bev(with_descriptor(fused_score(penalised(peaks, offsets, config.lateral_penalty_per_m),
-                                                 np.linalg.norm(keys - query_key, axis=1)), sims, 0.3),
-                     match.score, 2.0)
+                                                 np.linalg.norm(keys - query_key, axis=1)), sims, 2.0),
+                     match.score, 100.0)
     order = np.argsort(-fused, kind="stable")
     assert [m.keyframe_id for m in found.matches] == order.tolist()
     np.testing.assert_allclose([m.score for m in found.matches], fused[order], rtol=1e-12)
