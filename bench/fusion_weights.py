@@ -31,8 +31,8 @@ import numpy as np
 from model.evaluation.scorers import RecognizerScorer
 from model.recognition import Match, RecognizerConfig
 
-DEFAULT_DESCRIPTOR_WEIGHTS = (0.0, 0.15, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0)
-DEFAULT_BEV_WEIGHTS = (1.0, 2.0, 3.0)
+DEFAULT_DESCRIPTOR_WEIGHTS = (0.0, 0.3, 1.0, 2.0, 3.0, 5.0)
+DEFAULT_BEV_WEIGHTS = (1.0, 2.0, 8.0, 32.0, 100.0, 200.0, 1000.0)
 DEFAULT_CHECK_EVERY = 10
 
 
@@ -102,8 +102,10 @@ class ReplayedScorer:
 def sweep_sequence(seq: Any, config: Any, checkpoint: Path, cache: Path, grid: list[tuple[float, float]],
                    check_every: int, records: Path | None = None) -> dict[str, Any]:
     """Recall@1 (and its counts) of each weight pair on one sequence. With ``records`` (a file), the
-    re-scored candidates are read from it when it was written for the same checkpoint and protocol, else
-    recorded and written there, so a wider grid costs no second re-scoring."""
+    re-scored candidates are read from it when it was written for the same checkpoint file, protocol and
+    recogniser config (its weights included: the replay subtracts them), else recorded and written there,
+    so a wider grid costs no second re-scoring."""
+    import hashlib
     import pickle
 
     from tqdm import tqdm
@@ -117,7 +119,8 @@ def sweep_sequence(seq: Any, config: Any, checkpoint: Path, cache: Path, grid: l
     gt = ground_truth(seq, config, cache)
     base = NetworkScorer(load_model(checkpoint), seq, config)
     recognizer_config: RecognizerConfig = profile_config("default", {"verify_top": 0})
-    key = {"checkpoint": str(checkpoint), "config": repr(config), "frames": len(seq)}
+    key = {"checkpoint": hashlib.sha256(checkpoint.read_bytes()).hexdigest(), "config": repr(config),
+           "frames": len(seq), "recognizer": recognizer_config.model_dump_json()}
     recording = RecordingScorer(base, recognizer_config, "default", check_every=check_every)
     held = pickle.loads(records.read_bytes()) if records is not None and records.exists() else None
     if held is not None and held["key"] == key:
