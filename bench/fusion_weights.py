@@ -99,27 +99,27 @@ class ReplayedScorer:
         return self.recording.positions(query, database, ids, depth), hits[0].score if hits else float("nan")
 
 
-def sweep_sequence(seq: Any, config: Any, checkpoint: Path, cache: Path, grid: list[tuple[float, float]],
-                   check_every: int, records: Path | None = None) -> dict[str, Any]:
-    """Recall@1 (and its counts) of each weight pair on one sequence. With ``records`` (a file), the
-    re-scored candidates are read from it when it was written for the same checkpoint file, protocol and
+def sweep_sequence(seq: Any, config: Any, model: Any, model_digest: str, cache: Path,
+                   grid: list[tuple[float, float]], check_every: int,
+                   records: Path | None = None) -> dict[str, Any]:
+    """Recall@1 (and its counts) of each weight pair on one sequence, for a loaded ``model`` whose checkpoint
+    file has the SHA-256 ``model_digest``. With ``records`` (a file), the re-scored candidates are read from
+    it when it was written for the same checkpoint file, protocol and
     recogniser config (its weights included: the replay subtracts them), else recorded and written there,
     so a wider grid costs no second re-scoring."""
-    import hashlib
     import pickle
 
     from tqdm import tqdm
 
-    from model.checkpoint import load_model
     from model.evaluation.ground_truth import ground_truth
     from model.evaluation.runner import evaluate_scorer
     from model.evaluation.scorers import NetworkScorer
     from model.recognition import profile_config
 
     gt = ground_truth(seq, config, cache)
-    base = NetworkScorer(load_model(checkpoint), seq, config)
+    base = NetworkScorer(model, seq, config)
     recognizer_config: RecognizerConfig = profile_config("default", {"verify_top": 0})
-    key = {"checkpoint": hashlib.sha256(checkpoint.read_bytes()).hexdigest(), "config": repr(config),
+    key = {"checkpoint": model_digest, "config": repr(config),
            "frames": len(seq), "recognizer": recognizer_config.model_dump_json()}
     recording = RecordingScorer(base, recognizer_config, "default", check_every=check_every)
     held = pickle.loads(records.read_bytes()) if records is not None and records.exists() else None
@@ -162,9 +162,12 @@ def main(argv: list[str] | None = None) -> None:
                     "this folder and reuse them on a rerun (same checkpoint and protocol)")
     args = ap.parse_args(argv)
 
+    import hashlib
+
     from model.checkpoint import load_model
 
-    spec = load_model(args.checkpoint).spec
+    model = load_model(args.checkpoint)
+    digest = hashlib.sha256(args.checkpoint.read_bytes()).hexdigest()
     config = EvalConfig(exclusion=args.exclusion, criterion=args.criterion,
                         distance_threshold=args.distance_threshold)
     grid = [(float(d), float(b)) for b in args.bev_weights.split(",")
@@ -172,12 +175,12 @@ def main(argv: list[str] | None = None) -> None:
     sequences = []
     for split in args.split:
         for seq_dir in find_sequences(split):
-            seq = cache_sequence(seq_dir, spec, args.cache)
+            seq = cache_sequence(seq_dir, model.spec, args.cache)
             records = None
             if args.records is not None:
                 args.records.mkdir(parents=True, exist_ok=True)
                 records = args.records / (str(seq_dir.resolve()).strip("/").replace("/", "_") + ".pkl")
-            found = sweep_sequence(seq, config, args.checkpoint, args.cache, grid, args.check_every, records)
+            found = sweep_sequence(seq, config, model, digest, args.cache, grid, args.check_every, records)
             found["split"] = str(seq_dir)
             sequences.append(found)
             print(f"{seq_dir}: recorded Recall@1 {found['recorded_recall_at_1']:.4f}, "

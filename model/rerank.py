@@ -48,10 +48,11 @@ RING_KEY_SCALE: float = 1.15
 # unlike the query; among candidates that BEV scores alike (below), the network's similarity breaks the tie.
 # BEV term: the fused score gains BEV_WEIGHT * b, b the bird's-eye-view registration score of query and
 # candidate (model/bev.py, in [0, 1]). It sees crossing revisits 20 m from the earlier pass, which
-# range-image alignment cannot. At 100 it decides the order and the other terms only break near-ties;
-# the junctions of a grid town that all look alike from above are then told apart by the nearest-agreeing
-# placement and the distinct places below. The two were chosen together, for the shipped model and the
-# ranked candidate, by the mean Recall@1 over val_city seeds 0-2 (`python -m bench.fusion_weights
+# range-image alignment cannot. At 100 it decides the order and the other terms only break near-ties.
+# The weight before, 2, was chosen (against 100 too) before the distinct candidates and the nearest-agreeing
+# placement below existed; with them, BEV deciding wins on the same grid towns. The two were chosen
+# together, for the shipped model and the ranked candidate, by the mean Recall@1 over val_city seeds 0-2
+# (`python -m bench.fusion_weights
 # --checkpoint CKPT --split datasets/val_city_0 --split datasets/val_city_1 --split datasets/val_city_2`,
 # towns from `cctnet sim --preset val_city --seed S`), with descriptor weights 0-20 and BEV weights 1-1000:
 # the shipped model 0.9234 -> 0.9469 from (0.3, 2), on a plateau from 100 up; the candidate 0.9239 ->
