@@ -135,7 +135,8 @@ def sweep_sequence(seq: Any, config: Any, model: Any, model_digest: str, cache: 
             records.write_bytes(pickle.dumps({"key": key, "records": recording.records}))
     rows = []
     for dw, bw in grid:
-        result = evaluate_scorer(ReplayedScorer(recording, dw, bw), seq, gt, config, with_yaw=False)
+        result = evaluate_scorer(ReplayedScorer(recording, dw, bw), seq, gt, config, with_yaw=False,
+                                 progress=False)
         rows.append({"descriptor_weight": dw, "bev_weight": bw, "recall_at_1": result.recall_at_1,
                      "correct": sum(r["correct"] for r in result.top1 if r["has_match"]),
                      "queries": result.queries_with_match})

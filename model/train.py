@@ -484,7 +484,7 @@ def validate(encoder: NetEncoder, val: list[CachedSequence], config: TrainConfig
     for seq in val:
         gt = ground_truth(seq, eval_cfg, Path(config.cache_dir), progress=config.progress)
         scorer = NetworkScorer(encoder, seq, eval_cfg, name=config.name, progress=False)
-        res = evaluate_scorer(scorer, seq, gt, eval_cfg, with_yaw=False)
+        res = evaluate_scorer(scorer, seq, gt, eval_cfg, with_yaw=False, progress=False)
         if res.queries_with_match:
             r1 += res.recall_at_1 * res.queries_with_match
             r1p += res.recall_at_1pct * res.queries_with_match

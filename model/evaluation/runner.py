@@ -29,8 +29,10 @@ from model.scan_cache import CachedSequence
 
 
 def evaluate_scorer(scorer: Scorer | Ranker, seq: CachedSequence, gt: GroundTruth, config: EvalConfig,
-                    with_yaw: bool = True) -> MethodResult:
-    """Run the protocol for one method on one sequence."""
+                    with_yaw: bool = True, progress: bool = True) -> MethodResult:
+    """Run the protocol for one method on one sequence (a tqdm bar over queries when `progress`)."""
+    from tqdm import tqdm
+
     n = len(seq)
     rows_correct: list[np.ndarray] = []
     db_sizes: list[int] = []
@@ -38,7 +40,7 @@ def evaluate_scorer(scorer: Scorer | Ranker, seq: CachedSequence, gt: GroundTrut
     search_seconds = 0.0
     sequence_count = int(metrics.top_percent_count(n))
     path = path_lengths(seq.poses)
-    for i in range(n):
+    for i in tqdm(range(n), desc=f"query {scorer.name}", unit="query", disable=not progress):
         db = database_of(i, config, path)
         if len(db) == 0:
             continue
@@ -193,7 +195,7 @@ def run_evaluation(seq: CachedSequence, config: EvalConfig, checkpoints: list[tu
     gt = ground_truth(seq, config, cache_dir, device=device, progress=progress)
     scorers = build_scorers(seq, config, checkpoints, baselines, device=device, progress=progress,
                             backend=backend, profiles=profiles, overrides=overrides)
-    results = [evaluate_scorer(s, seq, gt, config) for s in scorers]
+    results = [evaluate_scorer(s, seq, gt, config, progress=progress) for s in scorers]
     extra = {"sequence": seq.name, "frames": len(seq), "ground_truth_seconds": gt.seconds,
              "ground_truth_pairs": gt.pairs_computed,
              "ground_truth_pairs_cached": len(getattr(gt, "memo", {})),
