@@ -51,14 +51,14 @@ RING_KEY_SCALE: float = 1.15
 # range-image alignment cannot. At 100 it decides the order and the other terms only break near-ties.
 # The weight before, 2, was chosen (against 100 too) before the distinct candidates and the nearest-agreeing
 # placement below existed; with them, BEV deciding wins on the same grid towns. The two were chosen
-# together, for the shipped model and the first ranked fine-tune (git 56cf9bf:model/weights/candidates/
-# cctnet_ranked.pt), by the mean Recall@1 over val_city seeds 0-2
+# together, for training stage 3's model (git 7d7c3d7:model/weights/cctnet.pt) and stage 4's (git
+# 56cf9bf:model/weights/candidates/cctnet_ranked.pt), by the mean Recall@1 over val_city seeds 0-2
 # (`python -m bench.fusion_weights
 # --checkpoint CKPT --split datasets/val_city_0 --split datasets/val_city_1 --split datasets/val_city_2`,
 # towns from `cctnet sim --preset val_city --seed S`), with descriptor weights 0-20 and BEV weights 1-1000:
-# the shipped model 0.9234 -> 0.9469 from (0.3, 2), on a plateau from 100 up; that fine-tune 0.9239 ->
-# 0.9439, the best pair that keeps the generalise/val worlds at 112 of 113 within 4 m. Kept because the
-# shipped model won on two fresh towns (seeds 3 and 4: 0.9307 -> 0.9509).
+# stage 3's model 0.9234 -> 0.9469 from (0.3, 2), on a plateau from 100 up; stage 4's 0.9239 -> 0.9439, the
+# best pair that keeps the generalise/val worlds at 112 of 113 within 4 m. Kept because stage 3's model won
+# on two fresh towns (seeds 3 and 4: 0.9307 -> 0.9509). Not chosen again for the shipped stage-6 model.
 DESCRIPTOR_WEIGHT: float = 2.0
 BEV_WEIGHT: float = 100.0
 # Where the BEV term is computed, a hit's yaw is the alignment's unless BEV's own yaw (model/bev.py, 5 deg
