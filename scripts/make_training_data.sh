@@ -8,6 +8,9 @@
 #
 #   train: towns seeds 1-6; trajectories 05 (poses 500-1600, its first loop closure), 06, 10 and 01 (a
 #          highway: no revisits, but negatives and sensor views of another kind of road)
+#   train_dense (not in the default list): the same roads at every pose (about 1 m apart) and six towns of
+#          kitti_like at its 10 Hz rate, so that the ranking target sees neighbours 1-2 m apart
+#          (configs/cctnet_dense.json; its worlds are named *_k1 and town10hz_s*)
 #   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
 #   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
 #   test_SENSOR (split "sensors", not in the default list): test worlds 02 and town seed 9 seen by
@@ -39,12 +42,13 @@ export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
 
 run() { nice -n "$NICE" "$PYTHON" "$@"; }
 
-# trajectory_dir NAME FIRST LAST: every STRIDE-th pose of kitti_NAME from line FIRST to LAST (1-based).
+# trajectory_dir NAME FIRST LAST [K]: every K-th (default STRIDE-th) pose of kitti_NAME from line FIRST to
+# LAST (1-based).
 trajectory_dir() {
-  local name=$1 first=$2 last=$3 dir="$OUT/trajectories/kitti_${1}_${2}_${3}_s$STRIDE"
+  local name=$1 first=$2 last=$3 k=${4:-$STRIDE} dir="$OUT/trajectories/kitti_${1}_${2}_${3}_s${4:-$STRIDE}"
   mkdir -p "$dir"
   for f in poses.txt times.txt; do
-    awk -v a="$first" -v b="$last" -v k="$STRIDE" 'NR >= a && NR <= b && (NR - a) % k == 0' \
+    awk -v a="$first" -v b="$last" -v k="$k" 'NR >= a && NR <= b && (NR - a) % k == 0' \
       "$TRAJ/kitti_$name/$f" > "$dir/$f"
   done
   cp "$TRAJ/kitti_$name/calib.txt" "$dir/calib.txt"
@@ -66,6 +70,10 @@ town() { world "town_s$1" --preset kitti_like_sparse --seed "$1"; }
 along_seen_by() {  # along_seen_by SENSOR NAME FIRST LAST SEED: the world of `along` through another sensor
   world "traj${2}_${3}_${4}_s${5}_$1" --preset kitti_like --seed "$5" --sensor "$1" \
     --trajectory "$(trajectory_dir "$2" "$3" "$4")"
+}
+along_every_pose() {  # along_every_pose NAME FIRST LAST SEED: the world of `along` at every pose
+  world "traj${1}_${2}_${3}_s${4}_k1" --preset kitti_like --seed "$4" \
+    --trajectory "$(trajectory_dir "$1" "$2" "$3" 1)"
 }
 SENSORS="HDL-32E VLP-16 OS1-64 OS1-128"
 along() {  # along NAME FIRST LAST SEED
@@ -96,6 +104,8 @@ make_real() {  # kitti_raw_0005 in KITTI layout with KISS-ICP odometry (pip inst
 VAL_WORLDS="traj07_1_1101_s0 town_s7"
 TRAIN_WORLDS="town_s1 traj06_1_1101_s0 town_s2 traj05_500_1600_s0 town_s3 town_s4 traj10_1_1201_s0 town_s5
               traj01_1_1101_s0 town_s6"
+DENSE_WORLDS="town10hz_s1 traj06_1_1101_s0_k1 town10hz_s2 traj05_500_1600_s0_k1 town10hz_s3 town10hz_s4
+              traj10_1_1201_s0_k1 town10hz_s5 traj01_1_1101_s0_k1 town10hz_s6"
 TEST_WORLDS="traj09_1_1591_s0 traj02_3300_4661_s0 town_s9"
 
 for split in $SPLITS; do
@@ -104,6 +114,11 @@ for split in $SPLITS; do
     train) town 1; along 06 1 1101 0; town 2; along 05 500 1600 0; town 3; town 4
            along 10 1 1201 0; town 5; along 01 1 1101 0; town 6
            link train $TRAIN_WORLDS ;;
+    train_dense)
+           along_every_pose 06 1 1101 0; along_every_pose 05 500 1600 0; along_every_pose 10 1 1201 0
+           along_every_pose 01 1 1101 0
+           for s in 1 2 3 4 5 6; do world "town10hz_s$s" --preset kitti_like --seed "$s"; done
+           link train_dense $DENSE_WORLDS ;;
     test)  along 09 1 1591 0; along 02 3300 4661 0; town 9; link test $TEST_WORLDS ;;
     sensors) for sensor in $SENSORS; do
              along_seen_by "$sensor" 02 3300 4661 0
@@ -111,7 +126,8 @@ for split in $SPLITS; do
              link "test_$sensor" "traj02_3300_4661_s0_$sensor" "town_s9_$sensor"
            done ;;
     real)  make_real ;;
-    link)  link val $VAL_WORLDS; link train $TRAIN_WORLDS; link test $TEST_WORLDS ;;
-    *) echo "unknown split $split (val, train, test, real, sensors, link)" >&2; exit 2 ;;
+    link)  link val $VAL_WORLDS; link train $TRAIN_WORLDS; link test $TEST_WORLDS
+           link train_dense $DENSE_WORLDS ;;
+    *) echo "unknown split $split (val, train, train_dense, test, real, sensors, link)" >&2; exit 2 ;;
   esac
 done

@@ -31,3 +31,4 @@ def test_make_training_data_script_parses_and_refuses_unknown_splits(tmp_path: P
     linked = subprocess.run(["bash", str(script), str(tmp_path), "link"], capture_output=True, text=True,
                             check=True)
     assert "val: 0 of 2 worlds linked" in linked.stdout  # nothing generated yet: empty splits
+    assert "train_dense: 0 of 10 worlds linked" in linked.stdout
