@@ -10,7 +10,7 @@
 #          highway: no revisits, but negatives and sensor views of another kind of road)
 #   train_dense (not in the default list): the same roads at every pose (about 1 m apart) and six towns of
 #          kitti_like at its 10 Hz rate, so that the ranking target sees neighbours 1-2 m apart
-#          (configs/cctnet_dense.json; its worlds are named *_k1 and town10hz_s*)
+#          (docs/model.md, "Denser training frames"; its worlds are named *_k1 and town10hz_s*)
 #   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
 #   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
 #   test_SENSOR (split "sensors", not in the default list): test worlds 02 and town seed 9 seen by
@@ -45,7 +45,8 @@ run() { nice -n "$NICE" "$PYTHON" "$@"; }
 # trajectory_dir NAME FIRST LAST [K]: every K-th (default STRIDE-th) pose of kitti_NAME from line FIRST to
 # LAST (1-based).
 trajectory_dir() {
-  local name=$1 first=$2 last=$3 k=${4:-$STRIDE} dir="$OUT/trajectories/kitti_${1}_${2}_${3}_s${4:-$STRIDE}"
+  local name=$1 first=$2 last=$3 k=${4:-$STRIDE}
+  local dir="$OUT/trajectories/kitti_${name}_${first}_${last}_s$k"
   mkdir -p "$dir"
   for f in poses.txt times.txt; do
     awk -v a="$first" -v b="$last" -v k="$k" 'NR >= a && NR <= b && (NR - a) % k == 0' \
