@@ -72,13 +72,10 @@ along_seen_by() {  # along_seen_by SENSOR NAME FIRST LAST SEED: the world of `al
   world "traj${2}_${3}_${4}_s${5}_$1" --preset kitti_like --seed "$5" --sensor "$1" \
     --trajectory "$(trajectory_dir "$2" "$3" "$4")"
 }
-along_every_pose() {  # along_every_pose NAME FIRST LAST SEED: the world of `along` at every pose
-  world "traj${1}_${2}_${3}_s${4}_k1" --preset kitti_like --seed "$4" \
-    --trajectory "$(trajectory_dir "$1" "$2" "$3" 1)"
-}
 SENSORS="HDL-32E VLP-16 OS1-64 OS1-128"
-along() {  # along NAME FIRST LAST SEED
-  world "traj${1}_${2}_${3}_s$4" --preset kitti_like --seed "$4" --trajectory "$(trajectory_dir "$1" "$2" "$3")"
+along() {  # along NAME FIRST LAST SEED [K]: every STRIDE-th pose, or every K-th (the world named *_kK)
+  world "traj${1}_${2}_${3}_s$4${5:+_k$5}" --preset kitti_like --seed "$4" \
+    --trajectory "$(trajectory_dir "$1" "$2" "$3" "${5:-}")"
 }
 
 # link SPLIT WORLD...: OUT/SPLIT/sequences/NN -> ../../worlds/WORLD/sequences/00 for the finished worlds.
@@ -116,8 +113,7 @@ for split in $SPLITS; do
            along 10 1 1201 0; town 5; along 01 1 1101 0; town 6
            link train $TRAIN_WORLDS ;;
     train_dense)
-           along_every_pose 06 1 1101 0; along_every_pose 05 500 1600 0; along_every_pose 10 1 1201 0
-           along_every_pose 01 1 1101 0
+           along 06 1 1101 0 1; along 05 500 1600 0 1; along 10 1 1201 0 1; along 01 1 1101 0 1
            for s in 1 2 3 4 5 6; do world "town10hz_s$s" --preset kitti_like --seed "$s"; done
            link train_dense $DENSE_WORLDS ;;
     test)  along 09 1 1591 0; along 02 3300 4661 0; town 9; link test $TEST_WORLDS ;;
