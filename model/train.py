@@ -25,7 +25,7 @@ import platform
 import random
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -59,8 +59,13 @@ class TrainConfig:
     Args:
         name: run name; the run directory is ``runs_dir/name``.
         train: dataset roots (each ``.../sequences/NN`` or a directory holding ``sequences/``).
-        val: validation dataset root (model selection); empty = no validation.
+        val: validation dataset roots (model selection; Recall@1 pooled over their queries); empty = none.
         lidar: LidarSpec preset name of the range images, or a dict of LidarSpec fields.
+        split_lidar: the geometry (preset name or LidarSpec fields) of a train or val root whose scans are
+            not ``lidar``'s, keyed by the root as it appears in ``train`` / ``val``. It must make ``lidar``'s
+            image size: such a split's scans are projected with their own rows (a map of that geometry is
+            fed to the model the same way, ``service.maps.image_spec``). Sensor randomisation, which
+            re-samples ``lidar``'s images through other beam tables, is not applied to them.
         model: CCTNetConfig overrides (arch, circular, rtm, ccm_channels, d_model, ...).
         loss: "overlap" (Eq. 9), "overlap_cosine" (Eq. 9 on max(cos, 0)), "overlap_listwise" (overlap_cosine
             plus ``listwise_weight`` x the listwise ranking term of ``model.losses.overlap_listwise_loss``,
@@ -124,8 +129,9 @@ class TrainConfig:
 
     name: str = "cctnet"
     train: list[str] = field(default_factory=lambda: ["datasets/train"])
-    val: str = "datasets/val"
+    val: list[str] = field(default_factory=lambda: ["datasets/val"])
     lidar: str | dict[str, Any] = "HDL-64E"
+    split_lidar: dict[str, Any] = field(default_factory=dict)
     model: dict[str, Any] = field(default_factory=dict)
     loss: str = "overlap"
     loss_reduction: str = "mean"
@@ -198,8 +204,22 @@ class TrainConfig:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
             self.train = [self.train]
+        if isinstance(self.val, str):
+            self.val = [self.val] if self.val else []
+        unknown = sorted(set(self.split_lidar) - set(self.train) - set(self.val))
+        if unknown:
+            raise ValueError(f"split_lidar names roots that are neither train nor val: {unknown}")
+        shape = resolve_spec(self.lidar).shape
+        for root in self.split_lidar:
+            if self.spec_for(root).shape != shape:
+                raise ValueError(f"split_lidar[{root!r}] makes {self.spec_for(root).shape} images, not "
+                                 f"lidar's {shape}")
         self.sensors = list(self.sensors)
         self.augment_config()  # refuses bad strengths and unknown sensors before any data is read
+
+    def spec_for(self, root: str) -> LidarSpec:
+        """The geometry of the range images of a train or val root."""
+        return resolve_spec(self.split_lidar.get(root, self.lidar))
 
     def augment_config(self) -> AugmentConfig:
         return AugmentConfig(row_dropout=self.row_dropout, translate_m=self.translate_m,
@@ -304,8 +324,12 @@ class BatchSampler:
         self.sequences = sequences
         self.config = config
         self.rng = rng
-        spec = sequences[0].seq.spec if sequences else resolve_spec(config.lidar)
+        spec = resolve_spec(config.lidar)
         self.augment = Augmenter(config.augment_config(), spec)
+        # Splits of another geometry (split_lidar) get the same augmentations but no sensor randomisation.
+        own = replace(config.augment_config(), sensor_share=0.0)
+        self.augmenters = {s.seq.spec: Augmenter(own, s.seq.spec) for s in sequences if s.seq.spec != spec}
+        self.augmenters[spec] = self.augment
         sizes = np.array([len(s.frames) for s in sequences], dtype=np.float64)
         self.weights = sizes / sizes.sum()
         mix = np.asarray(config.mix, dtype=np.float64)
@@ -368,8 +392,9 @@ class BatchSampler:
         r_img = np.asarray(ts.seq.ranges[ts.frames[refs]], dtype=np.float32)
         if self.config.augment_roll:
             q_img, r_img = self._roll(q_img), self._roll(r_img)
-        if self.augment.config.active:
-            q_img, r_img = self.augment(q_img, self.rng), self.augment(r_img, self.rng)
+        augment = self.augmenters[ts.seq.spec]
+        if augment.config.active:
+            q_img, r_img = augment(q_img, self.rng), augment(r_img, self.rng)
         return q_img, r_img, overlap, full
 
     def last_ranking(self) -> np.ndarray:
@@ -587,17 +612,19 @@ def train(config: TrainConfig) -> TrainResult:
     (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
     cache_dir = Path(config.cache_dir)
 
-    train_seqs = [s for root in config.train for s in load_split(root, spec, cache_dir, config.progress)]
+    train_seqs = [s for root in config.train
+                  for s in load_split(root, config.spec_for(root), cache_dir, config.progress)]
     prepared = [prepare_sequence(s, config, config.progress) for s in train_seqs]
     val_seqs: list[CachedSequence] = []
 
     def load_val() -> list[CachedSequence]:
         # Loaded at the first validation, waiting if the split is being (re)generated meanwhile.
         if not val_seqs and config.val:
-            for seq_dir in find_sequences(config.val):
-                wait_until_complete(seq_dir, VAL_WAIT_S)
-                val_seqs.append(subsample(cache_sequence(seq_dir, spec, cache_dir, progress=False),
-                                          config.val_max_frames))
+            for root in config.val:
+                for seq_dir in find_sequences(root):
+                    wait_until_complete(seq_dir, VAL_WAIT_S)
+                    val_seqs.append(subsample(cache_sequence(seq_dir, config.spec_for(root), cache_dir,
+                                                             progress=False), config.val_max_frames))
         return val_seqs
 
     model_cfg = CCTNetConfig.from_dict({"height": spec.beams, "width": spec.width, **config.model})

@@ -14,7 +14,10 @@
 #   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
 #   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
 #   test_SENSOR (split "sensors", not in the default list): test worlds 02 and town seed 9 seen by
-#          HDL-32E, VLP-16, OS1-64 and OS1-128 (`cctnet sim --sensor`), for `cctnet eval --lidar SENSOR`
+#          HDL-32E, VLP-16, OS1-64, OS1-128 and OS0-64 (`cctnet sim --sensor`), for `cctnet eval --lidar SENSOR`
+#   val_OS0-64, train_OS0-64 (splits "val_sensors", "train_sensors", not in the default list): the val and
+#          train worlds seen by an OS0-64 (+-45 deg), for training and selecting on a wide field of view
+#          without looking at the real os0_loop (docs/model.md, "A wide field of view")
 #
 # Each world is written once to OUT/worlds/NAME/sequences/00 (a finished world is skipped on a rerun);
 # OUT/{train,val,test}/sequences/NN are relative links to them, the layout `cctnet train` and `cctnet eval`
@@ -24,10 +27,10 @@
 #
 #   scripts/make_training_data.sh [OUT=datasets/generalise] [SPLITS="val train test real"]
 #   scripts/make_training_data.sh datasets/generalise link
-#   scripts/make_training_data.sh datasets/generalise sensors
+#   scripts/make_training_data.sh datasets/generalise sensors        # or val_sensors, train_sensors
 #
 # Environment: PYTHON (default .venv/bin/python, else python), TRAJ (the trajectories folder), REAL (the
-# real recordings folder), NICE (default 10).
+# real recordings folder), NICE (default 10), SENSORS (the sensors of split "sensors", default all five).
 set -euo pipefail
 
 OUT=${1:-datasets/generalise}
@@ -72,7 +75,8 @@ along_seen_by() {  # along_seen_by SENSOR NAME FIRST LAST SEED: the world of `al
   world "traj${2}_${3}_${4}_s${5}_$1" --preset kitti_like --seed "$5" --sensor "$1" \
     --trajectory "$(trajectory_dir "$2" "$3" "$4")"
 }
-SENSORS="HDL-32E VLP-16 OS1-64 OS1-128"
+SENSORS=${SENSORS:-"HDL-32E VLP-16 OS1-64 OS1-128 OS0-64"}
+WIDE_SENSORS="OS0-64"  # fields of view beyond the model's rows: val and train worlds of their own
 along() {  # along NAME FIRST LAST SEED [K]: every STRIDE-th pose, or every K-th (the world named *_kK)
   world "traj${1}_${2}_${3}_s$4${5:+_k$5}" --preset kitti_like --seed "$4" \
     --trajectory "$(trajectory_dir "$1" "$2" "$3" "${5:-}")"
@@ -90,6 +94,10 @@ link() {
     fi
   done
   echo "$split: $n of $# worlds linked"
+}
+link_seen_by() {  # link_seen_by SENSOR SPLIT WORLD...: link SPLIT_SENSOR to the worlds WORLD_SENSOR
+  local sensor=$1 split=$2; shift 2
+  link "${split}_$sensor" $(for w in "$@"; do echo "${w}_$sensor"; done)
 }
 
 make_real() {  # kitti_raw_0005 in KITTI layout with KISS-ICP odometry (pip install -e '.[odometry]')
@@ -122,9 +130,23 @@ for split in $SPLITS; do
              world "town_s9_$sensor" --preset kitti_like_sparse --seed 9 --sensor "$sensor"
              link "test_$sensor" "traj02_3300_4661_s0_$sensor" "town_s9_$sensor"
            done ;;
+    val_sensors) for sensor in $WIDE_SENSORS; do
+             along_seen_by "$sensor" 07 1 1101 0
+             world "town_s7_$sensor" --preset kitti_like_sparse --seed 7 --sensor "$sensor"
+             link_seen_by "$sensor" val $VAL_WORLDS
+           done ;;
+    train_sensors) for sensor in $WIDE_SENSORS; do
+             for s in 1 2 3 4 5 6; do world "town_s${s}_$sensor" --preset kitti_like_sparse --seed "$s" --sensor "$sensor"; done
+             along_seen_by "$sensor" 06 1 1101 0; along_seen_by "$sensor" 05 500 1600 0
+             along_seen_by "$sensor" 10 1 1201 0; along_seen_by "$sensor" 01 1 1101 0
+             link_seen_by "$sensor" train $TRAIN_WORLDS
+           done ;;
     real)  make_real ;;
     link)  link val $VAL_WORLDS; link train $TRAIN_WORLDS; link test $TEST_WORLDS
-           link train_dense $DENSE_WORLDS ;;
-    *) echo "unknown split $split (val, train, train_dense, test, real, sensors, link)" >&2; exit 2 ;;
+           link train_dense $DENSE_WORLDS
+           for sensor in $WIDE_SENSORS; do
+             link_seen_by "$sensor" val $VAL_WORLDS; link_seen_by "$sensor" train $TRAIN_WORLDS
+           done ;;
+    *) echo "unknown split $split (val, train, train_dense, test, real, sensors, val_sensors, train_sensors, link)" >&2; exit 2 ;;
   esac
 done

@@ -520,3 +520,68 @@ def test_listwise_radius_run_trains_and_resumes_exactly(tiny_data: Path, tmp_pat
     train(config(tiny_data, tmp_path / "b", steps=6, **ranked))
     resumed = train(config(tiny_data, tmp_path / "b", steps=12, **ranked))
     assert read_losses(resumed.run_dir) == pytest.approx(read_losses(straight.run_dir), rel=1e-4)
+
+
+# The tiny frames as a +-45 deg sensor of the same image size sees them (an OS0-like field of view).
+WIDE_LIDAR = {**SMALL_LIDAR, "name": "wide", "fov_up_deg": 45.0, "fov_down_deg": 45.0}
+
+
+def wide_root(tiny_data: Path, tmp_path: Path) -> str:
+    """The tiny data under a second root, to be read with WIDE_LIDAR through ``split_lidar``."""
+    link = tmp_path / "wide"
+    link.symlink_to(tiny_data, target_is_directory=True)
+    return str(link)
+
+
+def test_config_takes_val_roots_and_checks_split_lidar(tiny_data: Path, tmp_path: Path) -> None:
+    assert config(tiny_data, tmp_path, val="a").val == ["a"]
+    assert config(tiny_data, tmp_path, val="").val == []
+    assert config(tiny_data, tmp_path, val=["a", "b"]).val == ["a", "b"]
+    wide = config(tiny_data, tmp_path, val=["w"], split_lidar={"w": WIDE_LIDAR})
+    assert wide.spec_for("w").fov_up_deg == 45.0 and wide.spec_for(str(tiny_data)).fov_up_deg == 3.0
+    with pytest.raises(ValueError, match="neither train nor val"):
+        config(tiny_data, tmp_path, split_lidar={"typo": WIDE_LIDAR})
+    with pytest.raises(ValueError, match="not lidar's"):
+        config(tiny_data, tmp_path, val=["w"], split_lidar={"w": {**WIDE_LIDAR, "width": 60}})
+
+
+def test_a_split_of_another_geometry_is_read_with_it_and_not_sensor_randomised(
+        tiny_data: Path, tmp_path: Path) -> None:
+    """Its batches are its own projections (rolled, as the roll is on), while the model geometry's batches
+    are re-sampled through other beam tables (sensor_share 1)."""
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import BatchSampler, prepare_sequence
+
+    wide = wide_root(tiny_data, tmp_path)
+    cfg = config(tiny_data, tmp_path, train=[str(tiny_data), wide], split_lidar={wide: WIDE_LIDAR},
+                 sensor_share=1.0, sensors=["VLP-16"])
+    seqs = {root: cache_sequence(find_sequences(root)[0], cfg.spec_for(root), Path(cfg.cache_dir),
+                                 progress=False) for root in cfg.train}
+    assert not np.array_equal(seqs[wide].ranges[5], seqs[str(tiny_data)].ranges[5])
+    prepared = [prepare_sequence(seqs[root], cfg, False) for root in cfg.train]
+    sampler = BatchSampler(prepared, cfg, np.random.default_rng(0))
+
+    def is_rolled_frame(img: np.ndarray, frame: np.ndarray) -> bool:
+        return any(np.array_equal(img, np.roll(frame, s, axis=1)) for s in range(frame.shape[1]))
+
+    seen = set()
+    for _ in range(12):
+        q, r, _, _ = sampler.sample()
+        ts, both = sampler.last
+        own = [is_rolled_frame(img, np.asarray(ts.seq.ranges[ts.frames[i]], dtype=np.float32))
+               for img, i in zip(np.concatenate([q, r]), both, strict=True)]
+        seen.add(ts.seq.spec.name)
+        assert all(own) if ts.seq.spec.name == "wide" else not any(own)
+    assert seen == {"wide", "small"}
+
+
+def test_validation_pools_the_queries_of_every_val_root(tiny_data: Path, tmp_path: Path) -> None:
+    wide = wide_root(tiny_data, tmp_path)
+    kw = {"steps": 2, "val_every": 2, "val_exclusion": 10}
+    one = train(config(tiny_data, tmp_path / "one", val=str(tiny_data), **kw)).best
+    other = train(config(tiny_data, tmp_path / "other", val=wide, split_lidar={wide: WIDE_LIDAR}, **kw)).best
+    both = train(config(tiny_data, tmp_path / "both", val=[str(tiny_data), wide],
+                        split_lidar={wide: WIDE_LIDAR}, **kw)).best
+    assert one["val_queries"] > 0 and both["val_queries"] == one["val_queries"] + other["val_queries"]
+    pooled = (one["val_recall_at_1"] * one["val_queries"] + other["val_recall_at_1"] * other["val_queries"])
+    assert both["val_recall_at_1"] == pytest.approx(pooled / both["val_queries"])

@@ -32,3 +32,5 @@ def test_make_training_data_script_parses_and_refuses_unknown_splits(tmp_path: P
                             check=True)
     assert "val: 0 of 2 worlds linked" in linked.stdout  # nothing generated yet: empty splits
     assert "train_dense: 0 of 10 worlds linked" in linked.stdout
+    assert "val_OS0-64: 0 of 2 worlds linked" in linked.stdout  # the wide-field splits are relinked too
+    assert "train_OS0-64: 0 of 10 worlds linked" in linked.stdout
