@@ -75,6 +75,9 @@ along_seen_by() {  # along_seen_by SENSOR NAME FIRST LAST SEED: the world of `al
   world "traj${2}_${3}_${4}_s${5}_$1" --preset kitti_like --seed "$5" --sensor "$1" \
     --trajectory "$(trajectory_dir "$2" "$3" "$4")"
 }
+town_seen_by() {  # town_seen_by SENSOR SEED: the town of `town` through another sensor
+  world "town_s$2_$1" --preset kitti_like_sparse --seed "$2" --sensor "$1"
+}
 SENSORS=${SENSORS:-"HDL-32E VLP-16 OS1-64 OS1-128 OS0-64"}
 WIDE_SENSORS="OS0-64"  # fields of view beyond the model's rows: val and train worlds of their own
 along() {  # along NAME FIRST LAST SEED [K]: every STRIDE-th pose, or every K-th (the world named *_kK)
@@ -127,16 +130,16 @@ for split in $SPLITS; do
     test)  along 09 1 1591 0; along 02 3300 4661 0; town 9; link test $TEST_WORLDS ;;
     sensors) for sensor in $SENSORS; do
              along_seen_by "$sensor" 02 3300 4661 0
-             world "town_s9_$sensor" --preset kitti_like_sparse --seed 9 --sensor "$sensor"
+             town_seen_by "$sensor" 9
              link "test_$sensor" "traj02_3300_4661_s0_$sensor" "town_s9_$sensor"
            done ;;
     val_sensors) for sensor in $WIDE_SENSORS; do
              along_seen_by "$sensor" 07 1 1101 0
-             world "town_s7_$sensor" --preset kitti_like_sparse --seed 7 --sensor "$sensor"
+             town_seen_by "$sensor" 7
              link_seen_by "$sensor" val $VAL_WORLDS
            done ;;
     train_sensors) for sensor in $WIDE_SENSORS; do
-             for s in 1 2 3 4 5 6; do world "town_s${s}_$sensor" --preset kitti_like_sparse --seed "$s" --sensor "$sensor"; done
+             for s in 1 2 3 4 5 6; do town_seen_by "$sensor" "$s"; done
              along_seen_by "$sensor" 06 1 1101 0; along_seen_by "$sensor" 05 500 1600 0
              along_seen_by "$sensor" 10 1 1201 0; along_seen_by "$sensor" 01 1 1101 0
              link_seen_by "$sensor" train $TRAIN_WORLDS
