@@ -324,12 +324,12 @@ class BatchSampler:
         self.sequences = sequences
         self.config = config
         self.rng = rng
-        spec = resolve_spec(config.lidar)
-        self.augment = Augmenter(config.augment_config(), spec)
-        # Splits of another geometry (split_lidar) get the same augmentations but no sensor randomisation.
-        own = replace(config.augment_config(), sensor_share=0.0)
+        # The model's geometry gets every augmentation; splits of another geometry (split_lidar) the same
+        # ones but no sensor randomisation, which re-samples the model geometry's rows.
+        spec, augment = resolve_spec(config.lidar), config.augment_config()
+        own = replace(augment, sensor_share=0.0)
         self.augmenters = {s.seq.spec: Augmenter(own, s.seq.spec) for s in sequences if s.seq.spec != spec}
-        self.augmenters[spec] = self.augment
+        self.augmenters[spec] = Augmenter(augment, spec)
         sizes = np.array([len(s.frames) for s in sequences], dtype=np.float64)
         self.weights = sizes / sizes.sum()
         mix = np.asarray(config.mix, dtype=np.float64)
