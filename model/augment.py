@@ -161,17 +161,31 @@ class Augmenter:
 
     def __call__(self, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(B, h, w) float32 images -> augmented copies (the input is not modified)."""
+        return self.apply(images, rng)[0]
+
+    def apply(self, images: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(B, h, w) images -> (augmented copies, (B, 2) viewpoints): each copy is seen from its viewpoint,
+        metres in the image's own frame (x ahead, y left), (0, 0) where it was not translated."""
         if not self.config.active:
-            return images
-        return np.stack([self.one(img, rng) for img in images]).astype(np.float32)
+            return images, np.zeros((len(images), 2))
+        pairs = [self.one_with_viewpoint(img, rng) for img in images]
+        return (np.stack([img for img, _ in pairs]).astype(np.float32),
+                np.array([viewpoint for _, viewpoint in pairs], dtype=np.float64).reshape(-1, 2))
 
     def one(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return self.one_with_viewpoint(img, rng)[0]
+
+    def one_with_viewpoint(self, img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
         out = np.array(img, dtype=np.float32)
+        viewpoint = np.zeros(2)
         if c.sensor_share and rng.random() < c.sensor_share:
             out = self.views[int(rng.integers(len(self.views)))].apply(out, self.spec)
         if c.translate_m:
-            out = self.translate(out, rng)
+            radius = c.translate_m * math.sqrt(rng.random())
+            angle = rng.uniform(0.0, 2.0 * math.pi)
+            viewpoint = np.array([radius * math.cos(angle), radius * math.sin(angle)])
+            out = shifted(out, self.spec, *viewpoint)
         if c.occlusion_share and rng.random() < c.occlusion_share:
             out = self.occlude(out, rng)
         if c.row_dropout:
@@ -180,12 +194,7 @@ class Augmenter:
             valid = out > 0
             noisy = out + rng.normal(0.0, c.range_noise_m, out.shape).astype(np.float32)
             out = np.where(valid, np.maximum(noisy, self.spec.min_range), out).astype(np.float32)
-        return out
-
-    def translate(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        radius = self.config.translate_m * math.sqrt(rng.random())
-        angle = rng.uniform(0.0, 2.0 * math.pi)
-        return shifted(img, self.spec, radius * math.cos(angle), radius * math.sin(angle))
+        return out, viewpoint
 
     def occlude(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         width = math.radians(rng.uniform(0.0, self.config.occlusion_max_deg))

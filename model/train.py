@@ -94,6 +94,12 @@ class TrainConfig:
             regression then keeps the overlap structure the descriptor has learned, and the ranking term asks
             it to put the frame a few metres away above the look-alike 20 m down the same street, with those
             look-alikes in the batch as hard negatives (beyond the paper).
+        translate_labels: (with listwise_radius_m) the ranking target's distance d of a translated image
+            is measured from where the translation put it (its pose moved by the shift, turned by its yaw
+            roll), not from its frame's pose; Over() and the regression target stay as they are. The
+            ranking target's scale (one frame step along a street, about 3 m) is that of the shift
+            (``translate_m``), so unchanged labels would teach the descriptor to ignore the very offsets
+            the ranking asks it to tell apart (beyond the paper).
         val_every, val_max_frames, val_exclusion: validation cadence, subsample and exclusion window.
         val_criterion, val_distance_m: what counts as a true match in validation: "overlap" (Over() > 0.3)
             or "distance" (a database frame within ``val_distance_m``), as ``cctnet eval --criterion``.
@@ -161,6 +167,7 @@ class TrainConfig:
     val_distance_m: float = 4.0
     target_radius_m: float = 0.0
     listwise_radius_m: float = 0.0
+    translate_labels: bool = False
     checkpoint_every: int = 100
     snapshot_steps: list[int] = field(default_factory=list)
     max_minutes: float = 0.0
@@ -200,6 +207,8 @@ class TrainConfig:
                              f"target_radius_m >= 0")
         if self.listwise_radius_m < 0 or (self.listwise_radius_m > 0 and self.loss != "overlap_listwise"):
             raise ValueError("listwise_radius_m must be >= 0, and > 0 only with loss overlap_listwise")
+        if self.translate_labels and self.listwise_radius_m <= 0:
+            raise ValueError("translate_labels needs listwise_radius_m > 0 (it moves the ranking target)")
         if self.pairs not in PAIRS:
             raise ValueError(f"pairs must be one of {PAIRS}, got {self.pairs!r}")
         if isinstance(self.train, str):
@@ -311,9 +320,28 @@ def prepare_sequence(seq: CachedSequence, config: TrainConfig, progress: bool) -
 
 def distance_weight(poses: np.ndarray, radius_m: float) -> np.ndarray:
     """``max(0, 1 - d / radius_m)`` for every pair of frames, d their planar (x, y) distance: [N, N]."""
-    xy = poses[:, :2, 3]
+    return planar_weight(poses[:, :2, 3], radius_m)
+
+
+def planar_weight(xy: np.ndarray, radius_m: float) -> np.ndarray:
+    """``max(0, 1 - d / radius_m)`` for every pair of (N, 2) positions, d their distance: [N, N]."""
     d = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=-1)
     return np.clip(1.0 - d / radius_m, 0.0, 1.0).astype(np.float32)
+
+
+def viewpoint_xy(poses: np.ndarray, rolls: np.ndarray, viewpoints: np.ndarray, width: int) -> np.ndarray:
+    """World (x, y) from which each augmented image is seen: [N, 2].
+
+    ``poses`` [N, 4, 4] are the frames' sensor poses, ``rolls`` the columns each image was rolled by and
+    ``viewpoints`` [N, 2] the translation's viewpoint in the rolled image's frame (``Augmenter.apply``).
+    Rolling by s columns lowers every azimuth by ``2 pi s / width`` (``pixel_coordinates``: the column
+    grows as the azimuth falls), so the rolled frame is the sensor's turned by that angle and a viewpoint
+    in it is turned back by it before the pose takes it to the world."""
+    theta = 2.0 * np.pi * np.asarray(rolls, dtype=np.float64) / width
+    c, s = np.cos(theta), np.sin(theta)
+    vx, vy = viewpoints[:, 0], viewpoints[:, 1]
+    local = np.stack([c * vx - s * vy, s * vx + c * vy, np.zeros_like(vx)], axis=1)
+    return poses[:, :2, 3] + np.einsum("nij,nj->ni", poses[:, :2, :3], local)
 
 
 class BatchSampler:
@@ -334,7 +362,8 @@ class BatchSampler:
         self.weights = sizes / sizes.sum()
         mix = np.asarray(config.mix, dtype=np.float64)
         self.mix = mix / mix.sum()
-        self.last: tuple[TrainingSequence, np.ndarray] | None = None  # the last batch, for update_bank
+        # The last batch (its sequence, frame indices and viewpoints), for update_bank and last_ranking.
+        self.last: tuple[TrainingSequence, np.ndarray, np.ndarray] | None = None
 
     def _hard_negative(self, ts: TrainingSequence, q: int) -> int | None:
         """A low-overlap frame among the ``hard_pool`` most similar to ``q`` by the bank, or None."""
@@ -385,16 +414,20 @@ class BatchSampler:
         refs = np.array([self._partner(ts, int(q)) for q in queries])
         overlap = ts.overlap[np.ix_(queries, refs)].astype(np.float32)
         both = np.concatenate([queries, refs])
-        self.last = (ts, both)
         full = ts.overlap[np.ix_(both, both)].astype(np.float32)
         np.fill_diagonal(full, 1.0)  # a scan overlaps itself wholly (Sim of a descriptor with itself is 1)
         q_img = np.asarray(ts.seq.ranges[ts.frames[queries]], dtype=np.float32)
         r_img = np.asarray(ts.seq.ranges[ts.frames[refs]], dtype=np.float32)
+        rolls = np.zeros(len(both), dtype=np.int64)
         if self.config.augment_roll:
-            q_img, r_img = self._roll(q_img), self._roll(r_img)
+            (q_img, q_roll), (r_img, r_roll) = self._roll(q_img), self._roll(r_img)
+            rolls = np.concatenate([q_roll, r_roll])
         augment = self.augmenters[ts.seq.spec]
+        viewpoints = np.zeros((len(both), 2))
         if augment.config.active:
-            q_img, r_img = augment(q_img, self.rng), augment(r_img, self.rng)
+            (q_img, q_view), (r_img, r_view) = augment.apply(q_img, self.rng), augment.apply(r_img, self.rng)
+            viewpoints = np.concatenate([q_view, r_view])
+        self.last = (ts, both, viewpoint_xy(ts.seq.poses[ts.frames[both]], rolls, viewpoints, ts.seq.spec.width))
         return q_img, r_img, overlap, full
 
     def last_ranking(self) -> np.ndarray:
@@ -402,8 +435,12 @@ class BatchSampler:
         ``sample``'s full overlap; it is that matrix itself unless ``listwise_radius_m`` is set."""
         if self.last is None:
             raise RuntimeError("last_ranking needs a sampled batch")
-        ts, both = self.last
-        full = ts.ranking[np.ix_(both, both)].astype(np.float32)
+        ts, both, xy = self.last
+        if self.config.translate_labels:
+            full = ts.overlap[np.ix_(both, both)] * planar_weight(xy, self.config.listwise_radius_m)
+        else:
+            full = ts.ranking[np.ix_(both, both)]
+        full = full.astype(np.float32)
         np.fill_diagonal(full, 1.0)
         return full
 
@@ -411,13 +448,14 @@ class BatchSampler:
         """Write the last batch's descriptors (queries then references) into its sequence's bank."""
         if self.last is None:
             raise RuntimeError("update_bank needs a sampled batch")
-        ts, frames = self.last
+        ts, frames, _ = self.last
         if ts.bank is not None:
             ts.bank[frames] = descriptors
 
-    def _roll(self, images: np.ndarray) -> np.ndarray:
+    def _roll(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Images rolled by random column counts, and those counts."""
         shifts = self.rng.integers(0, images.shape[2], len(images))
-        return np.stack([np.roll(x, int(s), axis=1) for x, s in zip(images, shifts, strict=True)])
+        return np.stack([np.roll(x, int(s), axis=1) for x, s in zip(images, shifts, strict=True)]), shifts
 
 
 class NetEncoder:

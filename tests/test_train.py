@@ -369,7 +369,8 @@ def test_augmentations_off_leave_batches_as_rolled_cached_frames(tiny_data: Path
     sampler = BatchSampler([ts], cfg, np.random.default_rng(0))
     for _ in range(3):
         q, r, _, _ = sampler.sample()
-        _, both = sampler.last
+        _, both, xy = sampler.last
+        np.testing.assert_allclose(xy, seq.poses[ts.frames[both], :2, 3])  # not translated: the poses
         for img, i in zip(np.concatenate([q, r]), both, strict=True):
             frame = np.asarray(seq.ranges[ts.frames[i]], dtype=np.float32)
             assert any(np.array_equal(img, np.roll(frame, s, axis=1)) for s in range(spec.width))
@@ -567,7 +568,7 @@ def test_a_split_of_another_geometry_is_read_with_it_and_not_sensor_randomised(
     seen = set()
     for _ in range(12):
         q, r, _, _ = sampler.sample()
-        ts, both = sampler.last
+        ts, both, _ = sampler.last
         own = [is_rolled_frame(img, np.asarray(ts.seq.ranges[ts.frames[i]], dtype=np.float32))
                for img, i in zip(np.concatenate([q, r]), both, strict=True)]
         seen.add(ts.seq.spec.name)
@@ -585,3 +586,84 @@ def test_validation_pools_the_queries_of_every_val_root(tiny_data: Path, tmp_pat
     assert one["val_queries"] > 0 and both["val_queries"] == one["val_queries"] + other["val_queries"]
     pooled = (one["val_recall_at_1"] * one["val_queries"] + other["val_recall_at_1"] * other["val_queries"])
     assert both["val_recall_at_1"] == pytest.approx(pooled / both["val_queries"])
+
+
+def box_street_points() -> np.ndarray:
+    """Dense points on the ground and the walls of a 40 x 16 m box around the origin (a street)."""
+    rng = np.random.default_rng(0)
+    n = 60_000
+    ground = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-8, 8, n), np.full(n, -1.7)])
+    x = rng.uniform(-20, 20, n)
+    z = rng.uniform(-1.7, 6.0, n)
+    side = np.where(rng.random(n) < 0.5, -8.0, 8.0)
+    walls = np.column_stack([x, side, z])
+    y = rng.uniform(-8, 8, n // 3)
+    end = np.where(rng.random(n // 3) < 0.5, -20.0, 20.0)
+    ends = np.column_stack([end, y, rng.uniform(-1.7, 6.0, n // 3)])
+    return np.concatenate([ground, walls, ends])
+
+
+def seen_from(points: np.ndarray, pose: np.ndarray, spec: object) -> np.ndarray:
+    from model.range_image import project
+
+    local = (points - pose[:3, 3]) @ pose[:3, :3]  # world -> sensor frame
+    return project(local, spec).range
+
+
+@pytest.mark.parametrize("roll", [0, 30, 95])
+def test_viewpoint_xy_is_where_a_rolled_and_translated_image_is_seen_from(roll: int) -> None:
+    """Roll an image, translate it (Augmenter's shift): the world position viewpoint_xy gives is the one
+    from which a real projection, rolled the same way, matches it; the opposite turn does not."""
+    from model.augment import shifted
+    from model.range_image import LidarSpec
+    from model.train import viewpoint_xy
+
+    spec = LidarSpec.from_dict({**SMALL_LIDAR, "beams": 32, "width": 360})
+    points = box_street_points()
+    yaw = 0.6
+    pose = np.eye(4)
+    pose[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]
+    pose[:3, 3] = [2.0, -1.0, 0.0]
+    view = np.array([[1.5, -1.0]])
+    image = shifted(np.roll(seen_from(points, pose, spec), roll, axis=1), spec, *view[0])
+
+    def mismatch(xy: np.ndarray) -> float:
+        moved = pose.copy()
+        moved[:2, 3] = xy
+        real = np.roll(seen_from(points, moved, spec), roll, axis=1)
+        both = (real > 0) & (image > 0)
+        return float(np.median(np.abs(real[both] - image[both])))
+
+    right = mismatch(viewpoint_xy(pose[None], np.array([roll]), view, spec.width)[0])
+    assert right < 0.1
+    assert mismatch(pose[:2, 3]) > 2 * right  # the frame's own pose: the labels before translate_labels
+    if roll:
+        assert mismatch(viewpoint_xy(pose[None], np.array([-roll]), view, spec.width)[0]) > 4 * right
+    assert viewpoint_xy(pose[None], np.array([roll]), np.zeros((1, 2)), spec.width)[0] == pytest.approx([2, -1])
+
+
+def test_translate_labels_measure_the_ranking_target_from_the_shifted_viewpoints(
+        tiny_data: Path, tmp_path: Path) -> None:
+    from model.scan_cache import cache_sequence, find_sequences
+    from model.train import BatchSampler, planar_weight, prepare_sequence, resolve_spec
+
+    with pytest.raises(ValueError, match="translate_labels"):
+        TrainConfig(translate_labels=True)
+    kw = {"loss": "overlap_listwise", "listwise_radius_m": 8.0, "translate_m": 2.0}
+    fixed_cfg = config(tiny_data, tmp_path, **kw)
+    moved_cfg = config(tiny_data, tmp_path, translate_labels=True, **kw)
+    seq = cache_sequence(find_sequences(str(tiny_data))[0], resolve_spec(fixed_cfg.lidar),
+                         Path(fixed_cfg.cache_dir), progress=False)
+    ts = prepare_sequence(seq, moved_cfg, False)
+    fixed = BatchSampler([ts], fixed_cfg, np.random.default_rng(0))
+    moved = BatchSampler([ts], moved_cfg, np.random.default_rng(0))
+    for a, b in zip(fixed.sample(), moved.sample(), strict=True):
+        np.testing.assert_array_equal(a, b)  # the same draws: only the ranking target differs
+    _, both, xy = moved.last
+    frames_xy = seq.poses[ts.frames[both], :2, 3]
+    offsets = np.linalg.norm(xy - frames_xy, axis=1)
+    assert offsets.max() <= 2.0 + 1e-9 and offsets.max() > 0.5
+    expected = ts.overlap[np.ix_(both, both)] * planar_weight(xy, 8.0)
+    np.fill_diagonal(expected, 1.0)
+    np.testing.assert_allclose(moved.last_ranking(), expected, rtol=1e-6)
+    assert not np.allclose(moved.last_ranking(), fixed.last_ranking())
