@@ -427,7 +427,8 @@ class BatchSampler:
         if augment.config.active:
             (q_img, q_view), (r_img, r_view) = augment.apply(q_img, self.rng), augment.apply(r_img, self.rng)
             viewpoints = np.concatenate([q_view, r_view])
-        self.last = (ts, both, viewpoint_xy(ts.seq.poses[ts.frames[both]], rolls, viewpoints, ts.seq.spec.width))
+        seen_from = viewpoint_xy(ts.seq.poses[ts.frames[both]], rolls, viewpoints, ts.seq.spec.width)
+        self.last = (ts, both, seen_from)
         return q_img, r_img, overlap, full
 
     def last_ranking(self) -> np.ndarray:

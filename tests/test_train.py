@@ -639,7 +639,8 @@ def test_viewpoint_xy_is_where_a_rolled_and_translated_image_is_seen_from(roll: 
     assert mismatch(pose[:2, 3]) > 2 * right  # the frame's own pose: the labels before translate_labels
     if roll:
         assert mismatch(viewpoint_xy(pose[None], np.array([-roll]), view, spec.width)[0]) > 4 * right
-    assert viewpoint_xy(pose[None], np.array([roll]), np.zeros((1, 2)), spec.width)[0] == pytest.approx([2, -1])
+    unmoved = viewpoint_xy(pose[None], np.array([roll]), np.zeros((1, 2)), spec.width)[0]
+    assert unmoved == pytest.approx([2.0, -1.0])
 
 
 def test_translate_labels_measure_the_ranking_target_from_the_shifted_viewpoints(
