@@ -1,8 +1,9 @@
 """Training augmentations of canonical range images: what a real scan does that a simulated one may not.
 
 Each one is drawn independently for every image of a batch from the training sampler's generator (so a
-resumed run continues the same stream) and leaves the overlap labels as they are; all off, nothing is drawn
-and the images pass through untouched. Order: sensor, translation, occlusion, row dropout, range noise.
+resumed run continues the same stream) and leaves the overlap labels as they are (``Augmenter.apply`` also
+returns where each translated image is seen from, for ``TrainConfig.translate_labels``); all off, nothing is
+drawn and the images pass through untouched. Order: sensor, translation, occlusion, row dropout, range noise.
 
 * **sensor randomisation** (``sensor_share``): the scan as another LiDAR would have taken it. Each beam of
   the sensor's published elevation table (``model.range_image.BEAM_ELEVATIONS_DEG``) reads the canonical
