@@ -604,10 +604,10 @@ def box_street_points() -> np.ndarray:
 
 
 def seen_from(points: np.ndarray, pose: np.ndarray, spec: object) -> np.ndarray:
+    from model.baselines.map_closures import transform_points
     from model.range_image import project
 
-    local = (points - pose[:3, 3]) @ pose[:3, :3]  # world -> sensor frame
-    return project(local, spec).range
+    return project(transform_points(points, np.linalg.inv(pose)), spec).range  # world -> sensor frame
 
 
 @pytest.mark.parametrize("roll", [0, 30, 95])
@@ -636,7 +636,7 @@ def test_viewpoint_xy_is_where_a_rolled_and_translated_image_is_seen_from(roll: 
 
     right = mismatch(viewpoint_xy(pose[None], np.array([roll]), view, spec.width)[0])
     assert right < 0.1
-    assert mismatch(pose[:2, 3]) > 2 * right  # the frame's own pose: the labels before translate_labels
+    assert mismatch(pose[:2, 3]) > 2 * right  # the frame's own pose: the labels with translate_labels off
     if roll:
         assert mismatch(viewpoint_xy(pose[None], np.array([-roll]), view, spec.width)[0]) > 4 * right
     unmoved = viewpoint_xy(pose[None], np.array([roll]), np.zeros((1, 2)), spec.width)[0]
