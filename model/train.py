@@ -422,11 +422,9 @@ class BatchSampler:
         if self.config.augment_roll:
             (q_img, q_roll), (r_img, r_roll) = self._roll(q_img), self._roll(r_img)
             rolls = np.concatenate([q_roll, r_roll])
-        augment = self.augmenters[ts.seq.spec]
-        viewpoints = np.zeros((len(both), 2))
-        if augment.config.active:
-            (q_img, q_view), (r_img, r_view) = augment.apply(q_img, self.rng), augment.apply(r_img, self.rng)
-            viewpoints = np.concatenate([q_view, r_view])
+        augment = self.augmenters[ts.seq.spec]  # inactive: images untouched, viewpoints (0, 0), no draws
+        (q_img, q_view), (r_img, r_view) = augment.apply(q_img, self.rng), augment.apply(r_img, self.rng)
+        viewpoints = np.concatenate([q_view, r_view])
         seen_from = viewpoint_xy(ts.seq.poses[ts.frames[both]], rolls, viewpoints, ts.seq.spec.width)
         self.last = (ts, both, seen_from)
         return q_img, r_img, overlap, full
