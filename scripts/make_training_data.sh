@@ -12,6 +12,9 @@
 #          kitti_like at its 10 Hz rate, so that the ranking target sees neighbours 1-2 m apart
 #          (docs/model.md, "Denser training frames"; its worlds are named *_k1 and town10hz_s*)
 #   val:   trajectory 07 and town seed 7 (neither trajectory nor seed in train)
+#   val_more (not in the default list): more validation worlds of the same two families, so that selection
+#          can tell apart models a few queries apart: trajectory 07 with another scene seed (1) and town
+#          seeds 8, 10 and 11 (none in train or test)
 #   test:  trajectory 09, trajectory 02 (poses 3300-4661) and town seed 9 (never used for selection)
 #   test_SENSOR (split "sensors", not in the default list): test worlds 02 and town seed 9 seen by
 #          HDL-32E, VLP-16, OS1-64, OS1-128 and OS0-64 (`cctnet sim --sensor`), for `cctnet eval --lidar SENSOR`
@@ -111,6 +114,7 @@ make_real() {  # kitti_raw_0005 in KITTI layout with KISS-ICP odometry (pip inst
 }
 
 VAL_WORLDS="traj07_1_1101_s0 town_s7"
+VAL_MORE_WORLDS="traj07_1_1101_s1 town_s8 town_s10 town_s11"
 TRAIN_WORLDS="town_s1 traj06_1_1101_s0 town_s2 traj05_500_1600_s0 town_s3 town_s4 traj10_1_1201_s0 town_s5
               traj01_1_1101_s0 town_s6"
 DENSE_WORLDS="town10hz_s1 traj06_1_1101_s0_k1 town10hz_s2 traj05_500_1600_s0_k1 town10hz_s3 town10hz_s4
@@ -120,6 +124,7 @@ TEST_WORLDS="traj09_1_1591_s0 traj02_3300_4661_s0 town_s9"
 for split in $SPLITS; do
   case $split in
     val)   along 07 1 1101 0; town 7; link val $VAL_WORLDS ;;
+    val_more) along 07 1 1101 1; town 8; town 10; town 11; link val_more $VAL_MORE_WORLDS ;;
     train) town 1; along 06 1 1101 0; town 2; along 05 500 1600 0; town 3; town 4
            along 10 1 1201 0; town 5; along 01 1 1101 0; town 6
            link train $TRAIN_WORLDS ;;
@@ -145,11 +150,11 @@ for split in $SPLITS; do
              link_seen_by "$sensor" train $TRAIN_WORLDS
            done ;;
     real)  make_real ;;
-    link)  link val $VAL_WORLDS; link train $TRAIN_WORLDS; link test $TEST_WORLDS
+    link)  link val $VAL_WORLDS; link val_more $VAL_MORE_WORLDS; link train $TRAIN_WORLDS; link test $TEST_WORLDS
            link train_dense $DENSE_WORLDS
            for sensor in $WIDE_SENSORS; do
              link_seen_by "$sensor" val $VAL_WORLDS; link_seen_by "$sensor" train $TRAIN_WORLDS
            done ;;
-    *) echo "unknown split $split (val, train, train_dense, test, real, sensors, val_sensors, train_sensors, link)" >&2; exit 2 ;;
+    *) echo "unknown split $split (val, val_more, train, train_dense, test, real, sensors, val_sensors, train_sensors, link)" >&2; exit 2 ;;
   esac
 done

@@ -31,6 +31,7 @@ def test_make_training_data_script_parses_and_refuses_unknown_splits(tmp_path: P
     linked = subprocess.run(["bash", str(script), str(tmp_path), "link"], capture_output=True, text=True,
                             check=True)
     assert "val: 0 of 2 worlds linked" in linked.stdout  # nothing generated yet: empty splits
+    assert "val_more: 0 of 4 worlds linked" in linked.stdout
     assert "train_dense: 0 of 10 worlds linked" in linked.stdout
     assert "val_OS0-64: 0 of 2 worlds linked" in linked.stdout  # the wide-field splits are relinked too
     assert "train_OS0-64: 0 of 10 worlds linked" in linked.stdout
