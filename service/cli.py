@@ -317,14 +317,23 @@ def evaluate(split: str = typer.Option("datasets/test", help="dataset root (sequ
 
 def _write_pooled(per_sequence: list, out: Path) -> None:
     """The pooled table of a split of several sequences: OUT/pooled.txt and OUT/pooled.json."""
-    from model.evaluation.report import direction_breakdown, format_directions, format_pooled, pooled_rows
+    from model.evaluation.report import (
+        direction_breakdown,
+        format_directions,
+        format_nearest_frames,
+        format_pooled,
+        nearest_frame_breakdown,
+        pooled_rows,
+    )
 
     rows = pooled_rows(per_sequence)
     directions = direction_breakdown(per_sequence)
+    nearest = nearest_frame_breakdown(per_sequence)
     text = format_pooled(rows, f"all {len(per_sequence)} sequences, queries pooled")
-    text += "\n\n" + format_directions(directions)
+    text += "\n\n" + format_directions(directions) + "\n\n" + format_nearest_frames(nearest)
     (out / "pooled.txt").write_text(text + "\n")
-    (out / "pooled.json").write_text(json.dumps({"methods": rows, "directions": directions}, indent=2))
+    (out / "pooled.json").write_text(json.dumps({"methods": rows, "directions": directions,
+                                                 "nearest_frame": nearest}, indent=2))
     typer.echo(text)
 
 

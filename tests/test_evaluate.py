@@ -200,6 +200,9 @@ def test_cli_eval_end_to_end_on_tiny(tiny_data: Path, tmp_path: Path) -> None:
     directions = table["directions"]
     assert sum(directions["queries"]) == table["methods"][0]["queries_with_match"]
     assert min(directions["queries"]) > 0 and "Recall@1 by revisit direction" in result.output
+    nearest = table["nearest_frame"]
+    assert sum(nearest["queries"]) == table["methods"][0]["queries_with_match"]
+    assert "Recall@1 by nearest-frame distance" in result.output
     assert sweep["edges_movable_share"] == sorted(sweep["edges_movable_share"])
     for png in ("pr_curves.png", "recall_at_n.png", "trajectory.png", "recall_vs_movables.png"):
         assert (out / "00" / png).stat().st_size > 1000
@@ -366,6 +369,32 @@ def test_revisit_direction_from_the_nearest_earlier_frame_and_its_recall() -> No
     pooled = direction_breakdown([[result("a", [True, True, False])], [result("a", [False, True, True])]])
     assert pooled["queries"] == [4, 2] and pooled["recall_at_1"]["a"] == [0.75, 0.5]
     assert "reverse" in format_directions(pooled)
+
+
+def test_recall_grouped_by_the_distance_to_the_nearest_database_frame() -> None:
+    from model.evaluation.protocol import nearest_frame
+    from model.evaluation.report import MethodResult, format_nearest_frames, nearest_frame_breakdown
+
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, 0, 3] = [0.0, 3.0, 10.0, 6.5]
+    assert nearest_frame(poses, 3, np.arange(3)) == (1, 3.5)
+    assert nearest_frame(poses, 3, np.array([0, 2])) == (2, 3.5)
+
+    def result(name: str, correct: list[bool]) -> MethodResult:
+        # queries 1 m, 2.5 m, 3.5 m, 3.9 m and 9 m from their nearest database frame; one without a match
+        rows = [{"query": q, "correct": c, "has_match": True, "nearest_m": m}
+                for q, c, m in zip(range(5), correct, (1.0, 2.5, 3.5, 3.9, 9.0), strict=True)]
+        rows.append({"query": 9, "correct": False, "has_match": False})
+        return MethodResult(name, 0.0, 0.0, [], 0.0, 5, 6, top1=rows)
+
+    one = nearest_frame_breakdown([[result("a", [True, False, True, False, False])]])
+    assert one["edges_m"] == [0.0, 2.0, 3.0, 4.0, 8.0] and one["queries"] == [1, 1, 2, 0, 1]
+    assert one["recall_at_1"]["a"][:3] == [1.0, 0.0, 0.5] and math.isnan(one["recall_at_1"]["a"][3])
+    pooled = nearest_frame_breakdown([[result("a", [True, False, True, False, False])],
+                                      [result("a", [True, True, True, True, True])]], edges_m=(0.0, 3.0))
+    assert pooled["queries"] == [4, 6] and pooled["recall_at_1"]["a"] == [0.75, 4 / 6]
+    text = format_nearest_frames(one)
+    assert "0-2 m" in text and "3-4 m" in text and "4-8 m" not in text and ">=8 m" in text
 
 
 def test_fusion_weight_sweep_replays_the_recogniser_exactly(tiny_data: Path, tmp_path: Path) -> None:

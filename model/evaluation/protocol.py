@@ -122,5 +122,12 @@ def is_reverse_revisit(poses: np.ndarray, query: int, db: np.ndarray,
     from model.metrics import relative_yaw_deg
 
     poses = np.asarray(poses, dtype=np.float64)
-    nearest = db[int(np.argmin(np.linalg.norm(poses[db, :3, 3] - poses[query, :3, 3], axis=1)))]
+    nearest, _ = nearest_frame(poses, query, db)
     return bool(abs(float(relative_yaw_deg(poses[query], poses[nearest]))) > reverse_deg)
+
+
+def nearest_frame(poses: np.ndarray, query: int, db: np.ndarray) -> tuple[int, float]:
+    """The database frame nearest in position to query ``query`` and its distance (m)."""
+    distances = np.linalg.norm(np.asarray(poses)[db, :3, 3] - np.asarray(poses)[query, :3, 3], axis=1)
+    best = int(np.argmin(distances))
+    return int(db[best]), float(distances[best])

@@ -100,6 +100,55 @@ def format_directions(breakdown: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# Edges (m) of the query groups of ``nearest_frame_breakdown``; the last group is open-ended.
+NEAREST_FRAME_EDGES_M: tuple[float, ...] = (0.0, 2.0, 3.0, 4.0, 8.0)
+
+
+def nearest_frame_breakdown(per_sequence: list[list[MethodResult]],
+                            edges_m: tuple[float, ...] = NEAREST_FRAME_EDGES_M) -> dict[str, Any]:
+    """Recall@1 of each method over the counted queries grouped by the distance from the query to its nearest
+    database frame (``nearest_m`` of the protocol's rows), over every given sequence together.
+
+    Why: a revisit driven in the other lane lies 3-4 m from every earlier frame, so under a 4 m criterion
+    only the one frame beside the query counts, while one 1 m from a frame admits its neighbours too; the
+    groups tell a descriptor that misses places from one that misses the last metre.
+    {"edges_m": edges, "queries": [n per group], "recall_at_1": {method: [per group]}} (NaN where empty).
+    """
+    names = list(dict.fromkeys(r.name for results in per_sequence for r in results))
+    bounds = [*edges_m, math.inf]
+
+    def group_of(row: dict[str, Any]) -> int:
+        return next(g for g in range(len(edges_m)) if row["nearest_m"] < bounds[g + 1])
+
+    first = [results[0] for results in per_sequence if results]
+    counted = [group_of(r) for res in first for r in res.top1 if r["has_match"] and "nearest_m" in r]
+    out: dict[str, Any] = {"edges_m": list(edges_m),
+                           "queries": [counted.count(g) for g in range(len(edges_m))], "recall_at_1": {}}
+    for name in names:
+        hits: list[list[bool]] = [[] for _ in edges_m]
+        for results in per_sequence:
+            for res in results:
+                if res.name == name:
+                    for r in res.top1:
+                        if r["has_match"] and "nearest_m" in r:
+                            hits[group_of(r)].append(bool(r["correct"]))
+        out["recall_at_1"][name] = [float(np.mean(h)) if h else math.nan for h in hits]
+    return out
+
+
+def format_nearest_frames(breakdown: dict[str, Any]) -> str:
+    """``nearest_frame_breakdown`` as a plain-text table (groups without queries left out)."""
+    edges = breakdown["edges_m"]
+    keep = [g for g, n in enumerate(breakdown["queries"]) if n]
+    labels = [f"{edges[g]:g}-{edges[g + 1]:g} m" if g + 1 < len(edges) else f">={edges[g]:g} m" for g in keep]
+    head = f"{'Recall@1 by nearest-frame distance':36s} " + " ".join(f"{label:>9s}" for label in labels)
+    lines = [head, "-" * len(head),
+             f"{'queries':36s} " + " ".join(f"{breakdown['queries'][g]:9d}" for g in keep)]
+    for name, values in breakdown["recall_at_1"].items():
+        lines.append(f"{name:36s} " + " ".join(f"{values[g]:9.3f}" for g in keep))
+    return "\n".join(lines)
+
+
 def format_table(results: list[MethodResult], title: str = "") -> str:
     """A plain-text table of the headline numbers."""
     head = f"{'method':32s} {'R@1':>6s} {'R@1%':>6s} {'R@1%seq':>7s} {'AR@5':>6s} {'AR@10':>6s} " \
@@ -157,10 +206,14 @@ def write_results(results: list[MethodResult], out_dir: Path, config: EvalConfig
     directions = direction_breakdown([results])
     if directions["queries"][1]:  # only where some revisit runs in reverse
         table += "\n\n" + format_directions(directions)
+    nearest = nearest_frame_breakdown([results])
+    if sum(nearest["queries"]):
+        table += "\n\n" + format_nearest_frames(nearest)
     paths = {"table_txt": out_dir / "results.txt", "table_json": out_dir / "results.json",
              "curves_json": out_dir / "curves.json"}
     paths["table_txt"].write_text(table + "\n")
     paths["table_json"].write_text(json.dumps({"config": asdict(config), **extra, "directions": directions,
+                                               "nearest_frame": nearest,
                                                "methods": [r.summary() for r in results]}, indent=2))
     paths["curves_json"].write_text(json.dumps({r.name: {"precision": r.pr_precision, "recall": r.pr_recall,
                                                          "ar": r.ar} for r in results}))

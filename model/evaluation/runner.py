@@ -21,6 +21,7 @@ from model.evaluation.protocol import (
     Scorer,
     database_of,
     is_reverse_revisit,
+    nearest_frame,
     path_lengths,
     query_shifts,
 )
@@ -67,6 +68,7 @@ def evaluate_scorer(scorer: Scorer | Ranker, seq: CachedSequence, gt: GroundTrut
                "score": float(best)}
         if matched:
             row["reverse"] = is_reverse_revisit(seq.poses, i, db)
+            row["nearest_m"] = nearest_frame(seq.poses, i, db)[1]
         top1_rows.append(row)
         if matched:
             padded = np.zeros(max(config.top_n, depth), dtype=bool)
