@@ -9,9 +9,10 @@ Data flow for a range image ``[B, 1, H, W]``:
 2. **RTM**: the cascaded attention re-weighting of Eq. (7) on ``A_CCM`` -- channel attention (GAP, 1-D conv
    across channels, sigmoid), then spatial attention (channel mean+max, circular conv, sigmoid) -- followed by
    a 1x1 projection to ``d_model`` and one transformer encoder layer (multi-head self-attention + FFN) over
-   the W column tokens, *without positional encoding*. The paper's Fig. 5 is not available; we put the
-   re-weighting first because Eq. (7) applies ``F_RTM`` directly to ``A_CCM``, and self-attention after it
-   so that the tokens attend over features in which movable-object responses are already damped.
+   the W column tokens, *without positional encoding* (``relative_position_bias`` adds a circular one that
+   keeps the invariance: model/layers.py, ``CircularPositionBias``). The paper's Fig. 5 is not available; we
+   put the re-weighting first because Eq. (7) applies ``F_RTM`` directly to ``A_CCM``, and self-attention
+   after it so that the tokens attend over features in which movable-object responses are already damped.
    ``rtm=False`` (ablation) drops the re-weighting and keeps the plain transformer encoder layer.
 3. **Global descriptor** (Eq. 8): NetVLAD over the W tokens + MLP + L2 normalisation.
 
@@ -27,7 +28,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.layers import RangeAttention, build_ccm, check_input, transformer_layer
+from model.layers import (
+    CircularPositionBias,
+    RangeAttention,
+    build_ccm,
+    check_input,
+    encode_with_bias,
+    transformer_layer,
+)
 from model.net_config import ARCH_CCTNET, DEFAULT_RANGE_SCALE, CCTNetConfig
 from model.netvlad import DescriptorHead
 
@@ -47,11 +55,14 @@ class RangeTransformer(nn.Module):
         )
         self.proj = nn.Conv1d(in_channels, config.d_model, kernel_size=1)
         self.encoder = transformer_layer(config)
+        self.position_bias = CircularPositionBias(config.width) if config.relative_position_bias else None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.attention(x)
         tokens = self.proj(x.squeeze(2)).transpose(1, 2)  # [B, W, d_model]
-        return self.encoder(tokens).transpose(1, 2)
+        if self.position_bias is None:
+            return self.encoder(tokens).transpose(1, 2)
+        return encode_with_bias(self.encoder, tokens, self.position_bias(tokens.shape[1])).transpose(1, 2)
 
 
 class CCTNet(nn.Module):

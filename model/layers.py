@@ -202,8 +202,42 @@ def build_ccm(config: CCTNetConfig, single_column: bool = False) -> nn.Sequentia
     return nn.Sequential(*blocks)
 
 
+class CircularPositionBias(nn.Module):
+    """A learned additive attention bias by the circular column offset between two tokens.
+
+    Without positions, self-attention over the W column tokens sees a bag of columns: what lies at 10 deg
+    and at 170 deg from a column is the same to it, so the layout of a place around the sensor is lost.
+    ``bias[i, j] = table[(j - i) mod W]`` depends on the offset alone, so rolling the tokens (a yaw turn of
+    the scan) rolls the attention with them and the descriptor stays exactly yaw-invariant. The table starts
+    at zero: a network that gains the bias computes exactly what it computed before; training adds layout.
+    One table for all heads keeps the mask ``[W, W]`` (broadcast over batch and heads).
+    """
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.table = nn.Parameter(torch.zeros(width))
+        offsets = (torch.arange(width).unsqueeze(0) - torch.arange(width).unsqueeze(1)) % width
+        self.register_buffer("offsets", offsets, persistent=False)
+
+    def forward(self, tokens: int) -> torch.Tensor:
+        """The ``[W, W]`` float mask for ``tokens`` (= W) column tokens."""
+        if tokens != self.table.shape[0]:
+            raise ValueError(f"the position bias was built for {self.table.shape[0]} columns, got {tokens}")
+        return self.table[self.offsets]
+
+
+def encode_with_bias(layer: nn.TransformerEncoderLayer, tokens: torch.Tensor,
+                     bias: torch.Tensor) -> torch.Tensor:
+    """``layer(tokens, src_mask=bias)`` for the post-norm layer of ``transformer_layer``, computed from its
+    public parts: in eval mode the layer's own fused path returns NaN for an additive float mask with
+    negative entries (torch 2.13, CPU), so it is not used here. Equal to the layer's training-mode output."""
+    attended = layer.self_attn(tokens, tokens, tokens, attn_mask=bias, need_weights=False)[0]
+    x = layer.norm1(tokens + layer.dropout1(attended))
+    return layer.norm2(x + layer.dropout2(layer.linear2(layer.dropout(layer.activation(layer.linear1(x))))))
+
+
 def transformer_layer(config: CCTNetConfig) -> nn.TransformerEncoderLayer:
-    """One post-norm transformer encoder layer over column tokens (no positional encoding anywhere)."""
+    """One post-norm transformer encoder layer over column tokens (positions, if any, come as its mask)."""
     return nn.TransformerEncoderLayer(
         config.d_model, config.heads, config.ffn_dim, config.dropout, batch_first=True
     )

@@ -39,6 +39,9 @@ class CCTNetConfig:
         descriptor_dim: global descriptor size.
         spatial_kernel: width of the spatial-attention convolution (odd).
         range_scale: metres that map to 1.0 in ``prepare_input``.
+        relative_position_bias: (CCTNet) the self-attention over column tokens adds a learned bias by the
+            circular column offset between query and key token (``model.layers.CircularPositionBias``); the
+            descriptor stays exactly yaw-invariant, inputs must have ``width`` columns. Off = no positions.
     """
 
     arch: str = ARCH_CCTNET
@@ -55,6 +58,7 @@ class CCTNetConfig:
     descriptor_dim: int = 256
     spatial_kernel: int = 7
     range_scale: float = DEFAULT_RANGE_SCALE
+    relative_position_bias: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ccm_channels", tuple(int(c) for c in self.ccm_channels))

@@ -39,6 +39,8 @@ from model.scan_cache import CachedSequence, cache_sequence, find_sequences, wai
 if TYPE_CHECKING:  # torch is imported lazily at run time
     import torch
 
+    from model.net_config import CCTNetConfig
+
 LOSSES = ("overlap", "overlap_cosine", "overlap_listwise", "triplet", "triplet_all")
 TRIPLET_LOSSES = ("triplet", "triplet_all")
 PAIRS = ("query_reference", "all")
@@ -126,7 +128,13 @@ class TrainConfig:
         hard_refresh_every: steps between re-encoding every training frame into the descriptor bank that
             hard negatives are mined from (the batch's own descriptors update it after every step too).
         init_from: a checkpoint (shipped format) whose weights start a fresh run (fine-tuning, lr drops);
-            its ``model`` config must match.
+            its ``model`` config must match, except that a run may add ``relative_position_bias`` to a model
+            without it (the bias starts at zero, so the run starts from the same descriptors).
+        position_bias_lr_factor: the learning rate of the position-bias table
+            (``model.relative_position_bias``) as a multiple of ``lr``. Adam moves a parameter by about the
+            learning rate a step, so at a fine-tune's 1e-4 a zero table would reach 0.06 in 600 steps, where
+            a bias changes the attention only from about 1 (the shipped model's attention over columns is
+            near-uniform: largest weight 0.0023 of 900 columns).
         ema_decay: 0 = off; otherwise keep an exponential moving average of the weights (beyond the paper),
             ``ema = d * ema + (1 - d) * weights`` after every step, and validate and save ``best.pt`` from
             it. Fine-tunes swing by several points of val Recall@1 between checkpoints; the average is the
@@ -175,6 +183,7 @@ class TrainConfig:
     device: str = "auto"
     init_from: str = ""
     ema_decay: float = 0.0
+    position_bias_lr_factor: float = 100.0
     group_size: int = 1
     pairs: str = "query_reference"
     lr_schedule: str = "constant"
@@ -193,6 +202,8 @@ class TrainConfig:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if len(self.mix) != 3 or min(self.mix) < 0 or sum(self.mix) <= 0:
             raise ValueError(f"mix needs three non-negative shares, got {self.mix}")
+        if self.position_bias_lr_factor <= 0:
+            raise ValueError(f"position_bias_lr_factor must be positive, got {self.position_bias_lr_factor}")
         if self.steps < 1 or self.batch < 2 or self.lr <= 0 or self.frame_stride < 1 or self.group_size < 1:
             raise ValueError("need steps >= 1, batch >= 2, lr > 0, frame_stride >= 1, group_size >= 1")
         if not 0.0 <= self.hard_share <= 1.0 or self.hard_pool < 1 or self.hard_refresh_every < 1:
@@ -503,6 +514,36 @@ def learning_rate(config: TrainConfig, step: int) -> float:
     return config.lr_min + 0.5 * (config.lr - config.lr_min) * (1.0 + math.cos(math.pi * progress))
 
 
+LR_FACTOR = "lr_factor"  # each optimiser group's multiple of the scheduled learning rate
+POSITION_BIAS_KEY = "rtm.position_bias.table"
+
+
+def parameter_groups(net: torch.nn.Module, config: TrainConfig) -> list[dict[str, Any]]:
+    """The optimiser's groups: the position-bias table (if any) at ``position_bias_lr_factor``, the rest
+    at 1."""
+    named = dict(net.named_parameters())
+    bias = [named.pop(POSITION_BIAS_KEY)] if POSITION_BIAS_KEY in named else []
+    groups = [{"params": list(named.values()), LR_FACTOR: 1.0}]
+    if bias:
+        groups.append({"params": bias, LR_FACTOR: config.position_bias_lr_factor})
+    return groups
+
+
+def load_start_weights(net: torch.nn.Module, run_config: CCTNetConfig, start: Any, source: str) -> None:
+    """``init_from``'s weights into the run's network; a run may add the position bias (zero) to a model
+    that had none, any other difference of the model configs is a ValueError."""
+    with_bias = replace(start.config, relative_position_bias=True)
+    if start.config == run_config:
+        net.load_state_dict(start.net.state_dict())
+    elif with_bias == run_config:
+        missing, unexpected = net.load_state_dict(start.net.state_dict(), strict=False)
+        if missing != [POSITION_BIAS_KEY] or unexpected:
+            raise ValueError(f"init_from {source}: weights do not match (missing {missing}, "
+                             f"extra {unexpected})")
+    else:
+        raise ValueError(f"init_from {source}: model config differs from the run's")
+
+
 def refresh_banks(encoder: NetEncoder, sequences: list[TrainingSequence], batch: int) -> None:
     """Encode every training frame with the current network (eval mode) into its sequence's bank."""
     for ts in sequences:
@@ -666,17 +707,14 @@ def train(config: TrainConfig) -> TrainResult:
 
     model_cfg = CCTNetConfig.from_dict({"height": spec.beams, "width": spec.width, **config.model})
     net = build_model(model_cfg).to(device)
-    optimiser = torch.optim.Adam(net.parameters(), lr=config.lr)
+    optimiser = torch.optim.Adam(parameter_groups(net, config), lr=config.lr)
     sampler = BatchSampler(prepared, config, rng)
     encoder = NetEncoder(net, spec, device, config.name)
 
     if config.init_from and state is None:
         from model.checkpoint import load_model
 
-        start_model = load_model(config.init_from, device=device)
-        if start_model.config != model_cfg:
-            raise ValueError(f"init_from {config.init_from}: model config differs from the run's")
-        net.load_state_dict(start_model.net.state_dict())
+        load_start_weights(net, model_cfg, load_model(config.init_from, device=device), config.init_from)
     # The averaged weights are what validation scores and best.pt holds; without EMA, the weights themselves.
     ema_net = copy.deepcopy(net).eval() if config.ema_decay > 0 else None
     selected_net = ema_net if ema_net is not None else net
@@ -740,7 +778,7 @@ def train(config: TrainConfig) -> TrainResult:
             if config.hard_share > 0 and (step % config.hard_refresh_every == 0 or prepared[0].bank is None):
                 refresh_banks(encoder, prepared, BANK_BATCH)
             for group in optimiser.param_groups:
-                group["lr"] = learning_rate(config, step)
+                group["lr"] = learning_rate(config, step) * group[LR_FACTOR]
             q_img, r_img, overlap, full_overlap = sampler.sample()
             x = prepare_input(np.concatenate([q_img, r_img]), model_cfg.range_scale).to(device)
             desc = net(x)

@@ -25,6 +25,7 @@ VARIANTS = {
     "cctnet": TINY,
     "cctnet_rtm_off": replace(TINY, rtm=False),
     "overlap_transformer": replace(TINY, arch="overlap_transformer"),
+    "cctnet_position_bias": replace(TINY, relative_position_bias=True),
 }
 SHIFTS = (1, 7, 23, WIDTH - 1)
 
@@ -96,6 +97,33 @@ def test_descriptor_is_yaw_invariant_and_features_equivariant(variant, height):
     d_desc, d_feat = _max_roll_difference(replace(VARIANTS[variant], height=height))
     assert d_desc < 1e-5
     assert d_feat < 1e-4
+
+
+def test_position_bias_keeps_yaw_invariance_and_starts_as_no_bias():
+    from model.layers import encode_with_bias
+
+    config = replace(TINY, relative_position_bias=True)
+    net = calibrated(config)
+    plain = build_model(TINY).eval()
+    loaded = plain.load_state_dict(net.state_dict(), strict=False)
+    assert loaded.unexpected_keys == ["rtm.position_bias.table"] and not loaded.missing_keys
+    x = _image(config.height)
+    with torch.no_grad():
+        torch.testing.assert_close(net(x), plain(x), rtol=0, atol=1e-6)  # a zero table changes nothing
+        net.rtm.position_bias.table.copy_(torch.randn(WIDTH, generator=torch.Generator().manual_seed(0)) * 3)
+        desc, feats = net(x), net.forward_features(x)
+        assert (desc - plain(x)).abs().max().item() > 1e-3  # the bias is used ...
+        for k in SHIFTS:  # ... and depends on the column offset alone
+            xr = torch.roll(x, k, dims=-1)
+            assert (net(xr) - desc).abs().max().item() < 1e-5
+            assert (net.forward_features(xr) - torch.roll(feats, k, -1)).abs().max().item() < 1e-4
+        with pytest.raises(ValueError, match="built for 48 columns"):
+            net(_image(config.height, width=WIDTH + 2))
+    # the layer computed from its parts is the layer itself (training mode, no dropout)
+    layer = net.rtm.encoder.train()
+    tokens = torch.randn(2, WIDTH, config.d_model)
+    bias = net.rtm.position_bias(WIDTH).detach()
+    torch.testing.assert_close(encode_with_bias(layer, tokens, bias), layer(tokens, src_mask=bias))
 
 
 @pytest.mark.parametrize("height", [64, 32, 16])

@@ -389,7 +389,7 @@ def test_recall_grouped_by_the_distance_to_the_nearest_database_frame() -> None:
 
     one = nearest_frame_breakdown([[result("a", [True, False, True, False, False])]])
     assert one["edges_m"] == [0.0, 2.0, 3.0, 4.0, 8.0] and one["queries"] == [1, 1, 2, 0, 1]
-    assert one["recall_at_1"]["a"][:3] == [1.0, 0.0, 0.5] and math.isnan(one["recall_at_1"]["a"][3])
+    assert one["recall_at_1"]["a"] == [1.0, 0.0, 0.5, None, 0.0]
     pooled = nearest_frame_breakdown([[result("a", [True, False, True, False, False])],
                                       [result("a", [True, True, True, True, True])]], edges_m=(0.0, 3.0))
     assert pooled["queries"] == [4, 6] and pooled["recall_at_1"]["a"] == [0.75, 4 / 6]

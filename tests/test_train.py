@@ -205,6 +205,15 @@ def test_init_from_starts_with_the_given_weights(tiny_data: Path, tmp_path: Path
     with pytest.raises(ValueError, match="model config differs"):
         train(config(tiny_data, tmp_path / "c", steps=1, init_from=str(first.run_dir / "best.pt"),
                      model={**TINY_MODEL, "d_model": 8}))
+    # a run may add the position bias to a model without it: same weights, a zero table, its own rate
+    biased = train(config(tiny_data, tmp_path / "d", steps=1, lr=1e-12, init_from=start,
+                          model={**TINY_MODEL, "relative_position_bias": True}, position_bias_lr_factor=7.0))
+    state = torch.load(biased.run_dir / "last.pt", weights_only=False)
+    for key, value in source.items():
+        if value.is_floating_point() and "running" not in key:
+            torch.testing.assert_close(state["net"][key], value, rtol=1e-5, atol=1e-6)
+    assert state["net"]["rtm.position_bias.table"].abs().max().item() < 1e-9
+    assert [g["lr_factor"] for g in state["optimiser"]["param_groups"]] == [1.0, 7.0]
 
 
 def test_grouped_sampler_pairs_queries_at_one_place() -> None:

@@ -112,7 +112,8 @@ def nearest_frame_breakdown(per_sequence: list[list[MethodResult]],
     Why: a revisit driven in the other lane lies 3-4 m from every earlier frame, so under a 4 m criterion
     only the one frame beside the query counts, while one 1 m from a frame admits its neighbours too; the
     groups tell a descriptor that misses places from one that misses the last metre.
-    {"edges_m": edges, "queries": [n per group], "recall_at_1": {method: [per group]}} (NaN where empty).
+    {"edges_m": edges, "queries": [n per group], "recall_at_1": {method: [per group]}} (None where empty,
+    so that the JSON stays strict).
     """
     names = list(dict.fromkeys(r.name for results in per_sequence for r in results))
     bounds = [*edges_m, math.inf]
@@ -132,7 +133,7 @@ def nearest_frame_breakdown(per_sequence: list[list[MethodResult]],
                     for r in res.top1:
                         if r["has_match"] and "nearest_m" in r:
                             hits[group_of(r)].append(bool(r["correct"]))
-        out["recall_at_1"][name] = [float(np.mean(h)) if h else math.nan for h in hits]
+        out["recall_at_1"][name] = [float(np.mean(h)) if h else None for h in hits]
     return out
 
 
@@ -145,7 +146,8 @@ def format_nearest_frames(breakdown: dict[str, Any]) -> str:
     lines = [head, "-" * len(head),
              f"{'queries':36s} " + " ".join(f"{breakdown['queries'][g]:9d}" for g in keep)]
     for name, values in breakdown["recall_at_1"].items():
-        lines.append(f"{name:36s} " + " ".join(f"{values[g]:9.3f}" for g in keep))
+        lines.append(f"{name:36s} " + " ".join(f"{values[g]:9.3f}" if values[g] is not None else f"{'-':>9s}"
+                                                for g in keep))
     return "\n".join(lines)
 
 
