@@ -15,8 +15,9 @@ TINY_SPEC = LidarSpec("tiny-16", beams=16, width=64, fov_up_deg=10.0, fov_down_d
 TINY_GEOMETRY = TINY_SPEC.to_dict()
 
 
-def make_checkpoint(path: Path, seed: int = 0) -> Path:
-    """A tiny CCTNet (16x64 input) with random weights; encodes a batch in milliseconds on a CPU."""
+def make_checkpoint(path: Path, seed: int = 0, position_bias: bool = False) -> Path:
+    """A tiny CCTNet (16x64 input) with random weights; encodes a batch in milliseconds on a CPU.
+    ``position_bias``: with the circular position bias, its table random (not the zero it starts at)."""
     import torch
 
     from model.cctnet import CCTNetConfig, build_model
@@ -25,9 +26,11 @@ def make_checkpoint(path: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     cfg = CCTNetConfig(height=TINY_SPEC.beams, width=TINY_SPEC.width,
                        ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16, heads=2, ffn_dim=32,
-                       netvlad_clusters=8, descriptor_dim=32)
+                       netvlad_clusters=8, descriptor_dim=32, relative_position_bias=position_bias)
     net = build_model(cfg)
     with torch.no_grad():
+        if position_bias:
+            net.rtm.position_bias.table.normal_(0.0, 2.0)
         # At init the CCM output is ~0.02 in magnitude and the projection's random bias drowns it, so every
         # scan would get the same descriptor (cos ~ 1 - 1e-7). Without the bias, scans stay distinguishable.
         net.rtm.proj.bias.zero_()

@@ -10,10 +10,11 @@ from service.config import Settings
 from tests.service_util import make_checkpoint, synthetic_scan
 
 
-def test_onnx_encoder_matches_torch(tmp_path):
+@pytest.mark.parametrize("position_bias", [False, True])
+def test_onnx_encoder_matches_torch(tmp_path, position_bias):
     from model.onnx_encoder import OnnxEncoder
 
-    loaded = load_model(make_checkpoint(tmp_path / "m.pt"))
+    loaded = load_model(make_checkpoint(tmp_path / "m.pt", position_bias=position_bias))
     images = np.random.default_rng(0).uniform(-1, 40, (3, *loaded.spec.shape)).astype(np.float32)
     d_torch, f_torch = loaded.encode(images)
     d_onnx, f_onnx = OnnxEncoder(loaded).encode(images)
