@@ -78,6 +78,8 @@ class CCTNetConfig:
             raise ValueError(f"spatial_kernel must be a positive odd number, got {self.spatial_kernel}")
         if self.range_scale <= 0:
             raise ValueError(f"range_scale must be positive, got {self.range_scale}")
+        if self.relative_position_bias and self.arch != ARCH_CCTNET:
+            raise ValueError(f"relative_position_bias is a CCTNet option; arch {self.arch!r} has none")
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)

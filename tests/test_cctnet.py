@@ -221,6 +221,10 @@ def test_config_round_trip_and_validation():
         CCTNetConfig(d_model=30, heads=4)
     with pytest.raises(ValueError, match="ccm_channels"):
         CCTNetConfig(ccm_channels=(4, 4))
+    with pytest.raises(ValueError, match="CCTNet option"):
+        CCTNetConfig(arch="overlap_transformer", relative_position_bias=True)
+    biased = replace(TINY, relative_position_bias=True)
+    assert CCTNetConfig.from_dict(biased.to_dict()) == biased
 
 
 @pytest.mark.parametrize("variant", ["cctnet", "overlap_transformer"])
