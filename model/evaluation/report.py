@@ -127,12 +127,10 @@ def nearest_frame_breakdown(per_sequence: list[list[MethodResult]],
                            "queries": [counted.count(g) for g in range(len(edges_m))], "recall_at_1": {}}
     for name in names:
         hits: list[list[bool]] = [[] for _ in edges_m]
-        for results in per_sequence:
-            for res in results:
-                if res.name == name:
-                    for r in res.top1:
-                        if r["has_match"] and "nearest_m" in r:
-                            hits[group_of(r)].append(bool(r["correct"]))
+        rows = [r for results in per_sequence for res in results if res.name == name for r in res.top1
+                if r["has_match"] and "nearest_m" in r]
+        for r in rows:
+            hits[group_of(r)].append(bool(r["correct"]))
         out["recall_at_1"][name] = [float(np.mean(h)) if h else None for h in hits]
     return out
 
