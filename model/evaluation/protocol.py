@@ -119,15 +119,20 @@ def is_reverse_revisit(poses: np.ndarray, query: int, db: np.ndarray,
                        reverse_deg: float = REVERSE_HEADING_DEG) -> bool:
     """Whether query ``query`` revisits its place in reverse: its database frame ``db`` nearest in position
     faces more than ``reverse_deg`` away from it (headings from the poses seen from above)."""
+    return faces_away(poses, query, nearest_frame(poses, query, db)[0], reverse_deg)
+
+
+def faces_away(poses: np.ndarray, query: int, frame: int, reverse_deg: float = REVERSE_HEADING_DEG) -> bool:
+    """Whether frame ``frame`` faces more than ``reverse_deg`` away from query ``query`` (seen from above)."""
     from model.metrics import relative_yaw_deg
 
     poses = np.asarray(poses, dtype=np.float64)
-    nearest, _ = nearest_frame(poses, query, db)
-    return bool(abs(float(relative_yaw_deg(poses[query], poses[nearest]))) > reverse_deg)
+    return bool(abs(float(relative_yaw_deg(poses[query], poses[frame]))) > reverse_deg)
 
 
 def nearest_frame(poses: np.ndarray, query: int, db: np.ndarray) -> tuple[int, float]:
     """The database frame nearest in position to query ``query`` and its distance (m)."""
-    distances = np.linalg.norm(np.asarray(poses)[db, :3, 3] - np.asarray(poses)[query, :3, 3], axis=1)
+    positions = np.asarray(poses)[:, :3, 3]
+    distances = np.linalg.norm(positions[db] - positions[query], axis=1)
     best = int(np.argmin(distances))
     return int(db[best]), float(distances[best])

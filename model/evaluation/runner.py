@@ -20,7 +20,7 @@ from model.evaluation.protocol import (
     Ranker,
     Scorer,
     database_of,
-    is_reverse_revisit,
+    faces_away,
     nearest_frame,
     path_lengths,
     query_shifts,
@@ -67,8 +67,8 @@ def evaluate_scorer(scorer: Scorer | Ranker, seq: CachedSequence, gt: GroundTrut
         row = {"query": i, "match": int(ranked[0]), "correct": bool(correct[0]), "has_match": matched,
                "score": float(best)}
         if matched:
-            row["reverse"] = is_reverse_revisit(seq.poses, i, db)
-            row["nearest_m"] = nearest_frame(seq.poses, i, db)[1]
+            nearest, row["nearest_m"] = nearest_frame(seq.poses, i, db)
+            row["reverse"] = faces_away(seq.poses, i, nearest)
         top1_rows.append(row)
         if matched:
             padded = np.zeros(max(config.top_n, depth), dtype=bool)
