@@ -14,12 +14,14 @@ Data flow for a range image ``[B, 1, H, W]``:
    put the re-weighting first because Eq. (7) applies ``F_RTM`` directly to ``A_CCM``, and self-attention
    after it so that the tokens attend over features in which movable-object responses are already damped.
    ``rtm=False`` (ablation) drops the re-weighting and keeps the plain transformer encoder layer.
-3. **Global descriptor** (Eq. 8): NetVLAD over the W tokens + MLP + L2 normalisation.
+3. **Global descriptor** (Eq. 8): NetVLAD over the W tokens + MLP + L2 normalisation; with
+   ``azimuth_spectrum_bins`` the magnitudes of the tokens' DFT over azimuth are appended (model/spectrum.py).
 
 Column-shift equivariance holds exactly in steps 1-2 (circular padding, shift-invariant pooling in the
 attentions, self-attention without positions is permutation-equivariant, norms act per token or per
-channel), and NetVLAD's sum over tokens makes the descriptor yaw-invariant. ``forward_features`` returns
-the equivariant column features ``[B, d_model, W]`` used for yaw estimation (model/yaw.py).
+channel), and NetVLAD's sum over tokens (and the spectrum's magnitudes) make the descriptor yaw-invariant.
+``forward_features`` returns the equivariant column features ``[B, d_model, W]`` used for yaw estimation
+(model/yaw.py).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from model.layers import (
 )
 from model.net_config import ARCH_CCTNET, DEFAULT_RANGE_SCALE, CCTNetConfig
 from model.netvlad import DescriptorHead
+from model.spectrum import descriptor_with_spectrum
 
 
 class RangeTransformer(nn.Module):
@@ -81,8 +84,12 @@ class CCTNet(nn.Module):
         return self.rtm(self.ccm(x))
 
     def forward_head(self, features: torch.Tensor) -> torch.Tensor:
-        """Column features ``[B, d_model, W]`` -> L2-normalised descriptors ``[B, descriptor_dim]``."""
-        return self.head(features)
+        """Column features ``[B, d_model, W]`` -> L2-normalised descriptors ``[B, output_dim]``."""
+        descriptor = self.head(features)
+        if not self.config.azimuth_spectrum_bins:
+            return descriptor
+        return descriptor_with_spectrum(descriptor, features, self.config.azimuth_spectrum_bins,
+                                        self.config.azimuth_spectrum_weight)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.forward_head(self.forward_features(x))

@@ -115,7 +115,7 @@ class LoadedModel:
             raise ValueError(f"expected range images [B, {self.spec.beams}, {self.spec.width}], got {shape}")
         if shape[0] == 0:
             return (
-                np.zeros((0, self.config.descriptor_dim), dtype=np.float32),
+                np.zeros((0, self.config.output_dim), dtype=np.float32),
                 np.zeros((0, self.config.d_model, self.spec.width), dtype=np.float32),
             )
         descriptors, features = [], []

@@ -42,6 +42,11 @@ class CCTNetConfig:
         relative_position_bias: (CCTNet) the self-attention over column tokens adds a learned bias by the
             circular column offset between query and key token (``model.layers.CircularPositionBias``); the
             descriptor stays exactly yaw-invariant, inputs must have ``width`` columns. Off = no positions.
+        azimuth_spectrum_bins: (CCTNet) append the magnitudes of DFT bins 1..K of the column features over
+            azimuth to the descriptor (``model.spectrum``): layout around the sensor, exactly yaw-invariant,
+            no weights. 0 = off (the paper's descriptor).
+        azimuth_spectrum_weight: the spectrum's weight w in the descriptor cosine, (cos_netvlad + w *
+            cos_spectrum) / (1 + w).
     """
 
     arch: str = ARCH_CCTNET
@@ -59,6 +64,8 @@ class CCTNetConfig:
     spatial_kernel: int = 7
     range_scale: float = DEFAULT_RANGE_SCALE
     relative_position_bias: bool = False
+    azimuth_spectrum_bins: int = 0
+    azimuth_spectrum_weight: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ccm_channels", tuple(int(c) for c in self.ccm_channels))
@@ -80,6 +87,18 @@ class CCTNetConfig:
             raise ValueError(f"range_scale must be positive, got {self.range_scale}")
         if self.relative_position_bias and self.arch != ARCH_CCTNET:
             raise ValueError(f"relative_position_bias is a CCTNet option; arch {self.arch!r} has none")
+        if not 0 <= self.azimuth_spectrum_bins <= self.width // 2:
+            raise ValueError(f"azimuth_spectrum_bins must be in [0, {self.width // 2}], "
+                             f"got {self.azimuth_spectrum_bins}")
+        if self.azimuth_spectrum_bins and self.arch != ARCH_CCTNET:
+            raise ValueError(f"azimuth_spectrum_bins is a CCTNet option; arch {self.arch!r} has none")
+        if not self.azimuth_spectrum_weight > 0:
+            raise ValueError(f"azimuth_spectrum_weight must be positive, got {self.azimuth_spectrum_weight}")
+
+    @property
+    def output_dim(self) -> int:
+        """Length of the descriptor the model emits: the NetVLAD + MLP part and the azimuth spectrum."""
+        return self.descriptor_dim + self.d_model * self.azimuth_spectrum_bins
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)

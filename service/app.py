@@ -50,7 +50,7 @@ def load_state(state: ServiceState) -> None:
     state.encoder = BatchEncoder(runner, settings.batch_max_size, settings.batch_max_wait_ms / 1000.0,
                                  on_batch=state.metrics.batch_size.observe, threads=settings.torch_threads)
     state.encoder.start()
-    state.indexes = IndexRegistry(int(state.model.config.descriptor_dim), settings.hnsw_m,
+    state.indexes = IndexRegistry(int(state.model.config.output_dim), settings.hnsw_m,
                                   settings.hnsw_ef_search, settings.bev_grid_cache_per_map,
                                   settings.bev_config().cells, settings.alignment_cache_per_map,
                                   settings.verification_cache_per_map)

@@ -15,9 +15,10 @@ TINY_SPEC = LidarSpec("tiny-16", beams=16, width=64, fov_up_deg=10.0, fov_down_d
 TINY_GEOMETRY = TINY_SPEC.to_dict()
 
 
-def make_checkpoint(path: Path, seed: int = 0, position_bias: bool = False) -> Path:
+def make_checkpoint(path: Path, seed: int = 0, position_bias: bool = False, spectrum_bins: int = 0) -> Path:
     """A tiny CCTNet (16x64 input) with random weights; encodes a batch in milliseconds on a CPU.
-    ``position_bias``: with the circular position bias, its table random (not the zero it starts at)."""
+    ``position_bias``: with the circular position bias, its table random (not the zero it starts at).
+    ``spectrum_bins``: the descriptor has the azimuth spectrum of that many bins appended (weight 3)."""
     import torch
 
     from model.cctnet import CCTNetConfig, build_model
@@ -26,7 +27,8 @@ def make_checkpoint(path: Path, seed: int = 0, position_bias: bool = False) -> P
     torch.manual_seed(seed)
     cfg = CCTNetConfig(height=TINY_SPEC.beams, width=TINY_SPEC.width,
                        ccm_channels=(4, 4, 8, 8, 8, 8, 8, 8, 8), d_model=16, heads=2, ffn_dim=32,
-                       netvlad_clusters=8, descriptor_dim=32, relative_position_bias=position_bias)
+                       netvlad_clusters=8, descriptor_dim=32, relative_position_bias=position_bias,
+                       azimuth_spectrum_bins=spectrum_bins, azimuth_spectrum_weight=3.0)
     net = build_model(cfg)
     with torch.no_grad():
         if position_bias:

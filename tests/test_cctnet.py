@@ -26,6 +26,7 @@ VARIANTS = {
     "cctnet_rtm_off": replace(TINY, rtm=False),
     "overlap_transformer": replace(TINY, arch="overlap_transformer"),
     "cctnet_position_bias": replace(TINY, relative_position_bias=True),
+    "cctnet_spectrum": replace(TINY, azimuth_spectrum_bins=3, azimuth_spectrum_weight=2.0),
 }
 SHIFTS = (1, 7, 23, WIDTH - 1)
 
@@ -124,6 +125,42 @@ def test_position_bias_keeps_yaw_invariance_and_starts_as_no_bias():
     tokens = torch.randn(2, WIDTH, config.d_model)
     bias = net.rtm.position_bias(WIDTH).detach()
     torch.testing.assert_close(encode_with_bias(layer, tokens, bias), layer(tokens, src_mask=bias))
+
+
+def test_spectrum_term_is_the_weighted_dft_magnitude_beside_the_netvlad_descriptor():
+    config = VARIANTS["cctnet_spectrum"]
+    assert config.output_dim == TINY.descriptor_dim + TINY.d_model * 3
+    net = calibrated(config)
+    plain = build_model(TINY).eval()
+    assert not plain.load_state_dict(net.state_dict()).missing_keys  # the term has no weights
+    x = _image(config.height)
+    with torch.no_grad():
+        out, netvlad, feats = net(x), plain(x), net.forward_features(x)
+    assert out.shape == (2, config.output_dim)
+    weight = config.azimuth_spectrum_weight
+    torch.testing.assert_close(out[:, :TINY.descriptor_dim], netvlad / np.sqrt(1 + weight))
+    magnitudes = torch.fft.rfft(feats, dim=-1).abs()[:, :, 1:4].flatten(1)  # bins 1..3, channel-major
+    expected = torch.nn.functional.normalize(magnitudes, dim=1) * np.sqrt(weight / (1 + weight))
+    torch.testing.assert_close(out[:, TINY.descriptor_dim:], expected, rtol=1e-4, atol=1e-5)
+    # the cosine of two outputs is the weighted mean of the two terms' cosines
+    spectra = torch.nn.functional.normalize(magnitudes, dim=1)
+    cos = (out[0] @ out[1]).item()
+    parts = (netvlad[0] @ netvlad[1]).item() + weight * (spectra[0] @ spectra[1]).item()
+    assert cos == pytest.approx(parts / (1 + weight), abs=1e-5)
+
+
+def test_spectrum_config_is_validated():
+    with pytest.raises(ValueError, match="azimuth_spectrum_bins must be in"):
+        replace(TINY, azimuth_spectrum_bins=WIDTH // 2 + 1)
+    with pytest.raises(ValueError, match="azimuth_spectrum_bins must be in"):
+        replace(TINY, azimuth_spectrum_bins=-1)
+    with pytest.raises(ValueError, match="CCTNet option"):
+        replace(TINY, arch="overlap_transformer", azimuth_spectrum_bins=2)
+    with pytest.raises(ValueError, match="weight must be positive"):
+        replace(TINY, azimuth_spectrum_bins=2, azimuth_spectrum_weight=0.0)
+    config = VARIANTS["cctnet_spectrum"]
+    assert CCTNetConfig.from_dict(config.to_dict()) == config
+    assert TINY.output_dim == TINY.descriptor_dim
 
 
 @pytest.mark.parametrize("height", [64, 32, 16])

@@ -10,11 +10,12 @@ from service.config import Settings
 from tests.service_util import make_checkpoint, synthetic_scan
 
 
-@pytest.mark.parametrize("position_bias", [False, True])
-def test_onnx_encoder_matches_torch(tmp_path, position_bias):
+@pytest.mark.parametrize(("position_bias", "spectrum_bins"), [(False, 0), (True, 0), (False, 4)])
+def test_onnx_encoder_matches_torch(tmp_path, position_bias, spectrum_bins):
     from model.onnx_encoder import OnnxEncoder
 
-    loaded = load_model(make_checkpoint(tmp_path / "m.pt", position_bias=position_bias))
+    loaded = load_model(make_checkpoint(tmp_path / "m.pt", position_bias=position_bias,
+                                        spectrum_bins=spectrum_bins))
     images = np.random.default_rng(0).uniform(-1, 40, (3, *loaded.spec.shape)).astype(np.float32)
     d_torch, f_torch = loaded.encode(images)
     d_onnx, f_onnx = OnnxEncoder(loaded).encode(images)

@@ -412,6 +412,22 @@ def test_keyframe_error_paths_write_nothing(client):
 
 
 # ----------------------------------------------------------------------------------------------- query
+def test_a_model_with_the_azimuth_spectrum_serves_its_longer_descriptor(tmp_path):
+    """The index, /v1/model and /v1/descriptors take the model's output size, not the NetVLAD part's."""
+    model_path = make_checkpoint(tmp_path / "spectrum.pt", spectrum_bins=4)
+    with TestClient(create_app(_settings(tmp_path, model_path))) as client:
+        dim = client.get("/v1/model").json()["descriptor_dim"]
+        assert dim == 32 + 16 * 4
+        r = client.post("/v1/descriptors", content=synthetic_scan(3).tobytes(),
+                        headers={"content-type": "application/octet-stream"})
+        assert len(r.json()["descriptor"]) == dim
+        _map(client)
+        ids = [_add(client, s, x=10 * s)["id"] for s in range(4)]
+        for s in range(4):
+            top = _query(client, synthetic_scan(s), k=2, rerank=False, min_separation_m=0).json()["hits"][0]
+            assert top["keyframe_id"] == ids[s] and top["similarity"] == pytest.approx(1.0, abs=1e-5)
+
+
 @pytest.mark.parametrize("stored_features", [True, False])
 def test_query_returns_the_inserted_scan_first_with_yaw(client, stored_features):
     # The descriptor path (rerank=false: tests/test_rerank_service.py covers re-ranking): the yaw comes from

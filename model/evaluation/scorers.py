@@ -33,7 +33,7 @@ class NetworkScorer:
         self.shifts = query_shifts(seq, config)
         n = len(seq)
         start = time.perf_counter()
-        self.db = np.zeros((n, model.config.descriptor_dim), dtype=np.float32)
+        self.db = np.zeros((n, model.config.output_dim), dtype=np.float32)
         self.query = self.db if self.shifts is None else np.zeros_like(self.db)
         for lo in tqdm(range(0, n, ENCODE_BATCH), desc=f"encode {self.name}", unit="batch",
                        disable=not progress):

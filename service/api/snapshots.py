@@ -46,7 +46,7 @@ async def import_map(request: Request, state: State, _: AdminAccess,
     keyframes and closures are one transaction. A snapshot of another model is imported with
     ``needs_reembed``. 404 ``map_not_found`` when an admin deleted the new map before the import finished."""
     archive = await read_body(request, state.settings.max_import_bytes)
-    target = ImportTarget(state.settings, state.model.checksum, int(state.model.config.descriptor_dim),
+    target = ImportTarget(state.settings, state.model.checksum, int(state.model.config.output_dim),
                           int(state.model.config.d_model), lambda spec: maps.check_geometry(state, spec),
                           lambda spec: maps.image_spec(state, spec))
     plan = await run_in_threadpool(prepare_import, archive, name, target)  # CPU-bound: off the event loop

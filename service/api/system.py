@@ -48,5 +48,5 @@ async def model_info(state: State, _: ReadAccess) -> ModelInfo:
     """The loaded checkpoint: name, version, sha256, input geometry, descriptor size."""
     m = state.model
     return ModelInfo(name=m.name, version=m.version, checksum=m.checksum, input_height=m.config.height,
-                     input_width=m.config.width, descriptor_dim=m.config.descriptor_dim,
+                     input_width=m.config.width, descriptor_dim=m.config.output_dim,
                      geometry=LidarGeometry(**m.spec.to_dict()))
