@@ -529,11 +529,17 @@ def parameter_groups(net: torch.nn.Module, config: TrainConfig) -> list[dict[str
     return groups
 
 
+# Model config fields that add or change no weights: a fine-tune may set them differently from its start.
+WEIGHTLESS_FIELDS: tuple[str, ...] = ("azimuth_spectrum_bins", "azimuth_spectrum_weight")
+
+
 def load_start_weights(net: torch.nn.Module, run_config: CCTNetConfig, start: Any, source: str) -> None:
     """``init_from``'s weights into the run's network; a run may add the position bias (zero) to a model
-    that had none, any other difference of the model configs is a ValueError."""
-    with_bias = replace(start.config, relative_position_bias=True)
-    if start.config == run_config:
+    that had none and change the azimuth spectrum (it has no weights), any other difference of the model
+    configs is a ValueError."""
+    start_config = replace(start.config, **{name: getattr(run_config, name) for name in WEIGHTLESS_FIELDS})
+    with_bias = replace(start_config, relative_position_bias=True)
+    if start_config == run_config:
         net.load_state_dict(start.net.state_dict())
     elif with_bias == run_config:
         missing, unexpected = net.load_state_dict(start.net.state_dict(), strict=False)

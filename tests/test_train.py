@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from model.checkpoint import load_model
 from model.train import TrainConfig, train
 
 # A small image geometry (HDL-64E field of view, 16 x 120 pixels) and a tiny net keep each step ~10 ms.
@@ -214,6 +215,14 @@ def test_init_from_starts_with_the_given_weights(tiny_data: Path, tmp_path: Path
             torch.testing.assert_close(state["net"][key], value, rtol=1e-5, atol=1e-6)
     assert state["net"]["rtm.position_bias.table"].abs().max().item() < 1e-9
     assert [g["lr_factor"] for g in state["optimiser"]["param_groups"]] == [1.0, 7.0]
+    # ... or the azimuth spectrum (no weights): the same weights, the run's config keeps the spectrum
+    spectral = train(config(tiny_data, tmp_path / "e", steps=1, lr=1e-12, init_from=start,
+                            model={**TINY_MODEL, "azimuth_spectrum_bins": 2, "azimuth_spectrum_weight": 3.0}))
+    state = torch.load(spectral.run_dir / "last.pt", weights_only=False)
+    for key, value in source.items():
+        if value.is_floating_point() and "running" not in key:
+            torch.testing.assert_close(state["net"][key], value, rtol=1e-5, atol=1e-6)
+    assert load_model(spectral.run_dir / "best.pt").config.azimuth_spectrum_bins == 2
 
 
 def test_grouped_sampler_pairs_queries_at_one_place() -> None:
