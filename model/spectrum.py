@@ -1,11 +1,12 @@
 """Azimuth spectrum: a yaw-invariant term that keeps where around the sensor the features lie.
 
 NetVLAD sums over the column tokens, so the descriptor of a scan is a bag of columns: it cannot tell a
-street with the building on the left and the trees on the right from one with them swapped, or say how
-far along a block the sensor stands. The magnitude of the circular discrete Fourier transform of each
-feature channel over the W columns keeps part of that layout (bin k: how the channel varies k times around
-the sensor) and is exactly invariant to a circular column shift, i.e. to yaw: shifting the columns by s
-multiplies bin k by exp(-2 pi i k s / W), which leaves its magnitude unchanged.
+facade on one side of the sensor from the same facade split into two halves on opposite sides. The
+magnitude of the circular discrete Fourier transform of each feature channel over the W columns keeps part
+of that layout (bin k: how strongly the channel varies k times around the sensor; the facade on one side
+weighs on bin 1, the split one on bin 2) and is exactly invariant to a circular column shift, i.e. to yaw:
+shifting the columns by s multiplies bin k by exp(-2 pi i k s / W), which leaves its magnitude unchanged.
+(It is also blind to a mirror image of the scan, and to how the channels' phases line up.)
 
 ``descriptor_with_spectrum`` appends bins 1..K of every channel, L2-normalised, to the NetVLAD descriptor,
 weighted so that the cosine of two outputs is ``(cos_netvlad + weight * cos_spectrum) / (1 + weight)``.
@@ -24,11 +25,6 @@ import torch.nn.functional as F
 
 NORM_EPS: float = 1e-12  # as model.netvlad: keeps an all-zero input finite
 MAGNITUDE_EPS: float = 1e-12  # inside the square root: a finite gradient where a bin is exactly zero
-
-
-def spectrum_dim(channels: int, bins: int) -> int:
-    """Length of the spectrum term for ``channels`` feature channels and ``bins`` frequency bins."""
-    return channels * bins
 
 
 def azimuth_spectrum(features: torch.Tensor, bins: int) -> torch.Tensor:
