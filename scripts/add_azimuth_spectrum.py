@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     from model.cctnet import build_model
     from model.checkpoint import load_model, save_checkpoint
 
@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--bins", type=int, required=True, help="DFT bins 1..BINS of the column features")
     ap.add_argument("--weight", type=float, required=True, help="the spectrum's weight in the cosine")
     ap.add_argument("--out", type=Path, required=True)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
 
     source = load_model(args.source)
     try:
