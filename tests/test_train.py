@@ -55,7 +55,6 @@ def test_tiny_run_lowers_the_loss_and_writes_its_outputs(tiny_data: Path, tmp_pa
     resolved = json.loads((result.run_dir / "config.json").read_text())
     assert resolved["lidar"] == SMALL_LIDAR and resolved["batch"] == 6 and resolved["lr"] == 1e-3
 
-    from model.checkpoint import load_model
 
     model = load_model(result.run_dir / "best.pt")
     assert model.spec.shape == (16, 120)
@@ -177,7 +176,7 @@ def test_shipped_configs_parse() -> None:
 
 def test_ship_checkpoint_keeps_fp16_only_within_cosine(tmp_path: Path) -> None:
     from model.cctnet import CCTNetConfig, build_model
-    from model.checkpoint import load_model, save_checkpoint
+    from model.checkpoint import save_checkpoint
     from model.range_image import LidarSpec
     from model.train import ship_checkpoint
 
@@ -442,7 +441,6 @@ def test_sharpened_target_is_over_times_the_distance_weight(tiny_data: Path, tmp
 
 
 def test_validation_counts_matches_by_the_chosen_criterion(tiny_data: Path, tmp_path: Path) -> None:
-    from model.checkpoint import load_model
     from model.scan_cache import cache_sequence, find_sequences
     from model.train import resolve_spec, validate
 
